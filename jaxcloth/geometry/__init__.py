@@ -1,0 +1,51 @@
+"""Depth-map perception kernels: height maps, curvatures, shape types, ridges, wrinkle contours.
+
+Every kernel is a pure function of one ``(H, W)`` map (rows ``y`` down, columns ``x`` right),
+heights in metres positive towards the camera, spacing in metres per pixel; batch with
+``jax.vmap``, compile with ``jax.jit``. Missing pixels are handled by validity masks.
+"""
+
+from jaxcloth.geometry.curvature import SurfaceCurvatures, surface_curvatures
+from jaxcloth.geometry.filters import fill_invalid, gaussian_derivatives, gaussian_kernels
+from jaxcloth.geometry.frame import (
+    DepthFrame,
+    HeightMap,
+    back_project,
+    default_grid_spacing,
+    fit_table_plane,
+    height_map,
+    intrinsics_matrix,
+)
+from jaxcloth.geometry.shape_index import (
+    SHAPE_TYPES,
+    curvedness,
+    majority_filter,
+    shape_index,
+    shape_types,
+)
+from jaxcloth.geometry.smoothing import bspline_surface
+from jaxcloth.geometry.topology import laplacian, ridges, wrinkle_contours
+
+__all__ = [
+    "DepthFrame",
+    "HeightMap",
+    "SHAPE_TYPES",
+    "SurfaceCurvatures",
+    "back_project",
+    "bspline_surface",
+    "curvedness",
+    "default_grid_spacing",
+    "fill_invalid",
+    "fit_table_plane",
+    "gaussian_derivatives",
+    "gaussian_kernels",
+    "height_map",
+    "intrinsics_matrix",
+    "laplacian",
+    "majority_filter",
+    "ridges",
+    "shape_index",
+    "shape_types",
+    "surface_curvatures",
+    "wrinkle_contours",
+]

@@ -1,0 +1,251 @@
+"""Separable image filters on the trailing ``[..., H, W]`` axes.
+
+Conventions (for the whole ``jaxcloth.geometry`` package):
+
+* arrays are ``(..., H, W)``; axis -2 is the row (``y``, downwards), axis -1 the column (``x``,
+  rightwards);
+* filters are *correlations*: ``out[i] = sum_k w[k] * f[i + k]`` for offsets ``k = -r..r``;
+* sizes (kernel radii, window widths) are static Python ints, so every function jits and vmaps;
+* border ``mode`` follows ``scipy.ndimage``: ``"reflect"`` (d c b a | a b c d), ``"nearest"``,
+  ``"mirror"`` (d c b | a b c d) and ``"wrap"``.
+
+The Gaussian derivative kernels are *corrected* (REFERENCE §2.3): a sampled, truncated second
+derivative kernel neither sums to zero nor has the right second moment, and on raw depth (about 1 m)
+that bias is larger than a wrinkle's curvature. Here every kernel is exact on polynomials up to
+degree two: ``g`` sums to one, ``g1`` gives 1 on ``f(x) = x`` and ``g2`` gives 0 on constants and 1
+on ``f(x) = x**2 / 2``.
+"""
+
+from __future__ import annotations
+
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jaxcloth._xla import compute_once
+
+_PAD_MODES = {"reflect": "symmetric", "nearest": "edge", "mirror": "reflect", "wrap": "wrap"}
+
+__all__ = [
+    "gaussian_kernels",
+    "correlate1d",
+    "gaussian_derivatives",
+    "box_sum",
+    "fill_invalid",
+]
+
+
+@functools.lru_cache(maxsize=256)
+def gaussian_kernels(sigma: float, truncate: float = 4.0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Corrected, sampled Gaussian correlation kernels of order 0, 1 and 2.
+
+    Args:
+      sigma: standard deviation in pixels, > 0.
+      truncate: kernel radius in standard deviations; radius ``r = max(1, ceil(truncate*sigma))``.
+
+    Returns:
+      ``(g, g1, g2)``, each float64 of shape ``(2r + 1,)`` for offsets ``-r..r``, such that
+      correlating with ``g1`` (``g2``) gives the first (second) derivative of the Gaussian-smoothed
+      signal per pixel (per pixel squared). All three are exact on quadratics.
+    """
+    if not (np.isfinite(sigma) and sigma > 0):
+        raise ValueError(f"sigma must be a positive number of pixels, got {sigma!r}")
+    r = max(1, int(np.ceil(truncate * sigma)))
+    x = np.arange(-r, r + 1, dtype=np.float64)
+    g = np.exp(-0.5 * (x / sigma) ** 2)
+    g /= g.sum()
+    g1 = x / sigma**2 * g
+    g1 /= np.sum(g1 * x)
+    g2 = (x**2 / sigma**4 - 1.0 / sigma**2) * g
+    g2 -= g * g2.sum()
+    g2 /= np.sum(g2 * x**2 / 2.0)
+    return g, g1, g2
+
+
+def _check_mode(mode: str) -> str:
+    try:
+        return _PAD_MODES[mode]
+    except KeyError:
+        raise ValueError(f"mode must be one of {sorted(_PAD_MODES)}, got {mode!r}") from None
+
+
+def _axis_slice(x: jnp.ndarray, axis: int, start: int, n: int) -> jnp.ndarray:
+    sl = [slice(None)] * x.ndim
+    sl[axis] = slice(start, start + n)
+    return x[tuple(sl)]
+
+
+def _valid_correlate(xp: jnp.ndarray, weights: np.ndarray, axis: int) -> jnp.ndarray:
+    """'Valid' correlation: the output is ``2r`` shorter than ``xp`` along ``axis``."""
+    r = weights.size // 2
+    n = xp.shape[axis] - 2 * r
+    out = None
+    for k, w in enumerate(weights):
+        if w == 0.0:
+            continue
+        term = _axis_slice(xp, axis, k, n) * np.asarray(w, xp.dtype)
+        out = term if out is None else out + term
+    if out is None:
+        shape = list(xp.shape)
+        shape[axis] = n
+        return jnp.zeros(shape, xp.dtype)
+    return out
+
+
+def _check_weights(weights) -> np.ndarray:
+    weights = np.asarray(weights, np.float64)
+    if weights.ndim != 1 or weights.size % 2 != 1:
+        raise ValueError(f"weights must be 1-D of odd length, got shape {weights.shape}")
+    return weights
+
+
+def correlate1d(x: jnp.ndarray, weights: np.ndarray, axis: int, mode: str = "reflect") -> jnp.ndarray:
+    """Correlate ``x`` with the odd-length ``weights`` along ``axis`` (-1 or -2).
+
+    A sum of shifted slices of the padded array: on a CPU this beats
+    ``lax.conv_general_dilated`` on single-channel images by an order of magnitude.
+
+    Args:
+      x: ``(..., H, W)`` array.
+      weights: static ``(2r + 1,)`` NumPy weights for offsets ``-r..r``.
+      axis: -1 (along columns, ``x``) or -2 (along rows, ``y``).
+      mode: border mode, see the module docstring.
+
+    Returns:
+      Array of the shape and dtype of ``x``.
+    """
+    pad_mode = _check_mode(mode)
+    weights = _check_weights(weights)
+    if axis not in (-1, -2):
+        raise ValueError(f"axis must be -1 or -2, got {axis}")
+    r = weights.size // 2
+    pad = [(0, 0)] * x.ndim
+    pad[axis] = (r, r)
+    return _valid_correlate(jnp.pad(x, pad, mode=pad_mode), weights, axis)
+
+
+def gaussian_derivatives(
+    z: jnp.ndarray,
+    sigma: float | tuple[float, float],
+    *,
+    truncate: float = 4.0,
+    mode: str = "reflect",
+    orders: tuple[tuple[int, int], ...] = ((0, 0), (1, 0), (0, 1), (2, 0), (1, 1), (0, 2)),
+) -> tuple[jnp.ndarray, ...]:
+    """Gaussian-smoothed derivatives per pixel, from corrected separable kernels.
+
+    The input is padded once in both axes and every pass is a 'valid' sum of shifted slices; the
+    result equals filtering axis by axis. The outputs are materialised once
+    (:func:`jaxcloth._xla.compute_once`), so consumers never recompute the stencils.
+
+    Args:
+      z: ``(..., H, W)`` float array (subtract any large offset first: the kernels are exact on
+        quadratics, but float32 rounding is not).
+      sigma: standard deviation in pixels, a float or ``(sigma_y, sigma_x)``.
+      truncate: kernel radius in standard deviations.
+      mode: border mode.
+      orders: static ``(order_x, order_y)`` pairs to return, each order 0–2. The default gives
+        ``(f, f_x, f_y, f_xx, f_xy, f_yy)``.
+
+    Returns:
+      One ``(..., H, W)`` array per entry of ``orders``, derivatives per pixel (divide by the
+      spacing in metres for metric derivatives).
+    """
+    pad_mode = _check_mode(mode)
+    sy, sx = (sigma, sigma) if np.isscalar(sigma) else sigma
+    ky = gaussian_kernels(float(sy), truncate)
+    kx = gaussian_kernels(float(sx), truncate)
+    ry, rx = ky[0].size // 2, kx[0].size // 2
+    orders = tuple(tuple(o) for o in orders)
+
+    def passes(z):
+        zp = jnp.pad(z, [(0, 0)] * (z.ndim - 2) + [(ry, ry), (rx, rx)], mode=pad_mode)
+        rows = {oy: _valid_correlate(zp, ky[oy], -2) for oy in sorted({o[1] for o in orders})}
+        return tuple(_valid_correlate(rows[oy], kx[ox], -1) for ox, oy in orders)
+
+    return compute_once(passes)(z)
+
+
+def box_sum(x: jnp.ndarray, size: int | tuple[int, int]) -> jnp.ndarray:
+    """Sum over a ``size`` window centred on each pixel; outside the image counts as zero.
+
+    Shifted-slice sums for windows up to 15 pixels, cumulative sums beyond (both beat
+    ``reduce_window`` on a CPU). Integer sums wrap like C integers, so packed counters (several
+    small counts in one int32) add exactly. For an even size the window extends one pixel further
+    up/left, like ``scipy.ndimage`` and ``skimage`` footprints.
+
+    Args:
+      x: ``(..., H, W)`` array (bool is summed in int32).
+      size: window size in pixels, an int or ``(size_y, size_x)``.
+
+    Returns:
+      ``(..., H, W)`` window sums.
+    """
+    sy, sx = (size, size) if np.isscalar(size) else size
+    if int(sy) < 1 or int(sx) < 1:
+        raise ValueError(f"window size must be >= 1, got {size!r}")
+    if x.dtype == jnp.bool_:
+        x = x.astype(jnp.int32)
+    for axis, s in ((-2, int(sy)), (-1, int(sx))):
+        lo = s // 2  # pixels before the centre
+        hi = s - 1 - lo  # pixels after
+        n = x.shape[axis]
+        pad = [(0, 0)] * x.ndim
+        if s <= 15:
+            pad[axis] = (lo, hi)
+            xp = jnp.pad(x, pad)
+            x = sum(_axis_slice(xp, axis, k, n) for k in range(s))
+            continue
+        pad[axis] = (lo + 1, hi)
+        c = jnp.cumsum(jnp.pad(x, pad), axis=axis)
+        x = _axis_slice(c, axis, s, n) - _axis_slice(c, axis, 0, n)
+    return x
+
+
+def _pull(x: jnp.ndarray) -> jnp.ndarray:
+    """Sum over 2 × 2 blocks (edge-padding odd sizes)."""
+    h, w = x.shape[-2:]
+    pad = [(0, 0)] * (x.ndim - 2) + [(0, h % 2), (0, w % 2)]
+    x = jnp.pad(x, pad, mode="edge")
+    h2, w2 = x.shape[-2] // 2, x.shape[-1] // 2
+    return x.reshape(x.shape[:-2] + (h2, 2, w2, 2)).sum(axis=(-3, -1))
+
+
+def _push(x: jnp.ndarray, shape: tuple[int, int]) -> jnp.ndarray:
+    """Bilinear ×2 upsampling of a pulled level back to ``shape`` (cell centres aligned)."""
+    h, w = x.shape[-2:]
+    big = jax.image.resize(x, x.shape[:-2] + (2 * h, 2 * w), method="linear")
+    return big[..., : shape[0], : shape[1]]
+
+
+def fill_invalid(z: jnp.ndarray, valid: jnp.ndarray) -> jnp.ndarray:
+    """Fill invalid pixels by push–pull interpolation from the valid ones.
+
+    A pyramid of valid-weighted 2 × 2 means is built up to one cell ("pull"), then each level's
+    holes take the bilinearly upsampled coarser level ("push"); valid pixels keep their values
+    and large holes get a smooth fill. Cost is linear in the pixel count. Non-finite values under
+    invalid pixels are never read, so no NaN propagates.
+
+    Args:
+      z: ``(..., H, W)`` float array.
+      valid: ``(..., H, W)`` bool mask.
+
+    Returns:
+      ``(..., H, W)`` filled array; all zeros where no pixel is valid.
+    """
+    c = valid.astype(z.dtype)
+    m = jnp.where(valid, z, 0.0)
+    means, confs = [m], [c]
+    while max(m.shape[-2:]) > 1:
+        s = _pull(m * c)
+        n = _pull(c)
+        m = jnp.where(n > 0, s / jnp.where(n > 0, n, 1.0), 0.0)
+        c = jnp.minimum(n, 1.0)
+        means.append(m)
+        confs.append(c)
+    f = means[-1]
+    for m, c in zip(reversed(means[:-1]), reversed(confs[:-1])):
+        f = c * m + (1.0 - c) * _push(f, m.shape[-2:])
+    return jnp.where(valid, z, f)
