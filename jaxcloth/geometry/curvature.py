@@ -157,11 +157,11 @@ def surface_curvatures(
       spacing: metres per pixel, a float or ``(dy, dx)`` (static).
       sigma: smoothing scale in metres (static). ``method="gaussian"``: the standard deviation of
         the derivative-of-Gaussian kernels. ``method="bspline"``: sets the default knot spacing,
-        ``3 * sigma``. The default 2 mm resolves wrinkles 1–10 cm wide on 1–3 mm pixels.
+        ``2 * sigma``. The default 2 mm resolves wrinkles 1–10 cm wide on 1–3 mm pixels.
       method: ``"gaussian"`` (corrected Gaussian derivative kernels, REFERENCE §2.3) or
         ``"bspline"`` (exact derivatives of a least-squares cubic B-spline, paper §IV-A).
       knot_spacing: B-spline interior knot spacing in pixels (static); default
-        ``max(1, 3 * sigma / spacing)``.
+        ``max(2, 2 * sigma / spacing)``.
       penalty: B-spline P-spline penalty λ (dimensionless, static).
       valid: optional ``(H, W)`` bool mask of measured pixels; default: the finite pixels.
         Missing pixels are filled for filtering; every output is 0 there and ``valid`` False.
@@ -189,6 +189,10 @@ def surface_curvatures(
     if valid.shape != height.shape:
         raise ValueError(f"valid has shape {valid.shape}, height has {height.shape}")
     z = height if filled else fill_invalid(height, valid)
+    # remove the mean height: derivatives ignore it, float32 rounding does not
+    n_valid = jnp.maximum(jnp.sum(valid), 1)
+    offset = jax.lax.stop_gradient(jnp.sum(jnp.where(valid, z, 0.0)) / n_valid)
+    z = z - offset
 
     if method == "gaussian":
         f, fx, fy, fxx, fxy, fyy = gaussian_derivatives(
@@ -197,13 +201,14 @@ def surface_curvatures(
         hx, hy = fx / dx, fy / dy
         hxx, hxy, hyy = fxx / dx**2, fxy / (dx * dy), fyy / dy**2
     elif method == "bspline":
-        ks = knot_spacing if knot_spacing is not None else max(1.0, 3.0 * sigma / min(dx, dy))
+        ks = knot_spacing if knot_spacing is not None else max(2.0, 2.0 * sigma / min(dx, dy))
         f, hx, hy, hxx, hxy, hyy = bspline_surface(
             z, (dy, dx), knot_spacing=float(ks), penalty=penalty, valid=valid
         )
     else:
         raise ValueError(f"method must be 'gaussian' or 'bspline', got {method!r}")
 
+    f = f + offset
     k_max, k_min, mean, gauss, vx, vy = compute_once(curvatures_from_derivatives)(hx, hy, hxx, hxy, hyy)
 
     def mask(a):

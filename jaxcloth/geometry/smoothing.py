@@ -30,19 +30,24 @@ __all__ = ["bspline_knots", "bspline_surface"]
 def bspline_knots(n: int, knot_spacing: float) -> np.ndarray:
     """Clamped knot vector of a cubic spline on pixels ``0..n-1``.
 
-    Interior knots sit at multiples of ``knot_spacing``; one closer than half a spacing to the end
-    is dropped, so every knot interval holds at least half a spacing of samples.
+    Interior knots sit every ``knot_spacing`` pixels symmetrically about the centre ``(n-1)/2``
+    (so the fit commutes with flips and 90° rotations); knots closer than half a spacing to an end
+    are dropped, so every knot interval holds at least half a spacing of samples.
 
     Returns:
       float64 knot vector ``(n_interior + 8,)``.
     """
     if n < 4:
         raise ValueError(f"a cubic spline needs at least 4 samples along each axis, got {n}")
-    if not knot_spacing >= 1.0:
-        raise ValueError(f"knot_spacing must be >= 1 pixel, got {knot_spacing!r}")
+    if not knot_spacing >= 2.0:
+        raise ValueError(
+            f"knot_spacing must be >= 2 pixels (closer knots leave the least-squares fit "
+            f"underdetermined), got {knot_spacing!r}"
+        )
     end = float(n - 1)
-    interior = np.arange(knot_spacing, end, knot_spacing, dtype=np.float64)
-    interior = interior[interior <= end - 0.5 * knot_spacing]
+    half = int(np.floor((end / 2) / knot_spacing)) + 1
+    interior = end / 2 + knot_spacing * np.arange(-half, half + 1, dtype=np.float64)
+    interior = interior[(interior >= 0.5 * knot_spacing) & (interior <= end - 0.5 * knot_spacing)]
     return np.concatenate([np.zeros(4), interior, np.full(4, end)])
 
 
@@ -128,7 +133,7 @@ def bspline_surface(
     Args:
       height: ``(H, W)`` float heights in metres (NaN/inf allowed where ``valid`` is False).
       spacing: pixel spacing in metres, a float or ``(dy, dx)``.
-      knot_spacing: interior knot spacing in pixels (static), >= 1; the paper's earlier work and
+      knot_spacing: interior knot spacing in pixels (static), >= 2; the paper's earlier work and
         REFERENCE §2.5 use 8–16 px on smooth data.
       penalty: P-spline penalty λ ≥ 0 on second differences of the coefficients (dimensionless,
         scaled by the knot spacing); 0 is the plain least-squares fit.
@@ -159,7 +164,11 @@ def bspline_surface(
 
         z = fill_invalid(height, valid)
         c0 = _fit_coefficients(z, ops_y, ops_x)
-        c = _weighted_coefficients(z, valid.astype(z.dtype), c0, ops_y, ops_x, cg_iterations)
+        c = jax.lax.cond(
+            jnp.all(valid),
+            lambda: c0,
+            lambda: _weighted_coefficients(z, valid.astype(z.dtype), c0, ops_y, ops_x, cg_iterations),
+        )
     dt = height.dtype
     by0, by1, by2 = (jnp.asarray(b, dt) for b in ops_y[:3])
     bx0, bx1, bx2 = (jnp.asarray(b, dt) for b in ops_x[:3])

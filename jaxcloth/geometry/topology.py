@@ -4,7 +4,8 @@
   from the depth map's differential geometry): a non-maximum suppression that compares each pixel
   with ``k_max`` linearly interpolated between the two neighbours the direction passes between
   (Canny's scheme, no ``map_coordinates``), above a ``k_max`` threshold, inside the ridge region
-  (shape types saddle ridge and ridge by default).
+  (shape type ridge by default: "a wrinkle comprises a continuous ridge line localised within a
+  region where the surface shape type is ridge", paper §IV-D).
 * **Wrinkle contours** are the zero crossings of the second derivative, the boundary between the
   convex and concave parts of the surface. The Laplacian comes from corrected Gaussian second
   derivative kernels spanning a ``window``-pixel template (σ = window / 8, radius 4σ); the paper
@@ -17,11 +18,12 @@ import jax.numpy as jnp
 
 from jaxcloth.geometry.curvature import SurfaceCurvatures, as_spacing
 from jaxcloth.geometry.filters import fill_invalid, gaussian_derivatives
-from jaxcloth.geometry.shape_index import RIDGE, SADDLE_RIDGE, shape_types
+from jaxcloth.geometry.shape_index import RIDGE, shape_types
 
 __all__ = ["ridges", "wrinkle_contours", "laplacian", "shift"]
 
-RIDGE_TYPES = (SADDLE_RIDGE, RIDGE)
+RIDGE_TYPES = (RIDGE,)
+_PLATEAU = 1e-5  # relative drop of k_max across a ridge pixel below which it is a plateau
 
 
 def shift(a: jnp.ndarray, dy: int, dx: int) -> jnp.ndarray:
@@ -86,7 +88,9 @@ def ridges(
     py = jnp.where(ok, py / jnp.where(ok, norm, 1.0), 0.0)
     forward = _interp_along(k, px, py)
     backward = _interp_along(k, -px, -py)
-    is_max = (k >= forward) & (k > backward)
+    # a strict maximum: not lower than either side, and above their mean (not on a plateau,
+    # e.g. the circle of constant k_max around a rotationally symmetric bump)
+    is_max = (k >= forward) & (k > backward) & (k - 0.5 * (forward + backward) > _PLATEAU * jnp.abs(k))
     region = jnp.zeros(types.shape, bool)
     for t in ridge_types:
         region = region | (types == t)

@@ -1,0 +1,56 @@
+"""Shared test helpers: closed-form surfaces (REFERENCE §3), tolerances, jit/vmap checks."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+os.environ.setdefault("MPLBACKEND", "Agg")
+
+SHARED = Path(__file__).resolve().parents[1].parent / "shared"
+REAL_DATA = SHARED / "data" / "real"
+STEREO_DATA = SHARED / "data" / "stereo"
+
+#: one tolerance table keyed by dtype: (rtol, atol) for comparing two computations of one value
+TOL = {np.dtype(np.float32): (1e-4, 1e-4), np.dtype(np.float64): (1e-10, 1e-12)}
+
+
+def assert_same(a, b, dtype=np.float32, scale=1.0):
+    """Assert two computations of the same quantity agree to the dtype's tolerance."""
+    rtol, atol = TOL[np.dtype(dtype)]
+    np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=rtol, atol=atol * scale)
+
+
+def grid(shape, spacing):
+    """(x, y) metres of each cell relative to the exact grid centre."""
+    h, w = shape
+    y, x = np.mgrid[0:h, 0:w].astype(np.float64)
+    return (x - (w - 1) / 2) * spacing, (y - (h - 1) / 2) * spacing
+
+
+def quadric(shape, spacing, k1, k2, angle=0.0):
+    """h = -(k1 u² + k2 v²)/2 in a frame rotated by ``angle``: curvatures (k1, k2) at the centre."""
+    x, y = grid(shape, spacing)
+    c, s = np.cos(angle), np.sin(angle)
+    u, v = c * x + s * y, -s * x + c * y
+    return -(k1 * u**2 + k2 * v**2) / 2
+
+
+def sphere_cap(shape, spacing, radius, centre_height=0.05):
+    x, y = grid(shape, spacing)
+    return np.sqrt(np.maximum(radius**2 - x**2 - y**2, 0.0)) - radius + centre_height
+
+
+def cylinder(shape, spacing, radius, axis_angle=0.0):
+    x, y = grid(shape, spacing)
+    across = -np.sin(axis_angle) * x + np.cos(axis_angle) * y
+    return np.sqrt(np.maximum(radius**2 - across**2, 0.0)) - radius
+
+
+@pytest.fixture
+def rng():
+    return np.random.default_rng(1234)
