@@ -249,8 +249,10 @@ def fit_table_plane(
 
     Args:
       frame: a single (unbatched) :class:`DepthFrame`.
-      inlier_threshold: metres; a point is an inlier within this distance of the plane. 1 cm
-        tolerates Kinect-class noise and quantisation.
+      inlier_threshold: metres; a point is a RANSAC inlier within this distance of the plane
+        (refinements use up to 4× less, one-sided above the plane). 1 cm tolerates Kinect-class
+        noise and quantisation; on clean depth use less than the garment's thickness, or flat
+        cloth joins the table.
       n_hypotheses: static number of random three-point hypotheses.
       n_samples: static number of pixels used (a regular sub-grid).
       seed: the PRNG seed of the hypotheses (same seed, same plane).
@@ -276,13 +278,25 @@ def fit_table_plane(
     good = nn[:, 0] > 1e-9
     n = n / jnp.where(nn > 1e-9, nn, 1.0)
     d = -jnp.sum(n * a, -1)
-    dist = jnp.abs(p @ n.T + d)  # (N, n_hyp)
-    score = jnp.sum((dist < inlier_threshold) & ok[:, None], axis=0)
-    score = jnp.where(good, score, -1)
+    # orient every hypothesis towards the camera, then score: inliers minus twice the points
+    # lying just below it (up to 10 cm). The table is the lowest large plane: flat cloth on it
+    # has more inliers but the table lies just below it; a floor 70 cm down does not count.
+    cam = frame.T_world_cam[:3, 3] - centre
+    flip = (n @ cam + d) < 0
+    n = jnp.where(flip[:, None], -n, n)
+    d = jnp.where(flip, -d, d)
+    signed = p @ n.T + d  # (N, n_hyp), positive towards the camera
+    inliers = jnp.sum((jnp.abs(signed) < inlier_threshold) & ok[:, None], axis=0)
+    below = jnp.sum((signed <= -inlier_threshold) & (signed > -0.1) & ok[:, None], axis=0)
+    score = jnp.where(good, inliers - 2 * below, jnp.iinfo(jnp.int32).min)
     best = jnp.argmax(score)
     n_best, d_best = n[best], d[best]
-    for _ in range(refine_iterations):
-        inl = ok & (jnp.abs(p @ n_best + d_best) < inlier_threshold)
+    # shrink the band while refining (down to a quarter, >= 1 mm) and make it one-sided above
+    # the plane: cloth lying close to the table would bias a symmetric band upwards
+    for i in range(refine_iterations):
+        thr = max(inlier_threshold / 2 ** min(i, 2), min(inlier_threshold, 0.001))
+        r = p @ n_best + d_best
+        inl = ok & (r > -thr) & (r < (thr if i == 0 else thr / 2))
         wi = inl.astype(jnp.float32)
         cw = jnp.sum(p * wi[:, None], 0) / jnp.maximum(wi.sum(), 1.0)
         q = (p - cw) * wi[:, None]

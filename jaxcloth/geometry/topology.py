@@ -14,7 +14,9 @@
 
 from __future__ import annotations
 
+import jax
 import jax.numpy as jnp
+import numpy as np
 
 from jaxcloth.geometry.curvature import SurfaceCurvatures, as_spacing
 from jaxcloth.geometry.filters import fill_invalid, gaussian_derivatives
@@ -55,6 +57,7 @@ def ridges(
     curv: SurfaceCurvatures,
     *,
     min_k_max: float = 1.0,
+    max_along_ratio: float = 0.1,
     types: jnp.ndarray | None = None,
     ridge_types: tuple[int, ...] = RIDGE_TYPES,
     plane_eps: float = 0.5,
@@ -66,6 +69,12 @@ def ridges(
       curv: what :func:`surface_curvatures` returned for one ``(H, W)`` height map.
       min_k_max: threshold on ``k_max`` in 1/m (a float or a traced scalar). The default 1 m⁻¹
         keeps the crest of a 0.5 cm high, 10 cm wide wrinkle (about 2.5 m⁻¹).
+      max_along_ratio: rejects maxima where ``k_max`` changes fast *along* the ridge compared with
+        how sharply it peaks across: ``|∂k/∂t| < ratio · π · sqrt(k · |∂²k/∂d²|)``
+        (dimensionless; ``t`` ⟂ ``d``). Straight-line non-maximum suppression fires on every
+        point of a curved curvature line, e.g. the annulus around a rounded wrinkle end or a
+        bump, where the ratio is 1/π whatever the size; a crest tapering over its own width
+        over twice its width about 0.05. ``inf`` disables the test.
       types: optional ``(H, W)`` shape types; computed from ``curv`` with ``plane_eps`` and
         ``majority_window`` when not given.
       ridge_types: static tuple of the shape types that form the ridge region.
@@ -88,13 +97,21 @@ def ridges(
     py = jnp.where(ok, py / jnp.where(ok, norm, 1.0), 0.0)
     forward = _interp_along(k, px, py)
     backward = _interp_along(k, -px, -py)
+    # along the ridge (t ⟂ d): one pixel-space step each way
+    ahead = _interp_along(k, -py, px)
+    behind = _interp_along(k, py, -px)
+    step = jnp.sqrt((px * dx) ** 2 + (py * dy) ** 2)  # metres of a unit pixel step along d
+    step_t = jnp.sqrt((py * dx) ** 2 + (px * dy) ** 2)
+    k_dd = (forward + backward - 2.0 * k) / step**2
+    k_t = (ahead - behind) / (2.0 * step_t)
+    sharp = jnp.abs(k_t) < max_along_ratio * np.pi * jnp.sqrt(jnp.maximum(k, 0.0) * jnp.abs(k_dd))
     # a strict maximum: not lower than either side, and above their mean (not on a plateau,
     # e.g. the circle of constant k_max around a rotationally symmetric bump)
     is_max = (k >= forward) & (k > backward) & (k - 0.5 * (forward + backward) > _PLATEAU * jnp.abs(k))
     region = jnp.zeros(types.shape, bool)
     for t in ridge_types:
         region = region | (types == t)
-    mask = is_max & region & (k > min_k_max) & (k > 0) & curv.valid
+    mask = is_max & sharp & region & (k > min_k_max) & (k > 0) & curv.valid
     return mask & _interior(mask.shape)
 
 
@@ -123,6 +140,7 @@ def laplacian(
     height = jnp.asarray(height)
     if valid is not None:
         height = fill_invalid(height, valid)
+    height = height - jax.lax.stop_gradient(jnp.mean(height))  # float32: derivatives ignore offsets
     fxx, fyy = gaussian_derivatives(
         height, window / 8.0, truncate=4.0, mode=mode, orders=((2, 0), (0, 2))
     )
