@@ -35,12 +35,16 @@ def _load(path: Path, fx: float | None, depth_scale: float | None):
         raise SystemExit(f"error: unknown depth file type {path.suffix!r} (use .npy or .png)")
     h, w = depth.shape
     f = fx if fx is not None else 575.0  # Kinect-v1 class sensor, nominal
-    return DepthFrame.from_depth(depth, intrinsics_matrix(f, f, (w - 1) / 2, (h - 1) / 2), depth_scale=depth_scale)
+    return DepthFrame.from_depth(
+        depth, intrinsics_matrix(f, f, (w - 1) / 2, (h - 1) / 2), depth_scale=depth_scale
+    )
 
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("depth", nargs="?", type=Path, help="depth map (.npy metres or 16-bit .png mm)")
+    parser.add_argument(
+        "depth", nargs="?", type=Path, help="depth map (.npy metres or 16-bit .png mm)"
+    )
     parser.add_argument("--out", type=Path, default=Path("results/demo"))
     parser.add_argument("--fx", type=float, default=None, help="focal length, pixels (default 575)")
     parser.add_argument("--depth-scale", type=float, default=None, help="metres per depth unit")
@@ -78,20 +82,34 @@ def main(argv: list[str] | None = None) -> int:
     def kernels(h, v):
         curv = surface_curvatures(h, sp, valid=v, filled=True)
         types = shape_types(curv.k_max, curv.k_min, valid=v)
-        return curv.k_max, types, ridges(curv, types=types), wrinkle_contours(h, sp, valid=v, filled=True)
+        return (
+            curv.k_max,
+            types,
+            ridges(curv, types=types),
+            wrinkle_contours(h, sp, valid=v, filled=True),
+        )
 
     k_max, types, crest, contours = jax.block_until_ready(kernels(hm.height, hm.valid))
     elapsed = time.perf_counter() - t0
     types, crest, contours = (np.asarray(a) for a in (types, crest, contours))
 
     print(f"jaxcloth demo: {source}")
-    print(f"  grid {types.shape[0]}x{types.shape[1]}, spacing {sp[1] * 1e3:.2f} mm, "
-          f"valid {float(np.mean(hm.valid)) * 100:.1f} %, table plane n={np.round(np.asarray(hm.plane[:3]), 3)}")
-    print(f"  height range {float(np.min(hm.height)) * 100:.2f} .. {float(np.max(hm.height)) * 100:.2f} cm")
+    print(
+        f"  grid {types.shape[0]}x{types.shape[1]}, spacing {sp[1] * 1e3:.2f} mm, "
+        f"valid {float(np.mean(hm.valid)) * 100:.1f} %, table plane n={np.round(np.asarray(hm.plane[:3]), 3)}"
+    )
+    print(
+        f"  height range {float(np.min(hm.height)) * 100:.2f} .. {float(np.max(hm.height)) * 100:.2f} cm"
+    )
     counts = np.bincount(types.ravel(), minlength=10) / types.size * 100
-    print("  shape types (% of pixels): " + ", ".join(f"{n} {c:.1f}" for n, c in zip(SHAPE_TYPES, counts)))
-    print(f"  ridge pixels {int(crest.sum())}, contour pixels {int(contours.sum())}, "
-          f"max k_max {float(np.max(k_max)):.1f} 1/m")
+    print(
+        "  shape types (% of pixels): "
+        + ", ".join(f"{n} {c:.1f}" for n, c in zip(SHAPE_TYPES, counts))
+    )
+    print(
+        f"  ridge pixels {int(crest.sum())}, contour pixels {int(contours.sum())}, "
+        f"max k_max {float(np.max(k_max)):.1f} 1/m"
+    )
     print(f"  time (incl. compile) {elapsed:.2f} s")
 
     args.out.mkdir(parents=True, exist_ok=True)
@@ -107,8 +125,18 @@ def _plot(height, types, crest, contours, path):
 
     from jaxcloth.geometry import SHAPE_TYPES
 
-    colours = ["#08306b", "#2171b5", "#d62728", "#ff9896", "#bbbbbb", "#ffdd71", "#ffbf00",
-               "#8c564b", "#e377c2", "#f7f7f7"]
+    colours = [
+        "#08306b",
+        "#2171b5",
+        "#d62728",
+        "#ff9896",
+        "#bbbbbb",
+        "#ffdd71",
+        "#ffbf00",
+        "#8c564b",
+        "#e377c2",
+        "#f7f7f7",
+    ]
     fig, ax = plt.subplots(1, 2, figsize=(12, 4.8), constrained_layout=True)
     im = ax[0].imshow(height * 100, cmap="viridis")
     fig.colorbar(im, ax=ax[0], label="height above table (cm)")

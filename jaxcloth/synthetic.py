@@ -147,9 +147,10 @@ def top_down_frame(
 ) -> DepthFrame:
     """Perspective depth frame of a height map seen by a camera looking straight down.
 
-    The camera sits ``camera_height`` above the table (world z up) at the grid centre, its x axis
-    along world x (the grid's columns) and its y axis along world −y (the rows), looking down −z. Its focal length ``camera_height / spacing`` makes the table sampled at
-    exactly ``spacing``: ``height_map`` of the frame recovers ``height`` on the same grid. Depth is
+    The camera sits ``camera_height`` above the table (world z up) at the grid centre, its x
+    axis along world x (the grid's columns) and its y axis along world −y (the rows), looking
+    down −z. Its focal length ``camera_height / spacing`` makes the table sampled at exactly
+    ``spacing``: ``height_map`` of the frame recovers ``height`` on the same grid. Depth is
     ray-cast into the bilinearly interpolated height field by a fixed-point iteration.
 
     Args:

@@ -146,7 +146,7 @@ def surface_curvatures(
     penalty: float = 0.0,
     valid: jnp.ndarray | None = None,
     mode: str = "reflect",
-    truncate: float = 4.0,
+    truncate: float = 3.5,
     filled: bool = False,
 ) -> SurfaceCurvatures:
     """Principal, mean and Gaussian curvature and the max-curvature direction of a height map.
@@ -166,7 +166,8 @@ def surface_curvatures(
       valid: optional ``(H, W)`` bool mask of measured pixels; default: the finite pixels.
         Missing pixels are filled for filtering; every output is 0 there and ``valid`` False.
       mode: border mode of the Gaussian filters (``reflect``, ``nearest``, ``mirror``, ``wrap``).
-      truncate: Gaussian kernel radius in standard deviations.
+      truncate: Gaussian kernel radius in standard deviations (3.5 drops 0.05 % of the
+        kernel's mass; the corrected kernels stay exact on quadratics).
       filled: the caller promises ``height`` is already finite and filled where ``valid`` is
         False (as :attr:`HeightMap.height` is), so the fill is skipped.
 
@@ -175,7 +176,9 @@ def surface_curvatures(
     """
     height = jnp.asarray(height)
     if height.ndim != 2:
-        raise ValueError(f"height must be a 2-D (H, W) array, got shape {height.shape}; vmap for batches")
+        raise ValueError(
+            f"height must be a 2-D (H, W) array, got shape {height.shape}; vmap for batches"
+        )
     if not jnp.issubdtype(height.dtype, jnp.floating):
         raise TypeError(
             f"height must be float metres, got dtype {height.dtype} (integer depth needs a scale: "
@@ -209,7 +212,9 @@ def surface_curvatures(
         raise ValueError(f"method must be 'gaussian' or 'bspline', got {method!r}")
 
     f = f + offset
-    k_max, k_min, mean, gauss, vx, vy = compute_once(curvatures_from_derivatives)(hx, hy, hxx, hxy, hyy)
+    k_max, k_min, mean, gauss, vx, vy = compute_once(curvatures_from_derivatives)(
+        hx, hy, hxx, hxy, hyy
+    )
 
     def mask(a):
         return jnp.where(valid, a, 0.0)

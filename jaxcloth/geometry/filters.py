@@ -38,7 +38,9 @@ __all__ = [
 
 
 @functools.lru_cache(maxsize=256)
-def gaussian_kernels(sigma: float, truncate: float = 4.0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def gaussian_kernels(
+    sigma: float, truncate: float = 4.0
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Corrected, sampled Gaussian correlation kernels of order 0, 1 and 2.
 
     Args:
@@ -78,19 +80,38 @@ def _axis_slice(x: jnp.ndarray, axis: int, start: int, n: int) -> jnp.ndarray:
 
 
 def _valid_correlate(xp: jnp.ndarray, weights: np.ndarray, axis: int) -> jnp.ndarray:
-    """'Valid' correlation: the output is ``2r`` shorter than ``xp`` along ``axis``."""
+    """'Valid' correlation: the output is ``2r`` shorter than ``xp`` along ``axis``.
+
+    Symmetric and antisymmetric kernels (all Gaussian derivative kernels) pair their taps,
+    ``w_k (x_{+k} ± x_{-k})``, which halves the multiplies.
+    """
     r = weights.size // 2
     n = xp.shape[axis] - 2 * r
-    out = None
-    for k, w in enumerate(weights):
-        if w == 0.0:
-            continue
-        term = _axis_slice(xp, axis, k, n) * np.asarray(w, xp.dtype)
-        out = term if out is None else out + term
-    if out is None:
+    dt = xp.dtype
+
+    def tap(k):
+        return _axis_slice(xp, axis, r + k, n)
+
+    sym = np.allclose(weights, weights[::-1])
+    anti = np.allclose(weights, -weights[::-1])
+    terms = []
+    if sym or anti:
+        if weights[r] != 0.0:
+            terms.append(tap(0) * np.asarray(weights[r], dt))
+        for k in range(1, r + 1):
+            w = weights[r + k]
+            if w != 0.0:
+                pair = tap(k) + tap(-k) if sym else tap(k) - tap(-k)
+                terms.append(pair * np.asarray(w, dt))
+    else:
+        terms = [tap(k) * np.asarray(w, dt) for k, w in zip(range(-r, r + 1), weights) if w != 0.0]
+    if not terms:
         shape = list(xp.shape)
         shape[axis] = n
-        return jnp.zeros(shape, xp.dtype)
+        return jnp.zeros(shape, dt)
+    out = terms[0]
+    for t in terms[1:]:
+        out = out + t
     return out
 
 
@@ -101,7 +122,9 @@ def _check_weights(weights) -> np.ndarray:
     return weights
 
 
-def correlate1d(x: jnp.ndarray, weights: np.ndarray, axis: int, mode: str = "reflect") -> jnp.ndarray:
+def correlate1d(
+    x: jnp.ndarray, weights: np.ndarray, axis: int, mode: str = "reflect"
+) -> jnp.ndarray:
     """Correlate ``x`` with the odd-length ``weights`` along ``axis`` (-1 or -2).
 
     A sum of shifted slices of the padded array: on a CPU this beats

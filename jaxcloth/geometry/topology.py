@@ -85,7 +85,11 @@ def ridges(
     """
     if types is None:
         types = shape_types(
-            curv.k_max, curv.k_min, plane_eps=plane_eps, majority_window=majority_window, valid=curv.valid
+            curv.k_max,
+            curv.k_min,
+            plane_eps=plane_eps,
+            majority_window=majority_window,
+            valid=curv.valid,
         )
     dy, dx = curv.spacing
     k = curv.k_max
@@ -107,7 +111,9 @@ def ridges(
     sharp = jnp.abs(k_t) < max_along_ratio * np.pi * jnp.sqrt(jnp.maximum(k, 0.0) * jnp.abs(k_dd))
     # a strict maximum: not lower than either side, and above their mean (not on a plateau,
     # e.g. the circle of constant k_max around a rotationally symmetric bump)
-    is_max = (k >= forward) & (k > backward) & (k - 0.5 * (forward + backward) > _PLATEAU * jnp.abs(k))
+    is_max = (
+        (k >= forward) & (k > backward) & (k - 0.5 * (forward + backward) > _PLATEAU * jnp.abs(k))
+    )
     region = jnp.zeros(types.shape, bool)
     for t in ridge_types:
         region = region | (types == t)
