@@ -49,3 +49,26 @@ __all__ = [
     "surface_curvatures",
     "wrinkle_contours",
 ]
+
+from jaxcloth.geometry.grasp import GraspCandidates, grasp_candidates  # noqa: E402
+from jaxcloth.geometry.pipeline import (  # noqa: E402
+    Features,
+    PerceptionParams,
+    Wrinkles,
+    perceive,
+    perceive_batch,
+)
+from jaxcloth.geometry.triplets import Triplets, cross_section_length, match_triplets  # noqa: E402
+
+__all__ += [
+    "Features",
+    "GraspCandidates",
+    "PerceptionParams",
+    "Triplets",
+    "Wrinkles",
+    "cross_section_length",
+    "grasp_candidates",
+    "match_triplets",
+    "perceive",
+    "perceive_batch",
+]

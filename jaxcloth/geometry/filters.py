@@ -194,10 +194,10 @@ def gaussian_derivatives(
 def box_sum(x: jnp.ndarray, size: int | tuple[int, int]) -> jnp.ndarray:
     """Sum over a ``size`` window centred on each pixel; outside the image counts as zero.
 
-    Shifted-slice sums for windows up to 15 pixels, cumulative sums beyond (both beat
-    ``reduce_window`` on a CPU). Integer sums wrap like C integers, so packed counters (several
-    small counts in one int32) add exactly. For an even size the window extends one pixel further
-    up/left, like ``scipy.ndimage`` and ``skimage`` footprints.
+    Sums of shifted copies by doubling (windows of 2, 4, 8, … pixels, combined by the binary
+    digits of ``size``): ``O(log size)`` adds per axis, no cumulative-sum round-off in float32,
+    and integer sums wrap like C integers, so packed counters add exactly. For an even size the
+    window extends one pixel further up/left, like ``scipy.ndimage`` and ``skimage`` footprints.
 
     Args:
       x: ``(..., H, W)`` array (bool is summed in int32).
@@ -213,17 +213,23 @@ def box_sum(x: jnp.ndarray, size: int | tuple[int, int]) -> jnp.ndarray:
         x = x.astype(jnp.int32)
     for axis, s in ((-2, int(sy)), (-1, int(sx))):
         lo = s // 2  # pixels before the centre
-        hi = s - 1 - lo  # pixels after
         n = x.shape[axis]
         pad = [(0, 0)] * x.ndim
-        if s <= 15:
-            pad[axis] = (lo, hi)
-            xp = jnp.pad(x, pad)
-            x = sum(_axis_slice(xp, axis, k, n) for k in range(s))
-            continue
-        pad[axis] = (lo + 1, hi)
-        c = jnp.cumsum(jnp.pad(x, pad), axis=axis)
-        x = _axis_slice(c, axis, s, n) - _axis_slice(c, axis, 0, n)
+        pad[axis] = (lo, s)
+        win = jnp.pad(x, pad)
+        m = win.shape[axis]
+        width, acc, pos, bits = 1, None, 0, s
+        while bits:
+            if bits & 1:
+                part = _axis_slice(win, axis, pos, n)
+                acc = part if acc is None else acc + part
+                pos += width
+            bits >>= 1
+            if bits:
+                length = m - 2 * width + 1
+                win = _axis_slice(win, axis, 0, length) + _axis_slice(win, axis, width, length)
+                width *= 2
+        x = acc
     return x
 
 
@@ -236,10 +242,23 @@ def _pull(x: jnp.ndarray) -> jnp.ndarray:
     return x.reshape(x.shape[:-2] + (h2, 2, w2, 2)).sum(axis=(-3, -1))
 
 
+def _upsample2(x: jnp.ndarray, axis: int) -> jnp.ndarray:
+    """Linear ×2 upsampling along ``axis`` with cell centres aligned (edge-clamped)."""
+    n = x.shape[axis]
+    idx = jnp.arange(n)
+    prev = jnp.take(x, jnp.clip(idx - 1, 0, n - 1), axis=axis)
+    nxt = jnp.take(x, jnp.clip(idx + 1, 0, n - 1), axis=axis)
+    even = 0.75 * x + 0.25 * prev
+    odd = 0.75 * x + 0.25 * nxt
+    out = jnp.stack([even, odd], axis=axis % x.ndim + 1)
+    shape = list(x.shape)
+    shape[axis] = 2 * n
+    return out.reshape(shape)
+
+
 def _push(x: jnp.ndarray, shape: tuple[int, int]) -> jnp.ndarray:
     """Bilinear ×2 upsampling of a pulled level back to ``shape`` (cell centres aligned)."""
-    h, w = x.shape[-2:]
-    big = jax.image.resize(x, x.shape[:-2] + (2 * h, 2 * w), method="linear")
+    big = _upsample2(_upsample2(x, -2), -1)
     return big[..., : shape[0], : shape[1]]
 
 

@@ -273,7 +273,13 @@ def fit_table_plane(
     """
     h, w = frame.shape
     stride = max(1, int(math.ceil(math.sqrt(h * w / n_samples))))
-    pts = back_project(frame)[::stride, ::stride].reshape(-1, 3)
+    v, u = jnp.meshgrid(
+        jnp.arange(0, h, stride, dtype=jnp.float32), jnp.arange(0, w, stride, dtype=jnp.float32), indexing="ij"
+    )
+    dep = frame.depth[::stride, ::stride]
+    rays = jnp.stack([u.reshape(-1), v.reshape(-1), jnp.ones(u.size)], -1) @ jnp.linalg.inv(frame.K).T
+    pc = rays * dep.reshape(-1, 1)
+    pts = pc @ frame.T_world_cam[:3, :3].T + frame.T_world_cam[:3, 3]
     ok = frame.valid[::stride, ::stride].reshape(-1)
     # centre for conditioning
     weight = ok.astype(jnp.float32)
@@ -353,31 +359,37 @@ def default_grid_spacing(frame: DepthFrame, plane) -> tuple[float, float]:
     return (s / float(K[1, 1]), s / float(K[0, 0]))
 
 
-def _bilinear(depth, valid, u, v):
-    """Valid-weighted bilinear sample of ``depth`` at image coordinates (u, v)."""
-    h, w = depth.shape
+def _corner_table(depth, valid):
+    """Flat depth (0 where invalid) padded with one zero row and column, for :func:`_bilinear`."""
+    d = jnp.where(valid, depth, 0.0)
+    return jnp.pad(d, ((0, 1), (0, 1))).reshape(-1)
+
+
+def _bilinear(table, shape, u, v):
+    """Valid-weighted bilinear depth at image coordinates (u, v) from :func:`_corner_table`.
+
+    Four flat gathers and (H, W)-plane arithmetic (trailing axes of 4 are slow on XLA:CPU).
+    """
+    h, w = shape
+    wp = w + 1
     u0 = jnp.floor(u)
     v0 = jnp.floor(v)
     fu, fv = u - u0, v - v0
-    u0 = u0.astype(jnp.int32)
-    v0 = v0.astype(jnp.int32)
-    flat_d = depth.reshape(-1)
-    flat_v = valid.reshape(-1)
-    num = jnp.zeros_like(u)
-    den = jnp.zeros_like(u)
-    for dv, du, wt in (
-        (0, 0, (1 - fu) * (1 - fv)),
-        (0, 1, fu * (1 - fv)),
-        (1, 0, (1 - fu) * fv),
-        (1, 1, fu * fv),
-    ):
-        uu, vv = u0 + du, v0 + dv
-        inside = (uu >= 0) & (uu < w) & (vv >= 0) & (vv < h)
-        idx = jnp.clip(vv, 0, h - 1) * w + jnp.clip(uu, 0, w - 1)
-        ok = inside & jnp.take(flat_v, idx)
-        wt = jnp.where(ok, wt, 0.0)
-        num = num + wt * jnp.where(ok, jnp.take(flat_d, idx), 0.0)
-        den = den + wt
+    inside = (u0 >= -1) & (u0 < w) & (v0 >= -1) & (v0 < h)
+    ui = jnp.clip(u0, 0, w - 1).astype(jnp.int32)
+    vi = jnp.clip(v0, 0, h - 1).astype(jnp.int32)
+    i00 = vi * wp + ui
+    q00, q01 = jnp.take(table, i00), jnp.take(table, i00 + 1)
+    q10, q11 = jnp.take(table, i00 + wp), jnp.take(table, i00 + wp + 1)
+    # corners left of / above the image are outside: zero weight
+    wu0 = jnp.where(u0 >= 0, 1 - fu, 0.0)
+    wv0 = jnp.where(v0 >= 0, 1 - fv, 0.0)
+    w00 = jnp.where(q00 > 0, wu0 * wv0, 0.0)
+    w01 = jnp.where(q01 > 0, fu * wv0, 0.0)
+    w10 = jnp.where(q10 > 0, wu0 * fv, 0.0)
+    w11 = jnp.where(q11 > 0, fu * fv, 0.0)
+    den = (w00 + w01 + w10 + w11) * inside
+    num = (w00 * q00 + w01 * q01 + w10 * q10 + w11 * q11) * inside
     good = den >= 0.5
     return jnp.where(good, num / jnp.where(good, den, 1.0), 0.0), good
 
@@ -388,7 +400,7 @@ def height_map(
     plane=None,
     spacing: float | tuple[float, float] | None = None,
     shape: tuple[int, int] | None = None,
-    iterations: int = 4,
+    iterations: int = 3,
     tolerance: float = 0.002,
     plane_fit: dict | None = None,
 ) -> HeightMap:
@@ -435,31 +447,37 @@ def height_map(
         cx = jnp.asarray((gw - 1) / 2.0, jnp.float32)
         cy = jnp.asarray((gh - 1) / 2.0, jnp.float32)
     origin = centre - cx * dx * ex - cy * dy * ey
-    rows, cols = jnp.meshgrid(
-        jnp.arange(gh, dtype=jnp.float32), jnp.arange(gw, dtype=jnp.float32), indexing="ij"
-    )
-    p0 = origin + (cols * dx)[..., None] * ex + (rows * dy)[..., None] * ey
+    # Component-wise (H, W) planes throughout: XLA:CPU handles trailing axes of 3 poorly.
+    rows = jnp.arange(gh, dtype=jnp.float32)[:, None]
+    cols = jnp.arange(gw, dtype=jnp.float32)[None, :]
+    # camera-frame position of a grid point at height h: (R^T (origin - t)) + col·a + row·b + h·c
+    o_c = R.T @ (origin - t)
+    a_c, b_c, c_c = R.T @ (dx * ex), R.T @ (dy * ey), R.T @ n
+    # its pixel: homogeneous K p_c, linear in (col, row, h)
+    ko, ka, kb, kc = K @ o_c, K @ a_c, K @ b_c, K @ c_c
+    base = [ko[i] + cols * ka[i] + rows * kb[i] for i in range(3)]
     k_inv = jnp.linalg.inv(K)
+    # world height of the back-projected sample: n·(R (depth · K⁻¹ [u, v, 1]) + t) + d
+    m = n @ R @ k_inv  # (3,)
+    h0 = n @ t + d
+    table = _corner_table(frame.depth, frame.valid)
     hgt = jnp.zeros((gh, gw), jnp.float32)
     ok = jnp.zeros((gh, gw), bool)
     delta = jnp.zeros((gh, gw), jnp.float32)
     for _ in range(iterations):
-        p = p0 + hgt[..., None] * n
-        pc = (p - t) @ R  # = R^T (p - t)
-        uvw = pc @ K.T
-        in_front = uvw[..., 2] > 1e-6
-        wz = jnp.where(in_front, uvw[..., 2], 1.0)
-        u, v = uvw[..., 0] / wz, uvw[..., 1] / wz
-        dep, ok = _bilinear(frame.depth, frame.valid, u, v)
+        uw, vw, ww = (base[i] + hgt * kc[i] for i in range(3))
+        in_front = ww > 1e-6
+        wz = jnp.where(in_front, ww, 1.0)
+        u, v = uw / wz, vw / wz
+        dep, ok = _bilinear(table, frame.shape, u, v)
         ok = ok & in_front
-        ray = jnp.stack([u, v, jnp.ones_like(u)], -1) @ k_inv.T
-        q = (ray * dep[..., None]) @ R.T + t
-        new = jnp.where(ok, q @ n + d, hgt)
+        new = jnp.where(ok, dep * (m[0] * u + m[1] * v + m[2]) + h0, hgt)
         delta = jnp.abs(new - hgt)
         hgt = new
     ok = ok & (delta <= tolerance)
+    filled = jax.lax.cond(jnp.all(ok), lambda: hgt, lambda: fill_invalid(hgt, ok))
     return HeightMap(
-        height=fill_invalid(hgt, ok),
+        height=filled,
         valid=ok,
         plane=plane,
         origin=origin,

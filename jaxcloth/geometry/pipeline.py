@@ -1,0 +1,515 @@
+"""``perceive(frame, params) -> Features``: the whole perception hierarchy in one jitted call.
+
+    depth frame → table-relative height map → curvatures → shape types → ridges and contours
+    → ridge points → segments → wrinkles (5th-order polynomial, Hough split) → triplets along
+    the polynomial normals → wrinkle width, height, length, volume, pull distance → halting
+    → grasp candidates (Mahalanobis central-point filter, normals, rotations, rankings).
+
+:class:`PerceptionParams` holds every threshold with the paper's value as default. Numeric
+thresholds are array leaves, so ``jax.vmap(perceive, in_axes=(None, 0))`` over a params pytree
+with stacked leaves sweeps them without recompiling; sizes, smoothing scales and windows are
+static fields (changing them recompiles). ``jax.vmap(perceive, in_axes=(0, None))`` runs a batch of
+frames; under ``vmap``/``jit`` the grid spacing must be given (``params.spacing``) because array
+sizes depend on it.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jaxcloth.geometry.curvature import surface_curvatures
+from jaxcloth.geometry.filters import box_sum
+from jaxcloth.geometry.frame import DepthFrame, HeightMap, default_grid_spacing, fit_table_plane, height_map
+from jaxcloth.geometry.grasp import GraspCandidates, grasp_candidates
+from jaxcloth.geometry.shape_index import shape_types
+from jaxcloth.geometry.topology import laplacian, ridges, shift
+from jaxcloth.geometry.triplets import Triplets, match_triplets
+from jaxcloth.geometry.wrinkles import (
+    group_wrinkles,
+    poly_eval,
+    poly_slope,
+    select_ridge_points,
+)
+
+__all__ = ["PerceptionParams", "Features", "Wrinkles", "perceive", "perceive_batch"]
+
+
+def _static(default, doc=""):
+    return dataclasses.field(default=default, metadata=dict(static=True, doc=doc))
+
+
+def _leaf(default, doc=""):
+    return dataclasses.field(default_factory=lambda: jnp.asarray(default, jnp.float32), metadata=dict(doc=doc))
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class PerceptionParams:
+    """Every threshold of the perception; paper values by default (sources per field).
+
+    Array leaves (sweepable with ``vmap``):
+      plane_eps: curvedness (1/m) below which a pixel is "plane" (ours; 0.5 m⁻¹ = 2 m radius).
+      min_k_max: ridge threshold on ``k_max``, 1/m (ours; keeps 0.5 cm × 10 cm wrinkles).
+      ridge_along_ratio: ridge sharpness test, see :func:`ridges` (ours).
+      contour_min_slope: Laplacian change across a contour, 1/m² (ours).
+      link_distance: metres between segment ends to link (REFERENCE §2.5 suggests ~5 px; a
+        crossing leaves a gap about one wrinkle width wide in both crests: ours 3 cm).
+      link_angle: degrees of tangent disagreement when linking (REFERENCE §2.5: ~30°; ours 25°
+        so that wrinkles crossing at 30° are not joined).
+      split_rmse: polynomial RMSE that triggers Hough splitting, metres (paper Alg. 1: 2 px of
+        its stereo head, ≈0.25 mm/px at 1 m, so 0.5 mm; our ridge points are sub-pixel).
+      hough_min_angle: degrees between the two Hough peaks (paper Alg. 1: 20°).
+      coeff_spring: pull-distance coefficient (paper §V-B: 1.10).
+      halt_distance: garment is flat when every pull distance is below this, m (paper: 0.5 cm).
+      triplet_tolerance: a wrinkle's width, height and pull distance average its triplets
+        within this fraction of its median width and height (ours: 0.25; the paper averages
+        all, but near crossings and occlusions triplets measure another profile).
+      mahalanobis_threshold: central-point outlier threshold (paper §V-A: 0.5).
+      min_wrinkle_height: wrinkles whose mean triplet height is lower are dropped, m (ours:
+        1 mm, below what the halting rule can ever act on).
+      garment_height: cells higher than this above the table are garment, m (ours).
+
+    Static fields (recompile when changed):
+      sigma: curvature smoothing scale, m; method: ``"gaussian"`` or ``"bspline"``;
+      knot_spacing: B-spline knots, px (None: from sigma); penalty: P-spline λ;
+      majority_window: shape-type majority filter, px (ours: 5);
+      contour_window: Laplace template, px (paper: 16);
+      max_half_width: longest triplet search per side, m; step_px: search step, px;
+      max_triplets, max_segments, max_wrinkles: padded sizes;
+      split_depth: Hough splitting rounds (ours: 2); min_wrinkle_points: ridge points per
+      wrinkle (ours: 6); mahalanobis_window: px (paper: 32); min_neighbours: triplets in it;
+      normal_window: px for grasp normals; spacing: grid spacing (m, None: from the frame);
+      shape: grid shape (None: the image's); plane: world table plane ``(n, d)`` as a tuple
+      (None: fitted); plane_threshold: RANSAC inlier band, m; edge_margin: ridge points this
+      close to the garment's outline are dropped (the outline of a flat garment is a step, not a
+      wrinkle), m (ours: 6 mm).
+    """
+
+    plane_eps: jnp.ndarray = _leaf(0.5)
+    min_k_max: jnp.ndarray = _leaf(1.0)
+    ridge_along_ratio: jnp.ndarray = _leaf(0.1)
+    contour_min_slope: jnp.ndarray = _leaf(5.0)
+    link_distance: jnp.ndarray = _leaf(0.03)
+    link_angle: jnp.ndarray = _leaf(25.0)
+    split_rmse: jnp.ndarray = _leaf(0.0005)
+    hough_min_angle: jnp.ndarray = _leaf(20.0)
+    coeff_spring: jnp.ndarray = _leaf(1.10)
+    halt_distance: jnp.ndarray = _leaf(0.005)
+    triplet_tolerance: jnp.ndarray = _leaf(0.25)
+    mahalanobis_threshold: jnp.ndarray = _leaf(0.5)
+    min_wrinkle_height: jnp.ndarray = _leaf(0.001)
+    garment_height: jnp.ndarray = _leaf(0.001)
+
+    sigma: float = _static(0.002)
+    method: str = _static("gaussian")
+    knot_spacing: float | None = _static(None)
+    penalty: float = _static(0.0)
+    majority_window: int = _static(5)
+    contour_window: int = _static(16)
+    max_half_width: float = _static(0.08)
+    step_px: float = _static(0.5)
+    max_triplets: int = _static(2048)
+    max_segments: int = _static(96)
+    max_wrinkles: int = _static(32)
+    split_depth: int = _static(2)
+    min_wrinkle_points: int = _static(6)
+    mahalanobis_window: int = _static(32)
+    min_neighbours: int = _static(3)
+    normal_window: int = _static(7)
+    spacing: float | tuple[float, float] | None = _static(None)
+    shape: tuple[int, int] | None = _static(None)
+    plane: tuple[float, float, float, float] | None = _static(None)
+    plane_threshold: float = _static(0.01)
+    edge_margin: float = _static(0.006)
+
+    def replace(self, **changes) -> PerceptionParams:
+        """A copy with some fields changed (numbers become float32 array leaves)."""
+        leaves = {f.name for f in dataclasses.fields(self) if not f.metadata.get("static")}
+        changes = {k: (jnp.asarray(v, jnp.float32) if k in leaves else v) for k, v in changes.items()}
+        return dataclasses.replace(self, **changes)
+
+    @classmethod
+    def sweep(cls, base: PerceptionParams | None = None, **values) -> PerceptionParams:
+        """Params whose named leaves are stacked 1-D arrays (same length) and the rest broadcast.
+
+        ``jax.vmap(perceive, in_axes=(None, 0))(frame, PerceptionParams.sweep(coeff_spring=[1, 1.1]))``
+        """
+        base = base or cls()
+        lengths = {len(np.atleast_1d(v)) for v in values.values()}
+        if len(lengths) != 1:
+            raise ValueError(f"swept values must have one common length, got {sorted(lengths)}")
+        (n,) = lengths
+        leaves = {f.name for f in dataclasses.fields(base) if not f.metadata.get("static")}
+        unknown = set(values) - leaves
+        if unknown:
+            raise ValueError(f"cannot sweep {sorted(unknown)}: not array leaves of PerceptionParams")
+        out = {}
+        for name in leaves:
+            if name in values:
+                out[name] = jnp.asarray(values[name], jnp.float32).reshape(n)
+            else:
+                out[name] = jnp.broadcast_to(getattr(base, name), (n,))
+        return dataclasses.replace(base, **out)
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class Wrinkles:
+    """Wrinkles padded to ``K`` slots, sorted by volume (largest first); metres and radians.
+
+    Attributes:
+      valid: ``(K,)`` bool.
+      polynomial: ``(K, 6)`` coefficients (lowest order first) of ``v(u)`` in the PCA frame:
+        ``point = centroid + u_scale·u·axis + v·axis⊥`` for ``u`` in [−1, 1] (metres on the grid,
+        x = column, y = row).
+      centroid: ``(K, 2)``; axis: ``(K, 2)`` unit principal direction ``(x, y)``; u_scale: ``(K,)``.
+      direction: ``(K,)`` principal direction angle in the image, radians in [−π/2, π/2).
+      rmse_px: ``(K,)`` polynomial fit RMSE, pixels.
+      length, width, height, volume: ``(K,)`` m, m, m, m³.
+      pull_distance: ``(K,)`` m.
+      endpoints: ``(K, 2, 2)`` the curve's ends ``(row, col)``, pixels.
+      n_points, n_triplets: ``(K,)`` int32.
+      midpoints: ``(K, 3, 2)`` points of the curve at u = −½, 0, +½ ``(row, col)`` (the middle
+        of each half and of the whole wrinkle), pixels.
+    """
+
+    valid: jnp.ndarray
+    polynomial: jnp.ndarray
+    centroid: jnp.ndarray
+    axis: jnp.ndarray
+    u_scale: jnp.ndarray
+    direction: jnp.ndarray
+    rmse_px: jnp.ndarray
+    length: jnp.ndarray
+    width: jnp.ndarray
+    height: jnp.ndarray
+    volume: jnp.ndarray
+    pull_distance: jnp.ndarray
+    endpoints: jnp.ndarray
+    midpoints: jnp.ndarray
+    n_points: jnp.ndarray
+    n_triplets: jnp.ndarray
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class Features:
+    """Everything :func:`perceive` finds in one frame (leading batch axes under ``vmap``).
+
+    Attributes:
+      height_map: the :class:`HeightMap` (grid, plane, heights).
+      k_max, k_min: ``(H, W)`` principal curvatures, 1/m.
+      types: ``(H, W)`` int8 shape types (0 cup … 8 cap, 9 plane).
+      ridges, contours: ``(H, W)`` bool masks.
+      garment: ``(H, W)`` bool garment mask (cells above ``garment_height``).
+      triplets: :class:`Triplets`, ``N = max_triplets``; ``wrinkle`` gives each one's slot.
+      triplet_wrinkle: ``(N,)`` int32 wrinkle index (into ``wrinkles``, −1 none).
+      wrinkles: :class:`Wrinkles`, ``K = max_wrinkles``, largest volume first.
+      grasp: :class:`GraspCandidates` over the triplets.
+      halt: scalar bool: every pull distance is below ``halt_distance`` (the garment is flat).
+      max_pull: scalar, the largest pull distance, m.
+    """
+
+    height_map: HeightMap
+    k_max: jnp.ndarray
+    k_min: jnp.ndarray
+    types: jnp.ndarray
+    ridges: jnp.ndarray
+    contours: jnp.ndarray
+    garment: jnp.ndarray
+    triplets: Triplets
+    triplet_wrinkle: jnp.ndarray
+    wrinkles: Wrinkles
+    grasp: GraspCandidates
+    halt: jnp.ndarray
+    max_pull: jnp.ndarray
+
+
+def _wrap_angle(a):
+    return jnp.where(a >= jnp.pi / 2, a - jnp.pi, jnp.where(a < -jnp.pi / 2, a + jnp.pi, a))
+
+
+def _curve_points(groups, k_idx_u, spacing):
+    """Points ``(row, col)`` of each wrinkle's curve at normalised ``u`` values (K, M)."""
+    dy, dx = spacing
+    u = k_idx_u
+    v = poly_eval(groups.coeffs[:, None, :], u)
+    perp = jnp.stack([-groups.axis[:, 1], groups.axis[:, 0]], -1)
+    xy = (
+        groups.centroid[:, None, :]
+        + (u * groups.u_scale[:, None])[..., None] * groups.axis[:, None, :]
+        + v[..., None] * perp[:, None, :]
+    )
+    return jnp.stack([xy[..., 1] / dy, xy[..., 0] / dx], -1)
+
+
+def _perceive_heights(hm: HeightMap, params: PerceptionParams) -> Features:
+    spacing = hm.spacing
+    dy, dx = spacing
+    h = hm.height
+    valid = hm.valid
+    curv = surface_curvatures(
+        h,
+        spacing,
+        sigma=params.sigma,
+        method=params.method,
+        knot_spacing=params.knot_spacing,
+        penalty=params.penalty,
+        valid=valid,
+        filled=True,
+    )
+    types = shape_types(
+        curv.k_max, curv.k_min, plane_eps=params.plane_eps, majority_window=params.majority_window, valid=valid
+    )
+    ridge = ridges(curv, min_k_max=params.min_k_max, max_along_ratio=params.ridge_along_ratio, types=types)
+    lap = laplacian(h, spacing, window=params.contour_window)
+    contours = _zero_crossings(lap, valid, params.contour_min_slope, spacing)
+
+    # garment mask and its outline; ridges on the outline are the garment's edge, not wrinkles
+    garment = valid & (h > params.garment_height)
+    margin_px = int(round(params.edge_margin / min(dx, dy)))
+    if margin_px > 0:
+        near_edge = box_sum(~garment, 2 * margin_px + 1) > 0
+        ridge_pts = ridge & ~near_edge
+    else:
+        ridge_pts = ridge
+
+    pts = select_ridge_points(ridge_pts, curv.k_max, params.max_triplets)
+    pr, pc = pts.rc[:, 0], pts.rc[:, 1]
+    cdir = jnp.stack([curv.dir_x[pr, pc], curv.dir_y[pr, pc]], -1)
+    tangent = jnp.stack([-cdir[:, 1], cdir[:, 0]], -1)
+    ridge_rc = _subpixel_ridge(curv.k_max, pts.rc, cdir, spacing)
+    xy = jnp.stack([ridge_rc[:, 1] * dx, ridge_rc[:, 0] * dy], -1)
+    groups = group_wrinkles(
+        pts,
+        xy,
+        tangent,
+        spacing,
+        max_segments=params.max_segments,
+        max_wrinkles=params.max_wrinkles,
+        link_distance=params.link_distance,
+        link_angle=params.link_angle,
+        split_rmse=params.split_rmse,
+        hough_min_angle=params.hough_min_angle,
+        split_depth=params.split_depth,
+        min_points=params.min_wrinkle_points,
+    )
+    k = params.max_wrinkles
+    lab = groups.label
+    slot = jnp.clip(lab, 0, k - 1)
+    in_w = lab >= 0
+
+    # triplet direction: the normal of the wrinkle polynomial (paper §IV-E), else k_max's direction
+    ax = groups.axis[slot]
+    perp = jnp.stack([-ax[:, 1], ax[:, 0]], -1)
+    u = ((xy - groups.centroid[slot]) * ax).sum(-1) / groups.u_scale[slot]
+    slope = poly_slope(groups.coeffs[slot], u) / groups.u_scale[slot]
+    t_xy = ax + slope[:, None] * perp
+    t_xy = t_xy / jnp.linalg.norm(t_xy, axis=-1, keepdims=True)
+    n_poly = jnp.stack([-t_xy[:, 1], t_xy[:, 0]], -1)
+    direction = jnp.where(in_w[:, None], n_poly, cdir)
+
+    max_steps = int(math.ceil(params.max_half_width / (params.step_px * min(dx, dy))))
+    trip = match_triplets(
+        h,
+        lap,
+        types,
+        valid,
+        ridge_rc,
+        direction,
+        pts.valid,
+        hm.to_world,
+        spacing,
+        max_steps=max_steps,
+        step_px=params.step_px,
+        descent_height=curv.height,
+    )
+
+    # ---- quantification per wrinkle: means over its consistent triplets (within 25 % of the
+    # wrinkle's median width and height: near a crossing or an occlusion a triplet measures
+    # another profile)
+    onehot = (lab[None, :] == jnp.arange(k)[:, None]) & (in_w & trip.valid)[None, :]  # (K, N)
+    med_w = jnp.nanmedian(jnp.where(onehot, trip.width[None, :], jnp.nan), axis=1)
+    med_h = jnp.nanmedian(jnp.where(onehot, trip.height[None, :], jnp.nan), axis=1)
+    med_w, med_h = jnp.nan_to_num(med_w), jnp.nan_to_num(med_h)
+    consistent = (jnp.abs(trip.width[None, :] - med_w[:, None]) <= params.triplet_tolerance * med_w[:, None]) & (
+        jnp.abs(trip.height[None, :] - med_h[:, None]) <= params.triplet_tolerance * med_h[:, None]
+    )
+    onehot = (onehot & jax.lax.stop_gradient(consistent)).astype(jnp.float32)
+    tw = jnp.ones_like(trip.width)
+    n_trip = onehot @ tw
+    denom = jnp.maximum(n_trip, 1.0)
+    width = onehot @ trip.width / denom
+    height = onehot @ trip.height / denom
+    wh = onehot @ (trip.width * trip.height) / denom
+    pull = onehot @ (trip.geodesic - trip.euclidean) / denom * params.coeff_spring
+    # length: sum of distances between consecutive fitted ridge points along the curve
+    m_samples = 33
+    us = jnp.linspace(-1.0, 1.0, m_samples)
+    member = lab[None, :] == jnp.arange(k)[:, None]
+    u_lo = jnp.min(jnp.where(member, u[None, :], jnp.inf), axis=1)
+    u_hi = jnp.max(jnp.where(member, u[None, :], -jnp.inf), axis=1)
+    has_pts = groups.n_points > 0
+    u_lo = jnp.where(has_pts, u_lo, -1.0)
+    u_hi = jnp.where(has_pts, u_hi, 1.0)
+    uu = u_lo[:, None] + (us[None, :] + 1.0) / 2.0 * (u_hi - u_lo)[:, None]
+    curve = _curve_points(groups, uu, spacing)  # (K, M, 2) row/col
+    seg = jnp.diff(curve, axis=1)
+    length = jnp.sum(jnp.sqrt((seg[..., 0] * dy) ** 2 + (seg[..., 1] * dx) ** 2 + 1e-30), axis=1)
+    volume = length * wh
+    ok = has_pts & (n_trip > 0) & (height >= params.min_wrinkle_height)
+    ends = curve[:, jnp.array([0, m_samples - 1])]
+    mids = _curve_points(groups, u_lo[:, None] + (jnp.array([0.25, 0.5, 0.75]) * (u_hi - u_lo)[:, None]), spacing)
+    direction_angle = _wrap_angle(jnp.arctan2(groups.axis[:, 1] * 1.0, groups.axis[:, 0]))
+
+    order = jnp.argsort(jnp.where(ok, -volume, jnp.inf), stable=True)
+    rank = jnp.zeros(k, jnp.int32).at[order].set(jnp.arange(k, dtype=jnp.int32))
+
+    def srt(a):
+        return jnp.where(jnp.reshape(ok[order], (k,) + (1,) * (a.ndim - 1)), a[order], 0)
+
+    wrinkles = Wrinkles(
+        valid=ok[order],
+        polynomial=srt(groups.coeffs),
+        centroid=srt(groups.centroid),
+        axis=srt(groups.axis),
+        u_scale=srt(groups.u_scale),
+        direction=srt(direction_angle),
+        rmse_px=srt(groups.rmse_px),
+        length=srt(length),
+        width=srt(width),
+        height=srt(height),
+        volume=srt(volume),
+        pull_distance=srt(pull),
+        endpoints=srt(ends),
+        midpoints=srt(mids),
+        n_points=srt(groups.n_points),
+        n_triplets=srt(n_trip.astype(jnp.int32)),
+    )
+    trip_w = jnp.where(in_w & ok[slot], rank[slot], -1).astype(jnp.int32)
+    max_pull = jnp.max(jnp.where(wrinkles.valid, wrinkles.pull_distance, 0.0))
+    grasp = grasp_candidates(
+        trip,
+        hm,
+        window=params.mahalanobis_window,
+        threshold=params.mahalanobis_threshold,
+        min_neighbours=params.min_neighbours,
+        normal_window=params.normal_window,
+    )
+    return Features(
+        height_map=hm,
+        k_max=curv.k_max,
+        k_min=curv.k_min,
+        types=types,
+        ridges=ridge,
+        contours=contours,
+        garment=garment,
+        triplets=trip,
+        triplet_wrinkle=trip_w,
+        wrinkles=wrinkles,
+        grasp=grasp,
+        halt=max_pull < params.halt_distance,
+        max_pull=max_pull,
+    )
+
+
+def _subpixel_ridge(k_max, rc, direction_xy, spacing):
+    """Ridge points moved to the vertex of a parabola through ``k_max`` across the ridge."""
+    from jaxcloth.geometry.triplets import bilinear
+
+    dy, dx = spacing
+    pr, pc = direction_xy[:, 1] / dy, direction_xy[:, 0] / dx
+    nrm = jnp.sqrt(pr**2 + pc**2)
+    step = jnp.stack([pr, pc], -1) / jnp.where(nrm > 0, nrm, 1.0)[:, None]
+    p0 = rc.astype(jnp.float32)
+    k0 = k_max[rc[:, 0], rc[:, 1]]
+    kf = bilinear(k_max, p0[:, 0] + step[:, 0], p0[:, 1] + step[:, 1])
+    kb = bilinear(k_max, p0[:, 0] - step[:, 0], p0[:, 1] - step[:, 1])
+    curv = kf + kb - 2 * k0
+    delta = jnp.where(curv < 0, 0.5 * (kb - kf) / jnp.where(curv < 0, curv, -1.0), 0.0)
+    delta = jax.lax.stop_gradient(jnp.clip(delta, -0.5, 0.5))
+    return p0 + delta[:, None] * step
+
+
+def _zero_crossings(lap, valid, min_slope, spacing):
+    from jaxcloth.geometry.topology import _interior
+
+    dy, dx = spacing
+    out = jnp.zeros(lap.shape, bool)
+    a = jnp.abs(lap)
+    for (oy, ox), d, nearer in (
+        ((0, 1), dx, jnp.less_equal),
+        ((1, 0), dy, jnp.less_equal),
+        ((0, -1), dx, jnp.less),
+        ((-1, 0), dy, jnp.less),
+    ):
+        q = shift(lap, oy, ox)
+        crossing = (lap * q < 0) & nearer(a, jnp.abs(q)) & (jnp.abs(lap - q) >= min_slope * d)
+        out = out | (crossing & shift(valid, oy, ox))
+    return out & valid & _interior(out.shape)
+
+
+def _height_map(frame: DepthFrame, params: PerceptionParams, spacing) -> HeightMap:
+    plane = None if params.plane is None else jnp.asarray(params.plane, jnp.float32)
+    return height_map(
+        frame,
+        plane=plane,
+        spacing=spacing,
+        shape=params.shape,
+        plane_fit=dict(inlier_threshold=params.plane_threshold),
+    )
+
+
+@functools.partial(jax.jit, static_argnames=("spacing",))
+def _perceive_jit(frame: DepthFrame, params: PerceptionParams, spacing) -> Features:
+    return _perceive_heights(_height_map(frame, params, spacing), params)
+
+
+def _static_spacing(frame: DepthFrame, params: PerceptionParams):
+    if params.spacing is not None:
+        return params.spacing if np.isscalar(params.spacing) else tuple(float(s) for s in params.spacing)
+    if frame.depth.ndim != 2:
+        raise ValueError("a batch of frames needs params.spacing (the grid spacing, metres)")
+    plane = (
+        jnp.asarray(params.plane, jnp.float32)
+        if params.plane is not None
+        else fit_table_plane(frame, inlier_threshold=params.plane_threshold)
+    )
+    dy, dx = default_grid_spacing(frame, plane)
+    # round to 1 µm so frames from one camera share one compiled function
+    return (round(dy, 6), round(dx, 6))
+
+
+def perceive(frame: DepthFrame, params: PerceptionParams | None = None) -> Features:
+    """Run the whole perception on one depth frame (jit-compiled; see the module docstring).
+
+    Args:
+      frame: a single :class:`DepthFrame`.
+      params: :class:`PerceptionParams` (defaults: the paper's values). Its array leaves may be
+        traced (``vmap`` over parameter values); ``params.spacing`` must be set when ``frame``
+        itself is traced.
+
+    Returns:
+      :class:`Features`.
+    """
+    params = PerceptionParams() if params is None else params
+    if isinstance(frame.depth, jax.core.Tracer) and params.spacing is None:
+        raise ValueError("perceive under jit/vmap needs params.spacing (the grid spacing, metres)")
+    spacing = _static_spacing(frame, params) if params.spacing is None else params.spacing
+    if not np.isscalar(spacing):
+        spacing = tuple(float(s) for s in spacing)
+    return _perceive_jit(frame, params, spacing)
+
+
+def perceive_batch(frames: DepthFrame, params: PerceptionParams | None = None) -> Features:
+    """``perceive`` over a batch of frames with leading axis B (vmapped; needs ``params.spacing``)."""
+    params = PerceptionParams() if params is None else params
+    if params.spacing is None:
+        raise ValueError("perceive_batch needs params.spacing (the grid spacing, metres)")
+    return jax.vmap(perceive, in_axes=(0, None))(frames, params)

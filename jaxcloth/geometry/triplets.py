@@ -1,0 +1,239 @@
+"""Grasping triplets: a ridge point and the two wrinkle-contour points on either side (paper §IV-D).
+
+For every ridge point the search walks along the cross direction ``±n`` (the max-curvature
+direction, or the normal of the wrinkle's polynomial once wrinkles are known) in half-pixel steps:
+
+* **gravity descent**: each step must go downhill; where the height rises, or stays level for
+  two pixels, the search fails (no contour on that side);
+* **same ridge region**: the path may not cross into concave surface (shape types cup … saddle
+  rut) for more than one pixel before reaching the contour;
+* it stops at the **wrinkle contour**, the first sign change of the Laplacian (the zero crossing
+  that ``wrinkle_contours`` marks), located to sub-pixel precision by linear interpolation;
+* after ``max_steps`` it fails.
+
+A triplet is valid only when both sides found a contour (paper: "only triplets whose ridge points
+matched with both two wrinkle contour points are regarded as valid"). Its height and width come
+from the three back-projected 3-D points (REFERENCE §2.1, the stable form of Heron's formula):
+``w = |c2 − c1|``, ``h = |(r − c1) × (c2 − c1)| / |c2 − c1|``.
+
+The **geodesic** ``G`` between the contour points is the exact surface path along the searched
+cross-section (the polyline ``c1 → r → c2`` on the height map, sampled every half pixel with
+bilinear heights): across a straight wrinkle it is the true geodesic, the arc length of the
+profile, which an isotropic eikonal solver would also give (REFERENCE §2.6; the tests compare it
+with scikit-fmm). ``E = |c2 − c1|`` is the Euclidean distance. Both are metres.
+
+Positions are ``(row, col)`` in grid pixels (float); everything is differentiable in the height
+map through the bilinear samples and the interpolated zero crossings.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+
+from jaxcloth.geometry.shape_index import SADDLE_RUT
+
+__all__ = ["Triplets", "match_triplets", "bilinear", "cross_section_length"]
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class Triplets:
+    """Triplets padded to a static count ``N`` (leading batch axes allowed).
+
+    Attributes:
+      ridge: ``(N, 2)`` ridge point ``(row, col)``, grid pixels.
+      left, right: ``(N, 2)`` contour points ``(row, col)`` (sub-pixel) on the ``−n``/``+n`` side.
+      ridge_xyz, left_xyz, right_xyz: ``(N, 3)`` world points, metres.
+      height, width: ``(N,)`` triplet height and width, metres.
+      geodesic, euclidean: ``(N,)`` surface and straight distance between the contour points, m.
+      direction: ``(N, 2)`` unit search direction ``(x, y)`` in the image.
+      valid: ``(N,)`` bool: both contour points found.
+    """
+
+    ridge: jnp.ndarray
+    left: jnp.ndarray
+    right: jnp.ndarray
+    ridge_xyz: jnp.ndarray
+    left_xyz: jnp.ndarray
+    right_xyz: jnp.ndarray
+    height: jnp.ndarray
+    width: jnp.ndarray
+    geodesic: jnp.ndarray
+    euclidean: jnp.ndarray
+    direction: jnp.ndarray
+    valid: jnp.ndarray
+
+
+def bilinear(img: jnp.ndarray, rows: jnp.ndarray, cols: jnp.ndarray) -> jnp.ndarray:
+    """Bilinear sample of ``(H, W)`` ``img`` at float ``(rows, cols)`` (clamped to the image)."""
+    h, w = img.shape
+    r = jnp.clip(rows, 0.0, h - 1.0)
+    c = jnp.clip(cols, 0.0, w - 1.0)
+    r0 = jnp.clip(jnp.floor(r), 0, h - 2).astype(jnp.int32)
+    c0 = jnp.clip(jnp.floor(c), 0, w - 2).astype(jnp.int32)
+    fr, fc = r - r0, c - c0
+    flat = img.reshape(-1)
+    i00 = r0 * w + c0
+    v00, v01 = flat[i00], flat[i00 + 1]
+    v10, v11 = flat[i00 + w], flat[i00 + w + 1]
+    return (1 - fr) * ((1 - fc) * v00 + fc * v01) + fr * ((1 - fc) * v10 + fc * v11)
+
+
+def _nearest(img, rows, cols):
+    h, w = img.shape
+    r = jnp.clip(jnp.round(rows), 0, h - 1).astype(jnp.int32)
+    c = jnp.clip(jnp.round(cols), 0, w - 1).astype(jnp.int32)
+    return img[r, c]
+
+
+def _search(height, lap, types, valid, start, step_rc, max_steps):
+    """Walk from ``start`` (N, 2) along ``step_rc`` (N, 2) pixels per step; find the contour.
+
+    ``height`` is the surface the descent runs on. The walk itself is a ``while_loop`` that
+    stops as soon as every search has ended (it has no derivative: which step the contour is
+    hit at is piecewise constant); the crossing is then interpolated differentiably between the
+    two samples that bracket it.
+
+    Returns the sub-pixel crossing position (N, 2) and a found flag (N,).
+    """
+    n = start.shape[0]
+    h_img, w_img = height.shape
+    sg = jax.lax.stop_gradient
+    hs, ls, st, sr = sg(height), sg(lap), sg(start), sg(step_rc)
+
+    def sample(k):
+        p = st + k.astype(st.dtype) * sr
+        return p, bilinear(hs, p[:, 0], p[:, 1]), bilinear(ls, p[:, 0], p[:, 1])
+
+    def cond(state):
+        k, active = state[0], state[1]
+        return (k < max_steps) & jnp.any(active)
+
+    def body(state):
+        k, active, found, hit_k, prev_h, prev_l, concave, level = state
+        p, hk, lk = sample(k + 1)
+        inside = (p[:, 0] >= 0) & (p[:, 0] <= h_img - 1) & (p[:, 1] >= 0) & (p[:, 1] <= w_img - 1)
+        measured = _nearest(valid, p[:, 0], p[:, 1]) & inside
+        sign_change = (lk * prev_l < 0) | (lk == 0)
+        downhill = hk <= prev_h + 1e-9
+        level = jnp.where(hk < prev_h - 1e-7, 0, level + 1)
+        is_concave = _nearest(types, p[:, 0], p[:, 1]) <= SADDLE_RUT
+        concave = jnp.where(is_concave, concave + 1, 0)
+        hit = active & sign_change & measured
+        fail = active & ~hit & (~downhill | (concave >= 3) | (level >= 4) | ~measured)
+        hit_k = jnp.where(hit, k, hit_k)
+        return k + 1, active & ~hit & ~fail, found | hit, hit_k, hk, lk, concave, level
+
+    _, h0, l0 = sample(jnp.int32(0))
+    zeros = jnp.zeros(n, jnp.int32)
+    init = (jnp.int32(0), jnp.ones(n, bool), jnp.zeros(n, bool), zeros, h0, l0, zeros, zeros)
+    _, _, found, hit_k, _, _, _, _ = jax.lax.while_loop(cond, body, init)
+    # differentiable crossing between samples hit_k and hit_k + 1
+    kf = hit_k.astype(start.dtype)[:, None]
+    pa = start + kf * step_rc
+    pb = pa + step_rc
+    la = bilinear(lap, pa[:, 0], pa[:, 1])
+    lb = bilinear(lap, pb[:, 0], pb[:, 1])
+    den = la - lb
+    frac = jnp.clip(jnp.where(den != 0, la / jnp.where(den != 0, den, 1.0), 0.0), 0.0, 1.0)
+    return pa + frac[:, None] * step_rc, found
+
+
+def cross_section_length(height, a, b, spacing, samples: int = 64):
+    """Surface length (m) of the straight image segment ``a → b`` ((..., 2) row/col) on ``height``.
+
+    The segment is sampled at ``samples + 1`` points with bilinear heights; the result is the
+    sum of the 3-D chord lengths (exact for the piecewise-linear surface as samples → ∞).
+    """
+    dy, dx = spacing
+    t = jnp.linspace(0.0, 1.0, samples + 1)
+    pts = a[..., None, :] + t[:, None] * (b - a)[..., None, :]
+    z = bilinear(height, pts[..., 0], pts[..., 1])
+    d_row = jnp.diff(pts[..., 0], axis=-1) * dy
+    d_col = jnp.diff(pts[..., 1], axis=-1) * dx
+    d_z = jnp.diff(z, axis=-1)
+    return jnp.sum(jnp.sqrt(d_row**2 + d_col**2 + d_z**2 + 1e-30), axis=-1)
+
+
+def match_triplets(
+    height: jnp.ndarray,
+    lap: jnp.ndarray,
+    types: jnp.ndarray,
+    valid: jnp.ndarray,
+    ridge_rc: jnp.ndarray,
+    direction_xy: jnp.ndarray,
+    point_valid: jnp.ndarray,
+    to_world,
+    spacing: tuple[float, float],
+    *,
+    max_steps: int,
+    step_px: float = 0.5,
+    path_samples: int = 32,
+    descent_height: jnp.ndarray | None = None,
+) -> Triplets:
+    """Match the two contour points of each ridge point.
+
+    Args:
+      height: ``(H, W)`` height map, metres (filled).
+      lap: ``(H, W)`` Laplacian of the height (its zero crossings are the contours), 1/m.
+      types: ``(H, W)`` int8 shape types.
+      valid: ``(H, W)`` bool measured cells.
+      ridge_rc: ``(N, 2)`` ridge points ``(row, col)``.
+      direction_xy: ``(N, 2)`` unit search directions ``(x, y)`` in metric image axes.
+      point_valid: ``(N,)`` bool mask of real (not padding) points.
+      to_world: callable ``(rows, cols, heights) -> (..., 3)`` world points.
+      spacing: ``(dy, dx)`` metres per cell.
+      max_steps: static number of search steps per side.
+      step_px: static step length in pixels.
+      path_samples: static samples per half cross-section for the geodesic.
+      descent_height: optional ``(H, W)`` surface for the gravity descent test (e.g. the
+        smoothed height); the 3-D points and the geodesic always use ``height``.
+
+    Returns:
+      :class:`Triplets`.
+    """
+    dy, dx = spacing
+    # pixel-space unit direction (rows, cols) from the metric (x, y) direction
+    vr = direction_xy[:, 1] / dy
+    vc = direction_xy[:, 0] / dx
+    norm = jnp.sqrt(vr**2 + vc**2)
+    norm = jnp.where(norm > 0, norm, 1.0)
+    step_rc = step_px * jnp.stack([vr, vc], -1) / norm[:, None]
+    start = ridge_rc.astype(height.dtype)
+    dh = height if descent_height is None else descent_height
+    right, found_r = _search(dh, lap, types, valid, start, step_rc, max_steps)
+    left, found_l = _search(dh, lap, types, valid, start, -step_rc, max_steps)
+    ok = point_valid & found_l & found_r
+
+    def world(p):
+        return to_world(p[:, 0], p[:, 1], bilinear(height, p[:, 0], p[:, 1]))
+
+    r_xyz, l_xyz, c_xyz = world(start), world(left), world(right)
+    chord = c_xyz - l_xyz
+    e = jnp.sqrt(jnp.sum(chord**2, -1) + 1e-30)
+    area2 = jnp.linalg.norm(jnp.cross(r_xyz - l_xyz, chord) + 1e-30, axis=-1)
+    tri_h = area2 / e
+    g = cross_section_length(height, left, start, spacing, path_samples) + cross_section_length(
+        height, start, right, spacing, path_samples
+    )
+
+    def mask(a):
+        return jnp.where(ok, a, 0.0)
+
+    return Triplets(
+        ridge=start,
+        left=left,
+        right=right,
+        ridge_xyz=r_xyz,
+        left_xyz=l_xyz,
+        right_xyz=c_xyz,
+        height=mask(tri_h),
+        width=mask(e),
+        geodesic=mask(g),
+        euclidean=mask(e),
+        direction=direction_xy,
+        valid=ok,
+    )

@@ -1,0 +1,437 @@
+"""Wrinkles from ridge points: linking, grouping, polynomial fits and Hough splitting (paper §IV-E).
+
+All on a padded list of ``N`` ridge points (static), with static maxima for segments and wrinkles:
+
+1. **segments**: ridge points are 8-connected through an index image; junctions (crossing number
+   ≥ 3 around the pixel) are removed, and the rest is split into connected components by label
+   propagation with pointer jumping (JAX, no Python loop over points). Ridge pixels exist only in
+   the ridge shape type, so the paper's split at rut and dome junctions happens there already.
+2. **linking**: segment ends closer than ``link_distance`` whose outward tangents are opposite
+   within ``link_angle`` (and point along the gap) are joined, mutual best matches only; linked
+   segments form one wrinkle.
+3. **polynomial**: each wrinkle's ridge points are fitted with a 5th-order polynomial
+   ``v = Σ c_k u^k`` in its PCA frame (``u`` along the principal axis normalised to [−1, 1],
+   ``v`` across it, metres), by weighted least squares; its RMSE is reported in pixels.
+4. **Hough splitting** (paper Algorithm 1): a wrinkle whose fit RMSE exceeds ``split_rmse`` is
+   transformed to Hough space; the two largest peaks at least ``hough_min_angle`` apart give two
+   lines and each point joins the nearer line. Repeated ``split_depth`` times (a split needs a
+   free wrinkle slot); then parts that continue each other straight are linked again, which
+   reunites the two halves of each wrinkle at a crossing where two crests had bent into each
+   other. Ridge points carry sub-pixel positions, so a straight wrinkle's RMSE is far below a
+   pixel and the metric threshold separates one wrinkle from two joined ones.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+__all__ = [
+    "RidgePoints",
+    "WrinkleGroups",
+    "select_ridge_points",
+    "group_wrinkles",
+    "poly_fit",
+    "poly_eval",
+    "poly_slope",
+]
+
+_NBR = ((-1, -1), (-1, 0), (-1, 1), (0, 1), (1, 1), (1, 0), (1, -1), (0, -1))  # clockwise ring
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class RidgePoints:
+    """``N`` ridge points (padded). ``rc`` ``(N, 2)`` int32 row/col; ``valid`` ``(N,)``;
+    ``index`` ``(H, W)`` int32 image of point indices (−1 elsewhere)."""
+
+    rc: jnp.ndarray
+    valid: jnp.ndarray
+    index: jnp.ndarray
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class WrinkleGroups:
+    """Wrinkle slot of each ridge point and the per-slot polynomial frames.
+
+    Attributes:
+      label: ``(N,)`` int32 wrinkle slot in ``[0, K)``, −1 for points in no wrinkle.
+      centroid: ``(K, 2)`` PCA centre ``(x, y)``, metres on the grid.
+      axis: ``(K, 2)`` unit principal axis ``(x, y)``.
+      u_scale: ``(K,)`` metres mapping ``u`` to [−1, 1].
+      coeffs: ``(K, 6)`` polynomial coefficients, lowest order first (metres).
+      rmse_px: ``(K,)`` fit RMSE, pixels.
+      n_points: ``(K,)`` int32 ridge points per slot.
+    """
+
+    label: jnp.ndarray
+    centroid: jnp.ndarray
+    axis: jnp.ndarray
+    u_scale: jnp.ndarray
+    coeffs: jnp.ndarray
+    rmse_px: jnp.ndarray
+    n_points: jnp.ndarray
+
+
+def select_ridge_points(ridge_mask: jnp.ndarray, strength: jnp.ndarray, n: int) -> RidgePoints:
+    """The ``n`` strongest ridge pixels (by ``strength``, e.g. ``k_max``), padded.
+
+    Args:
+      ridge_mask: ``(H, W)`` bool.
+      strength: ``(H, W)`` ranking score.
+      n: static number of points.
+    """
+    h, w = ridge_mask.shape
+    score = jnp.where(ridge_mask, strength, -jnp.inf).reshape(-1)
+    n = min(n, h * w)
+    top, flat = jax.lax.top_k(score, n)
+    valid = jnp.isfinite(top)
+    rc = jnp.stack([flat // w, flat % w], -1).astype(jnp.int32)
+    index = jnp.full((h * w,), -1, jnp.int32)
+    index = index.at[jnp.where(valid, flat, h * w)].set(jnp.arange(n, dtype=jnp.int32), mode="drop")
+    return RidgePoints(rc=rc, valid=valid, index=index.reshape(h, w))
+
+
+def _neighbours(points: RidgePoints) -> jnp.ndarray:
+    """``(N, 8)`` indices of each point's 8 neighbours in ring order (−1: none)."""
+    h, w = points.index.shape
+    out = []
+    for dr, dc in _NBR:
+        r = points.rc[:, 0] + dr
+        c = points.rc[:, 1] + dc
+        inside = (r >= 0) & (r < h) & (c >= 0) & (c < w)
+        j = points.index[jnp.clip(r, 0, h - 1), jnp.clip(c, 0, w - 1)]
+        out.append(jnp.where(inside & points.valid, j, -1))
+    return jnp.stack(out, -1)
+
+
+def _components(nbr: jnp.ndarray, active: jnp.ndarray, max_rounds: int = 64, edge_ok=None) -> jnp.ndarray:
+    """Connected components of the graph ``nbr`` (N, M) on ``active`` nodes: min-index labels.
+
+    ``edge_ok`` (N, M) optionally removes edges."""
+    n = nbr.shape[0]
+    idx = jnp.arange(n, dtype=jnp.int32)
+    ok = (nbr >= 0) & active[:, None] & active[jnp.clip(nbr, 0, n - 1)]
+    if edge_ok is not None:
+        ok = ok & edge_ok
+    big = jnp.int32(n)
+
+    def step(lab):
+        nb = jnp.min(jnp.where(ok, lab[jnp.clip(nbr, 0, n - 1)], big), axis=1)
+        m = jnp.minimum(lab, nb)
+        lab = lab.at[lab].min(m)  # hook each root under the smallest label it sees
+        lab = jnp.minimum(lab, m)
+        for _ in range(3):  # pointer jumping
+            lab = lab[lab]
+        return lab
+
+    def cond(state):
+        lab, prev, k = state
+        return jnp.any(lab != prev) & (k < max_rounds)
+
+    def body(state):
+        lab, _, k = state
+        return step(lab), lab, k + 1
+
+    lab0 = jnp.where(active, idx, idx)
+    lab, _, _ = jax.lax.while_loop(cond, body, (step(lab0), lab0, jnp.int32(1)))
+    return jnp.where(active, lab, -1)
+
+
+def _crossing_number(points: RidgePoints, nbr: jnp.ndarray) -> jnp.ndarray:
+    """0→1 transitions around each point's 8-neighbourhood (1 end, 2 line, ≥3 junction)."""
+    occ = nbr >= 0
+    return jnp.sum(~occ & jnp.roll(occ, -1, axis=1), axis=1)
+
+
+def _compact(labels: jnp.ndarray, weight: jnp.ndarray, k: int):
+    """Map labels in [0, N) (−1 none) to ``k`` slots, largest ``weight`` sums first."""
+    n = labels.shape[0]
+    size = jax.ops.segment_sum(weight, jnp.where(labels >= 0, labels, n), num_segments=n + 1)[:n]
+    top, roots = jax.lax.top_k(size, min(k, n))
+    slot_of_root = jnp.full((n,), -1, jnp.int32).at[roots].set(
+        jnp.where(top > 0, jnp.arange(top.size, dtype=jnp.int32), -1)
+    )
+    return jnp.where(labels >= 0, slot_of_root[jnp.clip(labels, 0, n - 1)], -1)
+
+
+# --------------------------------------------------------------------------- polynomials
+
+
+def poly_eval(coeffs, u):
+    """``Σ c_k u^k`` for coefficients ``(..., 6)`` (lowest first) and ``u`` broadcastable."""
+    out = jnp.zeros_like(u)
+    for k in range(coeffs.shape[-1] - 1, -1, -1):
+        out = out * u + coeffs[..., k]
+    return out
+
+
+def poly_slope(coeffs, u):
+    """``d/du Σ c_k u^k``."""
+    out = jnp.zeros_like(u)
+    for k in range(coeffs.shape[-1] - 1, 0, -1):
+        out = out * u + k * coeffs[..., k]
+    return out
+
+
+def poly_fit(xy: jnp.ndarray, w: jnp.ndarray, degree: int = 5):
+    """PCA frame and weighted polynomial fit of points ``xy`` (N, 2) metres, weights ``w`` (N,).
+
+    Returns ``(centroid (2,), axis (2,), u_scale, coeffs (degree+1,), u (N,), v (N,), resid (N,))``.
+    """
+    sw = jnp.maximum(jnp.sum(w), 1e-12)
+    c = jnp.sum(xy * w[:, None], 0) / sw
+    d = (xy - c) * jnp.sqrt(w)[:, None]
+    cov = d.T @ d / sw + 1e-18 * jnp.eye(2)
+    # principal axis of a symmetric 2x2 matrix, closed form (differentiable, no eigh branch)
+    a, b, cc = cov[0, 0], cov[0, 1], cov[1, 1]
+    theta = 0.5 * jnp.arctan2(2 * b, a - cc)
+    axis = jnp.stack([jnp.cos(theta), jnp.sin(theta)])
+    axis = jnp.where(axis[0] < 0, -axis, axis)
+    perp = jnp.stack([-axis[1], axis[0]])
+    u = (xy - c) @ axis
+    v = (xy - c) @ perp
+    u_scale = jnp.maximum(jnp.max(jnp.where(w > 0, jnp.abs(u), 0.0)), 1e-9)
+    un = u / u_scale
+    vander = jnp.stack([un**k for k in range(degree + 1)], -1)
+    lhs = (vander * w[:, None]).T @ vander + 1e-9 * sw * jnp.eye(degree + 1)
+    rhs = (vander * w[:, None]).T @ v
+    coeffs = jnp.linalg.solve(lhs, rhs)
+    resid = v - vander @ coeffs
+    return c, axis, u_scale, coeffs, un, v, resid
+
+
+# --------------------------------------------------------------------------- Hough splitting
+
+
+def _hough_split(xy, label, k, spacing_px, n_angles, min_angle, rho_bin, n_rho=160):
+    """Two-line Hough split of every wrinkle at once (paper Algorithm 1).
+
+    Each point votes once per angle into its own wrinkle's ``(angle, rho)`` accumulator (rho
+    measured from the wrinkle's centroid, pixels); the two largest peaks at least ``min_angle``
+    degrees apart give two lines, and each point joins the nearer one.
+
+    Args:
+      xy: ``(N, 2)`` points, metres; label: ``(N,)`` slot in [0, k) or −1.
+
+    Returns:
+      ``(second (N,) bool: the point is on the second line, ok (k,) bool: two peaks found)``.
+    """
+    w = (label >= 0).astype(jnp.float32)
+    slot = jnp.clip(label, 0, k - 1)
+    cnt = jax.ops.segment_sum(w, slot, num_segments=k)
+    cen = jax.ops.segment_sum(xy * w[:, None], slot, num_segments=k) / jnp.maximum(cnt, 1.0)[:, None]
+    p = (xy - cen[slot]) / spacing_px
+    angles = jnp.arange(n_angles) * (np.pi / n_angles)
+    rho = p[:, 0:1] * jnp.cos(angles) + p[:, 1:2] * jnp.sin(angles)  # (N, A)
+    rbin = jnp.clip(jnp.round(rho / rho_bin) + n_rho // 2, 0, n_rho - 1).astype(jnp.int32)
+    flat = (slot[:, None] * n_angles + jnp.arange(n_angles)[None, :]) * n_rho + rbin
+    acc = jax.ops.segment_sum(
+        jnp.broadcast_to(w[:, None], flat.shape).reshape(-1), flat.reshape(-1), num_segments=k * n_angles * n_rho
+    ).reshape(k, n_angles, n_rho)
+
+    def peaks(a):
+        best = jnp.argmax(a)
+        a1, r1 = best // n_rho, best % n_rho
+        da = jnp.abs(jnp.arange(n_angles) - a1)
+        da = jnp.minimum(da, n_angles - da) * (180.0 / n_angles)
+        a2m = jnp.where((da >= min_angle)[:, None], a, -1.0)
+        second = jnp.argmax(a2m)
+        return a1, r1, second // n_rho, second % n_rho, a2m.reshape(-1)[second] > 0
+
+    a1, r1, a2, r2, ok = jax.vmap(peaks)(acc)
+
+    def dist(a, r):
+        th = angles[a[slot]]
+        return jnp.abs(p[:, 0] * jnp.cos(th) + p[:, 1] * jnp.sin(th) - (r[slot] - n_rho // 2) * rho_bin)
+
+    return dist(a2, r2) < dist(a1, r1), ok
+
+
+# --------------------------------------------------------------------------- grouping
+
+
+def _link_ends(label, xy, tangent_xy, n_slots, spacing_px, link_distance, link_angle, origin=None, whole=False):
+    """Join slots (segments or wrinkle parts) whose ends continue each other.
+
+    Each slot's two ends are its extreme points along its mean tangent; an end's outward
+    tangent points from the centroid of the slot's points within 6 px to the end. Two ends of
+    different slots are candidates when closer than ``link_distance`` (m), their outward tangents
+    are opposite within ``link_angle`` (deg) and the gap runs along both; each end takes its best
+    candidate (distance and bend, each against its limit) and only mutual best pairs are joined.
+
+    ``origin`` (S,) forbids joining slots of one origin (the two parts of a Hough split);
+    ``whole`` uses each slot's own line (centroid and mean direction) for its ends and outward
+    tangents (straight parts).
+
+    Returns the joined labels in [0, N) (the smallest slot of each group), −1 kept.
+    """
+    s = n_slots
+    big = 1e9
+    in_slot = (label[None, :] == jnp.arange(s)[:, None]) & (label >= 0)[None, :]  # (S, N)
+    wseg = in_slot.astype(jnp.float32)
+    cnt = wseg.sum(1)
+    cen = (wseg @ xy) / jnp.maximum(cnt, 1.0)[:, None]
+    # mean direction from the doubled-angle tangents (sign-free average)
+    t2 = jnp.stack([tangent_xy[:, 0] ** 2 - tangent_xy[:, 1] ** 2, 2 * tangent_xy[:, 0] * tangent_xy[:, 1]], -1)
+    m2 = wseg @ t2
+    ang = 0.5 * jnp.arctan2(m2[:, 1], m2[:, 0])
+    sdir = jnp.stack([jnp.cos(ang), jnp.sin(ang)], -1)
+    proj = jnp.sum((xy[None, :, :] - cen[:, None, :]) * sdir[:, None, :], -1)  # (S, N)
+    i_lo = jnp.argmin(jnp.where(in_slot, proj, big), axis=1)
+    i_hi = jnp.argmax(jnp.where(in_slot, proj, -big), axis=1)
+    if whole:  # ends on each part's own line (its points near a junction may bend away)
+        p_lo = jnp.take_along_axis(proj, i_lo[:, None], 1)[:, 0]
+        p_hi = jnp.take_along_axis(proj, i_hi[:, None], 1)[:, 0]
+        ends = jnp.concatenate([cen + p_lo[:, None] * sdir, cen + p_hi[:, None] * sdir], 0)
+    else:
+        ends = jnp.concatenate([xy[i_lo], xy[i_hi]], 0)  # (2S, 2)
+    local_r = 6.0 * spacing_px
+
+    def outward(e_idx, sign):
+        e = xy[e_idx]
+        near = in_slot & (jnp.linalg.norm(xy[None] - e[:, None], axis=-1) < local_r)
+        lc = (near.astype(jnp.float32) @ xy) / jnp.maximum(near.sum(1), 1.0)[:, None]
+        v = e - lc
+        nv = jnp.linalg.norm(v, axis=-1, keepdims=True)
+        return jnp.where(nv > 1e-9, v / jnp.maximum(nv, 1e-12), sign * sdir)
+
+    if whole:
+        tout = jnp.concatenate([-sdir, sdir], 0)
+    else:
+        tout = jnp.concatenate([outward(i_lo, -1.0), outward(i_hi, 1.0)], 0)
+    end_ok = jnp.concatenate([cnt > 0, cnt > 0])
+    end_slot = jnp.concatenate([jnp.arange(s), jnp.arange(s)])
+    gap = ends[None, :, :] - ends[:, None, :]  # (2S, 2S, 2): from end i to end j
+    dist = jnp.linalg.norm(gap, axis=-1)
+    cos_lim = jnp.cos(jnp.deg2rad(link_angle))
+    anti = -jnp.sum(tout[:, None, :] * tout[None, :, :], -1)  # 1 for a straight continuation
+    # the gap must run along both tangents: the far end lies close to each end's tangent line
+    # (ends may also overlap a little, when the gap is backwards)
+    lat_i = jnp.abs(gap[..., 0] * tout[:, None, 1] - gap[..., 1] * tout[:, None, 0])
+    lat_j = jnp.abs(gap[..., 0] * tout[None, :, 1] - gap[..., 1] * tout[None, :, 0])
+    lat_tol = jnp.maximum(jnp.maximum(2.5 * spacing_px, link_distance / 6), dist * jnp.sin(jnp.deg2rad(link_angle)))
+    ahead = jnp.sum(gap * tout[:, None, :], -1) > -6.0 * spacing_px
+    aligned = (lat_i <= lat_tol) & (lat_j <= lat_tol) & ahead
+    cand = (
+        end_ok[:, None]
+        & end_ok[None, :]
+        & (end_slot[:, None] != end_slot[None, :])
+        & (dist < link_distance)
+        & (True if origin is None else (origin[end_slot][:, None] != origin[end_slot][None, :]))
+        & (anti > cos_lim)
+        & aligned
+    )
+    cost = jnp.where(cand, dist / link_distance + (1 - anti) / (1 - cos_lim + 1e-6), big)
+    best = jnp.argmin(cost, axis=1)
+    has = jnp.min(cost, axis=1) < big
+    mutual = has & has[best] & (best[best] == jnp.arange(2 * s))
+    side = jnp.concatenate([jnp.zeros(s, jnp.int32), jnp.ones(s, jnp.int32)])
+    slot_nbr = jnp.full((s, 2), -1, jnp.int32).at[end_slot, side].set(
+        jnp.where(mutual, end_slot[best], -1).astype(jnp.int32)
+    )
+    comp = _components(slot_nbr, cnt > 0, max_rounds=s)
+    return jnp.where(label >= 0, comp[jnp.clip(label, 0, s - 1)], -1)
+
+
+def group_wrinkles(
+    points: RidgePoints,
+    xy: jnp.ndarray,
+    tangent_xy: jnp.ndarray,
+    spacing: tuple[float, float],
+    *,
+    max_segments: int,
+    max_wrinkles: int,
+    link_distance: float,
+    link_angle: float,
+    split_rmse: float,
+    hough_min_angle: float,
+    split_depth: int,
+    min_points: int,
+    hough_angles: int = 60,
+) -> WrinkleGroups:
+    """Segments, links and Hough-split wrinkles of ridge points.
+
+    Args:
+      points: the ridge points (their integer pixels define the 8-neighbour graph).
+      xy: ``(N, 2)`` sub-pixel point positions ``(x, y)``, metres on the grid.
+      tangent_xy: ``(N, 2)`` unit ridge tangent ``(x, y)`` (⟂ the max-curvature direction).
+      spacing: ``(dy, dx)`` metres per pixel.
+      max_segments, max_wrinkles: static slot counts.
+      link_distance: metres between ends that may be linked.
+      link_angle: degrees of tangent disagreement allowed when linking (and between
+        neighbouring points of one segment).
+      split_rmse: polynomial fit RMSE (metres) above which a wrinkle is Hough-split.
+      hough_min_angle: degrees between the two Hough peaks.
+      split_depth: static number of splitting rounds; after them, split parts that continue
+        each other straight (the two halves of one wrinkle across a crossing) are re-linked.
+      min_points: ridge points a wrinkle needs.
+      hough_angles: static number of Hough angle bins over 180°.
+
+    Returns:
+      :class:`WrinkleGroups`.
+    """
+    dy, dx = spacing
+    spacing_px = 0.5 * (dx + dy)
+    n = points.rc.shape[0]
+    k = max_wrinkles
+    nbr = _neighbours(points)
+    junction = _crossing_number(points, nbr) >= 3
+    active = points.valid & ~junction
+    # neighbours join one segment only if their ridge tangents agree: cuts sharp bends
+    cos_lim = jnp.cos(jnp.deg2rad(link_angle))
+    t_nbr = tangent_xy[jnp.clip(nbr, 0, n - 1)]  # (N, 8, 2)
+    agree = jnp.abs(jnp.sum(t_nbr * tangent_xy[:, None, :], -1)) > cos_lim
+    seg = _components(nbr, active, edge_ok=agree)
+    seg_slot = _compact(seg, active.astype(jnp.float32), max_segments)
+    label = _link_ends(seg_slot, xy, tangent_xy, max_segments, spacing_px, link_distance, link_angle)
+    label = _compact(label, (label >= 0).astype(jnp.float32), k)
+
+    def fit_all(label):
+        w = (label[None, :] == jnp.arange(k)[:, None]).astype(jnp.float32)  # (K, N)
+        c, axis, u_scale, coeffs, _, _, resid = jax.vmap(poly_fit, in_axes=(None, 0))(xy, w)
+        npts = w.sum(1)
+        rmse = jnp.sqrt(jnp.sum(w * resid**2, 1) / jnp.maximum(npts, 1.0))
+        return w, c, axis, u_scale, coeffs, rmse, npts
+
+    before_split = label
+    for _ in range(split_depth):
+        w, _, _, _, _, rmse, npts = fit_all(label)
+        second, ok = _hough_split(xy, label, k, spacing_px, hough_angles, hough_min_angle, 3.0)
+        pt_slot = jnp.clip(label, 0, k - 1)
+        n2 = jax.ops.segment_sum(((label >= 0) & second).astype(jnp.float32), pt_slot, num_segments=k)
+        want = (rmse > split_rmse) & (npts >= 2 * min_points) & ok & (n2 >= min_points) & (npts - n2 >= min_points)
+        free = npts == 0
+        # the j-th splitting wrinkle takes the j-th free slot
+        rank_want = jnp.cumsum(want) - 1
+        free_slots = jnp.argsort(~free, stable=True)  # free slots first
+        n_free = jnp.sum(free)
+        target = jnp.where(want & (rank_want < n_free), free_slots[jnp.clip(rank_want, 0, k - 1)], -1)
+        move = (label >= 0) & (target[pt_slot] >= 0) & second
+        label = jnp.where(move, target[pt_slot], label)
+    if split_depth:
+        # re-link split parts that continue each other straight across a crossing (the gap at
+        # a crossing is about one wrinkle width: twice the linking distance), never two parts
+        # of one split
+        origin = jnp.full((k,), -1, jnp.int32).at[jnp.where(label >= 0, label, k)].set(before_split, mode="drop")
+        label = _link_ends(
+            label, xy, tangent_xy, k, spacing_px, 2 * link_distance, link_angle, origin=origin, whole=True
+        )
+        label = _compact(label, (label >= 0).astype(jnp.float32), k)
+
+    w, c, axis, u_scale, coeffs, rmse, npts = fit_all(label)
+    keep = npts >= min_points
+    label = jnp.where((label >= 0) & keep[jnp.clip(label, 0, k - 1)], label, -1)
+    return WrinkleGroups(
+        label=label.astype(jnp.int32),
+        centroid=c,
+        axis=axis,
+        u_scale=u_scale,
+        coeffs=coeffs,
+        rmse_px=jnp.where(keep, rmse / spacing_px, 0.0),
+        n_points=jnp.where(keep, npts, 0).astype(jnp.int32),
+    )
