@@ -92,14 +92,10 @@ def main(argv=None) -> int:
                 "speedup": ref_ms / ms,
             }
         )
-        print(
-            f"  jaxcloth batch {b:3d}:               {ms:8.1f} ms/frame   speedup x{ref_ms / ms:5.1f}"
-        )
+        print(f"  jaxcloth batch {b:3d}:               {ms:8.1f} ms/frame   speedup x{ref_ms / ms:5.1f}")
 
     # the two implementations must agree on what they found
-    types, crest, cont = (
-        np.asarray(a[0]) for a in jax.jit(jax.vmap(kernels))(jnp.asarray(heights[:1]))
-    )
+    types, crest, cont = (np.asarray(a[0]) for a in jax.jit(jax.vmap(kernels))(jnp.asarray(heights[:1])))
     r_types, r_ridges, r_contours = ref.low_mid_level(heights[0].astype(np.float64), SPACING)
     agree = {
         "types": float(np.mean(types == r_types)),

@@ -42,9 +42,7 @@ def _load(path: Path, fx: float | None, depth_scale: float | None):
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument(
-        "depth", nargs="?", type=Path, help="depth map (.npy metres or 16-bit .png mm)"
-    )
+    parser.add_argument("depth", nargs="?", type=Path, help="depth map (.npy metres or 16-bit .png mm)")
     parser.add_argument("--out", type=Path, default=Path("results/demo"))
     parser.add_argument("--fx", type=float, default=None, help="focal length, pixels (default 575)")
     parser.add_argument("--depth-scale", type=float, default=None, help="metres per depth unit")
@@ -98,14 +96,9 @@ def main(argv: list[str] | None = None) -> int:
         f"  grid {types.shape[0]}x{types.shape[1]}, spacing {sp[1] * 1e3:.2f} mm, "
         f"valid {float(np.mean(hm.valid)) * 100:.1f} %, table plane n={np.round(np.asarray(hm.plane[:3]), 3)}"
     )
-    print(
-        f"  height range {float(np.min(hm.height)) * 100:.2f} .. {float(np.max(hm.height)) * 100:.2f} cm"
-    )
+    print(f"  height range {float(np.min(hm.height)) * 100:.2f} .. {float(np.max(hm.height)) * 100:.2f} cm")
     counts = np.bincount(types.ravel(), minlength=10) / types.size * 100
-    print(
-        "  shape types (% of pixels): "
-        + ", ".join(f"{n} {c:.1f}" for n, c in zip(SHAPE_TYPES, counts))
-    )
+    print("  shape types (% of pixels): " + ", ".join(f"{n} {c:.1f}" for n, c in zip(SHAPE_TYPES, counts)))
     print(
         f"  ridge pixels {int(crest.sum())}, contour pixels {int(contours.sum())}, "
         f"max k_max {float(np.max(k_max)):.1f} 1/m"

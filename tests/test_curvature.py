@@ -156,9 +156,7 @@ def test_rotation_rotates_direction_field(method):
     h = 0.01 * np.cos(2 * np.pi * (0.8 * x + 0.3 * y) / 0.07) * np.exp(-(x**2 + y**2) / 0.05**2)
     a = _curv(h, method)
     b = _curv(np.rot90(h).copy(), method)
-    np.testing.assert_allclose(
-        np.rot90(np.asarray(a.k_max)), b.k_max, atol=2e-3 * float(jnp.max(a.k_max))
-    )
+    np.testing.assert_allclose(np.rot90(np.asarray(a.k_max)), b.k_max, atol=2e-3 * float(jnp.max(a.k_max)))
     # np.rot90 maps a vector (vx, vy) to (vy, -vx)
     da = np.rot90(np.asarray(a.direction))
     rotated = np.stack([da[..., 1], -da[..., 0]], -1)
@@ -209,9 +207,7 @@ def test_bspline_penalty_smooths_and_mask_is_honoured(rng):
     valid[10:20, 15:30] = False
     clean = 0.01 * np.cos(x / 0.02)
     dirty = np.where(valid, clean, 5.0)
-    fit = bspline_surface(
-        jnp.asarray(dirty, jnp.float32), SP, knot_spacing=6, valid=jnp.asarray(valid)
-    )[0]
+    fit = bspline_surface(jnp.asarray(dirty, jnp.float32), SP, knot_spacing=6, valid=jnp.asarray(valid))[0]
     ref = bspline_surface(jnp.asarray(clean, jnp.float32), SP, knot_spacing=6)[0]
     np.testing.assert_allclose(np.asarray(fit)[valid], np.asarray(ref)[valid], atol=3e-4)
 
@@ -283,9 +279,7 @@ def test_shape_index_matches_skimage_away_from_umbilics():
 @pytest.mark.parametrize("method", METHODS)
 def test_jit_equals_eager_and_vmap_equals_loop(rng, method):
     shape = (37, 45)
-    hs = np.stack(
-        [quadric(shape, SP, 8.0, -3.0, a) + 1e-4 * rng.normal(size=shape) for a in (0.1, 0.7, 1.3)]
-    )
+    hs = np.stack([quadric(shape, SP, 8.0, -3.0, a) + 1e-4 * rng.normal(size=shape) for a in (0.1, 0.7, 1.3)])
     hs = jnp.asarray(hs, jnp.float32)
 
     def f(h):
@@ -332,9 +326,9 @@ def test_gradients_are_finite_and_match_finite_differences(rng):
             np.testing.assert_allclose(float(jnp.sum(g * v)), float(fd), rtol=1e-5)
     # at umbilics and on planes the gradient stays finite too
     flat = jnp.zeros((16, 16), jnp.float32)
-    g = jax.grad(
-        lambda h: jnp.sum(shape_index(*(lambda c: (c.k_max, c.k_min))(surface_curvatures(h, SP))))
-    )(flat)
+    g = jax.grad(lambda h: jnp.sum(shape_index(*(lambda c: (c.k_max, c.k_min))(surface_curvatures(h, SP)))))(
+        flat
+    )
     assert bool(jnp.all(jnp.isfinite(g)))
 
 

@@ -196,17 +196,14 @@ def test_plane_fit_is_robust_and_seeded(rng):
 
 def test_height_map_jit_and_vmap_with_static_spacing():
     frames = [
-        synthetic.top_down_frame(_garment(wrinkles=[synthetic.Wrinkle(angle=a)]), SP)
-        for a in (0.1, 1.2)
+        synthetic.top_down_frame(_garment(wrinkles=[synthetic.Wrinkle(angle=a)]), SP) for a in (0.1, 1.2)
     ]
     batch = jax.tree.map(lambda *x: jnp.stack(x), *frames)
     plane = jnp.array([0.0, 0.0, 1.0, 0.0])
     f = jax.jit(jax.vmap(lambda fr: height_map(fr, plane=plane, spacing=SP).height))
     out = f(batch)
     for i, fr in enumerate(frames):
-        np.testing.assert_allclose(
-            out[i], height_map(fr, plane=plane, spacing=SP).height, atol=1e-6
-        )
+        np.testing.assert_allclose(out[i], height_map(fr, plane=plane, spacing=SP).height, atol=1e-6)
     with pytest.raises(ValueError, match="spacing"):
         jax.jit(lambda fr: height_map(fr).height)(frames[0])
 
@@ -222,9 +219,7 @@ def test_real_kinect_depth_maps(sample, tilt_deg):
     raw = cv2.imread(str(REAL_DATA / "clopema_ctu" / f"cloD{sample}.png"), cv2.IMREAD_UNCHANGED)
     assert raw.dtype == np.uint16 and raw.ndim == 2
     # nominal Kinect-v1 intrinsics (the dataset ships none)
-    frame = DepthFrame.from_depth(
-        raw, intrinsics_matrix(580.0, 580.0, 319.5, 239.5), depth_scale=0.001
-    )
+    frame = DepthFrame.from_depth(raw, intrinsics_matrix(580.0, 580.0, 319.5, 239.5), depth_scale=0.001)
     assert 0.8 < frame.valid.mean() < 0.99  # zero border and holes are masked
     hm = height_map(frame, plane_fit=dict(inlier_threshold=0.01))
     n = np.asarray(hm.plane[:3])

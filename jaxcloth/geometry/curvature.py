@@ -176,9 +176,7 @@ def surface_curvatures(
     """
     height = jnp.asarray(height)
     if height.ndim != 2:
-        raise ValueError(
-            f"height must be a 2-D (H, W) array, got shape {height.shape}; vmap for batches"
-        )
+        raise ValueError(f"height must be a 2-D (H, W) array, got shape {height.shape}; vmap for batches")
     if not jnp.issubdtype(height.dtype, jnp.floating):
         raise TypeError(
             f"height must be float metres, got dtype {height.dtype} (integer depth needs a scale: "
@@ -212,9 +210,7 @@ def surface_curvatures(
         raise ValueError(f"method must be 'gaussian' or 'bspline', got {method!r}")
 
     f = f + offset
-    k_max, k_min, mean, gauss, vx, vy = compute_once(curvatures_from_derivatives)(
-        hx, hy, hxx, hxy, hyy
-    )
+    k_max, k_min, mean, gauss, vx, vy = compute_once(curvatures_from_derivatives)(hx, hy, hxx, hxy, hyy)
 
     def mask(a):
         return jnp.where(valid, a, 0.0)

@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import functools
 
-import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -38,9 +37,7 @@ __all__ = [
 
 
 @functools.lru_cache(maxsize=256)
-def gaussian_kernels(
-    sigma: float, truncate: float = 4.0
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def gaussian_kernels(sigma: float, truncate: float = 4.0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Corrected, sampled Gaussian correlation kernels of order 0, 1 and 2.
 
     Args:
@@ -122,9 +119,7 @@ def _check_weights(weights) -> np.ndarray:
     return weights
 
 
-def correlate1d(
-    x: jnp.ndarray, weights: np.ndarray, axis: int, mode: str = "reflect"
-) -> jnp.ndarray:
+def correlate1d(x: jnp.ndarray, weights: np.ndarray, axis: int, mode: str = "reflect") -> jnp.ndarray:
     """Correlate ``x`` with the odd-length ``weights`` along ``axis`` (-1 or -2).
 
     A sum of shifted slices of the padded array: on a CPU this beats

@@ -106,9 +106,7 @@ class DepthFrame:
           A :class:`DepthFrame` with float32 depth (0 where invalid) and its mask.
         """
         d = np.asarray(depth)
-        if d.dtype == bool or not (
-            np.issubdtype(d.dtype, np.floating) or np.issubdtype(d.dtype, np.integer)
-        ):
+        if d.dtype == bool or not (np.issubdtype(d.dtype, np.floating) or np.issubdtype(d.dtype, np.integer)):
             raise TypeError(f"depth must be a numeric array, got dtype {d.dtype}")
         if np.issubdtype(d.dtype, np.integer) and depth_scale is None:
             raise TypeError(
@@ -116,9 +114,7 @@ class DepthFrame:
                 "depth_scale (metres per unit, 0.001 for millimetres)"
             )
         if depth_scale is not None and not (np.isfinite(depth_scale) and depth_scale > 0):
-            raise ValueError(
-                f"depth_scale must be a positive number of metres per unit, got {depth_scale!r}"
-            )
+            raise ValueError(f"depth_scale must be a positive number of metres per unit, got {depth_scale!r}")
         d = d.astype(np.float64) * (1.0 if depth_scale is None else float(depth_scale))
         if d.ndim != 2:
             raise ValueError(f"depth must be a 2-D (H, W) image, got shape {d.shape}")
@@ -163,15 +159,11 @@ def _validate_frame(depth, valid, K, T):
     if not np.all(np.isfinite(K)):
         raise ValueError("K has non-finite entries")
     if np.any(K[..., 0, 0] <= 0) or np.any(K[..., 1, 1] <= 0):
-        raise ValueError(
-            f"focal lengths must be positive pixels, got fx={K[..., 0, 0]}, fy={K[..., 1, 1]}"
-        )
+        raise ValueError(f"focal lengths must be positive pixels, got fx={K[..., 0, 0]}, fy={K[..., 1, 1]}")
     if not np.all(np.isfinite(T)):
         raise ValueError("T_world_cam has non-finite entries")
     R = T[..., :3, :3].astype(np.float64)
-    if not np.allclose(R @ np.swapaxes(R, -1, -2), np.eye(3), atol=1e-4) or np.any(
-        np.linalg.det(R) < 0
-    ):
+    if not np.allclose(R @ np.swapaxes(R, -1, -2), np.eye(3), atol=1e-4) or np.any(np.linalg.det(R) < 0):
         raise ValueError("T_world_cam's rotation is not a proper rotation matrix")
     if not np.all(valid.reshape(batch + (-1,)).any(axis=-1)):
         raise ValueError("the frame has no valid depth pixel (all missing: NaN, inf or 0)")
@@ -182,9 +174,7 @@ def _validate_frame(depth, valid, K, T):
 def back_project(frame: DepthFrame) -> jnp.ndarray:
     """World points ``(H, W, 3)`` (metres) of every pixel of a single frame (junk where invalid)."""
     h, w = frame.shape
-    v, u = jnp.meshgrid(
-        jnp.arange(h, dtype=jnp.float32), jnp.arange(w, dtype=jnp.float32), indexing="ij"
-    )
+    v, u = jnp.meshgrid(jnp.arange(h, dtype=jnp.float32), jnp.arange(w, dtype=jnp.float32), indexing="ij")
     rays = jnp.stack([u, v, jnp.ones_like(u)], -1) @ jnp.linalg.inv(frame.K).T
     pc = rays * frame.depth[..., None]
     R, t = frame.T_world_cam[:3, :3], frame.T_world_cam[:3, 3]
@@ -274,7 +264,9 @@ def fit_table_plane(
     h, w = frame.shape
     stride = max(1, int(math.ceil(math.sqrt(h * w / n_samples))))
     v, u = jnp.meshgrid(
-        jnp.arange(0, h, stride, dtype=jnp.float32), jnp.arange(0, w, stride, dtype=jnp.float32), indexing="ij"
+        jnp.arange(0, h, stride, dtype=jnp.float32),
+        jnp.arange(0, w, stride, dtype=jnp.float32),
+        indexing="ij",
     )
     dep = frame.depth[::stride, ::stride]
     rays = jnp.stack([u.reshape(-1), v.reshape(-1), jnp.ones(u.size)], -1) @ jnp.linalg.inv(frame.K).T
@@ -352,9 +344,7 @@ def default_grid_spacing(frame: DepthFrame, plane) -> tuple[float, float]:
     _, s, _, _, denom = _grid_frame(frame, jnp.asarray(plane, jnp.float32))
     s, denom = float(s), float(denom)
     if not (denom < 0 and s > 0):
-        raise ValueError(
-            "the camera does not look at the table plane (its principal ray misses it)"
-        )
+        raise ValueError("the camera does not look at the table plane (its principal ray misses it)")
     K = np.asarray(frame.K)
     return (s / float(K[1, 1]), s / float(K[0, 0]))
 
@@ -422,9 +412,7 @@ def height_map(
       A :class:`HeightMap`.
     """
     if frame.depth.ndim != 2:
-        raise ValueError(
-            f"height_map takes one frame (H, W); got depth {frame.depth.shape}: vmap it"
-        )
+        raise ValueError(f"height_map takes one frame (H, W); got depth {frame.depth.shape}: vmap it")
     if plane is None:
         plane = fit_table_plane(frame, **(plane_fit or {}))
     else:

@@ -149,10 +149,16 @@ def grasp_candidates(
     """
     rc = jnp.round(triplets.ridge).astype(jnp.int32)
     keep, dist, principal = central_point_filter(
-        rc, triplets.valid, height_map.height.shape, window=window, threshold=threshold,
+        rc,
+        triplets.valid,
+        height_map.height.shape,
+        window=window,
+        threshold=threshold,
         min_neighbours=min_neighbours,
     )
-    normal = local_normals(height_map.height, rc, height_map.to_world, height_map.normal, window=normal_window)
+    normal = local_normals(
+        height_map.height, rc, height_map.to_world, height_map.normal, window=normal_window
+    )
     jaw = jnp.stack([-principal[:, 1], principal[:, 0]], -1)  # ⟂ the candidates' direction
     rot = jnp.arctan2(jaw[:, 1], jaw[:, 0])
     rot = jnp.where(rot >= jnp.pi / 2, rot - jnp.pi, jnp.where(rot < -jnp.pi / 2, rot + jnp.pi, rot))

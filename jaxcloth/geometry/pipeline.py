@@ -45,7 +45,9 @@ def _static(default, doc=""):
 
 
 def _leaf(default, doc=""):
-    return dataclasses.field(default_factory=lambda: jnp.asarray(default, jnp.float32), metadata=dict(doc=doc))
+    return dataclasses.field(
+        default_factory=lambda: jnp.asarray(default, jnp.float32), metadata=dict(doc=doc)
+    )
 
 
 @jax.tree_util.register_dataclass
@@ -265,7 +267,11 @@ def _perceive_heights(hm: HeightMap, params: PerceptionParams) -> Features:
         filled=True,
     )
     types = shape_types(
-        curv.k_max, curv.k_min, plane_eps=params.plane_eps, majority_window=params.majority_window, valid=valid
+        curv.k_max,
+        curv.k_min,
+        plane_eps=params.plane_eps,
+        majority_window=params.majority_window,
+        valid=valid,
     )
     ridge = ridges(curv, min_k_max=params.min_k_max, max_along_ratio=params.ridge_along_ratio, types=types)
     lap = laplacian(h, spacing, window=params.contour_window)
@@ -280,11 +286,14 @@ def _perceive_heights(hm: HeightMap, params: PerceptionParams) -> Features:
     else:
         ridge_pts = ridge
 
+    # Structure (which points, which wrinkle, which direction) carries no gradient; the
+    # measurements along it (heights, contour crossings, geodesics) do.
+    sg = jax.lax.stop_gradient
     pts = select_ridge_points(ridge_pts, curv.k_max, params.max_triplets)
     pr, pc = pts.rc[:, 0], pts.rc[:, 1]
-    cdir = jnp.stack([curv.dir_x[pr, pc], curv.dir_y[pr, pc]], -1)
+    cdir = sg(jnp.stack([curv.dir_x[pr, pc], curv.dir_y[pr, pc]], -1))
     tangent = jnp.stack([-cdir[:, 1], cdir[:, 0]], -1)
-    ridge_rc = _subpixel_ridge(curv.k_max, pts.rc, cdir, spacing)
+    ridge_rc = _subpixel_ridge(sg(curv.k_max), pts.rc, cdir, spacing)
     xy = jnp.stack([ridge_rc[:, 1] * dx, ridge_rc[:, 0] * dy], -1)
     groups = group_wrinkles(
         pts,
@@ -335,12 +344,11 @@ def _perceive_heights(hm: HeightMap, params: PerceptionParams) -> Features:
     # wrinkle's median width and height: near a crossing or an occlusion a triplet measures
     # another profile)
     onehot = (lab[None, :] == jnp.arange(k)[:, None]) & (in_w & trip.valid)[None, :]  # (K, N)
-    med_w = jnp.nanmedian(jnp.where(onehot, trip.width[None, :], jnp.nan), axis=1)
-    med_h = jnp.nanmedian(jnp.where(onehot, trip.height[None, :], jnp.nan), axis=1)
-    med_w, med_h = jnp.nan_to_num(med_w), jnp.nan_to_num(med_h)
-    consistent = (jnp.abs(trip.width[None, :] - med_w[:, None]) <= params.triplet_tolerance * med_w[:, None]) & (
-        jnp.abs(trip.height[None, :] - med_h[:, None]) <= params.triplet_tolerance * med_h[:, None]
-    )
+    med_w = _masked_median(sg(trip.width), onehot)
+    med_h = _masked_median(sg(trip.height), onehot)
+    consistent = (
+        jnp.abs(trip.width[None, :] - med_w[:, None]) <= params.triplet_tolerance * med_w[:, None]
+    ) & (jnp.abs(trip.height[None, :] - med_h[:, None]) <= params.triplet_tolerance * med_h[:, None])
     onehot = (onehot & jax.lax.stop_gradient(consistent)).astype(jnp.float32)
     tw = jnp.ones_like(trip.width)
     n_trip = onehot @ tw
@@ -365,7 +373,9 @@ def _perceive_heights(hm: HeightMap, params: PerceptionParams) -> Features:
     volume = length * wh
     ok = has_pts & (n_trip > 0) & (height >= params.min_wrinkle_height)
     ends = curve[:, jnp.array([0, m_samples - 1])]
-    mids = _curve_points(groups, u_lo[:, None] + (jnp.array([0.25, 0.5, 0.75]) * (u_hi - u_lo)[:, None]), spacing)
+    mids = _curve_points(
+        groups, u_lo[:, None] + (jnp.array([0.25, 0.5, 0.75]) * (u_hi - u_lo)[:, None]), spacing
+    )
     direction_angle = _wrap_angle(jnp.arctan2(groups.axis[:, 1] * 1.0, groups.axis[:, 0]))
 
     order = jnp.argsort(jnp.where(ok, -volume, jnp.inf), stable=True)
@@ -416,6 +426,17 @@ def _perceive_heights(hm: HeightMap, params: PerceptionParams) -> Features:
         grasp=grasp,
         halt=max_pull < params.halt_distance,
         max_pull=max_pull,
+    )
+
+
+def _masked_median(values, mask):
+    """Median of ``values`` (N,) over each row of ``mask`` (K, N) (0 for an empty row), NaN-free."""
+    v = jnp.sort(jnp.where(mask, values[None, :], jnp.inf), axis=1)
+    n = jnp.sum(mask, axis=1)
+    lo = jnp.take_along_axis(v, jnp.clip((n - 1) // 2, 0, None)[:, None], 1)[:, 0]
+    hi = jnp.take_along_axis(v, jnp.clip(n // 2, 0, None)[:, None], 1)[:, 0]
+    return jnp.where(
+        n > 0, 0.5 * (jnp.where(jnp.isfinite(lo), lo, 0) + jnp.where(jnp.isfinite(hi), hi, 0)), 0.0
     )
 
 

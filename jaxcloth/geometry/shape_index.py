@@ -68,9 +68,7 @@ def shape_index(k_max: jnp.ndarray, k_min: jnp.ndarray) -> jnp.ndarray:
     num = k_max + k_min
     den = k_max - k_min
     ok = (num**2 + den**2) > 0
-    return jnp.where(
-        ok, (2.0 / np.pi) * jnp.arctan2(jnp.where(ok, num, 0.0), jnp.where(ok, den, 1.0)), 0.0
-    )
+    return jnp.where(ok, (2.0 / np.pi) * jnp.arctan2(jnp.where(ok, num, 0.0), jnp.where(ok, den, 1.0)), 0.0)
 
 
 def curvedness(k_max: jnp.ndarray, k_min: jnp.ndarray) -> jnp.ndarray:

@@ -167,9 +167,7 @@ def bspline_surface(
         c = jax.lax.cond(
             jnp.all(valid),
             lambda: c0,
-            lambda: _weighted_coefficients(
-                z, valid.astype(z.dtype), c0, ops_y, ops_x, cg_iterations
-            ),
+            lambda: _weighted_coefficients(z, valid.astype(z.dtype), c0, ops_y, ops_x, cg_iterations),
         )
     dt = height.dtype
     by0, by1, by2 = (jnp.asarray(b, dt) for b in ops_y[:3])

@@ -111,9 +111,7 @@ def ridges(
     sharp = jnp.abs(k_t) < max_along_ratio * np.pi * jnp.sqrt(jnp.maximum(k, 0.0) * jnp.abs(k_dd))
     # a strict maximum: not lower than either side, and above their mean (not on a plateau,
     # e.g. the circle of constant k_max around a rotationally symmetric bump)
-    is_max = (
-        (k >= forward) & (k > backward) & (k - 0.5 * (forward + backward) > _PLATEAU * jnp.abs(k))
-    )
+    is_max = (k >= forward) & (k > backward) & (k - 0.5 * (forward + backward) > _PLATEAU * jnp.abs(k))
     region = jnp.zeros(types.shape, bool)
     for t in ridge_types:
         region = region | (types == t)
@@ -147,9 +145,7 @@ def laplacian(
     if valid is not None:
         height = fill_invalid(height, valid)
     height = height - jax.lax.stop_gradient(jnp.mean(height))  # float32: derivatives ignore offsets
-    fxx, fyy = gaussian_derivatives(
-        height, window / 8.0, truncate=4.0, mode=mode, orders=((2, 0), (0, 2))
-    )
+    fxx, fyy = gaussian_derivatives(height, window / 8.0, truncate=4.0, mode=mode, orders=((2, 0), (0, 2)))
     return fxx / dx**2 + fyy / dy**2
 
 

@@ -214,7 +214,7 @@ def match_triplets(
     r_xyz, l_xyz, c_xyz = world(start), world(left), world(right)
     chord = c_xyz - l_xyz
     e = jnp.sqrt(jnp.sum(chord**2, -1) + 1e-30)
-    area2 = jnp.linalg.norm(jnp.cross(r_xyz - l_xyz, chord) + 1e-30, axis=-1)
+    area2 = jnp.sqrt(jnp.sum(jnp.cross(r_xyz - l_xyz, chord) ** 2, -1) + 1e-30)
     tri_h = area2 / e
     g = cross_section_length(height, left, start, spacing, path_samples) + cross_section_length(
         height, start, right, spacing, path_samples

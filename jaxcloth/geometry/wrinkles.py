@@ -153,8 +153,10 @@ def _compact(labels: jnp.ndarray, weight: jnp.ndarray, k: int):
     n = labels.shape[0]
     size = jax.ops.segment_sum(weight, jnp.where(labels >= 0, labels, n), num_segments=n + 1)[:n]
     top, roots = jax.lax.top_k(size, min(k, n))
-    slot_of_root = jnp.full((n,), -1, jnp.int32).at[roots].set(
-        jnp.where(top > 0, jnp.arange(top.size, dtype=jnp.int32), -1)
+    slot_of_root = (
+        jnp.full((n,), -1, jnp.int32)
+        .at[roots]
+        .set(jnp.where(top > 0, jnp.arange(top.size, dtype=jnp.int32), -1))
     )
     return jnp.where(labels >= 0, slot_of_root[jnp.clip(labels, 0, n - 1)], -1)
 
@@ -195,8 +197,9 @@ def poly_fit(xy: jnp.ndarray, w: jnp.ndarray, degree: int = 5):
     perp = jnp.stack([-axis[1], axis[0]])
     u = (xy - c) @ axis
     v = (xy - c) @ perp
-    u_scale = jnp.maximum(jnp.max(jnp.where(w > 0, jnp.abs(u), 0.0)), 1e-9)
-    un = u / u_scale
+    u_max = jnp.max(jnp.where(w > 0, jnp.abs(u), 0.0))
+    u_scale = jnp.where(u_max > 1e-9, u_max, 1.0)
+    un = jnp.where(w > 0, u / u_scale, 0.0)  # points of other wrinkles must not overflow u⁵
     vander = jnp.stack([un**k for k in range(degree + 1)], -1)
     lhs = (vander * w[:, None]).T @ vander + 1e-9 * sw * jnp.eye(degree + 1)
     rhs = (vander * w[:, None]).T @ v
@@ -231,7 +234,9 @@ def _hough_split(xy, label, k, spacing_px, n_angles, min_angle, rho_bin, n_rho=1
     rbin = jnp.clip(jnp.round(rho / rho_bin) + n_rho // 2, 0, n_rho - 1).astype(jnp.int32)
     flat = (slot[:, None] * n_angles + jnp.arange(n_angles)[None, :]) * n_rho + rbin
     acc = jax.ops.segment_sum(
-        jnp.broadcast_to(w[:, None], flat.shape).reshape(-1), flat.reshape(-1), num_segments=k * n_angles * n_rho
+        jnp.broadcast_to(w[:, None], flat.shape).reshape(-1),
+        flat.reshape(-1),
+        num_segments=k * n_angles * n_rho,
     ).reshape(k, n_angles, n_rho)
 
     def peaks(a):
@@ -255,7 +260,9 @@ def _hough_split(xy, label, k, spacing_px, n_angles, min_angle, rho_bin, n_rho=1
 # --------------------------------------------------------------------------- grouping
 
 
-def _link_ends(label, xy, tangent_xy, n_slots, spacing_px, link_distance, link_angle, origin=None, whole=False):
+def _link_ends(
+    label, xy, tangent_xy, n_slots, spacing_px, link_distance, link_angle, origin=None, whole=False
+):
     """Join slots (segments or wrinkle parts) whose ends continue each other.
 
     Each slot's two ends are its extreme points along its mean tangent; an end's outward
@@ -277,7 +284,9 @@ def _link_ends(label, xy, tangent_xy, n_slots, spacing_px, link_distance, link_a
     cnt = wseg.sum(1)
     cen = (wseg @ xy) / jnp.maximum(cnt, 1.0)[:, None]
     # mean direction from the doubled-angle tangents (sign-free average)
-    t2 = jnp.stack([tangent_xy[:, 0] ** 2 - tangent_xy[:, 1] ** 2, 2 * tangent_xy[:, 0] * tangent_xy[:, 1]], -1)
+    t2 = jnp.stack(
+        [tangent_xy[:, 0] ** 2 - tangent_xy[:, 1] ** 2, 2 * tangent_xy[:, 0] * tangent_xy[:, 1]], -1
+    )
     m2 = wseg @ t2
     ang = 0.5 * jnp.arctan2(m2[:, 1], m2[:, 0])
     sdir = jnp.stack([jnp.cos(ang), jnp.sin(ang)], -1)
@@ -314,7 +323,9 @@ def _link_ends(label, xy, tangent_xy, n_slots, spacing_px, link_distance, link_a
     # (ends may also overlap a little, when the gap is backwards)
     lat_i = jnp.abs(gap[..., 0] * tout[:, None, 1] - gap[..., 1] * tout[:, None, 0])
     lat_j = jnp.abs(gap[..., 0] * tout[None, :, 1] - gap[..., 1] * tout[None, :, 0])
-    lat_tol = jnp.maximum(jnp.maximum(2.5 * spacing_px, link_distance / 6), dist * jnp.sin(jnp.deg2rad(link_angle)))
+    lat_tol = jnp.maximum(
+        jnp.maximum(2.5 * spacing_px, link_distance / 6), dist * jnp.sin(jnp.deg2rad(link_angle))
+    )
     ahead = jnp.sum(gap * tout[:, None, :], -1) > -6.0 * spacing_px
     aligned = (lat_i <= lat_tol) & (lat_j <= lat_tol) & ahead
     cand = (
@@ -331,8 +342,10 @@ def _link_ends(label, xy, tangent_xy, n_slots, spacing_px, link_distance, link_a
     has = jnp.min(cost, axis=1) < big
     mutual = has & has[best] & (best[best] == jnp.arange(2 * s))
     side = jnp.concatenate([jnp.zeros(s, jnp.int32), jnp.ones(s, jnp.int32)])
-    slot_nbr = jnp.full((s, 2), -1, jnp.int32).at[end_slot, side].set(
-        jnp.where(mutual, end_slot[best], -1).astype(jnp.int32)
+    slot_nbr = (
+        jnp.full((s, 2), -1, jnp.int32)
+        .at[end_slot, side]
+        .set(jnp.where(mutual, end_slot[best], -1).astype(jnp.int32))
     )
     comp = _components(slot_nbr, cnt > 0, max_rounds=s)
     return jnp.where(label >= 0, comp[jnp.clip(label, 0, s - 1)], -1)
@@ -404,7 +417,13 @@ def group_wrinkles(
         second, ok = _hough_split(xy, label, k, spacing_px, hough_angles, hough_min_angle, 3.0)
         pt_slot = jnp.clip(label, 0, k - 1)
         n2 = jax.ops.segment_sum(((label >= 0) & second).astype(jnp.float32), pt_slot, num_segments=k)
-        want = (rmse > split_rmse) & (npts >= 2 * min_points) & ok & (n2 >= min_points) & (npts - n2 >= min_points)
+        want = (
+            (rmse > split_rmse)
+            & (npts >= 2 * min_points)
+            & ok
+            & (n2 >= min_points)
+            & (npts - n2 >= min_points)
+        )
         free = npts == 0
         # the j-th splitting wrinkle takes the j-th free slot
         rank_want = jnp.cumsum(want) - 1
@@ -417,7 +436,9 @@ def group_wrinkles(
         # re-link split parts that continue each other straight across a crossing (the gap at
         # a crossing is about one wrinkle width: twice the linking distance), never two parts
         # of one split
-        origin = jnp.full((k,), -1, jnp.int32).at[jnp.where(label >= 0, label, k)].set(before_split, mode="drop")
+        origin = (
+            jnp.full((k,), -1, jnp.int32).at[jnp.where(label >= 0, label, k)].set(before_split, mode="drop")
+        )
         label = _link_ends(
             label, xy, tangent_xy, k, spacing_px, 2 * link_distance, link_angle, origin=origin, whole=True
         )
