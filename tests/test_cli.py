@@ -84,7 +84,10 @@ def test_perceive_json_path_and_ply(scene, tmp_path):
     x, y = synthetic.grid_coordinates(z.shape, SP)
     pts = np.stack([x.ravel(), -y.ravel(), z.ravel()], -1).astype(np.float32)
     ply = tmp_path / "cloud.ply"
-    header = f"ply\nformat binary_little_endian 1.0\nelement vertex {len(pts)}\nproperty float x\nproperty float y\nproperty float z\nend_header\n"
+    header = (
+        f"ply\nformat binary_little_endian 1.0\nelement vertex {len(pts)}\n"
+        "property float x\nproperty float y\nproperty float z\nend_header\n"
+    )
     ply.write_bytes(header.encode() + pts.tobytes())
     np.testing.assert_allclose(read_ply(ply), pts, rtol=1e-6)
     js = tmp_path / "r" / "report.json"
