@@ -1,12 +1,18 @@
-"""Benchmark the perception kernels against a NumPy/SciPy/scikit-image reference, in one process.
+"""Benchmark the perception against a NumPy/SciPy/scikit-image reference, in one process.
 
-    python experiments/bench_perception.py [--batch 1 16] [--repeats 5] [--json FILE]
+    python experiments/bench_perception.py [--batch 1 16] [--repeats 5] [--json FILE] [--skip-full]
 
-Input: a 480×640 synthetic wrinkled garment height map (1.5 mm pixels, 12 seeded wrinkles).
-Stages timed: surface_curvatures + shape_types + ridges + wrinkle_contours (jit, vmap over the
-batch, compiled ahead of time, ``block_until_ready``) against the same stages in
-``experiments/reference_numpy.py``, one frame at a time. Prints ms per frame for both and the
-ratio, checks that both found the same ridges, and appends one JSON row (machine, config, times).
+Input: 480×640 synthetic wrinkled garments (1.5 mm pixels, 12 seeded wrinkles each), seen from
+above by a depth camera. Two benchmarks, each against ``experiments/reference_numpy.py`` (the same
+stages written with NumPy/SciPy/skimage, one frame at a time) in the same run:
+
+* low/mid level: surface_curvatures + shape_types + ridges + wrinkle_contours on height maps;
+* full: ``perceive`` (height map with a fitted table plane → wrinkles, triplets, pull distance,
+  grasp candidates) on depth frames.
+
+jaxcloth is compiled ahead of time, vmapped over the batch and timed with ``block_until_ready``
+(best of ``--repeats``). Prints ms per frame for both and the ratio, checks that both found the
+same things, and appends one JSON row (machine, config, times).
 """
 
 from __future__ import annotations
@@ -27,7 +33,15 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import reference_numpy as ref  # noqa: E402
 
 from jaxcloth import synthetic  # noqa: E402
-from jaxcloth.geometry import ridges, shape_types, surface_curvatures, wrinkle_contours  # noqa: E402
+from jaxcloth.geometry import (  # noqa: E402
+    PerceptionParams,
+    perceive,
+    perceive_batch,
+    ridges,
+    shape_types,
+    surface_curvatures,
+    wrinkle_contours,
+)
 
 SHAPE = (480, 640)
 SPACING = 0.0015
@@ -57,11 +71,74 @@ def time_call(fn, *args, repeats: int) -> float:
     return best
 
 
+def bench_full(args):
+    """The whole ``perceive`` on depth frames, against the NumPy reference of the same stages."""
+    heights = make_heights(max(args.batch), seed=100)
+    frames = [synthetic.top_down_frame(h.astype(np.float64), SPACING) for h in heights]
+    plane_fit = PerceptionParams(plane_threshold=0.0015, spacing=SPACING)
+    t_ref, ref_out = [], None
+    for fr in frames[:2]:
+        plane = np.array([0.0, 0.0, 1.0, 0.0])
+        t0 = time.perf_counter()
+        out = ref.perceive(
+            np.asarray(fr.depth, np.float64),
+            np.asarray(fr.valid),
+            np.asarray(fr.K, np.float64),
+            np.asarray(fr.T_world_cam, np.float64),
+            plane,
+            SPACING,
+        )
+        t_ref.append(time.perf_counter() - t0)
+        ref_out = ref_out or out
+    ref_ms = 1e3 * float(np.median(t_ref))
+    print(
+        f"full perceive, {SHAPE[0]}x{SHAPE[1]} depth frames (table plane fitted by jaxcloth; given to the reference)"
+    )
+    print(f"  reference (NumPy/SciPy/skimage): {ref_ms:8.1f} ms/frame")
+    rows = []
+    batch_all = jax.tree.map(lambda *x: jnp.stack(x), *frames)
+    for b in args.batch:
+        fb = jax.tree.map(lambda x: x[:b], batch_all)
+        t = time_call(lambda x: perceive_batch(x, plane_fit), fb, repeats=max(2, args.repeats // 2))
+        vm = jax.jit(jax.vmap(perceive, in_axes=(0, None))).lower(fb, plane_fit).compile()
+        tv = time_call(vm, fb, plane_fit, repeats=2)
+        ms, ms_v = 1e3 * t / b, 1e3 * tv / b
+        rows.append(
+            {
+                "batch": b,
+                "jaxcloth_ms_per_frame": ms,
+                "jaxcloth_vmap_ms_per_frame": ms_v,
+                "reference_ms_per_frame": ref_ms,
+                "speedup": ref_ms / ms,
+            }
+        )
+        print(
+            f"  jaxcloth batch {b:3d} (perceive_batch): {ms:8.1f} ms/frame   speedup x{ref_ms / ms:5.1f}"
+            f"   (jax.vmap(perceive): {ms_v:.1f} ms/frame)"
+        )
+    f0 = perceive(frames[0], plane_fit)
+    ours = sorted(float(v) for v, ok in zip(f0.wrinkles.volume, f0.wrinkles.valid) if ok)[::-1]
+    refs, _ = ref_out
+    agree = {
+        "wrinkles_jaxcloth": len(ours),
+        "wrinkles_reference": len(refs),
+        "largest_volume_jaxcloth": ours[0] if ours else 0.0,
+        "largest_volume_reference": float(refs[0]["volume"]) if refs else 0.0,
+    }
+    print(
+        f"  frame 0: {agree['wrinkles_jaxcloth']} wrinkles (reference {agree['wrinkles_reference']}), "
+        f"largest volume {agree['largest_volume_jaxcloth'] * 1e6:.1f} cm³ "
+        f"(reference {agree['largest_volume_reference'] * 1e6:.1f} cm³)"
+    )
+    return rows, agree
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--batch", type=int, nargs="+", default=[1, 16])
     parser.add_argument("--repeats", type=int, default=5)
     parser.add_argument("--json", type=Path, default=Path("results/bench_perception.jsonl"))
+    parser.add_argument("--skip-full", action="store_true", help="only the low/mid-level stages")
     args = parser.parse_args(argv)
 
     heights = make_heights(max(args.batch))
@@ -107,8 +184,10 @@ def main(argv=None) -> int:
         f"{agree['ridges_jaccard']:.3f}, contour Jaccard {agree['contours_jaccard']:.3f}"
     )
 
+    full_rows, full_agree = ([], {}) if args.skip_full else bench_full(args)
+
     record = {
-        "benchmark": "perception_low_mid",
+        "benchmark": "perception",
         "time": time.strftime("%Y-%m-%dT%H:%M:%S"),
         "machine": {
             "platform": platform.platform(),
@@ -119,6 +198,8 @@ def main(argv=None) -> int:
         "config": {"shape": SHAPE, "spacing_m": SPACING, "repeats": args.repeats},
         "results": rows,
         "agreement": agree,
+        "full_perceive": full_rows,
+        "full_agreement": full_agree,
     }
     args.json.parent.mkdir(parents=True, exist_ok=True)
     with args.json.open("a") as f:

@@ -241,7 +241,7 @@ def fit_table_plane(
     *,
     inlier_threshold: float = 0.01,
     n_hypotheses: int = 256,
-    n_samples: int = 4096,
+    n_samples: int = 2048,
     seed: int = 0,
     refine_iterations: int = 3,
 ) -> jnp.ndarray:
@@ -293,7 +293,9 @@ def fit_table_plane(
     flip = (n @ cam + d) < 0
     n = jnp.where(flip[:, None], -n, n)
     d = jnp.where(flip, -d, d)
-    signed = p @ n.T + d  # (N, n_hyp), positive towards the camera
+    # (N, n_hyp) signed distances, positive towards the camera (component-wise: XLA:CPU is
+    # slow at matmuls that contract an axis of 3)
+    signed = p[:, 0:1] * n[:, 0] + p[:, 1:2] * n[:, 1] + p[:, 2:3] * n[:, 2] + d
     inliers = jnp.sum((jnp.abs(signed) < inlier_threshold) & ok[:, None], axis=0)
     below = jnp.sum((signed <= -inlier_threshold) & (signed > -0.1) & ok[:, None], axis=0)
     score = jnp.where(good, inliers - 2 * below, jnp.iinfo(jnp.int32).min)

@@ -82,10 +82,14 @@ def central_point_filter(rc, valid, shape, *, window: int, threshold, min_neighb
     x = (c - (w - 1) / 2.0).astype(jnp.float32)
     y = (r - (h - 1) / 2.0).astype(jnp.float32)
     vals = jnp.stack([jnp.ones_like(x), x, y, x * x, x * y, y * y], 0) * valid[None, :]
-    flat = r * w + c
-    img = jnp.zeros((6, h * w), jnp.float32).at[:, jnp.where(valid, flat, h * w)].add(vals, mode="drop")
-    size = 2 * (window // 2) + 1
-    sums = box_sum(img.reshape(6, h, w), size).reshape(6, h * w)[:, flat]  # (6, N)
+    # moments summed per 4 × 4 block, then over the blocks of the window (its edge snaps to
+    # whole blocks: 4·(2·round(window/8)+1) pixels, 36 for the paper's 32)
+    b = 4
+    hb, wb = -(-h // b), -(-w // b)
+    flat = (r // b) * wb + (c // b)
+    img = jnp.zeros((6, hb * wb), jnp.float32).at[:, jnp.where(valid, flat, hb * wb)].add(vals, mode="drop")
+    size = 2 * max(1, int(round(window / (2 * b)))) + 1
+    sums = box_sum(img.reshape(6, hb, wb), size).reshape(6, hb * wb)[:, flat]  # (6, N)
     n, sx, sy, sxx, sxy, syy = sums
     nn = jnp.maximum(n, 1.0)
     mx, my = sx / nn, sy / nn

@@ -115,7 +115,7 @@ class PerceptionParams:
     majority_window: int = _static(5)
     contour_window: int = _static(16)
     max_half_width: float = _static(0.08)
-    step_px: float = _static(0.5)
+    step_px: float = _static(1.0)
     max_triplets: int = _static(2048)
     max_segments: int = _static(96)
     max_wrinkles: int = _static(32)
@@ -344,8 +344,9 @@ def _perceive_heights(hm: HeightMap, params: PerceptionParams) -> Features:
     # wrinkle's median width and height: near a crossing or an occlusion a triplet measures
     # another profile)
     onehot = (lab[None, :] == jnp.arange(k)[:, None]) & (in_w & trip.valid)[None, :]  # (K, N)
-    med_w = _masked_median(sg(trip.width), onehot)
-    med_h = _masked_median(sg(trip.height), onehot)
+    trip_lab = jnp.where(in_w & trip.valid, lab, -1)
+    med_w = _group_median(sg(trip.width), trip_lab, k)
+    med_h = _group_median(sg(trip.height), trip_lab, k)
     consistent = (
         jnp.abs(trip.width[None, :] - med_w[:, None]) <= params.triplet_tolerance * med_w[:, None]
     ) & (jnp.abs(trip.height[None, :] - med_h[:, None]) <= params.triplet_tolerance * med_h[:, None])
@@ -429,15 +430,19 @@ def _perceive_heights(hm: HeightMap, params: PerceptionParams) -> Features:
     )
 
 
-def _masked_median(values, mask):
-    """Median of ``values`` (N,) over each row of ``mask`` (K, N) (0 for an empty row), NaN-free."""
-    v = jnp.sort(jnp.where(mask, values[None, :], jnp.inf), axis=1)
-    n = jnp.sum(mask, axis=1)
-    lo = jnp.take_along_axis(v, jnp.clip((n - 1) // 2, 0, None)[:, None], 1)[:, 0]
-    hi = jnp.take_along_axis(v, jnp.clip(n // 2, 0, None)[:, None], 1)[:, 0]
-    return jnp.where(
-        n > 0, 0.5 * (jnp.where(jnp.isfinite(lo), lo, 0) + jnp.where(jnp.isfinite(hi), hi, 0)), 0.0
-    )
+def _group_median(values, label, k):
+    """Median of ``values`` (N,) within each group ``label`` (N,) in [0, k) (−1: none); one sort."""
+    n = values.shape[0]
+    key = jnp.where(label >= 0, label, k).astype(values.dtype)
+    order = jnp.lexsort((values, key))
+    sv = values[order]
+    cnt = jax.ops.segment_sum(jnp.ones(n), jnp.where(label >= 0, label, k), num_segments=k + 1)[:k]
+    start = jnp.cumsum(cnt) - cnt
+    lo = start + jnp.clip((cnt - 1) // 2, 0, None)
+    hi = start + cnt // 2
+    lo_i = jnp.clip(lo, 0, n - 1).astype(jnp.int32)
+    hi_i = jnp.clip(hi, 0, n - 1).astype(jnp.int32)
+    return jnp.where(cnt > 0, 0.5 * (sv[lo_i] + sv[hi_i]), 0.0)
 
 
 def _subpixel_ridge(k_max, rc, direction_xy, spacing):
@@ -528,9 +533,21 @@ def perceive(frame: DepthFrame, params: PerceptionParams | None = None) -> Featu
     return _perceive_jit(frame, params, spacing)
 
 
+@functools.partial(jax.jit, static_argnames=("spacing",))
+def _perceive_map(frames: DepthFrame, params: PerceptionParams, spacing) -> Features:
+    return jax.lax.map(lambda fr: _perceive_heights(_height_map(fr, params, spacing), params), frames)
+
+
 def perceive_batch(frames: DepthFrame, params: PerceptionParams | None = None) -> Features:
-    """``perceive`` over a batch of frames with leading axis B (vmapped; needs ``params.spacing``)."""
+    """``perceive`` over a batch of frames with leading axis B (needs ``params.spacing``).
+
+    One compiled call that loops over the frames (``lax.map``): on a CPU this is faster than
+    ``jax.vmap(perceive, in_axes=(0, None))`` (which also works and gives the same result),
+    because data-dependent shortcuts (no hole to fill, no wrinkle to split, searches that end
+    early) stay shortcuts per frame instead of running for the whole batch.
+    """
     params = PerceptionParams() if params is None else params
     if params.spacing is None:
         raise ValueError("perceive_batch needs params.spacing (the grid spacing, metres)")
-    return jax.vmap(perceive, in_axes=(0, None))(frames, params)
+    spacing = params.spacing if np.isscalar(params.spacing) else tuple(float(s) for s in params.spacing)
+    return _perceive_map(frames, params, spacing)

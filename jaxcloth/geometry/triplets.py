@@ -82,13 +82,6 @@ def bilinear(img: jnp.ndarray, rows: jnp.ndarray, cols: jnp.ndarray) -> jnp.ndar
     return (1 - fr) * ((1 - fc) * v00 + fc * v01) + fr * ((1 - fc) * v10 + fc * v11)
 
 
-def _nearest(img, rows, cols):
-    h, w = img.shape
-    r = jnp.clip(jnp.round(rows), 0, h - 1).astype(jnp.int32)
-    c = jnp.clip(jnp.round(cols), 0, w - 1).astype(jnp.int32)
-    return img[r, c]
-
-
 def _search(height, lap, types, valid, start, step_rc, max_steps):
     """Walk from ``start`` (N, 2) along ``step_rc`` (N, 2) pixels per step; find the contour.
 
@@ -102,7 +95,10 @@ def _search(height, lap, types, valid, start, step_rc, max_steps):
     n = start.shape[0]
     h_img, w_img = height.shape
     sg = jax.lax.stop_gradient
-    hs, ls, st, sr = sg(height), sg(lap), sg(start), sg(step_rc)
+    hs, ls = sg(height), sg(lap)
+    st, sr = sg(start), sg(step_rc)
+    # measured cells and concave shape types in one int8 lookup: bit 0 measured, bit 1 concave
+    flags = (valid.astype(jnp.int8) + 2 * (types <= SADDLE_RUT).astype(jnp.int8)).reshape(-1)
 
     def sample(k):
         p = st + k.astype(st.dtype) * sr
@@ -116,11 +112,14 @@ def _search(height, lap, types, valid, start, step_rc, max_steps):
         k, active, found, hit_k, prev_h, prev_l, concave, level = state
         p, hk, lk = sample(k + 1)
         inside = (p[:, 0] >= 0) & (p[:, 0] <= h_img - 1) & (p[:, 1] >= 0) & (p[:, 1] <= w_img - 1)
-        measured = _nearest(valid, p[:, 0], p[:, 1]) & inside
+        ri = jnp.clip(jnp.round(p[:, 0]), 0, h_img - 1).astype(jnp.int32)
+        ci = jnp.clip(jnp.round(p[:, 1]), 0, w_img - 1).astype(jnp.int32)
+        f = jnp.take(flags, ri * w_img + ci)
+        measured = ((f & 1) > 0) & inside
         sign_change = (lk * prev_l < 0) | (lk == 0)
         downhill = hk <= prev_h + 1e-9
         level = jnp.where(hk < prev_h - 1e-7, 0, level + 1)
-        is_concave = _nearest(types, p[:, 0], p[:, 1]) <= SADDLE_RUT
+        is_concave = (f & 2) > 0
         concave = jnp.where(is_concave, concave + 1, 0)
         hit = active & sign_change & measured
         fail = active & ~hit & (~downhill | (concave >= 3) | (level >= 4) | ~measured)
@@ -204,8 +203,18 @@ def match_triplets(
     step_rc = step_px * jnp.stack([vr, vc], -1) / norm[:, None]
     start = ridge_rc.astype(height.dtype)
     dh = height if descent_height is None else descent_height
-    right, found_r = _search(dh, lap, types, valid, start, step_rc, max_steps)
-    left, found_l = _search(dh, lap, types, valid, start, -step_rc, max_steps)
+    n = start.shape[0]
+    both, found = _search(
+        dh,
+        lap,
+        types,
+        valid,
+        jnp.concatenate([start, start]),
+        jnp.concatenate([step_rc, -step_rc]),
+        max_steps,
+    )  # both sides in one walk
+    right, left = both[:n], both[n:]
+    found_r, found_l = found[:n], found[n:]
     ok = point_valid & found_l & found_r
 
     def world(p):

@@ -181,31 +181,48 @@ def poly_slope(coeffs, u):
 
 
 def poly_fit(xy: jnp.ndarray, w: jnp.ndarray, degree: int = 5):
-    """PCA frame and weighted polynomial fit of points ``xy`` (N, 2) metres, weights ``w`` (N,).
+    """PCA frames and weighted polynomial fits of points ``xy`` (N, 2), metres, for every row of
+    weights ``w`` (K, N) at once.
 
-    Returns ``(centroid (2,), axis (2,), u_scale, coeffs (degree+1,), u (N,), v (N,), resid (N,))``.
+    Each row's points get a PCA frame (centroid, principal axis with ``x >= 0``); ``u`` along the
+    axis is normalised to [−1, 1], ``v`` across it, and ``v(u) = Σ c_k u^k`` is fitted by
+    weighted least squares (normal equations from power moments, a tiny ridge for rows with
+    fewer points than coefficients). All arrays are ``(K, N)`` planes (no trailing small axes).
+
+    Returns ``(centroid (K, 2), axis (K, 2), u_scale (K,), coeffs (K, degree+1), u (K, N),
+    v (K, N), resid (K, N))``.
     """
-    sw = jnp.maximum(jnp.sum(w), 1e-12)
-    c = jnp.sum(xy * w[:, None], 0) / sw
-    d = (xy - c) * jnp.sqrt(w)[:, None]
-    cov = d.T @ d / sw + 1e-18 * jnp.eye(2)
-    # principal axis of a symmetric 2x2 matrix, closed form (differentiable, no eigh branch)
-    a, b, cc = cov[0, 0], cov[0, 1], cov[1, 1]
-    theta = 0.5 * jnp.arctan2(2 * b, a - cc)
-    axis = jnp.stack([jnp.cos(theta), jnp.sin(theta)])
-    axis = jnp.where(axis[0] < 0, -axis, axis)
-    perp = jnp.stack([-axis[1], axis[0]])
-    u = (xy - c) @ axis
-    v = (xy - c) @ perp
-    u_max = jnp.max(jnp.where(w > 0, jnp.abs(u), 0.0))
+    x, y = xy[:, 0][None, :], xy[:, 1][None, :]
+    sw = jnp.maximum(jnp.sum(w, 1), 1e-12)
+    cx = jnp.sum(w * x, 1) / sw
+    cy = jnp.sum(w * y, 1) / sw
+    dx_, dy_ = x - cx[:, None], y - cy[:, None]
+    a = jnp.sum(w * dx_ * dx_, 1) / sw
+    b = jnp.sum(w * dx_ * dy_, 1) / sw
+    cc = jnp.sum(w * dy_ * dy_, 1) / sw
+    # principal axis of a symmetric 2x2 matrix, closed form (no eigh)
+    theta = 0.5 * jnp.arctan2(2 * b, a - cc + 1e-18)
+    ax, ay = jnp.cos(theta), jnp.sin(theta)
+    flip = ax < 0
+    ax, ay = jnp.where(flip, -ax, ax), jnp.where(flip, -ay, ay)
+    u = dx_ * ax[:, None] + dy_ * ay[:, None]
+    v = -dx_ * ay[:, None] + dy_ * ax[:, None]
+    u_max = jnp.max(jnp.where(w > 0, jnp.abs(u), 0.0), 1)
     u_scale = jnp.where(u_max > 1e-9, u_max, 1.0)
-    un = jnp.where(w > 0, u / u_scale, 0.0)  # points of other wrinkles must not overflow u⁵
-    vander = jnp.stack([un**k for k in range(degree + 1)], -1)
-    lhs = (vander * w[:, None]).T @ vander + 1e-9 * sw * jnp.eye(degree + 1)
-    rhs = (vander * w[:, None]).T @ v
-    coeffs = jnp.linalg.solve(lhs, rhs)
-    resid = v - vander @ coeffs
-    return c, axis, u_scale, coeffs, un, v, resid
+    un = jnp.where(w > 0, u / u_scale[:, None], 0.0)  # points of other rows must not overflow u⁵
+    m = degree + 1
+    powers = [jnp.ones_like(un)]
+    for _ in range(2 * degree):
+        powers.append(powers[-1] * un)
+    mom = jnp.stack([jnp.sum(w * pk, 1) for pk in powers], -1)  # (K, 2·degree+1)
+    rhs = jnp.stack([jnp.sum(w * v * powers[kk], 1) for kk in range(m)], -1)  # (K, m)
+    idx = np.arange(m)[:, None] + np.arange(m)[None, :]
+    lhs = mom[:, idx] + (1e-9 * sw)[:, None, None] * jnp.eye(m)
+    coeffs = jnp.linalg.solve(lhs, rhs[..., None])[..., 0]
+    fit = sum(coeffs[:, kk : kk + 1] * powers[kk] for kk in range(m))
+    centroid = jnp.stack([cx, cy], -1)
+    axis = jnp.stack([ax, ay], -1)
+    return centroid, axis, u_scale, coeffs, un, v, v - fit
 
 
 # --------------------------------------------------------------------------- Hough splitting
@@ -406,14 +423,14 @@ def group_wrinkles(
 
     def fit_all(label):
         w = (label[None, :] == jnp.arange(k)[:, None]).astype(jnp.float32)  # (K, N)
-        c, axis, u_scale, coeffs, _, _, resid = jax.vmap(poly_fit, in_axes=(None, 0))(xy, w)
+        c, axis, u_scale, coeffs, _, _, resid = poly_fit(xy, w)
         npts = w.sum(1)
         rmse = jnp.sqrt(jnp.sum(w * resid**2, 1) / jnp.maximum(npts, 1.0))
         return w, c, axis, u_scale, coeffs, rmse, npts
 
     before_split = label
-    for _ in range(split_depth):
-        w, _, _, _, _, rmse, npts = fit_all(label)
+
+    def split_round(label, rmse, npts):
         second, ok = _hough_split(xy, label, k, spacing_px, hough_angles, hough_min_angle, 3.0)
         pt_slot = jnp.clip(label, 0, k - 1)
         n2 = jax.ops.segment_sum(((label >= 0) & second).astype(jnp.float32), pt_slot, num_segments=k)
@@ -431,7 +448,19 @@ def group_wrinkles(
         n_free = jnp.sum(free)
         target = jnp.where(want & (rank_want < n_free), free_slots[jnp.clip(rank_want, 0, k - 1)], -1)
         move = (label >= 0) & (target[pt_slot] >= 0) & second
-        label = jnp.where(move, target[pt_slot], label)
+        return jnp.where(move, target[pt_slot], label)
+
+    before_split = label
+    for _ in range(split_depth):
+        _, _, _, _, _, rmse, npts = fit_all(label)
+        # the Hough transform only runs when some wrinkle fits badly (a real skip per frame;
+        # under vmap both branches run)
+        label = jax.lax.cond(
+            jnp.any((rmse > split_rmse) & (npts >= 2 * min_points)),
+            lambda lab: split_round(lab, rmse, npts),
+            lambda lab: lab,
+            label,
+        )
     if split_depth:
         # re-link split parts that continue each other straight across a crossing (the gap at
         # a crossing is about one wrinkle width: twice the linking distance), never two parts
