@@ -92,13 +92,14 @@ def bench_full(args):
         ref_out = ref_out or out
     ref_ms = 1e3 * float(np.median(t_ref))
     print(
-        f"full perceive, {SHAPE[0]}x{SHAPE[1]} depth frames (table plane fitted by jaxcloth; given to the reference)"
+        f"full perceive, {SHAPE[0]}x{SHAPE[1]} depth frames "
+        "(table plane fitted by jaxcloth; given to the reference)"
     )
     print(f"  reference (NumPy/SciPy/skimage): {ref_ms:8.1f} ms/frame")
     rows = []
     batch_all = jax.tree.map(lambda *x: jnp.stack(x), *frames)
     for b in args.batch:
-        fb = jax.tree.map(lambda x: x[:b], batch_all)
+        fb = jax.tree.map(lambda x, b=b: x[:b], batch_all)
         t = time_call(lambda x: perceive_batch(x, plane_fit), fb, repeats=max(2, args.repeats // 2))
         vm = jax.jit(jax.vmap(perceive, in_axes=(0, None))).lower(fb, plane_fit).compile()
         tv = time_call(vm, fb, plane_fit, repeats=2)

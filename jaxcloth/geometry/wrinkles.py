@@ -457,7 +457,7 @@ def group_wrinkles(
         # under vmap both branches run)
         label = jax.lax.cond(
             jnp.any((rmse > split_rmse) & (npts >= 2 * min_points)),
-            lambda lab: split_round(lab, rmse, npts),
+            lambda lab, rmse=rmse, npts=npts: split_round(lab, rmse, npts),
             lambda lab: lab,
             label,
         )
