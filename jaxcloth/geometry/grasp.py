@@ -106,6 +106,36 @@ def central_point_filter(rc, valid, shape, *, window: int, threshold, min_neighb
     return keep, dist, principal
 
 
+def _smallest_eigenvector(cxx, cxy, cxz, cyy, cyz, czz):
+    """Unit eigenvector of the smallest eigenvalue of symmetric 3×3 matrices, closed form.
+
+    Eigenvalues by the trigonometric method (Smith 1961); the eigenvector is the largest of the
+    cross products of two rows of ``A − λI``. All inputs and outputs are ``(N,)`` planes.
+    """
+    q = (cxx + cyy + czz) / 3.0
+    p1 = cxy**2 + cxz**2 + cyz**2
+    p2 = (cxx - q) ** 2 + (cyy - q) ** 2 + (czz - q) ** 2 + 2 * p1
+    p = jnp.sqrt(jnp.maximum(p2 / 6.0, 1e-30))
+    bxx, byy, bzz = (cxx - q) / p, (cyy - q) / p, (czz - q) / p
+    bxy, bxz, byz = cxy / p, cxz / p, cyz / p
+    det_b = bxx * (byy * bzz - byz * byz) - bxy * (bxy * bzz - byz * bxz) + bxz * (bxy * byz - byy * bxz)
+    phi = jnp.arccos(jnp.clip(det_b / 2.0, -1.0 + 1e-7, 1.0 - 1e-7)) / 3.0
+    lam = q + 2 * p * jnp.cos(phi + 2 * jnp.pi / 3)  # the smallest eigenvalue
+    r0 = (cxx - lam, cxy, cxz)
+    r1 = (cxy, cyy - lam, cyz)
+    r2 = (cxz, cyz, czz - lam)
+
+    def cross(a, b):
+        return (a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0])
+
+    cands = [cross(r0, r1), cross(r0, r2), cross(r1, r2)]
+    norms = [c[0] ** 2 + c[1] ** 2 + c[2] ** 2 for c in cands]
+    best = jnp.argmax(jnp.stack(norms), axis=0)
+    v = [jnp.choose(best, [c[i] for c in cands], mode="clip") for i in range(3)]
+    nv = jnp.sqrt(jnp.maximum(jnp.choose(best, norms, mode="clip"), 1e-30))
+    return v[0] / nv, v[1] / nv, v[2] / nv
+
+
 def local_normals(height, rc, to_world, normal_axis, *, window: int):
     """Surface normals at points ``rc`` (N, 2): third PCA axis of a ``window``² height patch.
 
@@ -121,9 +151,16 @@ def local_normals(height, rc, to_world, normal_axis, *, window: int):
     z = height[rr, cc]
     pts = to_world(rr.astype(jnp.float32), cc.astype(jnp.float32), z).reshape(rc.shape[0], -1, 3)
     q = pts - pts.mean(1, keepdims=True)
-    cov = jnp.einsum("nki,nkj->nij", q, q)
-    _, vecs = jnp.linalg.eigh(cov)
-    nrm = vecs[..., 0]
+    x, y, zz = q[..., 0], q[..., 1], q[..., 2]
+    nx, ny, nz = _smallest_eigenvector(
+        jnp.sum(x * x, 1),
+        jnp.sum(x * y, 1),
+        jnp.sum(x * zz, 1),
+        jnp.sum(y * y, 1),
+        jnp.sum(y * zz, 1),
+        jnp.sum(zz * zz, 1),
+    )
+    nrm = jnp.stack([nx, ny, nz], -1)
     return jnp.where((nrm @ normal_axis)[:, None] < 0, -nrm, nrm)
 
 

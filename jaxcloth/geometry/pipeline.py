@@ -114,7 +114,7 @@ class PerceptionParams:
     penalty: float = _static(0.0)
     majority_window: int = _static(5)
     contour_window: int = _static(16)
-    max_half_width: float = _static(0.08)
+    max_half_width: float = _static(0.06)
     step_px: float = _static(1.0)
     max_triplets: int = _static(2048)
     max_segments: int = _static(96)

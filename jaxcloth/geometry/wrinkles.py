@@ -78,7 +78,8 @@ class WrinkleGroups:
 
 
 def select_ridge_points(ridge_mask: jnp.ndarray, strength: jnp.ndarray, n: int) -> RidgePoints:
-    """The ``n`` strongest ridge pixels (by ``strength``, e.g. ``k_max``), padded.
+    """The ``n`` strongest ridge pixels (by ``strength``, e.g. ``k_max``), padded (all of them,
+    in raster order, when there are at most ``n``).
 
     Args:
       ridge_mask: ``(H, W)`` bool.
@@ -86,10 +87,19 @@ def select_ridge_points(ridge_mask: jnp.ndarray, strength: jnp.ndarray, n: int) 
       n: static number of points.
     """
     h, w = ridge_mask.shape
-    score = jnp.where(ridge_mask, strength, -jnp.inf).reshape(-1)
     n = min(n, h * w)
-    top, flat = jax.lax.top_k(score, n)
-    valid = jnp.isfinite(top)
+    flat_mask = ridge_mask.reshape(-1)
+
+    def strongest(_):
+        score = jnp.where(flat_mask, strength.reshape(-1), -jnp.inf)
+        top, flat = jax.lax.top_k(score, n)
+        return flat.astype(jnp.int32), jnp.isfinite(top)
+
+    def all_of_them(_):  # fewer ridge pixels than slots: no ranking needed
+        (flat,) = jnp.nonzero(flat_mask, size=n, fill_value=0)
+        return flat.astype(jnp.int32), jnp.arange(n) < jnp.sum(flat_mask)
+
+    flat, valid = jax.lax.cond(jnp.sum(flat_mask) > n, strongest, all_of_them, None)
     rc = jnp.stack([flat // w, flat % w], -1).astype(jnp.int32)
     index = jnp.full((h * w,), -1, jnp.int32)
     index = index.at[jnp.where(valid, flat, h * w)].set(jnp.arange(n, dtype=jnp.int32), mode="drop")
@@ -299,51 +309,62 @@ def _link_ends(
     in_slot = (label[None, :] == jnp.arange(s)[:, None]) & (label >= 0)[None, :]  # (S, N)
     wseg = in_slot.astype(jnp.float32)
     cnt = wseg.sum(1)
-    cen = (wseg @ xy) / jnp.maximum(cnt, 1.0)[:, None]
+    px, py = xy[:, 0], xy[:, 1]
+    cen_x = (wseg @ px) / jnp.maximum(cnt, 1.0)
+    cen_y = (wseg @ py) / jnp.maximum(cnt, 1.0)
     # mean direction from the doubled-angle tangents (sign-free average)
-    t2 = jnp.stack(
-        [tangent_xy[:, 0] ** 2 - tangent_xy[:, 1] ** 2, 2 * tangent_xy[:, 0] * tangent_xy[:, 1]], -1
-    )
-    m2 = wseg @ t2
-    ang = 0.5 * jnp.arctan2(m2[:, 1], m2[:, 0])
-    sdir = jnp.stack([jnp.cos(ang), jnp.sin(ang)], -1)
-    proj = jnp.sum((xy[None, :, :] - cen[:, None, :]) * sdir[:, None, :], -1)  # (S, N)
+    tx, ty = tangent_xy[:, 0], tangent_xy[:, 1]
+    ang = 0.5 * jnp.arctan2(wseg @ (2 * tx * ty), wseg @ (tx * tx - ty * ty))
+    sdx, sdy = jnp.cos(ang), jnp.sin(ang)
+    # (S, N) planes throughout (XLA:CPU is slow on trailing axes of 2)
+    rel_x = px[None, :] - cen_x[:, None]
+    rel_y = py[None, :] - cen_y[:, None]
+    proj = rel_x * sdx[:, None] + rel_y * sdy[:, None]
     i_lo = jnp.argmin(jnp.where(in_slot, proj, big), axis=1)
     i_hi = jnp.argmax(jnp.where(in_slot, proj, -big), axis=1)
     if whole:  # ends on each part's own line (its points near a junction may bend away)
         p_lo = jnp.take_along_axis(proj, i_lo[:, None], 1)[:, 0]
         p_hi = jnp.take_along_axis(proj, i_hi[:, None], 1)[:, 0]
-        ends = jnp.concatenate([cen + p_lo[:, None] * sdir, cen + p_hi[:, None] * sdir], 0)
+        ends_x = jnp.concatenate([cen_x + p_lo * sdx, cen_x + p_hi * sdx])
+        ends_y = jnp.concatenate([cen_y + p_lo * sdy, cen_y + p_hi * sdy])
     else:
-        ends = jnp.concatenate([xy[i_lo], xy[i_hi]], 0)  # (2S, 2)
-    local_r = 6.0 * spacing_px
+        ends_x = jnp.concatenate([px[i_lo], px[i_hi]])
+        ends_y = jnp.concatenate([py[i_lo], py[i_hi]])
+    local_r2 = (6.0 * spacing_px) ** 2
 
     def outward(e_idx, sign):
-        e = xy[e_idx]
-        near = in_slot & (jnp.linalg.norm(xy[None] - e[:, None], axis=-1) < local_r)
-        lc = (near.astype(jnp.float32) @ xy) / jnp.maximum(near.sum(1), 1.0)[:, None]
-        v = e - lc
-        nv = jnp.linalg.norm(v, axis=-1, keepdims=True)
-        return jnp.where(nv > 1e-9, v / jnp.maximum(nv, 1e-12), sign * sdir)
+        ex, ey = px[e_idx], py[e_idx]
+        near = in_slot & ((px[None, :] - ex[:, None]) ** 2 + (py[None, :] - ey[:, None]) ** 2 < local_r2)
+        wn = near.astype(jnp.float32)
+        nn = jnp.maximum(wn.sum(1), 1.0)
+        vx, vy = ex - (wn @ px) / nn, ey - (wn @ py) / nn
+        nv = jnp.sqrt(vx * vx + vy * vy)
+        ok = nv > 1e-9
+        return (
+            jnp.where(ok, vx / jnp.maximum(nv, 1e-12), sign * sdx),
+            jnp.where(ok, vy / jnp.maximum(nv, 1e-12), sign * sdy),
+        )
 
     if whole:
-        tout = jnp.concatenate([-sdir, sdir], 0)
+        to_x, to_y = jnp.concatenate([-sdx, sdx]), jnp.concatenate([-sdy, sdy])
     else:
-        tout = jnp.concatenate([outward(i_lo, -1.0), outward(i_hi, 1.0)], 0)
+        (lx, ly), (hx, hy) = outward(i_lo, -1.0), outward(i_hi, 1.0)
+        to_x, to_y = jnp.concatenate([lx, hx]), jnp.concatenate([ly, hy])
     end_ok = jnp.concatenate([cnt > 0, cnt > 0])
     end_slot = jnp.concatenate([jnp.arange(s), jnp.arange(s)])
-    gap = ends[None, :, :] - ends[:, None, :]  # (2S, 2S, 2): from end i to end j
-    dist = jnp.linalg.norm(gap, axis=-1)
+    gx = ends_x[None, :] - ends_x[:, None]  # (2S, 2S): from end i to end j
+    gy = ends_y[None, :] - ends_y[:, None]
+    dist = jnp.sqrt(gx * gx + gy * gy)
     cos_lim = jnp.cos(jnp.deg2rad(link_angle))
-    anti = -jnp.sum(tout[:, None, :] * tout[None, :, :], -1)  # 1 for a straight continuation
+    anti = -(to_x[:, None] * to_x[None, :] + to_y[:, None] * to_y[None, :])  # 1: straight continuation
     # the gap must run along both tangents: the far end lies close to each end's tangent line
     # (ends may also overlap a little, when the gap is backwards)
-    lat_i = jnp.abs(gap[..., 0] * tout[:, None, 1] - gap[..., 1] * tout[:, None, 0])
-    lat_j = jnp.abs(gap[..., 0] * tout[None, :, 1] - gap[..., 1] * tout[None, :, 0])
+    lat_i = jnp.abs(gx * to_y[:, None] - gy * to_x[:, None])
+    lat_j = jnp.abs(gx * to_y[None, :] - gy * to_x[None, :])
     lat_tol = jnp.maximum(
         jnp.maximum(2.5 * spacing_px, link_distance / 6), dist * jnp.sin(jnp.deg2rad(link_angle))
     )
-    ahead = jnp.sum(gap * tout[:, None, :], -1) > -6.0 * spacing_px
+    ahead = gx * to_x[:, None] + gy * to_y[:, None] > -6.0 * spacing_px
     aligned = (lat_i <= lat_tol) & (lat_j <= lat_tol) & ahead
     cand = (
         end_ok[:, None]
@@ -414,8 +435,9 @@ def group_wrinkles(
     active = points.valid & ~junction
     # neighbours join one segment only if their ridge tangents agree: cuts sharp bends
     cos_lim = jnp.cos(jnp.deg2rad(link_angle))
-    t_nbr = tangent_xy[jnp.clip(nbr, 0, n - 1)]  # (N, 8, 2)
-    agree = jnp.abs(jnp.sum(t_nbr * tangent_xy[:, None, :], -1)) > cos_lim
+    nb = jnp.clip(nbr, 0, n - 1)
+    tx, ty = tangent_xy[:, 0], tangent_xy[:, 1]
+    agree = jnp.abs(tx[nb] * tx[:, None] + ty[nb] * ty[:, None]) > cos_lim
     seg = _components(nbr, active, edge_ok=agree)
     seg_slot = _compact(seg, active.astype(jnp.float32), max_segments)
     label = _link_ends(seg_slot, xy, tangent_xy, max_segments, spacing_px, link_distance, link_angle)
