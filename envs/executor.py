@@ -1,0 +1,170 @@
+"""Running gripper waypoint schedules with grasp and release events across a batch of worlds.
+
+A :class:`Schedule` gives, for every world and both grippers, a list of Cartesian waypoints
+(metres, world frame) with a duration per segment and the waypoint at which each gripper grasps
+and releases. Segments are shared by all worlds (they are stepped in lockstep); between
+waypoints the grippers follow a minimum-jerk profile, so moves start and stop smoothly. A gripper
+whose waypoints are NaN stays where it is. Grasping takes the garment vertex nearest to the
+gripper (within ``grasp_radius``; none near: the grasp fails and is reported).
+
+``pull_and_release`` builds and runs the basic flattening move: grasp, lift, pull along the
+table, lower, release, settle.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+
+__all__ = ["Schedule", "execute", "pull_and_release", "min_jerk", "nearest_vertex"]
+
+
+def min_jerk(tau: np.ndarray) -> np.ndarray:
+    """Minimum-jerk position profile ``10τ³ − 15τ⁴ + 6τ⁵`` on ``τ ∈ [0, 1]``."""
+    tau = np.clip(tau, 0.0, 1.0)
+    return tau**3 * (10 - 15 * tau + 6 * tau * tau)
+
+
+@dataclasses.dataclass
+class Schedule:
+    """Waypoints of both grippers in ``n`` worlds.
+
+    Attributes:
+      waypoints: ``(n, 2, K, 3)`` gripper positions, m; NaN: that gripper does not move.
+      durations: ``(K,)`` seconds to reach each waypoint from the previous one (the first from
+        wherever the gripper is; 0 teleports it).
+      grasp_at: ``(n, 2)`` index of the waypoint after which the gripper grasps (−1: never).
+      release_at: ``(n, 2)`` index of the waypoint after which it releases (−1: never).
+    """
+
+    waypoints: np.ndarray
+    durations: np.ndarray
+    grasp_at: np.ndarray
+    release_at: np.ndarray
+
+    def __post_init__(self):
+        self.waypoints = np.asarray(self.waypoints, float)
+        self.durations = np.asarray(self.durations, float)
+        if self.waypoints.ndim != 4 or self.waypoints.shape[1] != 2 or self.waypoints.shape[3] != 3:
+            raise ValueError(f"waypoints must be (n, 2, K, 3), got {self.waypoints.shape}")
+        if self.durations.shape != (self.waypoints.shape[2],):
+            raise ValueError(
+                f"durations must be (K,) = ({self.waypoints.shape[2]},), got {self.durations.shape}"
+            )
+        if np.any(self.durations < 0):
+            raise ValueError("durations must be >= 0 seconds")
+        self.grasp_at = np.asarray(self.grasp_at, int).reshape(self.waypoints.shape[0], 2)
+        self.release_at = np.asarray(self.release_at, int).reshape(self.waypoints.shape[0], 2)
+
+
+def nearest_vertex(vertices: np.ndarray, points: np.ndarray, radius: float):
+    """Index of the vertex nearest to each point and whether it lies within ``radius``.
+
+    Args:
+      vertices: ``(n, V, 3)``; points: ``(n, 3)``.
+    """
+    d = np.linalg.norm(vertices - points[:, None, :], axis=-1)
+    idx = np.argmin(d, axis=1)
+    return idx, d[np.arange(len(points)), idx] <= radius
+
+
+def execute(
+    sim,
+    schedule: Schedule,
+    ids=None,
+    *,
+    grasp_radius: float = 0.03,
+    settle_steps: int = 0,
+    settle_speed: float = 0.02,
+) -> dict:
+    """Run ``schedule`` in worlds ``ids`` of ``sim``.
+
+    Returns:
+      ``{"steps": (n,) steps stepped, "grasped": (n, 2) bool, "grasp_vertex": (n, 2) int}``.
+    """
+    ids = np.arange(sim.nworld) if ids is None else np.asarray(ids, int)
+    n = len(ids)
+    wp = schedule.waypoints
+    if wp.shape[0] != n:
+        raise ValueError(f"schedule has {wp.shape[0]} worlds, ids has {n}")
+    dt = sim.model.opt.timestep
+    grasped = np.zeros((n, 2), bool)
+    gvert = -np.ones((n, 2), int)
+    steps = np.zeros(n, np.int64)
+    start = sim.grippers(ids)
+    for k, dur in enumerate(schedule.durations):
+        target = np.where(np.isnan(wp[:, :, k]), start, wp[:, :, k])
+        nstep = int(math.ceil(dur / dt)) if dur > 0 else 0
+        if nstep == 0:
+            sim.set_grippers(target, ids)
+        for i in range(nstep):
+            s = min_jerk((i + 1) / nstep)
+            sim.set_grippers(start + (target - start) * s, ids)
+            sim.step(1, ids)
+        steps += nstep
+        start = target
+        for g in range(2):
+            rel = np.nonzero(schedule.release_at[:, g] == k)[0]
+            if rel.size:
+                sim.release(g, ids[rel])
+            gr = np.nonzero(schedule.grasp_at[:, g] == k)[0]
+            if gr.size:
+                verts = sim.vertices(ids[gr])
+                v, ok = nearest_vertex(verts, target[gr, g], grasp_radius)
+                if ok.any():
+                    sim.grasp(g, v[ok], ids[gr[ok]])
+                grasped[gr[ok], g] = True
+                gvert[gr[ok], g] = v[ok]
+    if settle_steps:
+        steps += sim.settle(settle_steps, ids, speed=settle_speed)[ids]
+    return {"steps": steps, "grasped": grasped, "grasp_vertex": gvert}
+
+
+def pull_and_release(
+    sim,
+    grasp_points: np.ndarray,
+    pulls: np.ndarray,
+    ids=None,
+    *,
+    lift: float = 0.03,
+    speed: float = 0.5,
+    lift_time: float = 0.1,
+    grasp_radius: float = 0.03,
+    settle_steps: int = 200,
+    settle_speed: float = 0.02,
+) -> dict:
+    """Grasp, lift, pull along the table, lower, release and settle.
+
+    Args:
+      sim: a simulator.
+      grasp_points: ``(n, 2, 3)`` grasp point per gripper, m; NaN rows: that gripper idles.
+      pulls: ``(n, 2, 3)`` pull vector per gripper (its xy is used), m.
+      ids: worlds.
+      lift: height above the grasp point during the pull, m.
+      speed: pull speed, m/s (the pull takes ``|pull| / speed``, at least 0.1 s).
+      lift_time: seconds to lift and to lower.
+      grasp_radius, settle_steps, settle_speed: see :func:`execute` and ``sim.settle``.
+    """
+    grasp_points = np.asarray(grasp_points, float)
+    pulls = np.asarray(pulls, float).copy()
+    pulls[..., 2] = 0.0
+    n = grasp_points.shape[0]
+    up = grasp_points + np.array([0, 0, lift])
+    moved = up + pulls
+    down = moved - np.array([0, 0, lift])
+    wp = np.stack([grasp_points, up, moved, down], 2)  # (n, 2, 4, 3)
+    dist = np.nan_to_num(np.linalg.norm(pulls[..., :2], axis=-1), nan=0.0).max()
+    durations = np.array([0.0, lift_time, max(0.1, dist / speed), lift_time])
+    idle = np.isnan(grasp_points[..., 0])
+    grasp_at = np.where(idle, -1, 0)
+    release_at = np.where(idle, -1, 3)
+    return execute(
+        sim,
+        Schedule(wp, durations, grasp_at, release_at),
+        ids,
+        grasp_radius=grasp_radius,
+        settle_steps=settle_steps,
+        settle_speed=settle_speed,
+    )

@@ -1,0 +1,74 @@
+"""Registry of named cloth scenes, each with a ``default_config()`` (the playground pattern).
+
+    from envs import make_scene, SCENES
+    scene = make_scene("towel")                        # default configuration
+    scene = make_scene("towel_crumpled", resolution=15)  # with overrides
+
+Every entry returns a fresh :class:`~envs.scene.SceneConfig`; nothing shared is mutated.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Callable
+
+from envs.scene import Scene, SceneConfig, build_scene
+
+__all__ = ["SCENES", "register", "default_config", "make_scene", "perception_params"]
+
+SCENES: dict[str, Callable[[], SceneConfig]] = {}
+
+
+def register(name: str):
+    """Decorator: register a ``default_config`` function under ``name``."""
+
+    def deco(fn: Callable[[], SceneConfig]):
+        if name in SCENES:
+            raise ValueError(f"scene {name!r} is already registered")
+        SCENES[name] = fn
+        return fn
+
+    return deco
+
+
+def default_config(name: str) -> SceneConfig:
+    """The default configuration of scene ``name``."""
+    try:
+        return SCENES[name]()
+    except KeyError:
+        raise ValueError(f"unknown scene {name!r}; registered: {sorted(SCENES)}") from None
+
+
+def make_scene(name: str, **overrides) -> Scene:
+    """Build scene ``name`` with its default configuration and ``overrides``."""
+    return build_scene(dataclasses.replace(default_config(name), **overrides))
+
+
+for _g in ("towel", "tshirt", "shorts", "shirt", "sweater", "jeans", "jacket"):
+    register(_g)(lambda g=_g: SceneConfig(garment=g))
+    # crumpled starts need cloth-cloth contact (DESIGN §3)
+    register(f"{_g}_crumpled")(lambda g=_g: SceneConfig(garment=g, selfcollide="auto"))
+
+
+@register("towel_parity")
+def _towel_parity() -> SceneConfig:
+    """A small towel without plasticity, for MJX-versus-native parity (MJX ignores plasticity)."""
+    return SceneConfig(garment="towel", resolution=7, plasticity=False)
+
+
+def perception_params(scene: Scene, sensor: str = "ideal", **overrides):
+    """:class:`~jaxcloth.geometry.PerceptionParams` suited to a scene and its sensor.
+
+    The rendered cloth is a triangle mesh: its curvature lives on the edges, so the smoothing
+    scale must span the facets (0.6 × the mesh spacing); a noisy Xtion needs more (the noise-based
+    rule of :func:`jaxcloth.io.suggest_sigma` for its noise, about 15 mm). The table plane is
+    known in simulation and given.
+    """
+    from jaxcloth.geometry import PerceptionParams
+
+    sigma = 0.6 * scene.mesh.spacing
+    if sensor == "xtion":
+        sigma = max(sigma, 0.015)
+    kw = dict(sigma=round(sigma, 4), plane=(0.0, 0.0, 1.0, -scene.table_z))
+    kw.update(overrides)
+    return PerceptionParams(**kw)

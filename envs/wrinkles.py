@@ -1,0 +1,138 @@
+"""Seeded initial states of the garment: flat, one placed wrinkle, or highly wrinkled.
+
+* :func:`flat`: the garment lying flat where the scene put it.
+* :func:`single_wrinkle`: a raised-cosine ridge of given direction, height and width placed
+  exactly (the cloth follows the profile without stretching: arc length across the ridge is
+  preserved, so the garment's edges draw in), then settled. Height is the crest above the table
+  top, width the ridge's footprint; the crest runs through ``center`` along ``angle`` (radians,
+  counter-clockwise from world +x, in the table plane).
+* :func:`highly_wrinkled`: random lift-and-drop moves (grasp a random vertex, lift, carry, drop)
+  followed by pinch-and-push moves (grasp a vertex and push it along the table); use a scene with
+  self-collision (``selfcollide="auto"``). Every random choice comes from the given seeds.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from envs.executor import Schedule, execute
+
+__all__ = ["flat", "single_wrinkle", "highly_wrinkled", "ridge_profile"]
+
+
+def flat(sim, ids=None, *, settle_steps: int = 20):
+    """Reset worlds to the flat garment and let it come to rest."""
+    ids = np.arange(sim.nworld) if ids is None else np.asarray(ids, int)
+    sim.reset(ids)
+    sim.settle(settle_steps, ids, min_steps=settle_steps)
+
+
+def ridge_profile(height: float, width: float, n: int = 2001):
+    """Tables ``(s', z, arc)`` of the profile ``z = h/2 (1 + cos(2π s'/w))`` on |s'| ≤ w/2, with the
+    arc length ``arc(s')`` from the crest."""
+    s = np.linspace(0.0, width / 2, n)
+    z = height / 2 * (1 + np.cos(2 * np.pi * s / width))
+    dz = np.gradient(z, s)
+    arc = np.concatenate(
+        [[0.0], np.cumsum(0.5 * (np.sqrt(1 + dz[1:] ** 2) + np.sqrt(1 + dz[:-1] ** 2)) * np.diff(s))]
+    )
+    return s, z, arc
+
+
+def single_wrinkle(
+    sim, angle: float, height: float, width: float, ids=None, *, center=None, settle_steps: int = 110
+):
+    """Place one wrinkle exactly, then settle (DESIGN §3: 50–110 steps).
+
+    Args:
+      sim: a simulator; angle: crest direction, rad (world xy, from +x); height: crest height
+        above the table top, m; width: footprint width, m; ids: worlds.
+      center: ``(x, y)`` of a point on the crest (default the garment's centre).
+      settle_steps: maximum settling steps.
+    """
+    ids = np.arange(sim.nworld) if ids is None else np.asarray(ids, int)
+    if not (height > 0 and width > 0):
+        raise ValueError(f"height and width must be positive metres, got {height}, {width}")
+    sim.reset(ids)
+    sc = sim.scene
+    p = sc.flat_positions.copy()
+    c = p[:, :2].mean(0) if center is None else np.asarray(center, float)
+    across = np.array([-np.sin(angle), np.cos(angle)])
+    sm = (p[:, :2] - c) @ across  # material coordinate across the crest
+    s_tab, z_tab, arc_tab = ridge_profile(height, width)
+    a_half = arc_tab[-1]
+    mag = np.abs(sm)
+    inside = mag <= a_half
+    s_new = np.where(inside, np.interp(mag, arc_tab, s_tab), width / 2 + (mag - a_half))
+    z_new = np.where(inside, np.interp(s_new, s_tab, z_tab), 0.0)
+    s_new = np.sign(sm) * s_new
+    q = p.copy()
+    q[:, :2] += (s_new - sm)[:, None] * across
+    q[:, 2] = sc.rest_z + z_new + 0.0005
+    sim.set_vertices(np.broadcast_to(q, (len(ids),) + q.shape), ids)
+    sim.settle(settle_steps, ids)
+
+
+def highly_wrinkled(
+    sim,
+    seeds,
+    ids=None,
+    *,
+    drops: int = 2,
+    pushes: int = 2,
+    settle_steps: int = 200,
+    settle_speed: float = 0.05,
+):
+    """Crumple the garment by random lift-and-drop and pinch-and-push moves.
+
+    Args:
+      sim: a simulator (use a scene with ``selfcollide="auto"``).
+      seeds: one seed per world of ``ids`` (an int gives consecutive seeds).
+      ids: worlds.
+      drops, pushes: numbers of moves of each kind.
+      settle_steps: the most settling steps after each move (DESIGN §3: 150–330 per drop;
+        the next move starts from a cloth that is nearly at rest).
+      settle_speed: at-rest vertex speed, m/s.
+
+    Returns:
+      ``(n,)`` steps taken per world.
+    """
+    ids = np.arange(sim.nworld) if ids is None else np.asarray(ids, int)
+    n = len(ids)
+    seeds = np.arange(n) + seeds if np.isscalar(seeds) else np.asarray(seeds)
+    rngs = [np.random.default_rng(int(s)) for s in seeds]
+    sim.reset(ids)
+    steps = np.zeros(n, np.int64)
+    sc = sim.scene
+    nv = sc.nvert
+    centre = sc.flat_positions[:, :2].mean(0)
+    for move in range(drops + pushes):
+        verts = sim.vertices(ids)
+        vi = np.array([r.integers(nv) for r in rngs])
+        grab = verts[np.arange(n), vi]
+        wp = np.full((n, 2, 3, 3), np.nan)
+        if move < drops:  # lift, carry, (drop = release in the air)
+            lift = np.array([r.uniform(0.08, 0.18) for r in rngs])
+            carry = np.array([r.normal(0.0, 0.05, 2) for r in rngs])
+            up = grab + np.c_[np.zeros((n, 2)), lift]
+            over = up + np.c_[carry, np.zeros(n)]
+            over[:, :2] = centre + np.clip(over[:, :2] - centre, -0.25, 0.25)
+            wp[:, 0] = np.stack([grab, up, over], 1)
+            durations = np.array([0.0, 0.6, 0.4])
+        else:  # pinch and push along the table towards the garment's centre (plus noise)
+            to_c = centre - grab[:, :2]
+            dist = np.array([r.uniform(0.06, 0.15) for r in rngs])
+            dirn = to_c / np.maximum(np.linalg.norm(to_c, axis=1, keepdims=True), 1e-6)
+            dirn = dirn + np.array([r.normal(0, 0.3, 2) for r in rngs])
+            dirn /= np.linalg.norm(dirn, axis=1, keepdims=True)
+            low = grab.copy()
+            low[:, 2] = sc.rest_z + 0.01
+            end = low + np.c_[dirn * dist[:, None], np.zeros(n)]
+            wp[:, 0] = np.stack([grab, low, end], 1)
+            durations = np.array([0.0, 0.05, 0.3])
+        sched = Schedule(
+            wp, durations, grasp_at=np.tile([0, -1], (n, 1)), release_at=np.tile([2, -1], (n, 1))
+        )
+        res = execute(sim, sched, ids, grasp_radius=1.0, settle_steps=settle_steps, settle_speed=settle_speed)
+        steps += res["steps"]
+    return steps

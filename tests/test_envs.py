@@ -1,0 +1,212 @@
+"""MuJoCo cloth scenes: registry, garments, states, batched stepping, grasping, sensors, metrics."""
+
+from __future__ import annotations
+
+import math
+
+import jax
+import numpy as np
+import pytest
+
+from envs import (
+    GARMENTS,
+    IDEAL,
+    SCENES,
+    CoverageGrid,
+    DepthSensor,
+    XtionConfig,
+    coverage,
+    flat,
+    garment_mesh,
+    iou_with_flat,
+    make_scene,
+    make_simulator,
+    max_wrinkle_height,
+    normalized_improvement,
+    perception_params,
+    pull_and_release,
+    single_wrinkle,
+)
+from jaxcloth.geometry import perceive
+
+
+@pytest.fixture(scope="module")
+def towel():
+    return make_scene("towel")
+
+
+@pytest.mark.parametrize("name", sorted(SCENES))
+def test_every_registered_scene_compiles_and_steps(name):
+    scene = make_scene(name)
+    sim = make_simulator(scene, 2, nthread=1)
+    sim.reset()
+    sim.step(50)
+    assert not sim.failed.any(), sim.fail_reason
+    v = sim.vertices()
+    assert np.all(np.isfinite(v)) and v.shape == (2, scene.nvert, 3)
+    assert np.all(v[..., 2] > scene.table_z - 0.01)
+
+
+@pytest.mark.parametrize("name", sorted(GARMENTS))
+def test_garment_meshes(name):
+    m = garment_mesh(name)
+    assert 450 <= len(m.vertices) <= 700  # about 25 x 25 vertices
+    assert m.triangles.min() == 0 and m.triangles.max() == len(m.vertices) - 1
+    e1 = m.vertices[m.triangles[:, 1], :2] - m.vertices[m.triangles[:, 0], :2]
+    e2 = m.vertices[m.triangles[:, 2], :2] - m.vertices[m.triangles[:, 0], :2]
+    assert np.all(e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0] > 0)  # counter-clockwise
+    assert m.boundary.any() and not m.boundary.all()
+    assert garment_mesh(name, resolution=15).vertices.shape[0] < len(m.vertices)
+    with pytest.raises(ValueError, match="unknown garment"):
+        garment_mesh("kilt")
+
+
+def test_flat_towel_coverage(towel):
+    sim = make_simulator(towel, 2, nthread=1)
+    flat(sim)
+    grid = CoverageGrid(towel)
+    np.testing.assert_allclose(coverage(grid, sim.vertices()), 1.0, atol=0.01)
+    np.testing.assert_allclose(iou_with_flat(grid, sim.vertices()), 1.0, atol=0.01)
+    assert np.all(max_wrinkle_height(towel, sim.vertices()) < 0.003)
+    # a towel folded in half covers half its area
+    v = sim.vertices()[:1].copy()
+    x = v[0, :, 0]
+    mid = np.median(x)
+    v[0, x > mid, 0] = 2 * mid - v[0, x > mid, 0]
+    assert coverage(grid, v)[0] == pytest.approx(0.5, abs=0.03)
+    np.testing.assert_allclose(normalized_improvement([0.9, 0.5], [0.5, 0.5]), [0.8, 0.0])
+
+
+def test_single_wrinkle_survives_settling_and_is_seen_at_its_angle(towel):
+    sim = make_simulator(towel, 1, nthread=2)
+    placed = 0.03
+    single_wrinkle(sim, math.radians(30), placed, 0.08)
+    sim.settle(200, speed=0.0)  # one more second
+    h = max_wrinkle_height(towel, sim.vertices())[0]
+    assert h >= 0.6 * placed
+    sensor = DepthSensor(towel, IDEAL)
+    frame = jax.tree.map(lambda x: x[0], sensor.frames(sim))
+    sensor.close()
+    f = perceive(frame, perception_params(towel))
+    w = f.wrinkles
+    assert int(w.valid.sum()) >= 1
+    # the camera's image y runs along world -y: a 30° crest (world) is at -30° in the image
+    got = math.degrees(float(w.direction[0]))
+    assert abs(got - (-30.0)) <= 5.0
+
+
+def test_pull_moves_the_grasped_vertex(towel):
+    sim = make_simulator(towel, 2, nthread=2)
+    flat(sim)
+    v0 = sim.vertices()
+    edge = int(
+        np.argmin(v0[0, :, 0] + 10 * np.abs(v0[0, :, 1] - v0[0, :, 1].mean()))
+    )  # middle of the left edge
+    grasp = np.full((2, 2, 3), np.nan)
+    grasp[:, 0] = v0[:, edge]
+    pulls = np.zeros((2, 2, 3))
+    pulls[:, 0, 0] = -0.10  # 10 cm outwards
+    res = pull_and_release(sim, grasp, pulls, settle_steps=100)
+    assert res["grasped"][:, 0].all() and not res["grasped"][:, 1].any()
+    moved = sim.vertices()[:, edge] - v0[:, edge]
+    np.testing.assert_allclose(np.linalg.norm(moved[:, :2], axis=1), 0.10, atol=0.015)
+    assert not sim.failed.any()
+
+
+def test_native_is_bit_identical_with_1_and_2_threads(towel):
+    out = []
+    for threads in (1, 2):
+        sim = make_simulator(towel, 3, nthread=threads)
+        single_wrinkle(sim, 0.3, 0.02, 0.06, settle_steps=30)
+        grasp = np.full((3, 2, 3), np.nan)
+        grasp[:, 1] = sim.vertices()[:, 0]
+        pulls = np.zeros((3, 2, 3))
+        pulls[:, 1] = [0.05, -0.05, 0.0]
+        pull_and_release(sim, grasp, pulls, settle_steps=20)
+        out.append(sim.get_state())
+    np.testing.assert_array_equal(out[0], out[1])
+
+
+def test_state_save_restore_and_replay_are_exact(towel):
+    sim = make_simulator(towel, 2, nthread=2)
+    single_wrinkle(sim, -0.4, 0.02, 0.06, settle_steps=20)
+    sim.grasp(0, [3, 7])
+    s = sim.get_state()
+    sim.step(15)
+    a = sim.vertices()
+    sim.reset()
+    sim.set_state(s)
+    sim.step(15)
+    np.testing.assert_array_equal(sim.vertices(), a)
+    assert list(sim.held[:, 0]) == [3, 7]
+
+
+def test_an_unstable_world_is_flagged_and_the_others_finish(towel):
+    sim = make_simulator(towel, 3, nthread=2)
+    flat(sim)
+    q = sim.qvel.copy()
+    q[1, sim.scene.vertex_dof[:, 2]] = 200.0  # world 1 blows up
+    sim.qvel[:] = q
+    sim.step(40)
+    assert list(sim.failed) == [False, True, False]
+    assert sim.fail_reason[1]
+    steps_before = sim.steps.copy()
+    sim.step(10)
+    assert sim.steps[1] == steps_before[1] and np.all(sim.steps[[0, 2]] == steps_before[[0, 2]] + 10)
+    assert np.all(np.isfinite(sim.vertices([0, 2])))
+
+
+def test_rendered_depth_agrees_with_vertex_heights(towel):
+    sim = make_simulator(towel, 1, nthread=1)
+    single_wrinkle(sim, 1.0, 0.03, 0.08, settle_steps=40)
+    sensor = DepthSensor(towel, IDEAL)
+    fr = sensor.frames(sim)
+    sensor.close()
+    v = sim.vertices()[0]
+    K, T = np.asarray(fr.K[0], float), np.asarray(fr.T_world_cam[0], float)
+    pc = (v - T[:3, 3]) @ T[:3, :3]
+    u = np.round(K[0, 0] * pc[:, 0] / pc[:, 2] + K[0, 2]).astype(int)
+    r = np.round(K[1, 1] * pc[:, 1] / pc[:, 2] + K[1, 2]).astype(int)
+    depth = np.asarray(fr.depth[0])[r, u]
+    # the rendered surface is the flex's top side, one radius above the vertex
+    err = np.abs(depth - (pc[:, 2] - 0.004))
+    assert np.median(err) < 5e-4 and np.percentile(err, 90) < 3e-3
+
+
+def test_xtion_model_is_noisy_quantised_and_seeded(towel):
+    sim = make_simulator(towel, 1, nthread=1)
+    flat(sim)
+    ideal = DepthSensor(towel, IDEAL).frames(sim)
+    a = DepthSensor(towel, XtionConfig(), seed=3).frames(sim)
+    b = DepthSensor(towel, XtionConfig(), seed=3).frames(sim)
+    np.testing.assert_array_equal(np.asarray(a.depth), np.asarray(b.depth))
+    both = np.asarray(a.valid[0]) & np.asarray(ideal.valid[0])
+    diff = np.asarray(a.depth[0])[both] - np.asarray(ideal.depth[0])[both]
+    assert 0.001 < diff.std() < 0.01  # millimetres of noise at 1 m
+    steps = np.unique(np.round(np.asarray(a.depth[0])[both] * 1e4))
+    assert len(steps) < 0.2 * both.sum()  # quantised
+    assert np.asarray(a.valid).mean() < np.asarray(ideal.valid).mean()  # dropouts
+
+
+def test_mjx_parity_on_a_small_towel_without_plasticity():
+    pytest.importorskip("mujoco_warp")
+    scene = make_scene("towel_parity")
+    native = make_simulator(scene, 2, nthread=1)
+    native.reset()
+    v = native.vertices()
+    # drop it from 5 cm, tilted, so that contact makes the motion sensitive
+    tilt = v.copy()
+    tilt[..., 2] += 0.05 + 0.1 * (v[..., 0] - v[..., 0].mean())
+    tilt[1] += 1e-6  # world 1: the same start, 1 µm off
+    native.set_vertices(tilt)
+    mjx = make_simulator(scene, 1, backend="mjx")
+    mjx.reset()
+    mjx.set_vertices(tilt[:1])
+    n = 120
+    native.step(n)
+    mjx.step(n)
+    a, b = native.vertices()
+    spread = np.linalg.norm(a - b, axis=-1).mean()
+    dist = np.linalg.norm(mjx.vertices()[0] - a, axis=-1).mean()
+    assert not mjx.failed.any()
+    assert dist <= max(spread, 0.005), (dist, spread)
