@@ -261,7 +261,7 @@ class MjxBatch(_Common):
     plasticity-off scenes.
     """
 
-    def __init__(self, scene: Scene, nworld: int, *, naconmax: int | None = None):
+    def __init__(self, scene: Scene, nworld: int, *, naconmax: int | None = None, njmax: int | None = None):
         import jax
         import jax.numpy as jnp
         import warp as wp
@@ -273,7 +273,9 @@ class MjxBatch(_Common):
         m = scene.model
         self.mx = mjx.put_model(m, impl="warp")
         naconmax = naconmax or 64 * scene.nvert * nworld
-        d0 = mjx.make_data(m, impl="warp", naconmax=naconmax)
+        # constraint rows per world: the cloth's edge equalities, contacts (pyramidal: 4 each)
+        njmax = njmax or int(m.nflexedge + 16 * scene.nvert + 64)
+        d0 = mjx.make_data(m, impl="warp", naconmax=naconmax, njmax=njmax)
         self._d0 = d0
         # batch by vmapping a field replacement: the warp backend's own buffers stay unbatched
         self.data = jax.vmap(lambda q: d0.replace(qpos=q))(jnp.tile(jnp.asarray(m.qpos0)[None], (nworld, 1)))

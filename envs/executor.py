@@ -150,7 +150,6 @@ def pull_and_release(
     grasp_points = np.asarray(grasp_points, float)
     pulls = np.asarray(pulls, float).copy()
     pulls[..., 2] = 0.0
-    n = grasp_points.shape[0]
     up = grasp_points + np.array([0, 0, lift])
     moved = up + pulls
     down = moved - np.array([0, 0, lift])

@@ -18,7 +18,8 @@ Outlines (adult, typical sizes; measured flat):
 The grasping experiment's categories share these outlines with other sizes and cloth (ours,
 documented here): **shirt** = t-shirt outline ×1.02, stiffer and thinner (cotton shirting);
 **sweater** = t-shirt ×1.04, thicker, softer, heavier (knit); **jacket** = t-shirt ×1.06, stiff
-and heavy; **jeans** = shorts outline ×1.20, stiff and heavy denim. All fit the 0.8 m table. Stiffness is the flex Young's modulus of the bending model; "yield" is the plastic bending
+and heavy; **jeans** = shorts outline ×1.20, stiff and heavy denim. All fit the 0.8 m table.
+Stiffness is the flex Young's modulus of the bending model; "yield" is the plastic bending
 threshold that keeps wrinkles (DESIGN §3).
 """
 

@@ -206,7 +206,8 @@ def arm_urdf(arm: str = "r1", cell: CellSpec = CELL) -> str:
         joints.append(
             f'  <joint name="{arm}_fixed_{name}" type="fixed">\n'
             f'    <parent link="{links[-1]}"/><child link="{child}"/>\n'
-            f'    <origin xyz="{xyz[0]:.6f} {xyz[1]:.6f} {xyz[2]:.6f}" rpy="{rpy[0]:.9f} {rpy[1]:.9f} {rpy[2]:.9f}"/>\n'
+            f'    <origin xyz="{xyz[0]:.6f} {xyz[1]:.6f} {xyz[2]:.6f}" '
+            f'rpy="{rpy[0]:.9f} {rpy[1]:.9f} {rpy[2]:.9f}"/>\n'
             f"  </joint>"
         )
         links.append(child)

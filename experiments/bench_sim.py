@@ -1,0 +1,141 @@
+"""Benchmark the batched cloth simulation against raw ``mujoco.batch`` stepping, in one run.
+
+    python experiments/bench_sim.py [--quick] [--json FILE] [--threads N]
+
+* world-steps/s of ``envs`` (NativeBatch: stepping in chunks with per-world failure checks)
+  and of raw ``mujoco.batch.Batch.step`` for the same steps, at B = 16 and 64, for 15 × 15 and
+  25 × 25 towels; their ratio is ``native_over_raw``;
+* MJX (``impl="warp"``) world-steps/s on the 15 × 15 towel at B = 16;
+* one episode batch: crumple (lift-and-drop and pinch-and-push, self-collision on) + 5 pulls, each
+  with a render of the ideal depth, on 25 × 25 towels → steps per episode and episodes/hour.
+
+``--quick`` shortens every measurement (for a smoke run). Appends one JSON row.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import sys
+import time
+from pathlib import Path
+
+import mujoco
+import mujoco.batch as mjb
+import numpy as np
+
+from envs import IDEAL, DepthSensor, highly_wrinkled, make_scene, make_simulator, pull_and_release
+
+
+def bench_stepping(resolution, nworld, nstep, threads, chunk=10):
+    scene = make_scene("towel", resolution=resolution)
+    sim = make_simulator(scene, nworld, nthread=threads)
+    sim.reset()
+    sim.step(5)
+    t0 = time.perf_counter()
+    for _ in range(nstep // chunk):
+        sim.step(chunk)
+    ours = nworld * nstep / (time.perf_counter() - t0)
+    raw = mjb.Batch(scene.model, nsim=nworld, nthread=threads)
+    raw.step(nstep=5)
+    t0 = time.perf_counter()
+    for _ in range(nstep // chunk):
+        raw.step(nstep=chunk)
+    rawr = nworld * nstep / (time.perf_counter() - t0)
+    return ours, rawr
+
+
+def bench_mjx(nworld, nstep):
+    scene = make_scene("towel", resolution=15, plasticity=False)
+    sim = make_simulator(scene, nworld, backend="mjx")
+    sim.reset()
+    sim.step(2)  # compile
+    t0 = time.perf_counter()
+    sim.step(nstep)
+    return nworld * nstep / (time.perf_counter() - t0)
+
+
+def bench_episode(nworld, threads, pulls=5, seed=0):
+    """Crumple + ``pulls`` random edge pulls with a render before each, on 25 × 25 towels."""
+    scene = make_scene("towel_crumpled")
+    sim = make_simulator(scene, nworld, nthread=threads)
+    sensor = DepthSensor(scene, IDEAL)
+    rng = np.random.default_rng(seed)
+    t0 = time.perf_counter()
+    steps = highly_wrinkled(sim, seeds=np.arange(nworld) + seed).astype(np.int64)
+    render_s = 0.0
+    for _ in range(pulls):
+        tr = time.perf_counter()
+        sensor.frames(sim)
+        render_s += time.perf_counter() - tr
+        v = sim.vertices()
+        centre = v.mean(1)
+        # grasp the vertex farthest from the centre in a random direction and pull outwards
+        d = rng.normal(size=(nworld, 2))
+        d /= np.linalg.norm(d, axis=1, keepdims=True)
+        score = np.einsum("nvk,nk->nv", v[..., :2] - centre[:, None, :2], d)
+        idx = np.argmax(score, 1)
+        grasp = np.full((nworld, 2, 3), np.nan)
+        grasp[:, 0] = v[np.arange(nworld), idx]
+        pull = np.zeros((nworld, 2, 3))
+        pull[:, 0, :2] = 0.08 * d
+        steps += pull_and_release(sim, grasp, pull, settle_steps=150)["steps"]
+    wall = time.perf_counter() - t0
+    sensor.close()
+    return {
+        "episode_steps": float(steps.mean()),
+        "episode_wall_s": wall,
+        "render_s": render_s,
+        "episodes_per_hour": nworld * 3600.0 / wall,
+        "failed": int(sim.failed.sum()),
+    }
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--quick", action="store_true")
+    parser.add_argument("--threads", type=int, default=os.cpu_count())
+    parser.add_argument("--json", type=Path, default=Path("results/bench_sim.jsonl"))
+    args = parser.parse_args(argv)
+    nstep = 40 if args.quick else 200
+    rows = []
+    print(f"cloth stepping, {args.threads} threads, MuJoCo {mujoco.__version__}")
+    for res in (15, 25):
+        for b in (16, 64):
+            ours, raw = bench_stepping(res, b, nstep if b == 16 else nstep // 2, args.threads)
+            rows.append({"resolution": res, "nworld": b, "native_world_steps_per_s": ours,
+                         "raw_world_steps_per_s": raw, "native_over_raw": ours / raw})
+            print(f"  towel {res}x{res}, B={b:3d}: envs {ours:8.1f}  raw mujoco.batch {raw:8.1f} world-steps/s"
+                  f"  ratio {ours / raw:.3f}")
+    mjx_rate = bench_mjx(16, 5 if args.quick else 20)
+    print(f"  mjx (warp, CPU) towel 15x15, B=16: {mjx_rate:8.1f} world-steps/s")
+    ep = bench_episode(4 if args.quick else 16, args.threads, pulls=2 if args.quick else 5)
+    print(f"  episode (crumple + pulls + renders, 25x25, B={4 if args.quick else 16}): "
+          f"{ep['episode_steps']:.0f} steps, {ep['episode_wall_s']:.1f} s wall, "
+          f"renders {ep['render_s']:.1f} s -> {ep['episodes_per_hour']:.0f} episodes/hour")
+    main_row = next(r for r in rows if r["resolution"] == 25 and r["nworld"] == 64)
+    record = {
+        "benchmark": "sim",
+        "time": time.strftime("%Y-%m-%dT%H:%M:%S"),
+        "machine": {"platform": platform.platform(), "cores": os.cpu_count(), "threads": args.threads},
+        "quick": args.quick,
+        "native_world_steps_per_s": main_row["native_world_steps_per_s"],
+        "raw_world_steps_per_s": main_row["raw_world_steps_per_s"],
+        "native_over_raw": main_row["native_over_raw"],
+        "mjx_world_steps_per_s": mjx_rate,
+        "episode_steps": ep["episode_steps"],
+        "episodes_per_hour": ep["episodes_per_hour"],
+        "rows": rows,
+        "episode": ep,
+    }
+    args.json.parent.mkdir(parents=True, exist_ok=True)
+    with args.json.open("a") as f:
+        f.write(json.dumps(record) + "\n")
+    print(f"  appended a row to {args.json}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
