@@ -29,21 +29,24 @@ import numpy as np
 from envs import IDEAL, DepthSensor, highly_wrinkled, make_scene, make_simulator, pull_and_release
 
 
-def bench_stepping(resolution, nworld, nstep, threads, chunk=10):
+def bench_stepping(resolution, nworld, nstep, threads, chunk=10, rounds=3):
+    """Best-of-``rounds`` world-steps/s of envs and of raw mujoco.batch, measured alternately."""
     scene = make_scene("towel", resolution=resolution)
     sim = make_simulator(scene, nworld, nthread=threads)
     sim.reset()
     sim.step(5)
-    t0 = time.perf_counter()
-    for _ in range(nstep // chunk):
-        sim.step(chunk)
-    ours = nworld * nstep / (time.perf_counter() - t0)
     raw = mjb.Batch(scene.model, nsim=nworld, nthread=threads)
     raw.step(nstep=5)
-    t0 = time.perf_counter()
-    for _ in range(nstep // chunk):
-        raw.step(nstep=chunk)
-    rawr = nworld * nstep / (time.perf_counter() - t0)
+    ours, rawr = 0.0, 0.0
+    for _ in range(rounds):
+        t0 = time.perf_counter()
+        for _ in range(nstep // chunk):
+            sim.step(chunk)
+        ours = max(ours, nworld * nstep / (time.perf_counter() - t0))
+        t0 = time.perf_counter()
+        for _ in range(nstep // chunk):
+            raw.step(nstep=chunk)
+        rawr = max(rawr, nworld * nstep / (time.perf_counter() - t0))
     return ours, rawr
 
 
@@ -99,7 +102,7 @@ def main(argv=None) -> int:
     parser.add_argument("--threads", type=int, default=os.cpu_count())
     parser.add_argument("--json", type=Path, default=Path("results/bench_sim.jsonl"))
     args = parser.parse_args(argv)
-    nstep = 40 if args.quick else 200
+    nstep = 20 if args.quick else 60
     rows = []
     print(f"cloth stepping, {args.threads} threads, MuJoCo {mujoco.__version__}")
     for res in (15, 25):

@@ -17,7 +17,7 @@ from jaxcloth.geometry.grasp import central_point_filter, local_normals
 SP = 0.002
 SHAPE = (180, 240)
 GARMENT = (0.42, 0.32)
-PARAMS = PerceptionParams(plane_threshold=0.0015)
+PARAMS = PerceptionParams()
 
 
 def _frame(wrinkles, shape=SHAPE, garment=GARMENT, **kw):

@@ -317,6 +317,24 @@ def fit_table_plane(
         enough = wi.sum() >= 3
         n_best = jnp.where(enough, n_new, n_best)
         d_best = jnp.where(enough, -n_new @ cw, d_best)
+    # The lowest dense layer is the table: cloth lying flat on it forms a second layer a few
+    # millimetres up that a band as wide as the sensor noise cannot tell apart. Histogram the
+    # residuals, take the lowest local maximum holding at least 30 % of the highest, and move
+    # the plane onto it (a single noise mode is its own lowest peak: no bias).
+    nb = 48
+    r = p @ n_best + d_best
+    in_band = ok & (jnp.abs(r) < inlier_threshold)
+    bw = 2 * inlier_threshold / nb
+    bins = jnp.clip(((r + inlier_threshold) / bw).astype(jnp.int32), 0, nb - 1)
+    hist = jax.ops.segment_sum(in_band.astype(jnp.float32), bins, num_segments=nb)
+    hs = jnp.convolve(jnp.pad(hist, 1), jnp.array([1.0, 2.0, 1.0]), mode="valid") / 4
+    peak = (hs >= jnp.roll(hs, 1).at[0].set(-1.0)) & (hs >= jnp.roll(hs, -1).at[-1].set(-1.0))
+    peak = peak & (hs >= 0.3 * jnp.max(hs)) & (hs > 0)
+    low = jnp.argmax(peak)
+    mode = -inlier_threshold + (low + 0.5) * bw
+    near = in_band & (jnp.abs(r - mode) <= 1.5 * bw)
+    shift = jnp.sum(jnp.where(near, r, 0.0)) / jnp.maximum(jnp.sum(near), 1)
+    d_best = jnp.where(jnp.any(peak) & (jnp.sum(near) >= 3), d_best - shift, d_best)
     # back_project gives world points: undo the centring only
     d_w = d_best - n_best @ centre
     return _orient_plane(jnp.concatenate([n_best, d_w[None]]), frame.T_world_cam[:3, 3])
