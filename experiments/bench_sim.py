@@ -108,16 +108,27 @@ def main(argv=None) -> int:
     for res in (15, 25):
         for b in (16, 64):
             ours, raw = bench_stepping(res, b, nstep if b == 16 else nstep // 2, args.threads)
-            rows.append({"resolution": res, "nworld": b, "native_world_steps_per_s": ours,
-                         "raw_world_steps_per_s": raw, "native_over_raw": ours / raw})
-            print(f"  towel {res}x{res}, B={b:3d}: envs {ours:8.1f}  raw mujoco.batch {raw:8.1f} world-steps/s"
-                  f"  ratio {ours / raw:.3f}")
+            rows.append(
+                {
+                    "resolution": res,
+                    "nworld": b,
+                    "native_world_steps_per_s": ours,
+                    "raw_world_steps_per_s": raw,
+                    "native_over_raw": ours / raw,
+                }
+            )
+            print(
+                f"  towel {res}x{res}, B={b:3d}: envs {ours:8.1f}  raw mujoco.batch {raw:8.1f} world-steps/s"
+                f"  ratio {ours / raw:.3f}"
+            )
     mjx_rate = bench_mjx(16, 5 if args.quick else 20)
     print(f"  mjx (warp, CPU) towel 15x15, B=16: {mjx_rate:8.1f} world-steps/s")
     ep = bench_episode(4 if args.quick else 16, args.threads, pulls=2 if args.quick else 5)
-    print(f"  episode (crumple + pulls + renders, 25x25, B={4 if args.quick else 16}): "
-          f"{ep['episode_steps']:.0f} steps, {ep['episode_wall_s']:.1f} s wall, "
-          f"renders {ep['render_s']:.1f} s -> {ep['episodes_per_hour']:.0f} episodes/hour")
+    print(
+        f"  episode (crumple + pulls + renders, 25x25, B={4 if args.quick else 16}): "
+        f"{ep['episode_steps']:.0f} steps, {ep['episode_wall_s']:.1f} s wall, "
+        f"renders {ep['render_s']:.1f} s -> {ep['episodes_per_hour']:.0f} episodes/hour"
+    )
     main_row = next(r for r in rows if r["resolution"] == 25 and r["nworld"] == 64)
     record = {
         "benchmark": "sim",

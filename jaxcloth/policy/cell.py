@@ -194,10 +194,10 @@ def arm_urdf(arm: str = "r1", cell: CellSpec = CELL) -> str:
         joints.append(
             f'  <joint name="{arm}_joint_{j.name}" type="revolute">\n'
             f'    <parent link="{links[-1]}"/><child link="{child}"/>\n'
-            f'    <origin xyz="{j.xyz[0]:.6f} {j.xyz[1]:.6f} {j.xyz[2]:.6f}" '
-            f'rpy="{j.rpy[0]:.9f} {j.rpy[1]:.9f} {j.rpy[2]:.9f}"/>\n'
+            f'    <origin xyz="{j.xyz[0]!r} {j.xyz[1]!r} {j.xyz[2]!r}" '
+            f'rpy="{j.rpy[0]!r} {j.rpy[1]!r} {j.rpy[2]!r}"/>\n'
             f'    <axis xyz="0 0 1"/>\n'
-            f'    <limit lower="{j.lower:.9f}" upper="{j.upper:.9f}" effort="100" velocity="{j.vmax:.6f}"/>\n'
+            f'    <limit lower="{j.lower!r}" upper="{j.upper!r}" effort="100" velocity="{j.vmax!r}"/>\n'
             f"  </joint>"
         )
         links.append(child)
@@ -206,8 +206,8 @@ def arm_urdf(arm: str = "r1", cell: CellSpec = CELL) -> str:
         joints.append(
             f'  <joint name="{arm}_fixed_{name}" type="fixed">\n'
             f'    <parent link="{links[-1]}"/><child link="{child}"/>\n'
-            f'    <origin xyz="{xyz[0]:.6f} {xyz[1]:.6f} {xyz[2]:.6f}" '
-            f'rpy="{rpy[0]:.9f} {rpy[1]:.9f} {rpy[2]:.9f}"/>\n'
+            f'    <origin xyz="{xyz[0]!r} {xyz[1]!r} {xyz[2]!r}" '
+            f'rpy="{rpy[0]!r} {rpy[1]!r} {rpy[2]!r}"/>\n'
             f"  </joint>"
         )
         links.append(child)

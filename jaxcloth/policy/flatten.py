@@ -175,8 +175,10 @@ def plan_one(features, params: FlattenParams) -> FlattenPlan:
 
     def world_point(rc):
         r, c = rc[0], rc[1]
-        hh = hm.height[jnp.clip(jnp.round(r).astype(jnp.int32), 0, mask.shape[0] - 1),
-                       jnp.clip(jnp.round(c).astype(jnp.int32), 0, mask.shape[1] - 1)]
+        hh = hm.height[
+            jnp.clip(jnp.round(r).astype(jnp.int32), 0, mask.shape[0] - 1),
+            jnp.clip(jnp.round(c).astype(jnp.int32), 0, mask.shape[1] - 1),
+        ]
         return hm.to_world(r, c, hh)
 
     def world_dir(xy):

@@ -1,0 +1,34 @@
+"""The flattening and grasping policy and dual-arm planning on the CloPeMa cell."""
+
+from jaxcloth.policy.cell import CELL, HOME, CellSpec, add_cell, arm_urdf, mount_transform
+from jaxcloth.policy.flatten import FlattenParams, FlattenPlan, plan_flattening
+from jaxcloth.policy.grasping import GraspPlan, plan_grasp, ranked_candidates, strategy_for_attempt
+from jaxcloth.policy.planning import ActionPlan, ArmIK, CollisionChecker, Planner, PlannerParams, select_pair
+from jaxcloth.policy.poses import GRIPPER_CLOSED, POSE_NAMES, PoseParams, grasp_poses, seven_poses
+
+__all__ = [
+    "CELL",
+    "GRIPPER_CLOSED",
+    "HOME",
+    "POSE_NAMES",
+    "ActionPlan",
+    "ArmIK",
+    "CellSpec",
+    "CollisionChecker",
+    "FlattenParams",
+    "FlattenPlan",
+    "GraspPlan",
+    "Planner",
+    "PlannerParams",
+    "PoseParams",
+    "add_cell",
+    "arm_urdf",
+    "grasp_poses",
+    "mount_transform",
+    "plan_flattening",
+    "plan_grasp",
+    "ranked_candidates",
+    "select_pair",
+    "seven_poses",
+    "strategy_for_attempt",
+]

@@ -1,0 +1,428 @@
+"""Planability for the dual-arm cell: IK, collision checks, Algorithm 2 and the single-arm fallback.
+
+**IK** (:class:`ArmIK`): pytorch-kinematics ``PseudoInverseIK`` on the arm's chain generated from
+the cell table (:func:`~jaxcloth.policy.cell.arm_urdf`, root at the arm's mount, turntable at 0),
+one torch thread, joint limits enforced, a fixed set of restart configurations (the home pose
+first, then seeded uniform samples: the same problem gives the same answer). Every solution is
+re-checked by forward kinematics in float64: within ``pos_tol`` (1 mm) and ``rot_tol``
+(0.01 rad) and inside the limits, or it is rejected.
+
+**Collisions** (:class:`CollisionChecker`): MuJoCo's ``mj_collision`` on a capsule/box model of the
+cell built from the same table, both arms movable; arm–arm and arm–world (table, turntable) pairs
+count, an arm never collides with itself (its joint limits keep it apart) and the gripper box
+stops 5 cm short of the fingertip, so that touching the table to grasp is not a collision. Many
+configurations are checked at once on ``mujoco.batch`` threads.
+
+**"Planable"** approximates what MoveIt's planning means on the robot: a pose is planable if IK
+finds a solution and the straight joint-space path from the home pose to it is collision-free at
+``path_points`` (12) points (the other arm moving along its own path at the same time, or resting
+at home). This is an approximation of "a collision-free path exists": it accepts no path that
+would collide on the way, but may reject poses that a path planner would reach by a detour.
+
+**Algorithm 2** (:meth:`Planner.plan_dual`): if the ideal pair of grasping directions is planable it
+is taken; else every pair of offsets ``k_l, k_r ∈ [−N_E, N_E]`` (each arm's grasping direction
+rotated by ``k·d_I`` about the vertical through its grasp point) is tried and the planable pair of
+least error is taken. The paper's error is the product ``e_l·e_r`` with ``e = |k|``, which is zero
+whenever one offset is zero (REFERENCE §2.4); our default is ``e = 1 + |k|``
+(``error="paper"`` restores the original). With no planable pair the action falls back to one arm,
+chosen by the pull direction (left arm for a leftward pull), trying its offsets in order of size.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import mujoco
+import numpy as np
+
+from jaxcloth.policy.cell import CELL, HOME, MA1400_JOINTS, CellSpec, add_cell, arm_urdf, mount_transform
+from jaxcloth.policy.poses import PoseParams, seven_poses
+
+__all__ = ["ArmIK", "CollisionChecker", "Planner", "PlannerParams", "ActionPlan", "rotate_z", "select_pair"]
+
+ARMS = ("r1", "r2")  # right, left
+
+
+def rotate_z(v: np.ndarray, angle) -> np.ndarray:
+    """Rotate ``(…, 3)`` vectors by ``angle`` (rad, broadcastable) about world z."""
+    v = np.asarray(v, float)
+    c, s = np.cos(angle), np.sin(angle)
+    x = c * v[..., 0] - s * v[..., 1]
+    y = s * v[..., 0] + c * v[..., 1]
+    z = np.broadcast_to(v[..., 2], x.shape)
+    return np.stack([x, y, z], -1)
+
+
+def _rot_err(Ra, Rb):
+    """Angle (rad) between rotation matrices ``(…, 3, 3)``."""
+    tr = np.einsum("...ij,...ij->...", Ra, Rb)
+    return np.arccos(np.clip((tr - 1) / 2, -1.0, 1.0))
+
+
+def select_pair(planable: np.ndarray, ks: np.ndarray, error: str = "offset"):
+    """Algorithm 2's choice among direction-offset pairs.
+
+    Args:
+      planable: ``(n, m, m)`` bool, pair (right offset ``ks[i]``, left offset ``ks[j]``) planable.
+      ks: ``(m,)`` integer offsets (containing 0).
+      error: ``"paper"`` (``e = |k|``, product ``e_r·e_l``: zero whenever one offset is zero) or
+        ``"offset"`` (``e = 1 + |k|``).
+
+    Returns:
+      ``(success (n,), i (n,), j (n,))``: the ideal pair when planable, else the planable pair of
+      least error (ties: the smaller ``|k_r| + |k_l|``, then the order of the loops).
+    """
+    ks = np.asarray(ks)
+    n, m, _ = planable.shape
+    e = np.abs(ks).astype(float) if error == "paper" else 1.0 + np.abs(ks)
+    err = e[:, None] * e[None, :] + 1e-6 * (np.abs(ks)[:, None] + np.abs(ks)[None, :])
+    cost = np.where(planable, err[None], np.inf)
+    c0 = int(np.nonzero(ks == 0)[0][0])
+    ideal = planable[:, c0, c0]
+    cost[ideal, c0, c0] = -1.0
+    flat = cost.reshape(n, -1)
+    best = np.argmin(flat, 1)
+    success = np.isfinite(flat[np.arange(n), best])
+    i, j = np.unravel_index(best, (m, m))
+    return success, i, j
+
+
+class ArmIK:
+    """Batched numerical IK of one arm (see the module docstring).
+
+    Args:
+      arm: ``"r1"`` (right) or ``"r2"`` (left).
+      cell: the cell table.
+      restarts: restart configurations per problem (the home pose and seeded samples).
+      iterations: IK iterations.
+      seed: seed of the restart samples.
+      pos_tol, rot_tol: acceptance, m and rad.
+    """
+
+    def __init__(
+        self,
+        arm: str,
+        cell: CellSpec = CELL,
+        *,
+        restarts: int = 20,
+        iterations: int = 30,
+        seed: int = 0,
+        pos_tol: float = 1e-3,
+        rot_tol: float = 1e-2,
+    ):
+        import torch
+
+        torch.set_num_threads(1)
+        import pytorch_kinematics as pk
+
+        self._torch, self._pk = torch, pk
+        self.arm = arm
+        self.T_mount = mount_transform(arm, cell)
+        self.T_mount_inv = np.linalg.inv(self.T_mount)
+        urdf = arm_urdf(arm, cell).encode()
+        self.chain = pk.build_serial_chain_from_urdf(urdf, f"{arm}_tcp").to(dtype=torch.float32)
+        self.chain64 = pk.build_serial_chain_from_urdf(urdf, f"{arm}_tcp").to(dtype=torch.float64)
+        self.limits = np.array([[j.lower, j.upper] for j in MA1400_JOINTS])
+        rng = np.random.default_rng(seed)
+        cfg = self.limits[:, 0] + (self.limits[:, 1] - self.limits[:, 0]) * rng.random((restarts, 6))
+        cfg[0] = HOME
+        self.retry = torch.tensor(cfg, dtype=torch.float32)
+        self.ik = pk.PseudoInverseIK(
+            self.chain,
+            retry_configs=self.retry,
+            joint_limits=torch.tensor(self.limits, dtype=torch.float32),
+            max_iterations=iterations,
+            early_stopping_any_converged=True,
+            pos_tolerance=pos_tol,
+            rot_tolerance=rot_tol,
+            enforce_joint_limits=True,
+        )
+        self.pos_tol, self.rot_tol = pos_tol, rot_tol
+
+    def fk(self, q: np.ndarray) -> np.ndarray:
+        """World TCP poses ``(N, 4, 4)`` of joint angles ``(N, 6)`` (float64)."""
+        torch = self._torch
+        T = self.chain64.forward_kinematics(torch.as_tensor(np.asarray(q, float))).get_matrix().numpy()
+        return self.T_mount @ T
+
+    def solve(self, poses: np.ndarray):
+        """IK of world TCP poses ``(N, 4, 4)``.
+
+        Returns:
+          ``(q (N, 6), ok (N,) bool, pos_err (N,) m, rot_err (N,) rad)``; ``q`` is the accepted
+          solution nearest the home pose (NaN where none).
+        """
+        torch, pk = self._torch, self._pk
+        poses = np.asarray(poses, float).reshape(-1, 4, 4)
+        n = len(poses)
+        if n == 0:
+            return np.zeros((0, 6)), np.zeros(0, bool), np.zeros(0), np.zeros(0)
+        local = self.T_mount_inv @ poses
+        sol = self.ik.solve(pk.Transform3d(matrix=torch.tensor(local, dtype=torch.float32)))
+        cand = sol.solutions.detach().numpy().astype(float)  # (N, R, 6)
+        conv = sol.converged.detach().numpy()
+        r = cand.shape[1]
+        T = self.fk(cand.reshape(-1, 6)).reshape(n, r, 4, 4)
+        pe = np.linalg.norm(T[..., :3, 3] - poses[:, None, :3, 3], axis=-1)
+        re = _rot_err(T[..., :3, :3], poses[:, None, :3, :3])
+        inside = np.all((cand >= self.limits[:, 0] - 1e-6) & (cand <= self.limits[:, 1] + 1e-6), -1)
+        good = conv & (pe <= self.pos_tol) & (re <= self.rot_tol) & inside
+        dist = np.where(good, np.linalg.norm(cand - HOME, axis=-1), np.inf)
+        best = np.argmin(dist, 1)
+        ok = np.isfinite(dist[np.arange(n), best])
+        q = np.where(ok[:, None], cand[np.arange(n), best], np.nan)
+        return q, ok, pe[np.arange(n), best], re[np.arange(n), best]
+
+
+class CollisionChecker:
+    """Collision checks of both arms' configurations on the cell model (see the module docstring)."""
+
+    def __init__(self, cell: CellSpec = CELL, *, nthread: int = 2, chunk: int = 4096):
+        import mujoco.batch as mjb
+
+        spec = mujoco.MjSpec()
+        add_cell(spec, cell, movable=True, collide=True)
+        self.model = spec.compile()
+        self.chunk = chunk
+        self.batch = mjb.Batch(self.model, nsim=chunk, nthread=nthread)
+        self.qpos = self.batch.bind("qpos")
+        self.ncon = self.batch.bind("ncon")
+        self.data = mujoco.MjData(self.model)
+
+    def in_collision(self, q_right: np.ndarray, q_left: np.ndarray) -> np.ndarray:
+        """``(M,)`` whether the arms at ``q_right`` / ``q_left`` ``(M, 6)`` touch each other or the world."""
+        q = np.concatenate([np.asarray(q_right, float), np.asarray(q_left, float)], 1)
+        out = np.zeros(len(q), bool)
+        for s in range(0, len(q), self.chunk):
+            part = q[s : s + self.chunk]
+            ids = np.arange(len(part))
+            qp = self.qpos[ids]
+            qp[:, :12] = part
+            self.qpos[ids] = qp
+            self.batch.forward(ids, stage=mujoco.mjtStage.mjSTAGE_POS)
+            out[s : s + len(part)] = self.ncon[ids].reshape(-1) > 0
+        return out
+
+    def path_free(self, q_right: np.ndarray, q_left: np.ndarray, points: int = 12) -> np.ndarray:
+        """``(M,)`` whether the straight joint paths from home to the given configurations (both
+        arms moving together) are collision-free at ``points`` points."""
+        q_right, q_left = np.asarray(q_right, float), np.asarray(q_left, float)
+        t = np.linspace(0.0, 1.0, points)[:, None, None]
+        qr = HOME + t * (q_right[None] - HOME)
+        ql = HOME + t * (q_left[None] - HOME)
+        hit = self.in_collision(qr.reshape(-1, 6), ql.reshape(-1, 6)).reshape(points, -1)
+        return ~hit.any(0)
+
+
+@dataclasses.dataclass(frozen=True)
+class PlannerParams:
+    """Algorithm 2 and IK settings.
+
+    Attributes:
+      d_interval: ``d_I``, the direction interval, rad (ours: 10°).
+      n_explore: ``N_E``, explorations each way per arm (6: 13 directions per arm).
+      error: ``"offset"`` (``e = 1 + |k|``, the default) or ``"paper"`` (``e = |k|``).
+      path_points: collision checks along each joint path.
+      restarts, iterations: IK settings.
+      seed: IK restart seed.
+      poses: :class:`PoseParams`.
+    """
+
+    d_interval: float = math.radians(10.0)
+    n_explore: int = 6
+    error: str = "offset"
+    path_points: int = 12
+    restarts: int = 20
+    iterations: int = 30
+    seed: int = 0
+    poses: PoseParams = PoseParams()
+
+
+@dataclasses.dataclass
+class ActionPlan:
+    """Planned flattening actions for ``n`` worlds (numpy).
+
+    Attributes:
+      mode: ``(n,)`` 0 none (done or not planable), 1 single arm, 2 dual arm.
+      dual_success: ``(n,)`` the dual-arm plan succeeded (the paper's "dual-arm success").
+      arms: ``(n, 2)`` bool, arm used (0 right r1, 1 left r2).
+      poses: ``(n, 2, 7, 4, 4)`` the seven TCP poses per arm (NaN where unused).
+      q_grasp: ``(n, 2, 6)`` IK solutions at the grasping pose (NaN where unused).
+      offsets: ``(n, 2)`` chosen direction offsets ``k`` (0: the ideal direction).
+      grasp_directions: ``(n, 2, 3)`` the grasping directions used.
+      done: ``(n,)`` the garment was already flat.
+    """
+
+    mode: np.ndarray
+    dual_success: np.ndarray
+    arms: np.ndarray
+    poses: np.ndarray
+    q_grasp: np.ndarray
+    offsets: np.ndarray
+    grasp_directions: np.ndarray
+    done: np.ndarray
+
+
+class Planner:
+    """IK and collision checks for both arms, Algorithm 2 and the single-arm fallback."""
+
+    def __init__(self, cell: CellSpec = CELL, params: PlannerParams = PlannerParams(), *, nthread: int = 2):
+        if params.error not in ("offset", "paper"):
+            raise ValueError(f"error must be 'offset' or 'paper', got {params.error!r}")
+        self.cell = cell
+        self.params = params
+        self.ik = {
+            a: ArmIK(a, cell, restarts=params.restarts, iterations=params.iterations, seed=params.seed)
+            for a in ARMS
+        }
+        self.collision = CollisionChecker(cell, nthread=nthread)
+
+    def offsets(self) -> np.ndarray:
+        n = self.params.n_explore
+        return np.arange(-n, n + 1)
+
+    def _error(self, k):
+        k = np.abs(k).astype(float)
+        return k if self.params.error == "paper" else 1.0 + k
+
+    def _poses(self, points, directions, pull, distance, angles):
+        """Seven poses for every (world, offset): ``(n, m, 7, 4, 4)``."""
+        g = rotate_z(directions[:, None, :], angles[None, :])
+        n, m = g.shape[:2]
+        return seven_poses(
+            np.broadcast_to(points[:, None], (n, m, 3)),
+            g,
+            np.broadcast_to(pull[:, None], (n, m, 3)),
+            np.broadcast_to(distance[:, None], (n, m)),
+            self.cell.table_top,
+            self.params.poses,
+        ), g
+
+    def _ik_grasping(self, arm, poses):
+        """IK of the grasping pose (index 2) of ``(n, m, 7, 4, 4)`` poses."""
+        n, m = poses.shape[:2]
+        q, ok, _, _ = self.ik[arm].solve(poses[:, :, 2].reshape(-1, 4, 4))
+        return q.reshape(n, m, 6), ok.reshape(n, m)
+
+    def plan_dual(self, points, directions, pull, distance):
+        """Algorithm 2 for ``n`` worlds.
+
+        Args:
+          points: ``(n, 2, 3)`` grasp points (row 0 right arm, row 1 left arm).
+          directions: ``(n, 2, 3)`` ideal grasping directions.
+          pull: ``(n, 3)`` pull direction; distance: ``(n,)`` pull distance.
+
+        Returns:
+          ``(success (n,), k (n, 2), q (n, 2, 6), poses (n, 2, 7, 4, 4), g (n, 2, 3))``.
+        """
+        ks = self.offsets()
+        angles = ks * self.params.d_interval
+        n, m = len(points), len(ks)
+        poses, qs, oks, gs = [], [], [], []
+        for a, arm in enumerate(ARMS):
+            P, g = self._poses(points[:, a], directions[:, a], pull, distance, angles)
+            q, ok = self._ik_grasping(arm, P)
+            poses.append(P)
+            qs.append(q)
+            oks.append(ok)
+            gs.append(g)
+        # all pairs with both IK solutions: collision-free joint paths from home?
+        pair_ok = oks[0][:, :, None] & oks[1][:, None, :]  # (n, m_r, m_l)
+        w, i, j = np.nonzero(pair_ok)
+        free = np.zeros_like(pair_ok)
+        if len(w):
+            free[w, i, j] = self.collision.path_free(qs[0][w, i], qs[1][w, j], self.params.path_points)
+        planable = pair_ok & free
+        success, bi, bj = select_pair(planable, ks, self.params.error)
+        k = np.stack([ks[bi], ks[bj]], 1)
+        q = np.stack([qs[0][np.arange(n), bi], qs[1][np.arange(n), bj]], 1)
+        P = np.stack([poses[0][np.arange(n), bi], poses[1][np.arange(n), bj]], 1)
+        g = np.stack([gs[0][np.arange(n), bi], gs[1][np.arange(n), bj]], 1)
+        return success, k, q, P, g
+
+    def plan_single(self, arm_index, points, directions, pull, distance):
+        """One arm per world (``arm_index`` (n,) 0/1), the other at home; least |k| first.
+
+        Returns ``(success (n,), k (n,), q (n, 6), poses (n, 7, 4, 4), g (n, 3))``.
+        """
+        ks = self.offsets()
+        angles = ks * self.params.d_interval
+        n, m = len(points), len(ks)
+        order = np.argsort(np.abs(ks), kind="stable")
+        q_out = np.full((n, 6), np.nan)
+        P_out = np.full((n, 7, 4, 4), np.nan)
+        g_out = np.full((n, 3), np.nan)
+        k_out = np.zeros(n, int)
+        success = np.zeros(n, bool)
+        for a, arm in enumerate(ARMS):
+            sel = np.nonzero(np.asarray(arm_index) == a)[0]
+            if not len(sel):
+                continue
+            P, g = self._poses(points[sel], directions[sel], pull[sel], distance[sel], angles)
+            q, ok = self._ik_grasping(arm, P)
+            w, i = np.nonzero(ok)
+            free = np.zeros_like(ok)
+            if len(w):
+                home = np.broadcast_to(HOME, (len(w), 6))
+                qa = q[w, i]
+                free[w, i] = self.collision.path_free(
+                    qa if a == 0 else home, home if a == 0 else qa, self.params.path_points
+                )
+            planable = ok & free
+            for r, world in enumerate(sel):
+                for idx in order:
+                    if planable[r, idx]:
+                        success[world] = True
+                        k_out[world] = ks[idx]
+                        q_out[world] = q[r, idx]
+                        P_out[world] = P[r, idx]
+                        g_out[world] = g[r, idx]
+                        break
+        return success, k_out, q_out, P_out, g_out
+
+    def plan(self, plan, arms: str = "dual") -> ActionPlan:
+        """Plan the actions of a batch of :class:`~jaxcloth.policy.flatten.FlattenPlan` (leading
+        axis = worlds): dual arm with Algorithm 2 and the single-arm fallback, or single arm."""
+        if arms not in ("dual", "single"):
+            raise ValueError(f"arms must be 'dual' or 'single', got {arms!r}")
+        done = np.atleast_1d(np.asarray(plan.done))
+        n = len(done)
+        pull = np.asarray(plan.pull_direction, float).reshape(n, 3)
+        dist = np.asarray(plan.distance, float).reshape(n)
+        act = ~done
+        out = ActionPlan(
+            mode=np.zeros(n, int),
+            dual_success=np.zeros(n, bool),
+            arms=np.zeros((n, 2), bool),
+            poses=np.full((n, 2, 7, 4, 4), np.nan),
+            q_grasp=np.full((n, 2, 6), np.nan),
+            offsets=np.zeros((n, 2), int),
+            grasp_directions=np.full((n, 2, 3), np.nan),
+            done=done,
+        )
+        todo = np.nonzero(act)[0]
+        single = todo
+        if arms == "dual" and len(todo):
+            pts = np.asarray(plan.dual_points, float).reshape(n, 2, 3)[todo]
+            dirs = np.asarray(plan.dual_grasp_directions, float).reshape(n, 2, 3)[todo]
+            ok, k, q, P, g = self.plan_dual(pts, dirs, pull[todo], dist[todo])
+            w = todo[ok]
+            out.mode[w] = 2
+            out.dual_success[w] = True
+            out.arms[w] = True
+            out.poses[w], out.q_grasp[w], out.offsets[w], out.grasp_directions[w] = P[ok], q[ok], k[ok], g[ok]
+            single = todo[~ok]
+        if len(single):
+            arm = np.asarray(plan.single_arm).reshape(n)[single]
+            pts = np.asarray(plan.single_point, float).reshape(n, 3)[single]
+            dirs = np.asarray(plan.single_grasp_direction, float).reshape(n, 3)[single]
+            ok, k, q, P, g = self.plan_single(arm, pts, dirs, pull[single], dist[single])
+            for r, world in enumerate(single):
+                if ok[r]:
+                    a = arm[r]
+                    out.mode[world] = 1
+                    out.arms[world, a] = True
+                    out.poses[world, a], out.q_grasp[world, a] = P[r], q[r]
+                    out.offsets[world, a], out.grasp_directions[world, a] = k[r], g[r]
+        return out

@@ -1,0 +1,251 @@
+"""Flattening heuristic, seven poses, IK, collisions, Algorithm 2, fallback and grasp strategies."""
+
+from __future__ import annotations
+
+import math
+
+import mujoco
+import numpy as np
+import pytest
+
+from jaxcloth import synthetic
+from jaxcloth.geometry import PerceptionParams, perceive
+from jaxcloth.policy import (
+    CELL,
+    GRIPPER_CLOSED,
+    HOME,
+    POSE_NAMES,
+    Planner,
+    PlannerParams,
+    add_cell,
+    plan_flattening,
+    plan_grasp,
+    select_pair,
+    seven_poses,
+    strategy_for_attempt,
+)
+from jaxcloth.policy.cell import MA1400_JOINTS, mount_transform
+
+SP = 0.002
+
+
+@pytest.fixture(scope="module")
+def planner():
+    return Planner()
+
+
+def _features(wrinkles, garment=(0.44, 0.34)):
+    z = synthetic.wrinkled_surface((200, 260), SP, wrinkles, garment=garment)
+    return perceive(synthetic.top_down_frame(z, SP), PerceptionParams())
+
+
+def test_one_table_generates_urdf_and_mujoco_with_the_same_kinematics(planner):
+    spec = mujoco.MjSpec()
+    add_cell(spec)
+    m = spec.compile()
+    d = mujoco.MjData(m)
+    rng = np.random.default_rng(0)
+    lim = np.array([[j.lower, j.upper] for j in MA1400_JOINTS])
+    for arm, off in (("r1", 0), ("r2", 6)):
+        q = rng.uniform(lim[:, 0], lim[:, 1], (5, 6))
+        T = planner.ik[arm].fk(q)
+        for qi, Ti in zip(q, T):
+            d.qpos[off : off + 6] = qi
+            mujoco.mj_kinematics(m, d)
+            site = m.site(f"{arm}_tcp").id
+            # pytorch-kinematics parses the URDF in float32: agreement to 1e-6
+            np.testing.assert_allclose(d.site_xpos[site], Ti[:3, 3], atol=1e-6)
+            np.testing.assert_allclose(d.site_xmat[site].reshape(3, 3), Ti[:3, :3], atol=1e-6)
+    # the arms' bases are 0.5 m apart and rolled outwards; reach 1.4345 m (spec 1434 mm)
+    b1, b2 = mount_transform("r1")[:3, 3], mount_transform("r2")[:3, 3]
+    assert np.linalg.norm(b1 - b2) == pytest.approx(0.5)
+    assert b1[0] < 0 < b2[0]  # the right arm is on world -x: the robot faces -y
+
+
+def test_straight_wrinkle_gives_perpendicular_pulls_and_contour_grasps():
+    wr = synthetic.Wrinkle(center=(0.02, 0.03), angle=0.0, height=0.01, width=0.04, length=0.2)
+    f = _features([wr])
+    p = plan_flattening(f)
+    assert bool(p.valid) and not bool(p.done)
+    pull = np.asarray(p.pull_direction)
+    assert abs(abs(pull[1]) - 1) < 1e-3 and abs(pull[0]) < 1e-3  # ±y (world)
+    starts = np.asarray(p.start_points)
+    # the garment's edge nearest to the wrinkle (wrinkle at image y = +3 cm, world y = -3 cm)
+    edge_y = -0.17
+    single = np.asarray(p.single_point)
+    assert single[1] == pytest.approx(edge_y, abs=0.01) and single[0] == pytest.approx(starts[1, 0], abs=0.01)
+    dual = np.asarray(p.dual_points)
+    np.testing.assert_allclose(dual[:, 1], edge_y, atol=0.01)
+    np.testing.assert_allclose(sorted(dual[:, 0]), sorted(starts[[0, 2], 0]), atol=0.01)
+    assert dual[0, 0] < dual[1, 0]  # row 0 for the right arm
+    assert float(p.distance) == pytest.approx(float(f.wrinkles.pull_distance[0]))
+    np.testing.assert_allclose(
+        np.asarray(p.single_grasp_direction)[:2], [0, 1], atol=0.05
+    )  # into the garment
+
+
+def test_diagonal_wrinkle_gives_45_degree_pulls():
+    wr = synthetic.Wrinkle(angle=math.radians(45), height=0.01, width=0.04, length=0.2)
+    p = plan_flattening(_features([wr]))
+    pull = np.asarray(p.pull_direction)
+    ang = math.degrees(math.atan2(pull[1], pull[0])) % 180
+    assert ang == pytest.approx(135.0, abs=3.0) or ang == pytest.approx(45.0, abs=3.0)
+
+
+def test_halted_perception_means_done_and_no_action(planner):
+    f = _features([])
+    p = plan_flattening(f)
+    assert bool(f.halt) and bool(p.done)
+    act = planner.plan(p)
+    assert act.mode[0] == 0 and not act.arms.any() and act.done[0]
+
+
+def test_seven_poses_geometry():
+    P = seven_poses(
+        np.array([0.0, -1.0, 0.705]), np.array([0.0, -1.0, 0.0]), np.array([0.0, 1.0, 0.0]), 0.05, 0.70
+    )
+    assert P.shape == (7, 4, 4) and len(POSE_NAMES) == 7
+    pos = P[:, :3, 3]
+    # plan, touch-table, grasping in the vertical plane through the grasp point along g (x = 0)
+    np.testing.assert_allclose(pos[:, 0], 0.0, atol=1e-12)
+    assert pos[0, 2] > pos[1, 2] and pos[1, 2] == pytest.approx(0.705)
+    assert pos[3, 1] - pos[2, 1] == pytest.approx(0.05) and pos[3, 2] > pos[2, 2]  # pulled and lifted
+    assert pos[4, 2] == pytest.approx(pos[2, 2])  # put on the table
+    assert list(GRIPPER_CLOSED) == [False, False, True, True, False, False, False]
+    R = P[2, :3, :3]
+    np.testing.assert_allclose(R.T @ R, np.eye(3), atol=1e-12)
+    assert R[2, 2] == pytest.approx(-math.sin(math.radians(45)))  # the tool points down 45°
+
+
+def test_ik_reaches_reachable_targets_and_rejects_unreachable(planner):
+    rng = np.random.default_rng(1)
+    lim = np.array([[j.lower, j.upper] for j in MA1400_JOINTS])
+    for arm in ("r1", "r2"):
+        ik = planner.ik[arm]
+        q = rng.uniform(lim[:, 0], lim[:, 1], (300, 6))
+        T = ik.fk(q)
+        qs, ok, pe, re = ik.solve(T)
+        assert ok.mean() >= 0.99
+        assert np.all(pe[ok] <= 1e-3) and np.all(re[ok] <= 0.01)
+        Tc = ik.fk(qs[ok])
+        np.testing.assert_allclose(Tc[:, :3, 3], T[ok, :3, 3], atol=1.01e-3)
+        far = T[:20].copy()
+        far[:, :3, 3] = mount_transform(arm)[:3, 3] + np.array([0.0, 0.0, 2.5])  # beyond 1.4345 m reach
+        assert not ik.solve(far)[1].any()
+
+
+def test_crossed_arms_are_not_planable(planner):
+    cx, cy = CELL.table_centre
+    # right arm grasps on the left and the left arm on the right: the arms cross
+    pts = np.array([[[cx + 0.12, cy + 0.1, 0.705], [cx - 0.12, cy + 0.1, 0.705]]])
+    dirs = np.zeros((1, 2, 3))
+    dirs[..., 1] = -1.0
+    pull = np.array([[0.0, 1.0, 0.0]])
+    P, _ = planner._poses(pts[:, 0], dirs[:, 0], pull, np.array([0.05]), np.zeros(1))
+    qr, okr = planner._ik_grasping("r1", P)
+    P2, _ = planner._poses(pts[:, 1], dirs[:, 1], pull, np.array([0.05]), np.zeros(1))
+    ql, okl = planner._ik_grasping("r2", P2)
+    assert okr.all() and okl.all()  # each alone is reachable
+    assert not planner.collision.path_free(qr[:, 0], ql[:, 0])[0]
+    # uncrossed, the same points are fine
+    ok, k, *_ = planner.plan_dual(pts[:, ::-1], dirs, pull, np.array([0.05]))
+    assert ok[0] and tuple(k[0]) == (0, 0)
+
+
+def test_algorithm2_takes_the_least_offset_planable_pair_when_the_ideal_collides(planner):
+    cx, cy = CELL.table_centre
+    pts = np.array([[[cx - 0.04, cy + 0.1, 0.705], [cx + 0.04, cy + 0.1, 0.705]]])  # grippers too close
+    dirs = np.zeros((1, 2, 3))
+    dirs[..., 1] = -1.0
+    pull = np.array([[0.0, 1.0, 0.0]])
+    dist = np.array([0.05])
+    ok, k, q, P, g = planner.plan_dual(pts, dirs, pull, dist)
+    assert ok[0] and tuple(k[0]) != (0, 0)
+    # brute force: every pair's planability, and the least error among the planable
+    ks = planner.offsets()
+    ang = ks * planner.params.d_interval
+    Pr, _ = planner._poses(pts[:, 0], dirs[:, 0], pull, dist, ang)
+    Pl, _ = planner._poses(pts[:, 1], dirs[:, 1], pull, dist, ang)
+    qr, okr = planner._ik_grasping("r1", Pr)
+    ql, okl = planner._ik_grasping("r2", Pl)
+    m = len(ks)
+    plan = np.zeros((m, m), bool)
+    for i in range(m):
+        for j in range(m):
+            if okr[0, i] and okl[0, j]:
+                plan[i, j] = planner.collision.path_free(qr[:, i], ql[:, j])[0]
+    c = m // 2
+    assert not plan[c, c]  # the ideal pair collides
+    err = (1 + np.abs(ks))[:, None] * (1 + np.abs(ks))[None, :]
+    best = np.min(np.where(plan, err, np.inf))
+    i, j = np.nonzero(ks == k[0, 0])[0][0], np.nonzero(ks == k[0, 1])[0][0]
+    assert plan[i, j] and err[i, j] == best
+
+
+def test_algorithm2_paper_rule_is_degenerate_and_behind_a_switch():
+    ks = np.arange(-6, 7)
+    c = 6
+    planable = np.zeros((1, 13, 13), bool)
+    planable[0, c + 1, c + 1] = True  # offsets (1, 1)
+    planable[0, c, c + 5] = True  # offsets (0, 5)
+    ok, i, j = select_pair(planable, ks, "offset")
+    assert ok[0] and (ks[i[0]], ks[j[0]]) == (1, 1)  # error 2·2 = 4 < 1·6
+    ok, i, j = select_pair(planable, ks, "paper")
+    assert ok[0] and (ks[i[0]], ks[j[0]]) == (0, 5)  # e_l·e_r = 0 whenever one offset is zero
+    planable[0, c, c] = True
+    assert tuple(ks[k[0]] for k in select_pair(planable, ks, "offset")[1:]) == (0, 0)  # ideal first
+    assert not select_pair(np.zeros((1, 13, 13), bool), ks)[0][0]
+    with pytest.raises(ValueError, match="error"):
+        Planner(params=PlannerParams(error="nonsense"))
+
+
+def test_fallback_uses_the_left_arm_for_a_leftward_pull(planner):
+    wr = synthetic.Wrinkle(angle=math.radians(90), height=0.01, width=0.04, length=0.2, center=(0.06, 0.0))
+    z = synthetic.wrinkled_surface((200, 260), SP, [wr], garment=(0.44, 0.34))
+    frame = synthetic.top_down_frame(z, SP)
+    import jax
+
+    # put the garment on the cell's table: shift the camera pose to the table centre
+    T = np.array(frame.T_world_cam)
+    T[:3, 3] += [CELL.table_centre[0], CELL.table_centre[1], CELL.table_top]
+    frame = type(frame)(frame.depth, frame.valid, frame.K, T.astype(np.float32))
+    f = perceive(frame, PerceptionParams())
+    p = jax.tree.map(lambda x: np.asarray(x)[None], plan_flattening(f))
+    assert np.asarray(p.pull_direction)[0, 0] > 0.9  # a vertical wrinkle right of centre: pull towards +x
+    assert int(p.single_arm[0]) == 1
+    act = planner.plan(p, arms="single")
+    assert act.mode[0] == 1 and act.arms[0].tolist() == [False, True]  # the left arm (r2)
+    # dual planning that cannot succeed falls back to one arm, the same left arm
+    bad = jax.tree.map(lambda x: x, p)
+    bad = type(p)(
+        **{**bad.__dict__, "dual_points": np.asarray(p.dual_points) + np.array([0, 3.0, 0])}
+    )  # out of reach
+    act = planner.plan(bad, arms="dual")
+    assert not act.dual_success[0] and act.mode[0] == 1 and act.arms[0].tolist() == [False, True]
+
+
+def test_grasp_strategies_alternate_and_try_candidates_in_order(planner):
+    import jax
+
+    wr = [
+        synthetic.Wrinkle(center=(-0.06, 0.0), angle=0.3, height=0.015, width=0.04, length=0.16),
+        synthetic.Wrinkle(center=(0.1, 0.02), angle=-1.0, height=0.006, width=0.04, length=0.14),
+    ]
+    z = synthetic.wrinkled_surface((200, 260), SP, wr, garment=(0.44, 0.34))
+    frame = synthetic.top_down_frame(z, SP)
+    T = np.array(frame.T_world_cam)
+    T[:3, 3] += [CELL.table_centre[0], CELL.table_centre[1], CELL.table_top]
+    frame = type(frame)(frame.depth, frame.valid, frame.K, T.astype(np.float32))
+    f = perceive(frame, PerceptionParams())
+    assert [strategy_for_attempt(i) for i in range(3)] == ["flatness", "height", "flatness"]
+    g0 = plan_grasp(planner, f.grasp, attempt=0)
+    g1 = plan_grasp(planner, f.grasp, attempt=1)
+    assert g0.ok and g1.ok and g0.strategy == "flatness" and g1.strategy == "height"
+    assert g0.candidate == int(np.asarray(f.grasp.by_flatness)[g0.tried - 1])
+    assert g1.candidate == int(np.asarray(f.grasp.by_height)[g1.tried - 1])
+    # before-grasp pose above the point along the normal, grasping pose at it
+    pt = np.asarray(f.grasp.point)[g1.candidate]
+    np.testing.assert_allclose(g1.poses[1, :3, 3], pt, atol=1e-9)
+    assert g1.poses[0, 2, 3] > g1.poses[1, 2, 3] + 0.05
+    assert jax.numpy.isfinite(g1.q).all()
+    assert np.all(np.abs(g1.q - HOME) < 2 * np.pi)
