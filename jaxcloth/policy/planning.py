@@ -318,7 +318,7 @@ class Planner:
         """
         ks = self.offsets()
         angles = ks * self.params.d_interval
-        n, m = len(points), len(ks)
+        n = len(points)
         poses, qs, oks, gs = [], [], [], []
         for a, arm in enumerate(ARMS):
             P, g = self._poses(points[:, a], directions[:, a], pull, distance, angles)
@@ -348,7 +348,7 @@ class Planner:
         """
         ks = self.offsets()
         angles = ks * self.params.d_interval
-        n, m = len(points), len(ks)
+        n = len(points)
         order = np.argsort(np.abs(ks), kind="stable")
         q_out = np.full((n, 6), np.nan)
         P_out = np.full((n, 7, 4, 4), np.nan)
