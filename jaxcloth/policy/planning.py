@@ -308,6 +308,10 @@ class Planner:
     def plan_dual(self, points, directions, pull, distance):
         """Algorithm 2 for ``n`` worlds.
 
+        The ideal pair is checked first for every world; only the worlds where it is not
+        planable explore all offset pairs (the paper's order: the exploration runs only when the
+        ideal directions fail).
+
         Args:
           points: ``(n, 2, 3)`` grasp points (row 0 right arm, row 1 left arm).
           directions: ``(n, 2, 3)`` ideal grasping directions.
@@ -316,7 +320,33 @@ class Planner:
         Returns:
           ``(success (n,), k (n, 2), q (n, 2, 6), poses (n, 2, 7, 4, 4), g (n, 2, 3))``.
         """
-        ks = self.offsets()
+        points, directions = np.asarray(points, float), np.asarray(directions, float)
+        pull, distance = np.asarray(pull, float), np.asarray(distance, float)
+        n = len(points)
+        success = np.zeros(n, bool)
+        k = np.zeros((n, 2), int)
+        q = np.full((n, 2, 6), np.nan)
+        P = np.full((n, 2, 7, 4, 4), np.nan)
+        g = np.full((n, 2, 3), np.nan)
+        # 1. the ideal directions
+        ideal = self._explore(points, directions, pull, distance, np.array([0]))
+        ok0 = ideal[0]
+        for dst, src in zip((q, P, g), ideal[2:]):
+            dst[ok0] = src[ok0]
+        success[ok0] = True
+        # 2. Algorithm 2's exploration where the ideal pair is not planable
+        rest = np.nonzero(~ok0)[0]
+        if len(rest):
+            ok, kk, qq, PP, gg = self._explore(
+                points[rest], directions[rest], pull[rest], distance[rest], self.offsets()
+            )
+            w = rest[ok]
+            success[w] = True
+            k[w], q[w], P[w], g[w] = kk[ok], qq[ok], PP[ok], gg[ok]
+        return success, k, q, P, g
+
+    def _explore(self, points, directions, pull, distance, ks):
+        """IK of every (arm, offset), path checks of every pair, and the selection."""
         angles = ks * self.params.d_interval
         n = len(points)
         poses, qs, oks, gs = [], [], [], []
@@ -327,18 +357,17 @@ class Planner:
             qs.append(q)
             oks.append(ok)
             gs.append(g)
-        # all pairs with both IK solutions: collision-free joint paths from home?
         pair_ok = oks[0][:, :, None] & oks[1][:, None, :]  # (n, m_r, m_l)
         w, i, j = np.nonzero(pair_ok)
         free = np.zeros_like(pair_ok)
         if len(w):
             free[w, i, j] = self.collision.path_free(qs[0][w, i], qs[1][w, j], self.params.path_points)
-        planable = pair_ok & free
-        success, bi, bj = select_pair(planable, ks, self.params.error)
+        success, bi, bj = select_pair(pair_ok & free, ks, self.params.error)
+        r = np.arange(n)
         k = np.stack([ks[bi], ks[bj]], 1)
-        q = np.stack([qs[0][np.arange(n), bi], qs[1][np.arange(n), bj]], 1)
-        P = np.stack([poses[0][np.arange(n), bi], poses[1][np.arange(n), bj]], 1)
-        g = np.stack([gs[0][np.arange(n), bi], gs[1][np.arange(n), bj]], 1)
+        q = np.stack([qs[0][r, bi], qs[1][r, bj]], 1)
+        P = np.stack([poses[0][r, bi], poses[1][r, bj]], 1)
+        g = np.stack([gs[0][r, bi], gs[1][r, bj]], 1)
         return success, k, q, P, g
 
     def plan_single(self, arm_index, points, directions, pull, distance):

@@ -1,0 +1,91 @@
+"""Benchmark dual-arm planning: Algorithm 2 over 13 × 13 direction pairs with 20 IK restarts.
+
+    python experiments/bench_planning.py [--worlds 32] [--json FILE]
+
+Each world is a random dual-arm flattening action on the CloPeMa front table (two grasp points
+6–30 cm apart, grasping directions and pulls towards and away from the robot). Per world: the
+grasping pose of each of 13 directions per arm is solved by IK (20 restarts, pytorch-kinematics,
+one torch thread) and every pair with two solutions is checked for collisions along the joint
+paths from home (12 points, MuJoCo). Prints seconds per world, the IK success rate and the
+dual-arm success rate; appends a JSON row with ``seconds_per_world`` and ``ik_success_rate``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from jaxcloth.policy import CELL, Planner, PlannerParams
+
+
+def random_actions(n, seed=0):
+    rng = np.random.default_rng(seed)
+    cx, cy = CELL.table_centre
+    centre = np.stack([cx + rng.uniform(-0.2, 0.2, n), cy + rng.uniform(-0.25, 0.25, n)], 1)
+    sep = rng.uniform(0.06, 0.30, n)
+    ang = rng.uniform(-0.5, 0.5, n)
+    along = np.stack([np.cos(ang), np.sin(ang)], 1)
+    pts = np.zeros((n, 2, 3))
+    pts[:, 0, :2] = centre - along * sep[:, None] / 2
+    pts[:, 1, :2] = centre + along * sep[:, None] / 2
+    pts[..., 2] = CELL.table_top + 0.005
+    away = rng.random(n) < 0.5  # pull towards the robot (+y) or away from it
+    pull = np.zeros((n, 3))
+    pull[:, 1] = np.where(away, -1.0, 1.0)
+    dirs = np.repeat(-pull[:, None], 2, 1)
+    return pts, dirs, pull, rng.uniform(0.01, 0.08, n)
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--worlds", type=int, default=32)
+    parser.add_argument("--restarts", type=int, default=20)
+    parser.add_argument("--json", type=Path, default=Path("results/bench_planning.jsonl"))
+    args = parser.parse_args(argv)
+    planner = Planner(params=PlannerParams(restarts=args.restarts, n_explore=6))
+    pts, dirs, pull, dist = random_actions(args.worlds)
+    planner.plan_dual(pts[:2], dirs[:2], pull[:2], dist[:2])  # warm-up
+    t0 = time.perf_counter()
+    ok, k, q, P, g = planner.plan_dual(pts, dirs, pull, dist)
+    wall = time.perf_counter() - t0
+    # IK success over all 13 directions of both arms (the problems Algorithm 2 solves)
+    ks = planner.offsets()
+    rates = []
+    for a, arm in enumerate(("r1", "r2")):
+        Pa, _ = planner._poses(pts[:, a], dirs[:, a], pull, dist, ks * planner.params.d_interval)
+        rates.append(planner._ik_grasping(arm, Pa)[1].mean())
+    ik_rate = float(np.mean(rates))
+    print(
+        f"Algorithm 2, {len(ks)}x{len(ks)} direction pairs, {args.restarts} IK restarts, {args.worlds} worlds"
+    )
+    print(
+        f"  {wall / args.worlds:.4f} s per world ({wall:.2f} s total); IK success {ik_rate:.3f}; "
+        f"dual-arm success {ok.mean():.3f}; ideal pair taken in {np.mean(np.all(k == 0, 1) & ok):.3f}"
+    )
+    record = {
+        "benchmark": "planning",
+        "time": time.strftime("%Y-%m-%dT%H:%M:%S"),
+        "machine": {"platform": platform.platform(), "cores": os.cpu_count()},
+        "worlds": args.worlds,
+        "directions_per_arm": int(len(ks)),
+        "restarts": args.restarts,
+        "seconds_per_world": wall / args.worlds,
+        "ik_success_rate": ik_rate,
+        "dual_arm_success_rate": float(ok.mean()),
+    }
+    args.json.parent.mkdir(parents=True, exist_ok=True)
+    with args.json.open("a") as f:
+        f.write(json.dumps(record) + "\n")
+    print(f"  appended a row to {args.json}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
