@@ -128,14 +128,21 @@ class DepthSensor:
         far = m.stat.extent * m.vis.map.zfar
         return np.where(depth < 0.99 * far, depth, np.inf)
 
-    def frames(self, sim, ids=None) -> DepthFrame:
-        """A batched :class:`DepthFrame` (leading axis = worlds) of worlds ``ids``."""
+    def frames(self, sim, ids=None, *, keys=None, frame_index=None) -> DepthFrame:
+        """A batched :class:`DepthFrame` (leading axis = worlds) of worlds ``ids``.
+
+        The noise of each image is drawn from ``(seed, key, frame)``: ``keys`` (one per world,
+        default the world index) and ``frame_index`` (default a call counter). Pass episode
+        seeds and iteration numbers to make every image depend on its episode alone.
+        """
         ids = np.arange(sim.nworld) if ids is None else np.asarray(ids, int)
+        keys = ids if keys is None else np.asarray(keys, int)
+        frame = self._frames if frame_index is None else int(frame_index)
         qpos = sim.qpos_rows(ids)
         depths, valids = [], []
-        for w, q in zip(ids, qpos):
+        for key, q in zip(keys, qpos):
             z = self.render_depth(q)
-            z, ok = self._sensor_model(z, int(w))
+            z, ok = self._sensor_model(z, int(key), frame)
             depths.append(np.where(ok, z, 0.0).astype(np.float32))
             valids.append(ok)
         self._frames += 1
@@ -147,12 +154,12 @@ class DepthSensor:
             T_world_cam=np.broadcast_to(self.T_world_cam.astype(np.float32), (n, 4, 4)).copy(),
         )
 
-    def _sensor_model(self, z: np.ndarray, world: int):
+    def _sensor_model(self, z: np.ndarray, key: int, frame: int):
         cfg = self.config
         ok = np.isfinite(z) & (z < cfg.max_range)
         if not cfg.noise:
             return np.where(ok, z, 0.0), ok
-        rng = np.random.default_rng([self.seed, world, self._frames])
+        rng = np.random.default_rng([self.seed, key, frame])
         zc = np.where(ok, z, 0.0)
         sigma = cfg.sigma_1m * zc**2
         white = rng.normal(size=z.shape) * math.sqrt(1 - cfg.correlated_fraction)

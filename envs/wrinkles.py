@@ -6,9 +6,11 @@
   preserved, so the garment's edges draw in), then settled. Height is the crest above the table
   top, width the ridge's footprint; the crest runs through ``center`` along ``angle`` (radians,
   counter-clockwise from world +x, in the table plane).
-* :func:`highly_wrinkled`: random lift-and-drop moves (grasp a random vertex, lift, carry, drop)
-  followed by pinch-and-push moves (grasp a vertex and push it along the table); use a scene with
-  self-collision (``selfcollide="auto"``). Every random choice comes from the given seeds.
+* :func:`highly_wrinkled`: random pinch-and-push moves (grasp a vertex, push it 4–10 cm along
+  the table towards the middle, in a random direction): wrinkles in many directions, as in the
+  paper's randomly wrinkled towels (coverage about 0.7); lift-and-drop moves (grasp, lift, carry,
+  drop) can be added but fold the cloth over itself, which no flattening pull undoes. Use a scene
+  with self-collision (``selfcollide="auto"``). Every random choice comes from the given seeds.
 """
 
 from __future__ import annotations
@@ -78,8 +80,8 @@ def highly_wrinkled(
     seeds,
     ids=None,
     *,
-    drops: int = 2,
-    pushes: int = 2,
+    drops: int = 0,
+    pushes: int = 5,
     settle_steps: int = 200,
     settle_speed: float = 0.05,
 ):
@@ -121,7 +123,7 @@ def highly_wrinkled(
             durations = np.array([0.0, 0.6, 0.4])
         else:  # pinch and push along the table towards the garment's centre (plus noise)
             to_c = centre - grab[:, :2]
-            dist = np.array([r.uniform(0.06, 0.15) for r in rngs])
+            dist = np.array([r.uniform(0.04, 0.10) for r in rngs])
             dirn = to_c / np.maximum(np.linalg.norm(to_c, axis=1, keepdims=True), 1e-6)
             dirn = dirn + np.array([r.normal(0, 0.3, 2) for r in rngs])
             dirn /= np.linalg.norm(dirn, axis=1, keepdims=True)

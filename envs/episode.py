@@ -1,0 +1,340 @@
+"""Closed-loop flattening episodes, B worlds at once, with resumable results.
+
+One iteration for every world still running:
+
+    sense (render depth) → perceive (jitted, one call for the batch) → plan_flattening →
+    planner (IK, collisions, Algorithm 2, single-arm fallback) → execute the action (grasp,
+    pull, put down, release, settle) → coverage, normalized improvement
+
+until perception halts (``flat``), the iteration cap is reached (``cap``) or the simulation goes
+unstable (``failed``). RNI, the paper's "required number of iterations", is the number of
+flattening actions executed before perception halted.
+
+Records are written as JSON lines (and CSV rows) the moment an episode ends; a run started
+again with the same output path skips the seeds that are already there, so an interrupted run
+resumes with nothing lost or duplicated. Every random choice is a function of the episode's seed
+(its crumpling, its sensor noise), so the same seed gives the same record whatever the batch and
+thread count.
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import json
+import math
+import os
+import time
+from pathlib import Path
+
+import numpy as np
+
+from envs.executor import Schedule, execute
+from envs.metrics import CoverageGrid, coverage, iou_with_flat, max_wrinkle_height, normalized_improvement
+from envs.registry import default_config, perception_params
+from envs.scene import build_scene
+from envs.sensors import IDEAL, DepthSensor, XtionConfig
+from envs.wrinkles import flat, highly_wrinkled, single_wrinkle
+
+__all__ = ["EpisodeConfig", "run_episodes", "read_records", "summarize", "RECORD_FIELDS"]
+
+RECORD_FIELDS = (
+    "seed", "garment", "sensor", "arms", "start", "rni", "halt_reason", "iterations", "dual_arm_iterations",
+    "dual_arm_success_rate", "initial_coverage", "final_coverage", "coverage", "normalized_improvement",
+    "final_iou", "final_max_wrinkle_height", "actions_to_092", "steps", "wall_time_s", "fail_reason",
+)
+
+
+@dataclasses.dataclass(frozen=True)
+class EpisodeConfig:
+    """What an episode is (SI units).
+
+    Attributes:
+      garment: registered garment.
+      sensor: ``"ideal"``, ``"xtion"`` or ``"stereo"``.
+      arms: ``"dual"`` (Algorithm 2, single-arm fallback) or ``"single"``.
+      start: ``"crumpled"`` (lift-and-drop and pinch-and-push), ``"single_wrinkle"`` or ``"flat"``.
+      wrinkle: ``(angle, height, width)`` of a single-wrinkle start (rad, m, m).
+      max_iterations: iteration cap (30).
+      resolution: garment resolution (25: 25 × 25 vertices).
+      pull_speed: m/s of the pulling move.
+      settle_steps: most settling steps after each action.
+      settle_speed: at-rest vertex speed, m/s.
+      perception: overrides of the sim's :class:`~jaxcloth.geometry.PerceptionParams`.
+      planner_error: Algorithm 2's error ("offset" or "paper").
+      crop: perceive a square of this many metres around the table centre (None: the whole image).
+    """
+
+    garment: str = "towel"
+    sensor: str = "ideal"
+    arms: str = "dual"
+    start: str = "crumpled"
+    wrinkle: tuple[float, float, float] = (0.0, 0.03, 0.08)
+    max_iterations: int = 30
+    resolution: int = 25
+    pull_speed: float = 0.5
+    settle_steps: int = 150
+    settle_speed: float = 0.02
+    perception: tuple = ()
+    planner_error: str = "offset"
+    crop: float | None = 0.8
+
+    def key(self) -> dict:
+        return {"garment": self.garment, "sensor": self.sensor, "arms": self.arms, "start": self.start}
+
+
+def read_records(path: str | os.PathLike) -> list[dict]:
+    """The records of a JSONL results file (empty if it does not exist); a torn last line (an
+    interrupted write) is ignored."""
+    path = Path(path)
+    if not path.exists():
+        return []
+    out = []
+    for line in path.read_text().splitlines():
+        line = line.strip()
+        if not line:
+            continue
+        try:
+            out.append(json.loads(line))
+        except json.JSONDecodeError:
+            continue
+    return out
+
+
+class _Writer:
+    def __init__(self, out_dir: Path | None):
+        self.out_dir = out_dir
+        if out_dir is None:
+            return
+        out_dir.mkdir(parents=True, exist_ok=True)
+        self.jsonl = out_dir / "episodes.jsonl"
+        self.csv = out_dir / "episodes.csv"
+        # drop a torn trailing line left by an interrupted run
+        if self.jsonl.exists():
+            good = [json.dumps(r) for r in read_records(self.jsonl)]
+            self.jsonl.write_text("".join(g + "\n" for g in good))
+
+    def write(self, rec: dict):
+        if self.out_dir is None:
+            return
+        with self.jsonl.open("a") as f:
+            f.write(json.dumps(rec) + "\n")
+            f.flush()
+            os.fsync(f.fileno())
+        new = not self.csv.exists()
+        with self.csv.open("a", newline="") as f:
+            w = csv.DictWriter(f, fieldnames=RECORD_FIELDS, extrasaction="ignore")
+            if new:
+                w.writeheader()
+            w.writerow({k: (json.dumps(v) if isinstance(v, list) else v) for k, v in rec.items()})
+
+
+def _sensor(scene, kind: str):
+    if kind == "ideal":
+        return DepthSensor(scene, IDEAL)
+    if kind == "xtion":
+        return DepthSensor(scene, XtionConfig())
+    if kind == "stereo":
+        from envs.stereo_sensor import StereoHeadSensor
+
+        return StereoHeadSensor(scene)
+    raise ValueError(f"sensor must be 'ideal', 'xtion' or 'stereo', got {kind!r}")
+
+
+def _schedule(act, n_rows, lift_time: float, speed: float) -> Schedule:
+    """The simulated part of the seven poses: grasp at 'grasping', pull, put down, release."""
+    pos = act.poses[..., :3, 3]  # (n, 2, 7, 3)
+    wp = pos[:, :, 2:6]  # grasping, pulling, put_on_table, free_garment
+    used = act.arms
+    wp = np.where(used[:, :, None, None], wp, np.nan)
+    pull_len = np.nan_to_num(np.linalg.norm(wp[:, :, 1] - wp[:, :, 0], axis=-1)).max(initial=0.0)
+    durations = np.array([0.0, max(0.1, pull_len / speed), lift_time, 0.0])
+    grasp_at = np.where(used, 0, -1)
+    release_at = np.where(used, 2, -1)
+    return Schedule(wp, durations, grasp_at, release_at)
+
+
+def run_episodes(
+    config: EpisodeConfig,
+    seeds,
+    *,
+    batch: int = 16,
+    threads: int | None = None,
+    out_dir: str | os.PathLike | None = None,
+    progress: bool = True,
+    planner=None,
+) -> list[dict]:
+    """Run one episode per seed, ``batch`` worlds at a time; returns the new records.
+
+    Args:
+      config: the :class:`EpisodeConfig`.
+      seeds: episode seeds.
+      batch: worlds simulated together.
+      threads: MuJoCo threads (default: all CPUs).
+      out_dir: write ``episodes.jsonl`` / ``episodes.csv`` there, and skip seeds already there.
+      progress: show a tqdm progress bar.
+      planner: a :class:`~jaxcloth.policy.Planner` to reuse (built if None).
+    """
+    import jax
+    from tqdm.auto import tqdm
+
+    from jaxcloth.geometry import default_grid_spacing, perceive_batch
+    from jaxcloth.policy import Planner, PlannerParams, plan_flattening
+
+    out_dir = Path(out_dir) if out_dir is not None else None
+    writer = _Writer(out_dir)
+    done_seeds = set()
+    if out_dir is not None:
+        key = config.key()
+        for r in read_records(writer.jsonl):
+            if all(r.get(k) == v for k, v in key.items()):
+                done_seeds.add(int(r["seed"]))
+    todo = [int(s) for s in seeds if int(s) not in done_seeds]
+    if not todo:
+        return []
+    scene_name = f"{config.garment}_crumpled" if config.start == "crumpled" else config.garment
+    scene = build_scene(dataclasses.replace(default_config(scene_name), resolution=config.resolution))
+    from envs.batch import make_simulator
+
+    sim = make_simulator(scene, min(batch, len(todo)), nthread=threads)
+    sensor = _sensor(scene, config.sensor)
+    grid = CoverageGrid(scene)
+    planner = planner or Planner(params=PlannerParams(error=config.planner_error))
+    # perception parameters: the sim's facets and noise, the known table, a fixed grid
+    probe = jax.tree.map(lambda x: x[0], sensor.frames(sim, [0]))
+    plane = (0.0, 0.0, 1.0, -scene.table_z)
+    spacing = tuple(round(s, 7) for s in default_grid_spacing(probe, np.asarray(plane, np.float32)))
+    shape = None
+    if config.crop:
+        side = int(round(config.crop / spacing[1]))
+        shape = (side, side)
+    params = perception_params(scene, config.sensor, spacing=spacing, shape=shape, **dict(config.perception))
+    records = []
+    bar = tqdm(total=len(todo), desc=f"{config.garment}/{config.arms}/{config.sensor}", disable=not progress)
+    for start in range(0, len(todo), sim.nworld):
+        chunk = todo[start : start + sim.nworld]
+        recs = _run_batch(config, chunk, sim, sensor, grid, planner, params, perceive_batch, plan_flattening, jax)
+        for r in recs:
+            writer.write(r)
+            records.append(r)
+            bar.update(1)
+    bar.close()
+    if hasattr(sensor, "close"):
+        sensor.close()
+    return records
+
+
+def _run_batch(config, seeds, sim, sensor, grid, planner, params, perceive_batch, plan_flattening, jax):
+    t0 = time.perf_counter()
+    n = len(seeds)
+    ids = np.arange(n)
+    scene = sim.scene
+    if config.start == "crumpled":
+        highly_wrinkled(sim, seeds=seeds, ids=ids)
+    elif config.start == "single_wrinkle":
+        a, h, w = config.wrinkle
+        single_wrinkle(sim, a, h, w, ids=ids)
+    elif config.start == "flat":
+        flat(sim, ids)
+    else:
+        raise ValueError(f"start must be 'crumpled', 'single_wrinkle' or 'flat', got {config.start!r}")
+    c0 = coverage(grid, sim.vertices(ids))
+    running = ~sim.failed[ids]
+    it = np.zeros(n, int)
+    reason = np.where(sim.failed[ids], "failed", "").astype(object)
+    cov_hist = [[] for _ in range(n)]
+    ni_hist = [[] for _ in range(n)]
+    dual_its = [[] for _ in range(n)]
+    acted = np.zeros(n, int)
+    while running.any():
+        frames = sensor.frames(sim, ids, keys=np.asarray(seeds), frame_index=int(it.max()))
+        feats = perceive_batch(frames, params)
+        plans = plan_flattening(feats)
+        plans_np = jax.tree.map(np.asarray, plans)
+        halt = np.asarray(plans_np.done) & running
+        for i in np.nonzero(halt)[0]:
+            reason[i] = "flat"
+        running &= ~halt
+        capped = running & (it >= config.max_iterations)
+        for i in np.nonzero(capped)[0]:
+            reason[i] = "cap"
+        running &= ~capped
+        act_ids = np.nonzero(running)[0]
+        if not len(act_ids):
+            break
+        sub = jax.tree.map(lambda x: x[act_ids], plans_np)
+        act = planner.plan(sub, arms=config.arms)
+        doing = act.mode > 0
+        if doing.any():
+            rows = act_ids[doing]
+            sub_act = dataclasses.replace(act, poses=act.poses[doing], arms=act.arms[doing])
+            sched = _schedule(sub_act, len(rows), 0.1, config.pull_speed)
+            execute(sim, sched, rows, settle_steps=config.settle_steps, settle_speed=config.settle_speed)
+        for r, i in enumerate(act_ids):
+            it[i] += 1
+            if act.mode[r] > 0:
+                acted[i] += 1
+            if act.dual_success[r]:
+                dual_its[i].append(int(it[i]))
+        cov = coverage(grid, sim.vertices(ids))
+        ni = normalized_improvement(cov, c0)
+        for i in act_ids:
+            cov_hist[i].append(round(float(cov[i]), 5))
+            ni_hist[i].append(round(float(ni[i]), 5))
+        failed = running & sim.failed[ids]
+        for i in np.nonzero(failed)[0]:
+            reason[i] = "failed"
+        running &= ~failed
+    wall = time.perf_counter() - t0
+    v = sim.vertices(ids)
+    cov = coverage(grid, v)
+    iou = iou_with_flat(grid, v)
+    mh = max_wrinkle_height(scene, v)
+    out = []
+    for i, seed in enumerate(seeds):
+        hist = cov_hist[i]
+        to92 = next((k + 1 for k, c in enumerate(hist) if c >= 0.92), 0 if c0[i] >= 0.92 else None)
+        iters = int(it[i])
+        out.append({
+            "seed": int(seed),
+            "garment": config.garment,
+            "sensor": config.sensor,
+            "arms": config.arms,
+            "start": config.start,
+            "rni": iters,
+            "halt_reason": str(reason[i] or "cap"),
+            "iterations": iters,
+            "dual_arm_iterations": dual_its[i],
+            "dual_arm_success_rate": (len(dual_its[i]) / iters) if (iters and config.arms == "dual") else None,
+            "initial_coverage": round(float(c0[i]), 5),
+            "final_coverage": round(float(cov[i]), 5),
+            "coverage": hist,
+            "normalized_improvement": ni_hist[i],
+            "final_iou": round(float(iou[i]), 5),
+            "final_max_wrinkle_height": round(float(mh[i]), 5),
+            "actions_to_092": to92,
+            "steps": int(sim.steps[i]),
+            "wall_time_s": round(wall / n, 3),
+            "fail_reason": sim.fail_reason[i] if reason[i] == "failed" else "",
+        })
+    return out
+
+
+def summarize(records: list[dict]) -> dict:
+    """Means over records: RNI (flat episodes, and all), coverage, dual-arm success, failures."""
+    if not records:
+        return {}
+    rni = np.array([r["rni"] for r in records], float)
+    flat_ = np.array([r["halt_reason"] == "flat" for r in records])
+    dual = [r["dual_arm_success_rate"] for r in records if r["dual_arm_success_rate"] is not None]
+    return {
+        "episodes": len(records),
+        "rni_mean": float(rni.mean()),
+        "rni_std": float(rni.std()),
+        "rni_mean_flat": float(rni[flat_].mean()) if flat_.any() else math.nan,
+        "halted_flat": float(flat_.mean()),
+        "final_coverage": float(np.mean([r["final_coverage"] for r in records])),
+        "initial_coverage": float(np.mean([r["initial_coverage"] for r in records])),
+        "dual_arm_success_rate": float(np.mean(dual)) if dual else math.nan,
+        "failed": int(sum(r["halt_reason"] == "failed" for r in records)),
+    }
