@@ -1,5 +1,13 @@
 """MuJoCo cloth scenes of the CloPeMa dual-arm cell: garments, initial states, batched stepping,
-action execution, simulated depth sensors and flattening metrics."""
+action execution, simulated depth sensors and flattening metrics.
+
+Off-screen rendering uses EGL unless ``MUJOCO_GL`` says otherwise (set before MuJoCo is imported).
+"""
+
+import os
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
 
 from envs.batch import MjxBatch, NativeBatch, make_simulator
 from envs.executor import Schedule, execute, pull_and_release

@@ -45,7 +45,9 @@ class SceneConfig:
       plasticity: plastic bending on (keeps wrinkles); off for MJX parity tests.
       timestep, iterations: solver settings (DESIGN §3: 5 ms, 50 CG iterations).
       air_drag: vertex damping per unit mass, 1/s (DESIGN §3: 4).
-      garment_pos: ``(x, y)`` of the garment's centre on the table, m.
+      garment_pos: ``(x, y)`` of the garment's centre on the table, m. Default: 0.1 m from the
+        table's centre towards the robot; the table's far quarter is beyond an MA1400's reach from
+        the cell's mounts (measured with the planner's IK: grasps at y < −1.35 m fail).
       garment_yaw: rotation of the garment on the table, rad.
       camera_size: ``(height, width)`` of the Xtion-like camera, pixels (Xtion: 480 × 640).
       camera_fovy: its vertical field of view, degrees (Xtion Pro: 45°).
@@ -61,7 +63,7 @@ class SceneConfig:
     timestep: float = 0.005
     iterations: int = 50
     air_drag: float = 0.0
-    garment_pos: tuple[float, float] = (0.0, -1.2)
+    garment_pos: tuple[float, float] = (0.0, -1.1)
     garment_yaw: float = 0.0
     camera_size: tuple[int, int] = (480, 640)
     camera_fovy: float = 45.0

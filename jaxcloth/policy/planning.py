@@ -224,6 +224,8 @@ class PlannerParams:
       n_explore: ``N_E``, explorations each way per arm (6: 13 directions per arm).
       error: ``"offset"`` (``e = 1 + |k|``, the default) or ``"paper"`` (``e = |k|``).
       path_points: collision checks along each joint path.
+      other_arm: single-arm fallback: where the arm the pull direction prefers cannot reach,
+        try the other arm (the paper names only the preferred arm; off reproduces that).
       restarts, iterations: IK settings.
       seed: IK restart seed.
       poses: :class:`PoseParams`.
@@ -233,6 +235,7 @@ class PlannerParams:
     n_explore: int = 6
     error: str = "offset"
     path_points: int = 12
+    other_arm: bool = True
     restarts: int = 20
     iterations: int = 30
     seed: int = 0
@@ -443,15 +446,23 @@ class Planner:
             out.poses[w], out.q_grasp[w], out.offsets[w], out.grasp_directions[w] = P[ok], q[ok], k[ok], g[ok]
             single = todo[~ok]
         if len(single):
-            arm = np.asarray(plan.single_arm).reshape(n)[single]
+            # the arm the pull direction prefers, then (where it cannot) the other one
+            arm = np.asarray(plan.single_arm).reshape(n)[single].astype(int)
             pts = np.asarray(plan.single_point, float).reshape(n, 3)[single]
             dirs = np.asarray(plan.single_grasp_direction, float).reshape(n, 3)[single]
-            ok, k, q, P, g = self.plan_single(arm, pts, dirs, pull[single], dist[single])
-            for r, world in enumerate(single):
-                if ok[r]:
-                    a = arm[r]
-                    out.mode[world] = 1
-                    out.arms[world, a] = True
-                    out.poses[world, a], out.q_grasp[world, a] = P[r], q[r]
-                    out.offsets[world, a], out.grasp_directions[world, a] = k[r], g[r]
+            tries = (arm, 1 - arm) if self.params.other_arm else (arm,)
+            left = np.ones(len(single), bool)
+            for choice in tries:
+                r = np.nonzero(left)[0]
+                if not len(r):
+                    break
+                ok, k, q, P, g = self.plan_single(choice[r], pts[r], dirs[r], pull[single[r]], dist[single[r]])
+                for j, world in enumerate(single[r]):
+                    if ok[j]:
+                        a = choice[r[j]]
+                        out.mode[world] = 1
+                        out.arms[world, a] = True
+                        out.poses[world, a], out.q_grasp[world, a] = P[j], q[j]
+                        out.offsets[world, a], out.grasp_directions[world, a] = k[j], g[j]
+                left[r[ok]] = False
         return out
