@@ -86,8 +86,12 @@ class _Common:
                 self.failed[w] = True
                 self.fail_reason[w] = why
 
-    def settle(self, max_steps: int, ids=None, *, speed: float = 0.02, chunk: int = 10, min_steps: int = 10):
+    def settle(self, max_steps: int, ids=None, *, speed: float = 0.05, chunk: int = 10, min_steps: int = 10):
         """Step until the cloth is at rest in each world (max vertex speed below ``speed`` m/s).
+
+        The default 5 cm/s sits above the contact jitter a resting crumpled 25 × 25 towel keeps at
+        a few vertices (1–5 cm/s, measured after pulls; 0.1–0.25 mm a step), which a lower
+        threshold would wait out to the step cap.
 
         Returns ``(nworld,)`` steps taken in this call (0 for worlds not in ``ids``).
         """
@@ -231,7 +235,8 @@ class NativeBatch(_Common):
             return
         t0 = self.time[ids].copy()
         try:
-            self.batch.step(ids, nstep=nstep)
+            # all worlds: let the pool schedule the whole batch (the ids path is for subsets)
+            self.batch.step(None if ids.size == self.nworld else ids, nstep=nstep)
         except self._mjb.SimulationError as e:
             for w in np.atleast_1d(e.ids):
                 self.failed[w] = True

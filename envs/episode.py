@@ -25,6 +25,7 @@ import json
 import math
 import os
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -36,12 +37,31 @@ from envs.scene import build_scene
 from envs.sensors import IDEAL, DepthSensor, XtionConfig
 from envs.wrinkles import flat, highly_wrinkled, single_wrinkle
 
-__all__ = ["EpisodeConfig", "run_episodes", "read_records", "summarize", "RECORD_FIELDS"]
+__all__ = ["EpisodeConfig", "run_episodes", "setup", "read_records", "summarize", "RECORD_FIELDS"]
 
 RECORD_FIELDS = (
-    "seed", "garment", "sensor", "arms", "start", "rni", "halt_reason", "iterations", "dual_arm_iterations",
-    "dual_arm_success_rate", "initial_coverage", "final_coverage", "coverage", "normalized_improvement",
-    "final_iou", "final_max_wrinkle_height", "actions_to_092", "steps", "wall_time_s", "fail_reason",
+    "seed",
+    "garment",
+    "sensor",
+    "arms",
+    "start",
+    "rni",
+    "halt_reason",
+    "iterations",
+    "dual_arm_iterations",
+    "dual_arm_success_rate",
+    "initial_coverage",
+    "final_coverage",
+    "coverage",
+    "normalized_improvement",
+    "final_iou",
+    "final_max_wrinkle_height",
+    "actions_to_092",
+    "steps",
+    "wall_time_s",
+    "fail_reason",
+    "sweep_param",
+    "sweep_value",
 )
 
 
@@ -53,8 +73,12 @@ class EpisodeConfig:
       garment: registered garment.
       sensor: ``"ideal"``, ``"xtion"`` or ``"stereo"``.
       arms: ``"dual"`` (Algorithm 2, single-arm fallback) or ``"single"``.
-      start: ``"crumpled"`` (lift-and-drop and pinch-and-push), ``"single_wrinkle"`` or ``"flat"``.
+      start: ``"crumpled"`` (lift-and-drop and pinch-and-push), ``"single_wrinkle"``, ``"flat"``,
+        or a callable ``start(sim, seeds (n,), ids (n,))`` that sets the initial states (recorded
+        under its ``__name__``).
       wrinkle: ``(angle, height, width)`` of a single-wrinkle start (rad, m, m).
+      wrinkle_jitter: repeats (seeds) of a single-wrinkle start differ as placements by hand do
+        (crest ±2 cm, height and width ×0.85–1.15, angle ±2°); off: every seed is the same.
       max_iterations: iteration cap (30).
       resolution: garment resolution (25: 25 × 25 vertices).
       pull_speed: m/s of the pulling move.
@@ -63,24 +87,62 @@ class EpisodeConfig:
       perception: overrides of the sim's :class:`~jaxcloth.geometry.PerceptionParams`.
       planner_error: Algorithm 2's error ("offset" or "paper").
       crop: perceive a square of this many metres around the table centre (None: the whole image).
+      sweep: name of a :class:`~jaxcloth.geometry.PerceptionParams` array leaf swept by
+        :func:`run_episodes`'s ``values`` (worlds with different values share one batch and one
+        compiled perception call).
     """
 
     garment: str = "towel"
     sensor: str = "ideal"
     arms: str = "dual"
-    start: str = "crumpled"
+    start: str | Callable = "crumpled"
     wrinkle: tuple[float, float, float] = (0.0, 0.03, 0.08)
+    wrinkle_jitter: bool = True
     max_iterations: int = 30
     resolution: int = 25
     pull_speed: float = 0.5
     settle_steps: int = 150
-    settle_speed: float = 0.02
+    settle_speed: float = 0.05
     perception: tuple = ()
     planner_error: str = "offset"
     crop: float | None = 0.8
+    sweep: str | None = None
+
+    def __post_init__(self):
+        from envs.garments import GARMENTS
+
+        if self.garment not in GARMENTS:
+            raise ValueError(f"unknown garment {self.garment!r}; registered: {sorted(GARMENTS)}")
+        if self.sensor not in ("ideal", "xtion", "stereo"):
+            raise ValueError(f"sensor must be 'ideal', 'xtion' or 'stereo', got {self.sensor!r}")
+        if self.arms not in ("dual", "single"):
+            raise ValueError(f"arms must be 'dual' or 'single', got {self.arms!r}")
+        if not callable(self.start) and self.start not in ("crumpled", "single_wrinkle", "flat"):
+            raise ValueError(
+                f"start must be 'crumpled', 'single_wrinkle', 'flat' or a callable, got {self.start!r}"
+            )
+        if self.sweep is not None:
+            from jaxcloth.geometry import PerceptionParams
+
+            if self.sweep not in PerceptionParams.sweep_names():
+                raise ValueError(
+                    f"cannot sweep {self.sweep!r}: not an array leaf of PerceptionParams "
+                    f"({', '.join(PerceptionParams.sweep_names())})"
+                )
+        if self.max_iterations < 1:
+            raise ValueError(f"max_iterations must be >= 1, got {self.max_iterations}")
+
+    @property
+    def start_name(self) -> str:
+        return self.start if isinstance(self.start, str) else getattr(self.start, "__name__", "custom")
 
     def key(self) -> dict:
-        return {"garment": self.garment, "sensor": self.sensor, "arms": self.arms, "start": self.start}
+        k = {"garment": self.garment, "sensor": self.sensor, "arms": self.arms, "start": self.start_name}
+        if self.start == "single_wrinkle":
+            k["wrinkle"] = [round(float(x), 6) for x in self.wrinkle]
+        if self.sweep:
+            k["sweep_param"] = self.sweep
+        return k
 
 
 def read_records(path: str | os.PathLike) -> list[dict]:
@@ -163,8 +225,10 @@ def run_episodes(
     out_dir: str | os.PathLike | None = None,
     progress: bool = True,
     planner=None,
+    values=None,
 ) -> list[dict]:
-    """Run one episode per seed, ``batch`` worlds at a time; returns the new records.
+    """Run one episode per seed (per seed and swept value), ``batch`` worlds at a time; returns
+    the new records.
 
     Args:
       config: the :class:`EpisodeConfig`.
@@ -174,46 +238,43 @@ def run_episodes(
       out_dir: write ``episodes.jsonl`` / ``episodes.csv`` there, and skip seeds already there.
       progress: show a tqdm progress bar.
       planner: a :class:`~jaxcloth.policy.Planner` to reuse (built if None).
+      values: with ``config.sweep``, the parameter values: every seed runs once per value and the
+        record carries ``sweep_param`` and ``sweep_value``.
     """
     import jax
     from tqdm.auto import tqdm
 
-    from jaxcloth.geometry import default_grid_spacing, perceive_batch
+    from jaxcloth.geometry import perceive_batch
     from jaxcloth.policy import Planner, PlannerParams, plan_flattening
 
     out_dir = Path(out_dir) if out_dir is not None else None
     writer = _Writer(out_dir)
-    done_seeds = set()
+    if (values is None) != (config.sweep is None):
+        raise ValueError("give config.sweep (a PerceptionParams leaf) and values together")
+    jobs = (
+        [(int(s), None) for s in seeds]
+        if values is None
+        else [(int(s), round(float(v), 9)) for v in values for s in seeds]
+    )
+    done = set()
     if out_dir is not None:
         key = config.key()
         for r in read_records(writer.jsonl):
             if all(r.get(k) == v for k, v in key.items()):
-                done_seeds.add(int(r["seed"]))
-    todo = [int(s) for s in seeds if int(s) not in done_seeds]
+                done.add((int(r["seed"]), r.get("sweep_value")))
+    todo = [j for j in jobs if j not in done]
     if not todo:
         return []
-    scene_name = f"{config.garment}_crumpled" if config.start == "crumpled" else config.garment
-    scene = build_scene(dataclasses.replace(default_config(scene_name), resolution=config.resolution))
-    from envs.batch import make_simulator
-
-    sim = make_simulator(scene, min(batch, len(todo)), nthread=threads)
-    sensor = _sensor(scene, config.sensor)
-    grid = CoverageGrid(scene)
+    sim, sensor, grid, params = setup(config, min(batch, len(todo)), threads)
     planner = planner or Planner(params=PlannerParams(error=config.planner_error))
-    # perception parameters: the sim's facets and noise, the known table, a fixed grid
-    probe = jax.tree.map(lambda x: x[0], sensor.frames(sim, [0]))
-    plane = (0.0, 0.0, 1.0, -scene.table_z)
-    spacing = tuple(round(s, 7) for s in default_grid_spacing(probe, np.asarray(plane, np.float32)))
-    shape = None
-    if config.crop:
-        side = int(round(config.crop / spacing[1]))
-        shape = (side, side)
-    params = perception_params(scene, config.sensor, spacing=spacing, shape=shape, **dict(config.perception))
     records = []
     bar = tqdm(total=len(todo), desc=f"{config.garment}/{config.arms}/{config.sensor}", disable=not progress)
     for start in range(0, len(todo), sim.nworld):
         chunk = todo[start : start + sim.nworld]
-        recs = _run_batch(config, chunk, sim, sensor, grid, planner, params, perceive_batch, plan_flattening, jax)
+        p = params
+        if config.sweep:
+            p = type(params).sweep(params, **{config.sweep: [v for _, v in chunk]})
+        recs = _run_batch(config, chunk, sim, sensor, grid, planner, p, perceive_batch, plan_flattening, jax)
         for r in recs:
             writer.write(r)
             records.append(r)
@@ -224,16 +285,74 @@ def run_episodes(
     return records
 
 
-def _run_batch(config, seeds, sim, sensor, grid, planner, params, perceive_batch, plan_flattening, jax):
+def setup(config: EpisodeConfig, nworld: int, threads: int | None = None):
+    """The simulator, sensor, coverage grid and perception parameters of ``config``.
+
+    Perception gets the sim's facet-spanning smoothing and sensor noise, the known table plane,
+    a fixed metric grid (the ideal frame's spacing) and, with ``config.crop``, a square crop of
+    the table (one static shape: one compile for every frame).
+
+    Returns ``(sim, sensor, grid, params)``.
+    """
+    import jax
+
+    from envs.batch import make_simulator
+    from jaxcloth.geometry import default_grid_spacing
+
+    scene_name = f"{config.garment}_crumpled" if config.start == "crumpled" else config.garment
+    scene = build_scene(dataclasses.replace(default_config(scene_name), resolution=config.resolution))
+    sim = make_simulator(scene, nworld, nthread=threads)
+    sensor = _sensor(scene, config.sensor)
+    grid = CoverageGrid(scene)
+    probe = jax.tree.map(lambda x: x[0], sensor.frames(sim, [0]))
+    plane = (0.0, 0.0, 1.0, -scene.table_z)
+    spacing = tuple(round(s, 7) for s in default_grid_spacing(probe, np.asarray(plane, np.float32)))
+    shape = None
+    if config.crop:
+        side = int(round(config.crop / spacing[1]))
+        shape = (side, side)
+    params = perception_params(scene, config.sensor, spacing=spacing, shape=shape, **dict(config.perception))
+    return sim, sensor, grid, params
+
+
+def _wrinkle_draws(config, seeds, scene):
+    """Per-seed repeats of the single-wrinkle start: the nominal wrinkle with its crest moved up
+    to ±2 cm, its height and width scaled by 0.85–1.15 and its angle turned by up to ±2°, as
+    repeated placements by hand would differ (seed 0 of the jitter stream is not special)."""
+    a0, h0, w0 = config.wrinkle
+    centre = scene.flat_positions[:, :2].mean(0)
+    out = []
+    for s in seeds:
+        rng = np.random.default_rng([int(s), 7])
+        if config.wrinkle_jitter:
+            out.append(
+                (
+                    a0 + math.radians(rng.uniform(-2, 2)),
+                    h0 * rng.uniform(0.85, 1.15),
+                    w0 * rng.uniform(0.85, 1.15),
+                    centre + rng.uniform(-0.02, 0.02, 2),
+                )
+            )
+        else:
+            out.append((a0, h0, w0, centre))
+    a, h, w, c = zip(*out)
+    return np.array(a), np.array(h), np.array(w), np.array(c)
+
+
+def _run_batch(config, jobs, sim, sensor, grid, planner, params, perceive_batch, plan_flattening, jax):
     t0 = time.perf_counter()
+    seeds = [s for s, _ in jobs]
     n = len(seeds)
     ids = np.arange(n)
     scene = sim.scene
-    if config.start == "crumpled":
+    sim.reset(ids)  # clears the previous batch's failure flags and step counts
+    if callable(config.start):
+        config.start(sim, np.asarray(seeds), ids)
+    elif config.start == "crumpled":
         highly_wrinkled(sim, seeds=seeds, ids=ids)
     elif config.start == "single_wrinkle":
-        a, h, w = config.wrinkle
-        single_wrinkle(sim, a, h, w, ids=ids)
+        a, h, w, c = _wrinkle_draws(config, seeds, scene)
+        single_wrinkle(sim, a, h, w, ids=ids, center=c)
     elif config.start == "flat":
         flat(sim, ids)
     else:
@@ -248,7 +367,7 @@ def _run_batch(config, seeds, sim, sensor, grid, planner, params, perceive_batch
     acted = np.zeros(n, int)
     while running.any():
         frames = sensor.frames(sim, ids, keys=np.asarray(seeds), frame_index=int(it.max()))
-        feats = perceive_batch(frames, params)
+        feats = perceive_batch(frames, params, per_frame=bool(config.sweep))
         plans = plan_flattening(feats)
         plans_np = jax.tree.map(np.asarray, plans)
         halt = np.asarray(plans_np.done) & running
@@ -262,7 +381,7 @@ def _run_batch(config, seeds, sim, sensor, grid, planner, params, perceive_batch
         act_ids = np.nonzero(running)[0]
         if not len(act_ids):
             break
-        sub = jax.tree.map(lambda x: x[act_ids], plans_np)
+        sub = jax.tree.map(lambda x, a=act_ids: x[a], plans_np)
         act = planner.plan(sub, arms=config.arms)
         doing = act.mode > 0
         if doing.any():
@@ -295,28 +414,36 @@ def _run_batch(config, seeds, sim, sensor, grid, planner, params, perceive_batch
         hist = cov_hist[i]
         to92 = next((k + 1 for k, c in enumerate(hist) if c >= 0.92), 0 if c0[i] >= 0.92 else None)
         iters = int(it[i])
-        out.append({
-            "seed": int(seed),
-            "garment": config.garment,
-            "sensor": config.sensor,
-            "arms": config.arms,
-            "start": config.start,
-            "rni": iters,
-            "halt_reason": str(reason[i] or "cap"),
-            "iterations": iters,
-            "dual_arm_iterations": dual_its[i],
-            "dual_arm_success_rate": (len(dual_its[i]) / iters) if (iters and config.arms == "dual") else None,
-            "initial_coverage": round(float(c0[i]), 5),
-            "final_coverage": round(float(cov[i]), 5),
-            "coverage": hist,
-            "normalized_improvement": ni_hist[i],
-            "final_iou": round(float(iou[i]), 5),
-            "final_max_wrinkle_height": round(float(mh[i]), 5),
-            "actions_to_092": to92,
-            "steps": int(sim.steps[i]),
-            "wall_time_s": round(wall / n, 3),
-            "fail_reason": sim.fail_reason[i] if reason[i] == "failed" else "",
-        })
+        out.append(
+            {
+                "seed": int(seed),
+                "garment": config.garment,
+                "sensor": config.sensor,
+                "arms": config.arms,
+                "start": config.start_name,
+                **({"wrinkle": config.key()["wrinkle"]} if config.start == "single_wrinkle" else {}),
+                "rni": iters,
+                "halt_reason": str(reason[i] or "cap"),
+                "iterations": iters,
+                "dual_arm_iterations": dual_its[i],
+                "dual_arm_success_rate": (len(dual_its[i]) / iters)
+                if (iters and config.arms == "dual")
+                else None,
+                "initial_coverage": round(float(c0[i]), 5),
+                "final_coverage": round(float(cov[i]), 5),
+                "coverage": hist,
+                "normalized_improvement": ni_hist[i],
+                "final_iou": round(float(iou[i]), 5),
+                "final_max_wrinkle_height": round(float(mh[i]), 5),
+                "actions_to_092": to92,
+                "steps": int(sim.steps[i]),
+                "wall_time_s": round(wall / n, 3),
+                "fail_reason": sim.fail_reason[i] if reason[i] == "failed" else "",
+            }
+        )
+        if config.sweep:
+            out[-1]["sweep_param"] = config.sweep
+            out[-1]["sweep_value"] = jobs[i][1]
     return out
 
 

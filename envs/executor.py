@@ -77,7 +77,7 @@ def execute(
     *,
     grasp_radius: float = 0.03,
     settle_steps: int = 0,
-    settle_speed: float = 0.02,
+    settle_speed: float = 0.05,
 ) -> dict:
     """Run ``schedule`` in worlds ``ids`` of ``sim``.
 
@@ -133,7 +133,7 @@ def pull_and_release(
     lift_time: float = 0.1,
     grasp_radius: float = 0.03,
     settle_steps: int = 200,
-    settle_speed: float = 0.02,
+    settle_speed: float = 0.05,
 ) -> dict:
     """Grasp, lift, pull along the table, lower, release and settle.
 

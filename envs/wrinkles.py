@@ -41,37 +41,42 @@ def ridge_profile(height: float, width: float, n: int = 2001):
     return s, z, arc
 
 
-def single_wrinkle(
-    sim, angle: float, height: float, width: float, ids=None, *, center=None, settle_steps: int = 110
-):
+def single_wrinkle(sim, angle, height, width, ids=None, *, center=None, settle_steps: int = 110):
     """Place one wrinkle exactly, then settle (DESIGN §3: 50–110 steps).
 
     Args:
-      sim: a simulator; angle: crest direction, rad (world xy, from +x); height: crest height
-        above the table top, m; width: footprint width, m; ids: worlds.
-      center: ``(x, y)`` of a point on the crest (default the garment's centre).
+      sim: a simulator.
+      angle: crest direction, rad (world xy, from +x); a float or ``(n,)``, one per world.
+      height: crest height above the table top, m; a float or ``(n,)``.
+      width: footprint width, m; a float or ``(n,)``.
+      ids: ``(n,)`` worlds.
+      center: ``(x, y)`` of a point on the crest, or ``(n, 2)`` (default the garment's centre).
       settle_steps: maximum settling steps.
     """
     ids = np.arange(sim.nworld) if ids is None else np.asarray(ids, int)
-    if not (height > 0 and width > 0):
+    n = len(ids)
+    angle, height, width = (np.broadcast_to(np.asarray(x, float), (n,)) for x in (angle, height, width))
+    if not (np.all(height > 0) and np.all(width > 0)):
         raise ValueError(f"height and width must be positive metres, got {height}, {width}")
-    sim.reset(ids)
     sc = sim.scene
-    p = sc.flat_positions.copy()
-    c = p[:, :2].mean(0) if center is None else np.asarray(center, float)
-    across = np.array([-np.sin(angle), np.cos(angle)])
-    sm = (p[:, :2] - c) @ across  # material coordinate across the crest
-    s_tab, z_tab, arc_tab = ridge_profile(height, width)
-    a_half = arc_tab[-1]
-    mag = np.abs(sm)
-    inside = mag <= a_half
-    s_new = np.where(inside, np.interp(mag, arc_tab, s_tab), width / 2 + (mag - a_half))
-    z_new = np.where(inside, np.interp(s_new, s_tab, z_tab), 0.0)
-    s_new = np.sign(sm) * s_new
-    q = p.copy()
-    q[:, :2] += (s_new - sm)[:, None] * across
-    q[:, 2] = sc.rest_z + z_new + 0.0005
-    sim.set_vertices(np.broadcast_to(q, (len(ids),) + q.shape), ids)
+    p = sc.flat_positions
+    c = np.broadcast_to(p[:, :2].mean(0) if center is None else np.asarray(center, float), (n, 2))
+    sim.reset(ids)
+    q = np.empty((n,) + p.shape)
+    for i in range(n):
+        across = np.array([-np.sin(angle[i]), np.cos(angle[i])])
+        sm = (p[:, :2] - c[i]) @ across  # material coordinate across the crest
+        s_tab, z_tab, arc_tab = ridge_profile(height[i], width[i])
+        a_half = arc_tab[-1]
+        mag = np.abs(sm)
+        inside = mag <= a_half
+        s_new = np.where(inside, np.interp(mag, arc_tab, s_tab), width[i] / 2 + (mag - a_half))
+        z_new = np.where(inside, np.interp(s_new, s_tab, z_tab), 0.0)
+        s_new = np.sign(sm) * s_new
+        q[i] = p
+        q[i, :, :2] += (s_new - sm)[:, None] * across
+        q[i, :, 2] = sc.rest_z + z_new + 0.0005
+    sim.set_vertices(q, ids)
     sim.settle(settle_steps, ids)
 
 

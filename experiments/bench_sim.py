@@ -6,7 +6,7 @@
   and of raw ``mujoco.batch.Batch.step`` for the same steps, at B = 16 and 64, for 15 × 15 and
   25 × 25 towels; their ratio is ``native_over_raw``;
 * MJX (``impl="warp"``) world-steps/s on the 15 × 15 towel at B = 16;
-* one episode batch: crumple (lift-and-drop and pinch-and-push, self-collision on) + 5 pulls, each
+* one episode batch: crumple (lift-and-drop and pinch-and-push, self-collision on) + 10 pulls, each
   with a render of the ideal depth, on 25 × 25 towels → steps per episode and episodes/hour.
 
 ``--quick`` shortens every measurement (for a smoke run). Appends one JSON row.
@@ -17,6 +17,8 @@ from __future__ import annotations
 import argparse
 import json
 import os
+
+os.environ.setdefault("MUJOCO_GL", "egl")  # before MuJoCo is imported
 import platform
 import sys
 import time
@@ -29,14 +31,15 @@ import numpy as np
 from envs import IDEAL, DepthSensor, highly_wrinkled, make_scene, make_simulator, pull_and_release
 
 
-def bench_stepping(resolution, nworld, nstep, threads, chunk=10, rounds=3):
+def bench_stepping(resolution, nworld, nstep, threads, chunk=10, rounds=4):
     """Best-of-``rounds`` world-steps/s of envs and of raw mujoco.batch, measured alternately."""
     scene = make_scene("towel", resolution=resolution)
     sim = make_simulator(scene, nworld, nthread=threads)
     sim.reset()
     sim.step(5)
     raw = mjb.Batch(scene.model, nsim=nworld, nthread=threads)
-    raw.step(nstep=5)
+    for f in sim._fields:  # the same state, so both step the same contacts
+        raw.bind(f)[:] = sim._views[f]
     ours, rawr = 0.0, 0.0
     for _ in range(rounds):
         t0 = time.perf_counter()
@@ -60,7 +63,7 @@ def bench_mjx(nworld, nstep):
     return nworld * nstep / (time.perf_counter() - t0)
 
 
-def bench_episode(nworld, threads, pulls=5, seed=0):
+def bench_episode(nworld, threads, pulls=10, seed=0):
     """Crumple + ``pulls`` random edge pulls with a render before each, on 25 × 25 towels."""
     scene = make_scene("towel_crumpled")
     sim = make_simulator(scene, nworld, nthread=threads)
@@ -69,6 +72,7 @@ def bench_episode(nworld, threads, pulls=5, seed=0):
     t0 = time.perf_counter()
     steps = highly_wrinkled(sim, seeds=np.arange(nworld) + seed).astype(np.int64)
     render_s = 0.0
+    steps_per_action = [steps.mean()]
     for _ in range(pulls):
         tr = time.perf_counter()
         sensor.frames(sim)
@@ -85,10 +89,14 @@ def bench_episode(nworld, threads, pulls=5, seed=0):
         pull = np.zeros((nworld, 2, 3))
         pull[:, 0, :2] = 0.08 * d
         steps += pull_and_release(sim, grasp, pull, settle_steps=150)["steps"]
+        steps_per_action.append(steps.mean())
     wall = time.perf_counter() - t0
     sensor.close()
     return {
         "episode_steps": float(steps.mean()),
+        "crumple_steps": float(steps_per_action[0]),
+        "steps_per_action": float(np.mean(np.diff(steps_per_action))),
+        "actions": pulls,
         "episode_wall_s": wall,
         "render_s": render_s,
         "episodes_per_hour": nworld * 3600.0 / wall,
@@ -102,7 +110,7 @@ def main(argv=None) -> int:
     parser.add_argument("--threads", type=int, default=os.cpu_count())
     parser.add_argument("--json", type=Path, default=Path("results/bench_sim.jsonl"))
     args = parser.parse_args(argv)
-    nstep = 20 if args.quick else 60
+    nstep = 20 if args.quick else 200
     rows = []
     print(f"cloth stepping, {args.threads} threads, MuJoCo {mujoco.__version__}")
     for res in (15, 25):
@@ -123,10 +131,11 @@ def main(argv=None) -> int:
             )
     mjx_rate = bench_mjx(16, 5 if args.quick else 20)
     print(f"  mjx (warp, CPU) towel 15x15, B=16: {mjx_rate:8.1f} world-steps/s")
-    ep = bench_episode(4 if args.quick else 16, args.threads, pulls=2 if args.quick else 5)
+    ep = bench_episode(4 if args.quick else 16, args.threads, pulls=2 if args.quick else 10)
     print(
         f"  episode (crumple + pulls + renders, 25x25, B={4 if args.quick else 16}): "
-        f"{ep['episode_steps']:.0f} steps, {ep['episode_wall_s']:.1f} s wall, "
+        f"{ep['episode_steps']:.0f} steps (crumple {ep['crumple_steps']:.0f}, "
+        f"{ep['steps_per_action']:.0f} per action), {ep['episode_wall_s']:.1f} s wall, "
         f"renders {ep['render_s']:.1f} s -> {ep['episodes_per_hour']:.0f} episodes/hour"
     )
     main_row = next(r for r in rows if r["resolution"] == 25 and r["nworld"] == 64)

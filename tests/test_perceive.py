@@ -251,6 +251,24 @@ def test_vmap_over_frames_equals_a_loop():
         assert bool(fb.halt[i]) == bool(fi.halt)
 
 
+def test_per_frame_parameters_in_one_batch_equal_separate_calls():
+    frames = _small_frames()
+    batch = jax.tree.map(lambda *x: jnp.stack(x), *frames)
+    values = [0.9, 1.5][: len(frames)] + [1.1] * (len(frames) - 2)
+    params = PerceptionParams.sweep(SMALL, coeff_spring=values)
+    fb = perceive_batch(batch, params, per_frame=True)
+    for i, fr in enumerate(frames):
+        fi = perceive(fr, SMALL.replace(coeff_spring=values[i]))
+        np.testing.assert_allclose(
+            np.asarray(fb.wrinkles.pull_distance[i]),
+            np.asarray(fi.wrinkles.pull_distance),
+            rtol=2e-4,
+            atol=1e-9,
+        )
+    with pytest.raises(ValueError, match="per_frame"):
+        perceive_batch(batch, PerceptionParams.sweep(SMALL, coeff_spring=values + [1.0]), per_frame=True)
+
+
 def test_vmapped_parameter_sweep_equals_separate_calls():
     frame = _small_frames()[0]
     values = [0.9, 1.1, 1.5]

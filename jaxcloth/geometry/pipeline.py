@@ -137,6 +137,11 @@ class PerceptionParams:
         return dataclasses.replace(self, **changes)
 
     @classmethod
+    def sweep_names(cls) -> tuple[str, ...]:
+        """The fields that are array leaves (sweepable without recompiling)."""
+        return tuple(f.name for f in dataclasses.fields(cls) if not f.metadata.get("static"))
+
+    @classmethod
     def sweep(cls, base: PerceptionParams | None = None, **values) -> PerceptionParams:
         """Params whose named leaves are stacked 1-D arrays (same length) and the rest broadcast.
 
@@ -533,21 +538,44 @@ def perceive(frame: DepthFrame, params: PerceptionParams | None = None) -> Featu
     return _perceive_jit(frame, params, spacing)
 
 
-@functools.partial(jax.jit, static_argnames=("spacing",))
-def _perceive_map(frames: DepthFrame, params: PerceptionParams, spacing) -> Features:
+@functools.partial(jax.jit, static_argnames=("spacing", "per_frame"))
+def _perceive_map(frames: DepthFrame, params: PerceptionParams, spacing, per_frame: bool) -> Features:
+    if per_frame:
+        return jax.lax.map(
+            lambda a: _perceive_heights(_height_map(a[0], a[1], spacing), a[1]), (frames, params)
+        )
     return jax.lax.map(lambda fr: _perceive_heights(_height_map(fr, params, spacing), params), frames)
 
 
-def perceive_batch(frames: DepthFrame, params: PerceptionParams | None = None) -> Features:
+def perceive_batch(
+    frames: DepthFrame, params: PerceptionParams | None = None, *, per_frame: bool = False
+) -> Features:
     """``perceive`` over a batch of frames with leading axis B (needs ``params.spacing``).
 
     One compiled call that loops over the frames (``lax.map``): on a CPU this is faster than
     ``jax.vmap(perceive, in_axes=(0, None))`` (which also works and gives the same result),
     because data-dependent shortcuts (no hole to fill, no wrinkle to split, searches that end
     early) stay shortcuts per frame instead of running for the whole batch.
+
+    Args:
+      frames: a :class:`DepthFrame` batch, leading axis B.
+      params: shared parameters, or with ``per_frame`` one value per frame in every array leaf
+        (leading axis B, e.g. from :meth:`PerceptionParams.sweep`): frame ``i`` is perceived with
+        parameter row ``i``, in the same compiled call.
     """
     params = PerceptionParams() if params is None else params
     if params.spacing is None:
         raise ValueError("perceive_batch needs params.spacing (the grid spacing, metres)")
+    if per_frame:
+        b = frames.depth.shape[0]
+        for name, leaf in _array_leaves(params).items():
+            if jnp.shape(leaf)[:1] != (b,):
+                raise ValueError(f"per_frame params: leaf {name!r} has shape {jnp.shape(leaf)}, needs ({b},)")
     spacing = params.spacing if np.isscalar(params.spacing) else tuple(float(s) for s in params.spacing)
-    return _perceive_map(frames, params, spacing)
+    return _perceive_map(frames, params, spacing, per_frame)
+
+
+def _array_leaves(params: PerceptionParams) -> dict:
+    return {
+        f.name: getattr(params, f.name) for f in dataclasses.fields(params) if not f.metadata.get("static")
+    }

@@ -456,7 +456,9 @@ class Planner:
                 r = np.nonzero(left)[0]
                 if not len(r):
                     break
-                ok, k, q, P, g = self.plan_single(choice[r], pts[r], dirs[r], pull[single[r]], dist[single[r]])
+                ok, k, q, P, g = self.plan_single(
+                    choice[r], pts[r], dirs[r], pull[single[r]], dist[single[r]]
+                )
                 for j, world in enumerate(single[r]):
                     if ok[j]:
                         a = choice[r[j]]

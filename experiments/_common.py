@@ -1,0 +1,115 @@
+"""Shared parts of the experiment scripts: arguments, running (resumable), tables, figures."""
+
+from __future__ import annotations
+
+import argparse
+import math
+import os
+from pathlib import Path
+
+os.environ.setdefault("MUJOCO_GL", "egl")  # before MuJoCo is imported
+
+import numpy as np  # noqa: E402
+
+from envs.episode import EpisodeConfig, read_records, run_episodes, summarize  # noqa: E402
+
+
+def parser(doc: str, episodes: int, out: str) -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(description=doc.splitlines()[0])
+    p.add_argument("--episodes", type=int, default=episodes, help=f"episodes per condition ({episodes})")
+    p.add_argument("--seed", type=int, default=0, help="first seed (seeds S, S+1, ...)")
+    p.add_argument("--threads", type=int, default=None, help="MuJoCo threads (default: all CPUs)")
+    p.add_argument("--batch", type=int, default=16, help="worlds simulated together")
+    p.add_argument("--out", type=Path, default=Path(out), help="output folder (resumes there)")
+    p.add_argument("--max-iterations", type=int, default=30, help="iteration cap")
+    p.add_argument("--resolution", type=int, default=25, help="garment vertices per side")
+    return p
+
+
+def run(config: EpisodeConfig, args, planner=None, seeds=None) -> list[dict]:
+    """Run (or resume) one condition; returns all its records for these seeds."""
+    seeds = list(range(args.seed, args.seed + args.episodes)) if seeds is None else list(seeds)
+    run_episodes(config, seeds, batch=args.batch, threads=args.threads, out_dir=args.out, planner=planner)
+    key = config.key()
+    want = set(seeds)
+    return [
+        r
+        for r in read_records(args.out / "episodes.jsonl")
+        if all(r.get(k) == v for k, v in key.items()) and r["seed"] in want and "sweep_value" not in r
+    ]
+
+
+def fmt(x, spec=".2f", pct=False) -> str:
+    if x is None or (isinstance(x, float) and math.isnan(x)):
+        return "—"
+    return f"{100 * x:{spec}} %" if pct else f"{x:{spec}}"
+
+
+def print_table(title: str, header: list[str], rows: list[list[str]]) -> str:
+    widths = [max(len(h), *(len(r[i]) for r in rows)) for i, h in enumerate(header)]
+    lines = [title, "  ".join(h.ljust(w) for h, w in zip(header, widths))]
+    lines.append("  ".join("-" * w for w in widths))
+    lines += ["  ".join(c.ljust(w) for c, w in zip(r, widths)) for r in rows]
+    text = "\n".join(lines)
+    print(text)
+    return text
+
+
+def summary_row(label: str, recs: list[dict], paper_rni=None, paper_dual=None) -> list[str]:
+    s = summarize(recs)
+    return [
+        label,
+        str(s.get("episodes", 0)),
+        f"{fmt(s.get('rni_mean'))} ± {fmt(s.get('rni_std'))}",
+        fmt(paper_rni, ".1f") if paper_rni is not None else "—",
+        fmt(s.get("dual_arm_success_rate"), ".1f", pct=True),
+        fmt(paper_dual, ".1f", pct=True) if paper_dual is not None else "—",
+        fmt(s.get("halted_flat"), ".0f", pct=True),
+        f"{fmt(s.get('initial_coverage'), '.3f')} → {fmt(s.get('final_coverage'), '.3f')}",
+        str(s.get("failed", 0)),
+    ]
+
+
+SUMMARY_HEADER = [
+    "condition",
+    "episodes",
+    "RNI (ours)",
+    "RNI (paper)",
+    "dual-arm success",
+    "(paper)",
+    "halted flat",
+    "coverage start → end",
+    "failed",
+]
+
+
+def plot_conditions(groups: dict[str, list[dict]], path: Path, title: str) -> None:
+    """Left: RNI per condition (mean ± s.d., points per episode); right: mean coverage per
+    iteration (an episode that halted keeps its last coverage)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, (a, b) = plt.subplots(1, 2, figsize=(10, 4))
+    names = list(groups)
+    rng = np.random.default_rng(0)
+    for i, n in enumerate(names):
+        rni = np.array([r["rni"] for r in groups[n]], float)
+        if not len(rni):
+            continue
+        a.bar(i, rni.mean(), yerr=rni.std(), color="tab:blue", alpha=0.6, capsize=4)
+        a.scatter(i + rng.uniform(-0.2, 0.2, len(rni)), rni, s=8, color="k", zorder=3)
+        cov = [[r["initial_coverage"]] + list(r["coverage"]) for r in groups[n]]
+        m = max(len(c) for c in cov)
+        padded = np.array([c + [c[-1]] * (m - len(c)) for c in cov])
+        b.plot(np.arange(m), padded.mean(0), marker=".", label=n)
+    a.set_xticks(range(len(names)), names, rotation=20, ha="right")
+    a.set_ylabel("RNI (iterations to halt)")
+    b.set_xlabel("iteration")
+    b.set_ylabel("mean coverage")
+    b.legend(fontsize=8)
+    fig.suptitle(title)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)

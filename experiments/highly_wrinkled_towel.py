@@ -1,0 +1,70 @@
+"""The paper's highly wrinkled towel experiment: dual vs single arm × sensor, RNI and dual-arm
+planning success. Paper (Table: RNI in highly wrinkled experiments, 10 towels per group):
+stereo head dual 4.7 (65.9 % dual-arm success) / single 8.6; Xtion dual 9.5 (46.3 %) / single 13.1.
+
+    python experiments/highly_wrinkled_towel.py [--episodes 10] [--seed 0] [--threads N] [--out DIR]
+        [--sensors ideal,xtion]
+
+The stereo-head sensor comes with the stereo issue; until then the conditions are ideal depth and
+the Xtion model. Writes DIR/episodes.jsonl (resumes), DIR/table.txt, DIR/highly_wrinkled.png.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+
+from _common import SUMMARY_HEADER, parser, plot_conditions, print_table, run, summary_row
+
+from envs.episode import EpisodeConfig, summarize
+
+PAPER = {  # (sensor, arms): (RNI, dual-arm success)
+    ("stereo", "dual"): (4.7, 0.659),
+    ("stereo", "single"): (8.6, None),
+    ("xtion", "dual"): (9.5, 0.463),
+    ("xtion", "single"): (13.1, None),
+}
+
+
+def main(argv=None) -> int:
+    p = parser(__doc__, episodes=10, out="results/highly_wrinkled")
+    p.add_argument("--sensors", default="ideal,xtion", help="comma-separated: ideal, xtion, stereo")
+    args = p.parse_args(argv)
+    from jaxcloth.policy import Planner
+
+    planner = Planner()
+    groups, rows = {}, []
+    for sensor in args.sensors.split(","):
+        for arms in ("dual", "single"):
+            cfg = EpisodeConfig(
+                garment="towel",
+                sensor=sensor,
+                arms=arms,
+                start="crumpled",
+                resolution=args.resolution,
+                max_iterations=args.max_iterations,
+            )
+            recs = run(cfg, args, planner)
+            groups[f"{arms}/{sensor}"] = recs
+            rni, dual = PAPER.get((sensor, arms), (None, None))
+            rows.append(
+                summary_row(
+                    f"{arms} arm, {sensor}", recs, paper_rni=rni, paper_dual=dual if arms == "dual" else None
+                )
+            )
+    text = print_table("Highly wrinkled towel (paper: stereo head / Xtion)", SUMMARY_HEADER, rows)
+    args.out.mkdir(parents=True, exist_ok=True)
+    (args.out / "table.txt").write_text(text + "\n")
+    (args.out / "summary.json").write_text(
+        json.dumps(
+            {k: summarize(v) for k, v in groups.items()}
+            | {"paper": {f"{a}/{s}": v for (s, a), v in PAPER.items()}},
+            indent=2,
+        )
+    )
+    plot_conditions(groups, args.out / "highly_wrinkled.png", "highly wrinkled towel")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,62 @@
+"""Sweep the flattening system's thresholds over crumpled-towel episodes: Coeff_spring, the
+halting threshold, the Mahalanobis threshold and the curvature thresholds (ridge k_max, plane).
+
+    python experiments/sweep.py [--episodes 40] [--seed 0] [--threads N] [--out DIR]
+        [--params coeff_spring,halt_distance,mahalanobis_threshold,min_k_max,plane_eps]
+
+``--episodes`` is per value: 5 parameters × 5 values × 40 seeds = 1,000 episodes. Every seed
+runs once per value (the same crumpled starts for every value: paired comparisons). Worlds with
+different values share a batch and one compiled perception call (``perceive_batch`` with one
+parameter row per world). Writes DIR/episodes.jsonl as episodes finish (resumes),
+DIR/sweep_<param>.json, DIR/sweep.png and prints the table per parameter with the best value.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+
+from _common import fmt, parser, print_table
+
+from envs.episode import EpisodeConfig
+from envs.sweep import plot_sweep, run_sweep
+
+# values per parameter (the paper's default first in each comment)
+GRID = {
+    "coeff_spring": [0.9, 1.1, 1.2, 1.3, 1.5],  # paper 1.10
+    "halt_distance": [0.003, 0.005, 0.0075, 0.01, 0.015],  # m; paper 0.5 cm
+    "mahalanobis_threshold": [0.25, 0.5, 1.0, 2.0, 4.0],  # paper 0.5
+    "min_k_max": [0.5, 1.0, 2.0, 4.0, 8.0],  # 1/m; ridge threshold on k_max (ours 1.0)
+    "plane_eps": [0.25, 0.5, 1.0, 2.0, 4.0],  # 1/m; curvedness below which a pixel is plane (ours 0.5)
+}
+
+
+def main(argv=None) -> int:
+    p = parser(__doc__, episodes=40, out="results/sweep")
+    p.add_argument("--params", default=",".join(GRID), help="comma-separated PerceptionParams leaves")
+    p.add_argument("--sensor", default="ideal", choices=("ideal", "xtion", "stereo"))
+    args = p.parse_args(argv)
+    from jaxcloth.policy import Planner
+
+    planner = Planner()
+    seeds = range(args.seed, args.seed + args.episodes)
+    base = EpisodeConfig(sensor=args.sensor, resolution=args.resolution, max_iterations=args.max_iterations)
+    tables = []
+    for name in args.params.split(","):
+        if name not in GRID:
+            raise SystemExit(f"error: no value grid for {name!r}; known: {', '.join(GRID)}")
+        t = run_sweep(base, name, GRID[name], seeds, args.out, batch=args.batch, threads=args.threads,
+                      planner=planner)
+        tables.append(t)
+        rows = [[f"{r['value']:g}", str(r["episodes"]), f"{fmt(r['rni_mean'])} ± {fmt(r['rni_se'])}",
+                 f"{fmt(r['final_coverage'], '.3f')} ± {fmt(r['coverage_se'], '.3f')}",
+                 fmt(r["halted_flat"], ".0f", pct=True), str(r["failed"])] for r in t["rows"]]
+        print_table(f"sweep {name} (best: {t['best']:g})", ["value", "episodes", "RNI ± s.e.",
+                    "final coverage ± s.e.", "halted flat", "failed"], rows)
+    (args.out / "sweep.json").write_text(json.dumps(tables, indent=2))
+    plot_sweep(tables, args.out / "sweep.png")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

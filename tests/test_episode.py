@@ -1,0 +1,87 @@
+"""Closed-loop flattening episodes: determinism across thread counts, resume, failed worlds."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from envs.episode import EpisodeConfig, read_records, run_episodes, summarize
+from envs.wrinkles import single_wrinkle
+
+# a small towel and a short cap keep these fast; the loop is the same as the full-size one
+CFG = EpisodeConfig(resolution=13, start="single_wrinkle", wrinkle=(0.3, 0.03, 0.08), max_iterations=2)
+
+
+def _strip(records):
+    return [{k: v for k, v in r.items() if k != "wall_time_s"} for r in records]
+
+
+@pytest.fixture(scope="module")
+def planner():
+    from jaxcloth.policy import Planner
+
+    return Planner()
+
+
+def test_same_seed_same_records_with_1_and_2_threads(planner):
+    a = run_episodes(CFG, [3, 4], batch=2, threads=1, progress=False, planner=planner)
+    b = run_episodes(CFG, [3, 4], batch=2, threads=2, progress=False, planner=planner)
+    assert _strip(a) == _strip(b)
+    assert [r["seed"] for r in a] == [3, 4]
+    for r in a:
+        assert r["halt_reason"] in ("flat", "cap")
+        assert r["iterations"] == len(r["coverage"]) == len(r["normalized_improvement"])
+        assert 0.5 < r["final_coverage"] <= 1.05
+
+
+def test_an_interrupted_run_resumes_without_loss_or_duplicates(tmp_path, planner):
+    out = tmp_path / "run"
+    first = run_episodes(CFG, [0], batch=2, threads=2, out_dir=out, progress=False, planner=planner)
+    assert len(first) == 1
+    with (out / "episodes.jsonl").open("a") as f:
+        f.write('{"seed": 1, "garment": "tow')  # a write torn by a kill
+    second = run_episodes(CFG, [0, 1], batch=2, threads=2, out_dir=out, progress=False, planner=planner)
+    assert [r["seed"] for r in second] == [1]  # seed 0 was finished, seed 1 is run again
+    recs = read_records(out / "episodes.jsonl")
+    assert sorted(r["seed"] for r in recs) == [0, 1]
+    lines = (out / "episodes.jsonl").read_text().splitlines()
+    assert all(json.loads(line) for line in lines)  # no torn line left behind
+    assert len((out / "episodes.csv").read_text().splitlines()) == 1 + 2
+    # the same seeds again: nothing to do
+    assert run_episodes(CFG, [0, 1], out_dir=out, progress=False, planner=planner) == []
+    # the resumed record equals a fresh run of that seed
+    fresh = run_episodes(CFG, [1], batch=2, threads=2, progress=False, planner=planner)
+    assert _strip(fresh) == _strip([r for r in recs if r["seed"] == 1])
+
+
+def blow_up_seed_1(sim, seeds, ids):
+    single_wrinkle(sim, 0.3, 0.03, 0.08, ids=ids)
+    q = sim.qvel.copy()
+    for i, s in zip(ids, seeds):
+        if s == 1:
+            q[i, sim.scene.vertex_dof[:, 2]] = 200.0
+    sim.qvel[:] = q
+    sim.step(5, ids)  # it goes unstable while settling, before the first action
+
+
+def test_an_unstable_world_is_recorded_failed_and_the_others_finish(planner):
+    cfg = EpisodeConfig(resolution=13, start=blow_up_seed_1, max_iterations=2)
+    recs = run_episodes(cfg, [0, 1], batch=2, threads=2, progress=False, planner=planner)
+    by_seed = {r["seed"]: r for r in recs}
+    assert by_seed[1]["halt_reason"] == "failed" and by_seed[1]["fail_reason"]
+    assert by_seed[0]["halt_reason"] in ("flat", "cap")
+    assert by_seed[0]["start"] == "blow_up_seed_1"
+    s = summarize(recs)
+    assert s["failed"] == 1 and s["episodes"] == 2
+
+
+def test_bad_configs_are_refused_before_any_work():
+    with pytest.raises(ValueError, match="sensor"):
+        EpisodeConfig(sensor="lidar")
+    with pytest.raises(ValueError, match="garment"):
+        EpisodeConfig(garment="scarf")
+    with pytest.raises(ValueError, match="arms"):
+        EpisodeConfig(arms="three")
+    with pytest.raises(ValueError, match="max_iterations"):
+        EpisodeConfig(max_iterations=0)
