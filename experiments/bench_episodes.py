@@ -48,11 +48,23 @@ def main(argv=None) -> int:
     planner = Planner()
     out = args.out or Path(tempfile.mkdtemp(prefix="bench_episodes_"))
     # warm-up: compile perception and the planner's paths on one short batch
-    run_episodes(dataclasses.replace(config, max_iterations=1), range(args.batch), batch=args.batch,
-                 threads=args.threads, progress=False, planner=planner)
+    run_episodes(
+        dataclasses.replace(config, max_iterations=1),
+        range(args.batch),
+        batch=args.batch,
+        threads=args.threads,
+        progress=False,
+        planner=planner,
+    )
     t0 = time.perf_counter()
-    recs = run_episodes(config, range(args.seed, args.seed + args.episodes), batch=args.batch,
-                        threads=args.threads, out_dir=out, planner=planner)
+    recs = run_episodes(
+        config,
+        range(args.seed, args.seed + args.episodes),
+        batch=args.batch,
+        threads=args.threads,
+        out_dir=out,
+        planner=planner,
+    )
     wall = time.perf_counter() - t0
     steps = int(sum(r["steps"] for r in recs))
 

@@ -88,7 +88,9 @@ def run_trials(garment, seeds, args, planner, writer):
                 planned[i] = True
             rows = np.nonzero(planned)[0]
             if len(rows):
-                sched = Schedule(wp[rows], np.array([0.0, 0.3, 0.6]), grasp_at[rows], -np.ones((len(rows), 2)))
+                sched = Schedule(
+                    wp[rows], np.array([0.0, 0.3, 0.6]), grasp_at[rows], -np.ones((len(rows), 2))
+                )
                 res = execute(sim, sched, ids[rows], grasp_radius=args.grip_radius)
                 sim.step(40, ids[rows])  # hang
                 v = sim.vertices(ids[rows])
@@ -144,25 +146,53 @@ def main(argv=None) -> int:
         if todo:
             run_trials(g, todo, args, planner, writer)
         groups[g] = [
-            r for r in read_records(args.out / "episodes.jsonl") if r.get("garment") == g and r["seed"] in seeds
+            r
+            for r in read_records(args.out / "episodes.jsonl")
+            if r.get("garment") == g and r["seed"] in seeds
         ]
     rows, summary = [], {}
 
     def stats(recs):
         single = float(np.mean([r["single_shot"] for r in recs])) if recs else float("nan")
         succ = [r["shots"] for r in recs if r["success"]]
-        return single, (float(np.mean(succ)) if succ else float("nan")), float(np.mean([r["success"] for r in recs]))
+        return (
+            single,
+            (float(np.mean(succ)) if succ else float("nan")),
+            float(np.mean([r["success"] for r in recs])),
+        )
 
     for g, recs in list(groups.items()) + [("all", [r for v in groups.values() for r in v])]:
         single, shots, ever = stats(recs)
         ps, pn = PAPER.get(g, (None, None))
-        summary[g] = {"trials": len(recs), "single_shot_success": single, "shots_per_success": shots,
-                      "success_within_shots": ever, "paper": {"single_shot_success": ps, "shots_per_success": pn}}
-        rows.append([g, str(len(recs)), fmt(single, ".1f", pct=True), fmt(ps, ".1f", pct=True) if ps else "—",
-                     fmt(shots), fmt(pn) if pn else "—", fmt(ever, ".0f", pct=True)])
+        summary[g] = {
+            "trials": len(recs),
+            "single_shot_success": single,
+            "shots_per_success": shots,
+            "success_within_shots": ever,
+            "paper": {"single_shot_success": ps, "shots_per_success": pn},
+        }
+        rows.append(
+            [
+                g,
+                str(len(recs)),
+                fmt(single, ".1f", pct=True),
+                fmt(ps, ".1f", pct=True) if ps else "—",
+                fmt(shots),
+                fmt(pn) if pn else "—",
+                fmt(ever, ".0f", pct=True),
+            ]
+        )
     text = print_table(
         "Grasping (ideal depth, crumpled garments)",
-        ["garment", "trials", "single-shot", "(paper)", "shots/success", "(paper)", f"success ≤ {args.shots} shots"],
+        [
+            "garment",
+            "trials",
+            "single-shot",
+            "(paper)",
+            "shots/success",
+            "(paper)",
+            f"success ≤ {args.shots} shots",
+        ],
         rows,
     )
     (args.out / "table.txt").write_text(text + "\n")
@@ -180,7 +210,10 @@ def _plot(summary, path):
     names = list(summary)
     fig, (a, b) = plt.subplots(1, 2, figsize=(9, 3.5))
     x = np.arange(len(names))
-    for ax, key, label in ((a, "single_shot_success", "single-shot success"), (b, "shots_per_success", "shots per success")):
+    for ax, key, label in (
+        (a, "single_shot_success", "single-shot success"),
+        (b, "shots_per_success", "shots per success"),
+    ):
         ax.bar(x - 0.2, [summary[n][key] for n in names], 0.4, label="ours (sim)")
         ax.bar(x + 0.2, [summary[n]["paper"][key] or np.nan for n in names], 0.4, label="paper")
         ax.set_xticks(x, names, rotation=20)

@@ -45,14 +45,26 @@ def main(argv=None) -> int:
     for name in args.params.split(","):
         if name not in GRID:
             raise SystemExit(f"error: no value grid for {name!r}; known: {', '.join(GRID)}")
-        t = run_sweep(base, name, GRID[name], seeds, args.out, batch=args.batch, threads=args.threads,
-                      planner=planner)
+        t = run_sweep(
+            base, name, GRID[name], seeds, args.out, batch=args.batch, threads=args.threads, planner=planner
+        )
         tables.append(t)
-        rows = [[f"{r['value']:g}", str(r["episodes"]), f"{fmt(r['rni_mean'])} ± {fmt(r['rni_se'])}",
-                 f"{fmt(r['final_coverage'], '.3f')} ± {fmt(r['coverage_se'], '.3f')}",
-                 fmt(r["halted_flat"], ".0f", pct=True), str(r["failed"])] for r in t["rows"]]
-        print_table(f"sweep {name} (best: {t['best']:g})", ["value", "episodes", "RNI ± s.e.",
-                    "final coverage ± s.e.", "halted flat", "failed"], rows)
+        rows = [
+            [
+                f"{r['value']:g}",
+                str(r["episodes"]),
+                f"{fmt(r['rni_mean'])} ± {fmt(r['rni_se'])}",
+                f"{fmt(r['final_coverage'], '.3f')} ± {fmt(r['coverage_se'], '.3f')}",
+                fmt(r["halted_flat"], ".0f", pct=True),
+                str(r["failed"]),
+            ]
+            for r in t["rows"]
+        ]
+        print_table(
+            f"sweep {name} (best: {t['best']:g})",
+            ["value", "episodes", "RNI ± s.e.", "final coverage ± s.e.", "halted flat", "failed"],
+            rows,
+        )
     (args.out / "sweep.json").write_text(json.dumps(tables, indent=2))
     plot_sweep(tables, args.out / "sweep.png")
     return 0

@@ -69,8 +69,11 @@ def _flatten(args) -> int:
     seeds = range(args.seed, args.seed + args.episodes)
     run_episodes(config, seeds, batch=args.batch, threads=args.threads, out_dir=args.out)
     key = config.key()
-    recs = [r for r in read_records(Path(args.out) / "episodes.jsonl")
-            if all(r.get(k) == v for k, v in key.items()) and r["seed"] in set(seeds)]
+    recs = [
+        r
+        for r in read_records(Path(args.out) / "episodes.jsonl")
+        if all(r.get(k) == v for k, v in key.items()) and r["seed"] in set(seeds)
+    ]
     s = summarize(recs)
     print(
         f"{s['episodes']} episodes ({args.garment}, {args.arms} arm, {args.sensor}): "
@@ -94,8 +97,10 @@ def _sweep(args) -> int:
     plot_sweep([t], Path(args.out) / f"sweep_{args.param}.png")
     print(f"{'value':>10} {'episodes':>8} {'RNI':>12} {'coverage':>16} {'flat':>6}")
     for r in t["rows"]:
-        print(f"{r['value']:10.4g} {r['episodes']:8d} {r['rni_mean']:6.2f} ± {r['rni_se']:.2f} "
-              f"{r['final_coverage']:8.3f} ± {r['coverage_se']:.3f} {100 * r['halted_flat']:5.0f}%")
+        print(
+            f"{r['value']:10.4g} {r['episodes']:8d} {r['rni_mean']:6.2f} ± {r['rni_se']:.2f} "
+            f"{r['final_coverage']:8.3f} ± {r['coverage_se']:.3f} {100 * r['halted_flat']:5.0f}%"
+        )
     print(f"best {args.param} = {t['best']}")
     return 0
 

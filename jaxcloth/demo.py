@@ -43,14 +43,19 @@ def main(argv: list[str] | None = None) -> int:
     run_episodes(config, seeds, batch=16, threads=args.threads, out_dir=args.out)
     wall = time.perf_counter() - t0
     key = config.key()
-    recs = [r for r in read_records(args.out / "episodes.jsonl")
-            if all(r.get(k) == v for k, v in key.items()) and r["seed"] in set(seeds)]
+    recs = [
+        r
+        for r in read_records(args.out / "episodes.jsonl")
+        if all(r.get(k) == v for k, v in key.items()) and r["seed"] in set(seeds)
+    ]
     recs.sort(key=lambda r: r["seed"])
     print(f"\n{'seed':>4} {'RNI':>4} {'halt':>6} {'coverage':>17} {'dual-arm its':>14} {'max wrinkle':>12}")
     for r in recs:
         dual = f"{len(r['dual_arm_iterations'])}/{r['iterations']}"
-        print(f"{r['seed']:4d} {r['rni']:4d} {r['halt_reason']:>6} {r['initial_coverage']:7.3f} -> "
-              f"{r['final_coverage']:.3f} {dual:>14} {1e3 * r['final_max_wrinkle_height']:9.1f} mm")
+        print(
+            f"{r['seed']:4d} {r['rni']:4d} {r['halt_reason']:>6} {r['initial_coverage']:7.3f} -> "
+            f"{r['final_coverage']:.3f} {dual:>14} {1e3 * r['final_max_wrinkle_height']:9.1f} mm"
+        )
     s = summarize(recs)
     print(
         f"\n{s['episodes']} towels (dual arm, ideal depth, cap {args.max_iterations}): "
