@@ -6,9 +6,11 @@ One iteration for every world still running:
     planner (IK, collisions, Algorithm 2, single-arm fallback) → execute the action (grasp,
     pull, put down, release, settle) → coverage, normalized improvement
 
-until perception halts (``flat``), the iteration cap is reached (``cap``) or the simulation goes
-unstable (``failed``). RNI, the paper's "required number of iterations", is the number of
-flattening actions executed before perception halted.
+until perception halts (``flat``), the iteration cap is reached (``cap``), or the episode fails
+(``failed``, with ``fail_reason``): the simulation went unstable, or no arm can act on any of
+the largest wrinkles (the largest from either side, then up to ``alternatives`` next ones; with
+nothing planable the state, and so the next iteration, would repeat). RNI, the paper's "required number of
+iterations", is the number of flattening actions executed (until the halt).
 
 Records are written as JSON lines (and CSV rows) the moment an episode ends; a run started
 again with the same output path skips the seeds that are already there, so an interrupted run
@@ -25,6 +27,7 @@ import json
 import math
 import os
 import time
+import types
 from collections.abc import Callable
 from pathlib import Path
 
@@ -87,6 +90,9 @@ class EpisodeConfig:
       perception: overrides of the sim's :class:`~jaxcloth.geometry.PerceptionParams`.
       planner_error: Algorithm 2's error ("offset" or "paper").
       crop: perceive a square of this many metres around the table centre (None: the whole image).
+      alternatives: where no arm can act on the largest wrinkle (from either side), try up to this
+        many next-largest ones in the same iteration; if none is planable the episode ends
+        ``failed`` (its state would never change again).
       sweep: name of a :class:`~jaxcloth.geometry.PerceptionParams` array leaf swept by
         :func:`run_episodes`'s ``values`` (worlds with different values share one batch and one
         compiled perception call).
@@ -106,6 +112,7 @@ class EpisodeConfig:
     perception: tuple = ()
     planner_error: str = "offset"
     crop: float | None = 0.8
+    alternatives: int = 2
     sweep: str | None = None
 
     def __post_init__(self):
@@ -365,12 +372,11 @@ def _run_batch(config, jobs, sim, sensor, grid, planner, params, perceive_batch,
     ni_hist = [[] for _ in range(n)]
     dual_its = [[] for _ in range(n)]
     acted = np.zeros(n, int)
+    fail_note = [""] * n
     while running.any():
         frames = sensor.frames(sim, ids, keys=np.asarray(seeds), frame_index=int(it.max()))
         feats = perceive_batch(frames, params, per_frame=bool(config.sweep))
-        plans = plan_flattening(feats)
-        plans_np = jax.tree.map(np.asarray, plans)
-        halt = np.asarray(plans_np.done) & running
+        halt = np.asarray(feats.halt) & running
         for i in np.nonzero(halt)[0]:
             reason[i] = "flat"
         running &= ~halt
@@ -378,26 +384,42 @@ def _run_batch(config, jobs, sim, sensor, grid, planner, params, perceive_batch,
         for i in np.nonzero(capped)[0]:
             reason[i] = "cap"
         running &= ~capped
-        act_ids = np.nonzero(running)[0]
-        if not len(act_ids):
+        pending = np.nonzero(running)[0]
+        if not len(pending):
             break
-        sub = jax.tree.map(lambda x, a=act_ids: x[a], plans_np)
-        act = planner.plan(sub, arms=config.arms)
-        doing = act.mode > 0
-        if doing.any():
-            rows = act_ids[doing]
-            sub_act = dataclasses.replace(act, poses=act.poses[doing], arms=act.arms[doing])
-            sched = _schedule(sub_act, len(rows), 0.1, config.pull_speed)
+        # the largest wrinkle from its nearer side first; where no arm can act on that, from its
+        # other side, then the next largest wrinkles (config.alternatives more), all within
+        # this iteration
+        rows, poses, arms, dual_ok = [], [], [], []
+        for rank, flip in ((r, f) for r in range(config.alternatives + 1) for f in (False, True)):
+            plans_np = jax.tree.map(np.asarray, plan_flattening(feats, rank=rank, flip=flip))
+            sub = jax.tree.map(lambda x, a=pending: x[a], plans_np)
+            act = planner.plan(sub, arms=config.arms)
+            doing = act.mode > 0
+            rows.append(pending[doing])
+            poses.append(act.poses[doing])
+            arms.append(act.arms[doing])
+            dual_ok.append(act.dual_success[doing])
+            pending = pending[~doing]
+            if not len(pending):
+                break
+        rows = np.concatenate(rows)
+        for i in pending:  # nothing planable: the state would never change again
+            reason[i] = "failed"
+            fail_note[i] = "no planable flattening action (grasp points out of reach)"
+        running[pending] = False
+        if len(rows):
+            act_all = types.SimpleNamespace(poses=np.concatenate(poses), arms=np.concatenate(arms))
+            sched = _schedule(act_all, len(rows), 0.1, config.pull_speed)
             execute(sim, sched, rows, settle_steps=config.settle_steps, settle_speed=config.settle_speed)
-        for r, i in enumerate(act_ids):
+        for i, d in zip(rows, np.concatenate(dual_ok)):
             it[i] += 1
-            if act.mode[r] > 0:
-                acted[i] += 1
-            if act.dual_success[r]:
+            acted[i] += 1
+            if d:
                 dual_its[i].append(int(it[i]))
         cov = coverage(grid, sim.vertices(ids))
         ni = normalized_improvement(cov, c0)
-        for i in act_ids:
+        for i in rows:
             cov_hist[i].append(round(float(cov[i]), 5))
             ni_hist[i].append(round(float(ni[i]), 5))
         failed = running & sim.failed[ids]
@@ -438,7 +460,7 @@ def _run_batch(config, jobs, sim, sensor, grid, planner, params, perceive_batch,
                 "actions_to_092": to92,
                 "steps": int(sim.steps[i]),
                 "wall_time_s": round(wall / n, 3),
-                "fail_reason": sim.fail_reason[i] if reason[i] == "failed" else "",
+                "fail_reason": (sim.fail_reason[i] or fail_note[i]) if reason[i] == "failed" else "",
             }
         )
         if config.sweep:
@@ -464,4 +486,5 @@ def summarize(records: list[dict]) -> dict:
         "initial_coverage": float(np.mean([r["initial_coverage"] for r in records])),
         "dual_arm_success_rate": float(np.mean(dual)) if dual else math.nan,
         "failed": int(sum(r["halt_reason"] == "failed" for r in records)),
+        "failed_no_action": int(sum(r.get("fail_reason", "").startswith("no planable") for r in records)),
     }

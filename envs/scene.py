@@ -114,6 +114,21 @@ class Scene:
 FLEX_RADIUS = 0.004
 
 
+def _table_texture(seed: int, size: int = 256) -> np.ndarray:
+    """A low-contrast wood-grain texture for the table top (RGB uint8, seeded): brown, one
+    colour family (a table GMM fits it), with enough grain for stereo matching."""
+    rng = np.random.default_rng(seed)
+    y, x = np.mgrid[0:size, 0:size].astype(float)
+    noise = rng.normal(size=(size, size))
+    for _ in range(3):
+        noise = (noise + np.roll(noise, 1, 1) + np.roll(noise, -1, 1) + np.roll(noise, 2, 0)) / 4
+    grain = 0.5 + 0.5 * np.sin(2 * np.pi * (y + 6 * noise) / 11.0)
+    noise = (noise - noise.min()) / (noise.max() - noise.min())
+    base = np.array([0.55, 0.45, 0.35])
+    img = base[None, None] * (0.8 + 0.15 * grain[..., None] + 0.2 * noise[..., None])
+    return (np.clip(img, 0, 1) * 255).astype(np.uint8)
+
+
 def _fabric_texture(seed: int, size: int = 256) -> np.ndarray:
     """A procedural woven-fabric texture (RGB uint8, seeded): weave stripes plus band-limited
     noise, so that stereo matching finds texture everywhere."""
@@ -205,6 +220,7 @@ def build_scene(config: SceneConfig | None = None) -> Scene:
   <visual><global offwidth="1280" offheight="960"/><quality shadowsize="0"/></visual>
   <asset>
     <material name="fabric" texture="fabric" texrepeat="1 1" specular="0.1" shininess="0.1"/>
+    <material name="tabletop" texture="tabletop" texrepeat="4 4" texuniform="true" specular="0.05"/>
   </asset>
   <worldbody>
     <light pos="{config.garment_pos[0]} {config.garment_pos[1]} 2.5" dir="0 0 -1" directional="true"/>
@@ -240,7 +256,17 @@ def build_scene(config: SceneConfig | None = None) -> Scene:
         nchannel=3,
         data=texture.ravel().tolist(),
     )
+    wood = _table_texture(config.texture_seed + 1)
+    spec.add_texture(
+        name="tabletop",
+        type=mujoco.mjtTexture.mjTEXTURE_2D,
+        width=wood.shape[1],
+        height=wood.shape[0],
+        nchannel=3,
+        data=wood.ravel().tolist(),
+    )
     add_cell(spec, cell, movable=False, collide=False)
+    spec.geom("table").material = "tabletop"
     # cameras: the Xtion-like one straight above the table centre, the stereo head's two
     cx, cy = config.garment_pos
     spec.worldbody.add_camera(

@@ -5,7 +5,8 @@ repeated with seeded placements. Paper: RNI 1 in every task, dual-arm planning s
     python experiments/benchmark_single_wrinkle.py [--episodes 5] [--seed 0] [--threads N] [--out DIR]
 
 ``--episodes`` is the repeats per angle. Ideal depth (the stereo head's sensor is the stereo
-issue's); writes DIR/episodes.jsonl (resumes), DIR/table.txt and DIR/single_wrinkle.png.
+issue's); writes DIR/episodes.jsonl (resumes), DIR/benchmark_single_wrinkle.txt and
+DIR/single_wrinkle.png.
 """
 
 from __future__ import annotations
@@ -50,8 +51,8 @@ def main(argv=None) -> int:
     line = f"episodes with RNI = 1: {100 * rni1:.0f} % (paper: 100 %)"
     print(line)
     args.out.mkdir(parents=True, exist_ok=True)
-    (args.out / "table.txt").write_text(text + "\n" + line + "\n")
-    (args.out / "summary.json").write_text(
+    (args.out / "benchmark_single_wrinkle.txt").write_text(text + "\n" + line + "\n")
+    (args.out / "benchmark_single_wrinkle.json").write_text(
         json.dumps(
             {
                 "per_angle": {k: summarize(v) for k, v in groups.items()},

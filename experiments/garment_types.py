@@ -5,7 +5,7 @@ t-shirt 8.9, shorts 6.3.
     python experiments/garment_types.py [--episodes 10] [--seed 0] [--threads N] [--out DIR]
         [--sensor ideal]
 
-Writes DIR/episodes.jsonl (resumes), DIR/table.txt, DIR/garment_types.png.
+Writes DIR/episodes.jsonl (resumes), DIR/garment_types.txt, DIR/garment_types.png.
 """
 
 from __future__ import annotations
@@ -44,8 +44,8 @@ def main(argv=None) -> int:
         f"Garment types (dual arm, {args.sensor} depth; paper: stereo head)", SUMMARY_HEADER, rows
     )
     args.out.mkdir(parents=True, exist_ok=True)
-    (args.out / "table.txt").write_text(text + "\n")
-    (args.out / "summary.json").write_text(
+    (args.out / "garment_types.txt").write_text(text + "\n")
+    (args.out / "garment_types.json").write_text(
         json.dumps({k: summarize(v) for k, v in groups.items()} | {"paper": PAPER}, indent=2)
     )
     plot_conditions(groups, args.out / "garment_types.png", "garment types")

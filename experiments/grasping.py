@@ -195,8 +195,8 @@ def main(argv=None) -> int:
         ],
         rows,
     )
-    (args.out / "table.txt").write_text(text + "\n")
-    (args.out / "summary.json").write_text(json.dumps(summary, indent=2))
+    (args.out / "grasping.txt").write_text(text + "\n")
+    (args.out / "grasping.json").write_text(json.dumps(summary, indent=2))
     _plot(summary, args.out / "grasping.png")
     return 0
 

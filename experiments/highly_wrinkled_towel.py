@@ -6,7 +6,8 @@ stereo head dual 4.7 (65.9 % dual-arm success) / single 8.6; Xtion dual 9.5 (46.
         [--sensors ideal,xtion]
 
 The stereo-head sensor comes with the stereo issue; until then the conditions are ideal depth and
-the Xtion model. Writes DIR/episodes.jsonl (resumes), DIR/table.txt, DIR/highly_wrinkled.png.
+the Xtion model. Writes DIR/episodes.jsonl (resumes), DIR/highly_wrinkled_towel.txt,
+DIR/highly_wrinkled.png.
 """
 
 from __future__ import annotations
@@ -54,8 +55,8 @@ def main(argv=None) -> int:
             )
     text = print_table("Highly wrinkled towel (paper: stereo head / Xtion)", SUMMARY_HEADER, rows)
     args.out.mkdir(parents=True, exist_ok=True)
-    (args.out / "table.txt").write_text(text + "\n")
-    (args.out / "summary.json").write_text(
+    (args.out / "highly_wrinkled_towel.txt").write_text(text + "\n")
+    (args.out / "highly_wrinkled_towel.json").write_text(
         json.dumps(
             {k: summarize(v) for k, v in groups.items()}
             | {"paper": {f"{a}/{s}": v for (s, a), v in PAPER.items()}},

@@ -4,6 +4,7 @@
     jaxcloth flatten --episodes N --garment G --arms dual|single --sensor ideal|xtion|stereo
                      --seed S --out DIR
     jaxcloth sweep --param NAME --values 0.9,1.1,1.3 --episodes N --out DIR
+    jaxcloth match LEFT RIGHT [--calib FILE] [--out DIR] [--max-disparity D] [--max-vertical V]
 
 A bad input (missing file, unknown extension, 3-channel PNG, no valid depth, an unknown garment
 or parameter) prints a one-line error and exits with status 2. ``flatten`` and ``sweep`` append
@@ -44,6 +45,77 @@ def _perceive(args) -> int:
     print(
         f"{len(report['wrinkles'])} wrinkles, halt={report['halt']}, "
         f"{len(report['grasp_candidates'])} grasp candidates -> {json_path}, {overlay}"
+    )
+    return 0
+
+
+def _match(args) -> int:
+    import cv2
+    import numpy as np
+
+    from jaxcloth.io import InputError
+    from jaxcloth.stereo import MatchParams, StereoCalibration, match, rectify, to_gray
+
+    images = []
+    for path in (Path(args.left), Path(args.right)):
+        if not path.exists():
+            raise InputError(f"image not found: {path}")
+        img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+        if img is None:
+            raise InputError(f"cannot read {path} as an image")
+        if img.ndim == 3:
+            img = cv2.cvtColor(img[..., :3], cv2.COLOR_BGR2RGB)
+        images.append(to_gray(img))
+    left, right = images
+    if left.shape != right.shape:
+        raise InputError(f"left and right images differ in size: {left.shape} vs {right.shape}")
+    calib = None
+    if args.calib:
+        try:
+            calib = StereoCalibration.load(args.calib)
+        except (FileNotFoundError, ValueError) as e:
+            raise InputError(str(e)) from e
+        if tuple(calib.image_size) != (left.shape[1], left.shape[0]):
+            raise InputError(f"calibration is for {calib.image_size} (W, H), images are {left.shape[::-1]}")
+    rect = None
+    if calib is not None and args.rectify:
+        rect = rectify(calib)
+        left = cv2.remap(left, *rect["maps_left"], cv2.INTER_LINEAR)
+        right = cv2.remap(right, *rect["maps_right"], cv2.INTER_LINEAR)
+    params = MatchParams(
+        max_disparity=args.max_disparity,
+        min_disparity=args.min_disparity,
+        max_vertical=args.max_vertical,
+        levels=args.levels,
+    )
+    disp = match(left, right, params)
+    field = np.asarray(disp.field, np.float32)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    np.save(out / "disparity.npy", field)
+    d = field[..., 0]
+    ok = np.isfinite(d)
+    lo, hi = np.percentile(d[ok], [1, 99]) if ok.any() else (0.0, 1.0)
+    u8 = np.clip((np.nan_to_num(d, nan=lo) - lo) / max(hi - lo, 1e-6) * 255, 0, 255).astype(np.uint8)
+    colour = cv2.applyColorMap(u8, cv2.COLORMAP_TURBO)
+    colour[~ok] = 0
+    cv2.imwrite(str(out / "disparity.png"), colour)
+    written = ["disparity.npy", "disparity.png"]
+    if calib is not None:
+        from jaxcloth.stereo import depth_from_disparity, triangulate
+
+        if rect is not None:
+            depth = depth_from_disparity(d, rect["P1"][0, 0], calib.baseline)
+        else:
+            depth = triangulate(d, field[..., 1], calib.K1, calib.D1, calib.K2, calib.D2, calib.R, calib.T)[
+                ..., 2
+            ]
+        np.save(out / "depth.npy", depth.astype(np.float32))
+        written.append("depth.npy")
+    print(
+        f"{100 * ok.mean():.1f} % valid, median d {np.nanmedian(d) if ok.any() else float('nan'):.2f} px, "
+        f"median |d_y| {np.nanmedian(np.abs(field[..., 1])) if ok.any() else float('nan'):.2f} px -> "
+        + ", ".join(str(out / w) for w in written)
     )
     return 0
 
@@ -148,6 +220,17 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--values", required=True, help="'0.9,1.1,1.3' or start:stop:count")
     p.add_argument("--out", default="results/sweep", help="output folder")
     p.set_defaults(func=_sweep)
+    p = sub.add_parser("match", help="2-D disparity of a stereo pair (coarse-to-fine, JAX)")
+    p.add_argument("left", help="left image (PNG, JPEG, ...)")
+    p.add_argument("right", help="right image, same size")
+    p.add_argument("--calib", default=None, help="stereo calibration (OpenCV YAML or JSON): writes depth")
+    p.add_argument("--rectify", action="store_true", help="rectify with --calib before matching")
+    p.add_argument("--max-disparity", type=int, default=64, help="px")
+    p.add_argument("--min-disparity", type=int, default=0, help="px")
+    p.add_argument("--max-vertical", type=int, default=2, help="vertical disparity searched either way, px")
+    p.add_argument("--levels", type=int, default=3, help="pyramid levels")
+    p.add_argument("--out", default="results/match", help="output folder")
+    p.set_defaults(func=_match)
     args = parser.parse_args(argv)
 
     from jaxcloth.io import InputError

@@ -136,18 +136,19 @@ def _contour_normal(mask, rc, window, fallback):
 
 
 @functools.partial(jax.jit, static_argnames=())
-def _plan(features, params: FlattenParams) -> FlattenPlan:
-    return plan_one(features, params)
+def plan_one(features, params: FlattenParams, rank=0, flip=False) -> FlattenPlan:
+    """The heuristic on one frame's features (unjitted; vmap/jit it, or use plan_flattening).
 
-
-def plan_one(features, params: FlattenParams) -> FlattenPlan:
-    """The heuristic on one frame's features (unjitted; vmap/jit it, or use plan_flattening)."""
+    ``rank`` picks the wrinkle: 0 the largest (the paper's choice), 1 the next, ...; ``flip``
+    pulls towards the other side of it. Both are for a planner that cannot reach the first
+    choice's grasp points.
+    """
     hm = features.height_map
     dy, dx = hm.spacing
     w = features.wrinkles
     mask = features.garment
-    k = 0  # wrinkles are sorted by volume: the first is the largest
-    has = w.valid[k]
+    k = jnp.asarray(rank, jnp.int32)  # wrinkles are sorted by volume: 0 is the largest
+    has = (k < w.valid.shape[0]) & w.valid[jnp.minimum(k, w.valid.shape[0] - 1)]
     axis = w.axis[k]  # (x, y) metric grid direction
     perp = jnp.stack([-axis[1], axis[0]])
     mids = w.midpoints[k]  # (3, 2) row/col at u = -1/2, 0, +1/2
@@ -168,6 +169,7 @@ def plan_one(features, params: FlattenParams) -> FlattenPlan:
         side = jnp.asarray(0 if params.side == "positive" else 1)
     else:
         raise ValueError(f"side must be 'near', 'positive' or 'negative', got {params.side!r}")
+    side = jnp.where(jnp.asarray(flip), 1 - side, side)
     sgn = jnp.where(side == 0, 1.0, -1.0)
     pull_xy = sgn * perp
     pts = ends[side]  # (3, 2) row/col
@@ -200,7 +202,7 @@ def plan_one(features, params: FlattenParams) -> FlattenPlan:
     return FlattenPlan(
         done=done,
         valid=valid,
-        wrinkle=jnp.asarray(k, jnp.int32),
+        wrinkle=k,
         wrinkle_direction=world_dir(axis),
         distance=jnp.where(valid, w.pull_distance[k], 0.0),
         pull_direction=pull_w,
@@ -213,9 +215,27 @@ def plan_one(features, params: FlattenParams) -> FlattenPlan:
     )
 
 
-def plan_flattening(features, params: FlattenParams | None = None) -> FlattenPlan:
-    """The flattening action for one frame's features, or a batch (leading axis), jitted."""
+_plan_single = jax.jit(plan_one)
+_plan_batch = jax.jit(jax.vmap(plan_one, in_axes=(0, None, 0, 0)))
+
+
+def plan_flattening(features, params: FlattenParams | None = None, rank=None, flip=None) -> FlattenPlan:
+    """The flattening action for one frame's features, or a batch (leading axis), jitted.
+
+    Args:
+      features: :class:`~jaxcloth.geometry.Features` of one frame or a batch.
+      params: :class:`FlattenParams`.
+      rank: which wrinkle to flatten by volume rank (0 the largest, default); an int, or one per
+        frame of a batch.
+      flip: pull towards the other side of the wrinkle than ``params.side`` picks (default
+        False); a bool, or one per frame.
+    """
     params = params or FlattenParams()
+    rank = 0 if rank is None else rank
+    flip = False if flip is None else flip
     if features.wrinkles.valid.ndim == 1:
-        return _plan(features, params)
-    return jax.jit(jax.vmap(plan_one, in_axes=(0, None)))(features, params)
+        return _plan_single(features, params, rank, flip)
+    b = features.wrinkles.valid.shape[0]
+    rank = jnp.broadcast_to(jnp.asarray(rank, jnp.int32), (b,))
+    flip = jnp.broadcast_to(jnp.asarray(flip, bool), (b,))
+    return _plan_batch(features, params, rank, flip)

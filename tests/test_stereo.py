@@ -1,0 +1,348 @@
+"""The stereo matcher, triangulation, calibration and segmentation (jaxcloth.stereo)."""
+
+from __future__ import annotations
+
+import cv2
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jaxcloth.stereo import (
+    MatchParams,
+    StereoCalibration,
+    TableModel,
+    calibrate_camera,
+    chessboard_points,
+    depth_from_disparity,
+    find_chessboard,
+    hand_eye,
+    match,
+    points_from_disparity,
+    segment,
+    triangulate,
+)
+
+H, W = 192, 256
+
+
+def _texture(seed, shape=(H + 64, W + 128), sigma=1.2):
+    rng = np.random.default_rng(seed)
+    return cv2.GaussianBlur(rng.uniform(0, 255, shape).astype(np.float32), (0, 0), sigma)
+
+
+def _pair(dfun, dy=0.0, seed=0):
+    """A pair with a known disparity field: left(x, y) = right(x − d, y − dy)."""
+    tex = _texture(seed)
+    xs, ys = np.meshgrid(np.arange(W, dtype=np.float32), np.arange(H, dtype=np.float32))
+    left = cv2.remap(tex, xs + 64, ys + 32, cv2.INTER_CUBIC)
+    # right(u, v) = tex at the left x whose x − d(x) = u (fixed point), and y + dy
+    x = xs.copy()
+    for _ in range(40):
+        x = xs + dfun(x, ys)
+    right = cv2.remap(tex, (x + 64).astype(np.float32), (ys + 32 + dy).astype(np.float32), cv2.INTER_CUBIC)
+    return left, right, dfun(xs, ys)
+
+
+FIELDS = {
+    "constant": (lambda x, y: 12.3 + 0 * x, 0.0),
+    "slanted plane": (lambda x, y: 8.0 + 0.03 * x + 0.02 * y, 0.0),
+    "sinusoid": (lambda x, y: 10.0 + 2.0 * np.sin(2 * np.pi * y / 80.0), 0.0),
+    "vertical shift": (lambda x, y: 12.3 + 0 * x, 1.4),
+}
+
+
+@pytest.mark.parametrize("name", list(FIELDS))
+def test_known_disparity_fields_are_recovered_to_a_quarter_pixel(name):
+    f, dy = FIELDS[name]
+    left, right, d = _pair(f, dy)
+    p = MatchParams(max_disparity=32, levels=3, max_vertical=3 if dy else 0)
+    r = match(left, right, p)
+    v = np.asarray(r.valid)
+    assert v.mean() > 0.75
+    err = np.abs(np.asarray(r.dx) - d)[v]
+    assert err.mean() < 0.25, err.mean()
+    assert np.median(err) < 0.2
+    assert np.abs(np.asarray(r.dy)[v] - dy).mean() < 0.25
+    field = np.asarray(r.field)
+    assert field.shape == (H, W, 2) and field.dtype == np.float32
+    assert np.all(np.isnan(field[~v])) and np.all(np.isfinite(field[v]))
+
+
+def test_left_right_check_rejects_an_occluded_band():
+    # a foreground strip (d = 20) over a background (d = 8): the background left of the strip's
+    # left edge is seen by the left camera only (12 px wide)
+    def f(x, y):
+        return np.where((x > 110) & (x < 170), 20.0, 8.0)
+
+    tex_bg, tex_fg = _texture(1), _texture(2)
+    xs, ys = np.meshgrid(np.arange(W, dtype=np.float32), np.arange(H, dtype=np.float32))
+    fg = (xs > 110) & (xs < 170)
+    left = np.where(
+        fg,
+        cv2.remap(tex_fg, xs + 64, ys + 32, cv2.INTER_CUBIC),
+        cv2.remap(tex_bg, xs + 64, ys + 32, cv2.INTER_CUBIC),
+    )
+    # right image: background shifted by 8, foreground strip by 20 (drawn on top)
+    right_bg = cv2.remap(tex_bg, xs + 64 + 8, ys + 32, cv2.INTER_CUBIC)
+    right_fg = cv2.remap(tex_fg, xs + 64 + 20, ys + 32, cv2.INTER_CUBIC)
+    fg_r = (xs + 20 > 110) & (xs + 20 < 170)
+    right = np.where(fg_r, right_fg, right_bg)
+    d = f(xs, ys)
+    occluded = (xs > 170) & (xs < 170 + 12)  # background hidden behind the strip in the right view
+    r = match(left, right, MatchParams(max_disparity=32, levels=3))
+    v = np.asarray(r.valid)
+    band = occluded[:, :]
+    assert v[band].mean() < 0.3, v[band].mean()
+    far = (np.abs(xs - 110) > 12) & (np.abs(xs - 170) > 16) & (xs > 20)
+    assert v[far].mean() > 0.8
+    err = np.abs(np.asarray(r.dx) - d)[v & far]
+    assert np.median(err) < 0.2
+    r_nolr = match(left, right, MatchParams(max_disparity=32, levels=3, lr_check=False))
+    assert np.asarray(r_nolr.valid)[band].mean() > v[band].mean() + 0.3
+
+
+def test_vmap_over_pairs_equals_separate_calls():
+    pairs = [_pair(FIELDS["constant"][0], seed=s)[:2] for s in (3, 4)]
+    p = MatchParams(max_disparity=32, levels=3)
+    L = jnp.stack([jnp.asarray(a) for a, _ in pairs])
+    R = jnp.stack([jnp.asarray(b) for _, b in pairs])
+    batched = jax.vmap(lambda a, b: match(a, b, p).dx)(L, R)
+    for i, (a, b) in enumerate(pairs):
+        np.testing.assert_allclose(np.asarray(batched[i]), np.asarray(match(a, b, p).dx), atol=1e-5)
+
+
+def test_bad_inputs_are_refused():
+    a = np.zeros((64, 64), np.float32)
+    with pytest.raises(ValueError, match="differ in size"):
+        match(a, np.zeros((64, 60), np.float32))
+    with pytest.raises(ValueError, match="too small"):
+        match(np.zeros((20, 20)), np.zeros((20, 20)), MatchParams(levels=3))
+    with pytest.raises(ValueError, match="max_disparity"):
+        MatchParams(max_disparity=0)
+    with pytest.raises(ValueError, match="NaN"):
+        b = a.copy()
+        b[3, 3] = np.nan
+        match(b, a)
+
+
+def test_triangulation_rectified_and_unrectified_agree_with_the_geometry():
+    K = np.array([[500.0, 0, 128], [0, 500.0, 96], [0, 0, 1]])
+    B = 0.1
+    d = np.full((H, W), 25.0)
+    d[0, 0] = np.nan
+    z = depth_from_disparity(d, 500.0, B)
+    assert np.isnan(z[0, 0]) and np.allclose(z[1:, 1:], 2.0)
+    pts = points_from_disparity(d, K, B)
+    assert np.allclose(pts[96, 128], [0, 0, 2.0], atol=1e-6)
+    # unrectified: a verged right camera; disparities from projecting known points
+    rng = np.random.default_rng(0)
+    X = np.stack([rng.uniform(-0.3, 0.3, 50), rng.uniform(-0.2, 0.2, 50), rng.uniform(1.5, 2.5, 50)], 1)
+    R = cv2.Rodrigues(np.array([0.0, -0.08, 0.01]))[0]
+    T = np.array([-0.25, 0.01, 0.02])
+    u1 = (K @ X.T).T
+    u1 = u1[:, :2] / u1[:, 2:]
+    # put the points on a grid of integer left pixels: left pixel = round(u1), disparity exact
+    dx = np.full((H, W), np.nan)
+    dy = np.full((H, W), np.nan)
+    keep = []
+    for i, a in enumerate(u1):
+        c, r_ = int(round(a[0])), int(round(a[1]))
+        if 0 <= c < W and 0 <= r_ < H and np.isnan(dx[r_, c]):
+            # shift the 3-D point so that it projects exactly on the pixel centre
+            ray = np.linalg.inv(K) @ np.array([c, r_, 1.0])
+            Xi = ray * X[i, 2]
+            X[i] = Xi
+            p2 = K @ (R @ Xi + T)
+            dx[r_, c] = c - p2[0] / p2[2]
+            dy[r_, c] = r_ - p2[1] / p2[2]
+            keep.append((r_, c, i))
+    P = triangulate(dx, dy, K, np.zeros(5), K, np.zeros(5), R, T)
+    for r_, c, i in keep:
+        np.testing.assert_allclose(P[r_, c], X[i], atol=1e-6)
+    assert np.isnan(P[0, 1]).all() or (0, 1) in [(k[0], k[1]) for k in keep]
+
+
+def _render_board(K, rvec, tvec, pattern, square, size):
+    """A chessboard image seen by a pinhole camera (the board's squares warped by its homography)."""
+    cols, rows = pattern
+    px = 40  # board texture pixels per square
+    board = np.zeros(((rows + 1) * px, (cols + 1) * px), np.uint8)
+    for i in range(rows + 1):
+        for j in range(cols + 1):
+            if (i + j) % 2 == 0:
+                board[i * px : (i + 1) * px, j * px : (j + 1) * px] = 255
+    board = cv2.copyMakeBorder(board, px, px, px, px, cv2.BORDER_CONSTANT, value=255)
+    # board texture pixel (u, v) is at board-frame metres ((u − 2 px) s / px, (v − 2 px) s / px)
+    src = np.array(
+        [[0, 0], [board.shape[1], 0], [board.shape[1], board.shape[0]], [0, board.shape[0]]], np.float32
+    )
+    m = (src - 2 * px) * square / px
+    obj = np.hstack([m, np.zeros((4, 1))]).astype(np.float32)
+    dst, _ = cv2.projectPoints(obj, rvec, tvec, K, None)
+    Hm = cv2.getPerspectiveTransform(src, dst.reshape(4, 2).astype(np.float32))
+    img = cv2.warpPerspective(board, Hm, size, flags=cv2.INTER_AREA, borderValue=128)
+    return img
+
+
+def test_calibration_recovers_intrinsics_from_rendered_chessboards():
+    K = np.array([[620.0, 0, 330.0], [0, 615.0, 238.0], [0, 0, 1]])
+    size = (640, 480)
+    pattern, square = (8, 6), 0.03
+    obj = chessboard_points(pattern, square)
+    rng = np.random.default_rng(0)
+    objs, imgs = [], []
+    for _ in range(12):
+        rvec = rng.uniform(-0.35, 0.35, 3)
+        tvec = np.array([rng.uniform(-0.12, 0.0), rng.uniform(-0.1, 0.0), rng.uniform(0.5, 0.7)])
+        img = _render_board(K, rvec, tvec, pattern, square, size)
+        c = find_chessboard(img, pattern)
+        if c is not None:
+            objs.append(obj)
+            imgs.append(c)
+    assert len(imgs) >= 8
+    K_est, dist, rms, _, _ = calibrate_camera(objs, imgs, size)
+    assert rms < 0.5
+    for a, b in ((K_est[0, 0], 620), (K_est[1, 1], 615), (K_est[0, 2], 330), (K_est[1, 2], 238)):
+        assert abs(a - b) / b < 0.01, (a, b)
+
+
+def _pose(rvec, t):
+    T = np.eye(4)
+    T[:3, :3] = cv2.Rodrigues(np.asarray(rvec, float))[0]
+    T[:3, 3] = t
+    return T
+
+
+def test_tsai_hand_eye_recovers_the_camera_mount_within_a_millimetre_and_a_tenth_of_a_degree():
+    K = np.array([[900.0, 0, 640], [0, 900.0, 480], [0, 0, 1]])
+    X = _pose([0.1, -0.2, 0.05], [0.03, -0.05, 0.12])  # camera in the gripper frame (eye-in-hand)
+    T_base_target = _pose([0.0, 0.0, 0.3], [0.8, 0.1, 0.0])
+    pattern, square = (9, 7), 0.025
+    obj = chessboard_points(pattern, square).astype(np.float64)
+    obj -= obj.mean(0)
+    rng = np.random.default_rng(1)
+    A, B = [], []
+    for _ in range(15):
+        # gripper poses looking down at the board from 0.5–0.7 m, varied rotations
+        T_target_cam = _pose(
+            np.array([np.pi, 0, 0]) + rng.uniform(-0.3, 0.3, 3),
+            [rng.uniform(-0.08, 0.08), rng.uniform(-0.08, 0.08), 0.0],
+        )
+        T_target_cam[:3, 3] += T_target_cam[:3, :3] @ np.array([0, 0, -rng.uniform(0.5, 0.7)])
+        T_base_cam = T_base_target @ T_target_cam
+        T_base_gripper = T_base_cam @ np.linalg.inv(X)
+        T_cam_target = np.linalg.inv(T_target_cam)
+        # the board seen in the image (0.1 px noise), its pose back by solvePnP
+        pts, _ = cv2.projectPoints(obj, cv2.Rodrigues(T_cam_target[:3, :3])[0], T_cam_target[:3, 3], K, None)
+        pts = pts.reshape(-1, 2) + rng.normal(0, 0.1, (len(obj), 2))
+        ok, rv, tv = cv2.solvePnP(obj, pts, K, None, flags=cv2.SOLVEPNP_ITERATIVE)
+        assert ok
+        A.append(T_base_gripper)
+        B.append(_pose(rv.ravel(), tv.ravel()))
+    X_est = hand_eye(np.array(A), np.array(B), "tsai")
+    assert np.linalg.norm(X_est[:3, 3] - X[:3, 3]) < 1e-3
+    dR = X_est[:3, :3] @ X[:3, :3].T
+    angle = np.degrees(np.arccos(np.clip((np.trace(dR) - 1) / 2, -1, 1)))
+    assert angle < 0.1, angle
+    with pytest.raises(ValueError, match="method"):
+        hand_eye(np.array(A), np.array(B), "magic")
+
+
+@pytest.mark.parametrize("suffix", [".yml", ".json"])
+def test_stereo_calibration_files_round_trip(tmp_path, suffix):
+    c = StereoCalibration(
+        np.diag([900.0, 901.0, 1.0]),
+        np.arange(5) * 0.01,
+        np.diag([905.0, 906.0, 1.0]),
+        np.zeros(5),
+        cv2.Rodrigues(np.array([0.0, 0.1, 0.0]))[0],
+        np.array([-0.287, 0.0, 0.01]),
+        (616, 408),
+        0.2,
+    )
+    c.save(tmp_path / f"calib{suffix}")
+    d = StereoCalibration.load(tmp_path / f"calib{suffix}")
+    for k in ("K1", "D1", "K2", "D2", "R", "T"):
+        np.testing.assert_allclose(getattr(d, k), getattr(c, k), atol=1e-12)
+    assert d.image_size == (616, 408) and d.baseline == pytest.approx(np.linalg.norm(c.T))
+    with pytest.raises(FileNotFoundError):
+        StereoCalibration.load(tmp_path / "missing.yml")
+
+
+def test_segmentation_of_rendered_garments_on_the_table():
+    import mujoco
+
+    from envs import make_scene, make_simulator
+    from envs.wrinkles import single_wrinkle
+
+    scene = make_scene("tshirt", resolution=17)
+    sim = make_simulator(scene, 1, nthread=1)
+    single_wrinkle(sim, 0.4, 0.03, 0.08, settle_steps=30)
+    m = scene.model
+    d = mujoco.MjData(m)
+    r = mujoco.Renderer(m, 240, 320)
+    opt = mujoco.MjvOption()
+    opt.geomgroup[3] = 0
+
+    def render(qpos, seg=False):
+        d.qpos[:] = qpos
+        mujoco.mj_kinematics(m, d)
+        mujoco.mj_camlight(m, d)
+        mujoco.mj_flex(m, d)
+        if seg:
+            r.enable_segmentation_rendering()
+        r.update_scene(d, camera="xtion", scene_option=opt)
+        out = r.render().copy()
+        if seg:
+            r.disable_segmentation_rendering()
+        return out
+
+    # the empty table: the garment moved away below the table
+    q_empty = sim.qpos_rows([0])[0].copy()
+    q_empty[scene.vertex_qpos[:, 2]] -= 5.0
+    table_img = render(q_empty)
+    img = render(sim.qpos_rows([0])[0])
+    seg = render(sim.qpos_rows([0])[0], seg=True)
+    truth = seg[..., 1] == mujoco.mjtObj.mjOBJ_FLEX  # object type channel
+    r.close()
+    assert truth.mean() > 0.1
+    tm = TableModel(seed=0).fit(table_img)
+    mask = segment(img, tm)
+    iou = (mask & truth).sum() / (mask | truth).sum()
+    assert iou >= 0.95, iou
+
+
+def test_cli_match_writes_the_disparity_and_refuses_bad_inputs(tmp_path, capsys):
+    from jaxcloth.cli import main
+
+    left, right, d = _pair(FIELDS["constant"][0])
+    cv2.imwrite(str(tmp_path / "l.png"), np.clip(left, 0, 255).astype(np.uint8))
+    cv2.imwrite(str(tmp_path / "r.png"), np.clip(right, 0, 255).astype(np.uint8))
+    out = tmp_path / "out"
+    assert (
+        main(
+            [
+                "match",
+                str(tmp_path / "l.png"),
+                str(tmp_path / "r.png"),
+                "--max-disparity",
+                "32",
+                "--out",
+                str(out),
+            ]
+        )
+        == 0
+    )
+    field = np.load(out / "disparity.npy")
+    assert field.shape == (H, W, 2) and field.dtype == np.float32
+    ok = np.isfinite(field[..., 0])
+    assert ok.mean() > 0.75
+    assert np.abs(field[..., 0][ok] - 12.3).mean() < 0.3  # 8-bit quantised images
+    assert np.abs(field[..., 1][ok]).mean() < 0.3
+    assert (out / "disparity.png").exists()
+    assert main(["match", str(tmp_path / "nope.png"), str(tmp_path / "r.png"), "--out", str(out)]) == 2
+    cv2.imwrite(str(tmp_path / "small.png"), np.zeros((100, 120), np.uint8))
+    assert main(["match", str(tmp_path / "l.png"), str(tmp_path / "small.png"), "--out", str(out)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 2 and "not found" in err[0] and "differ in size" in err[1]
