@@ -404,6 +404,11 @@ def _run_batch(config, jobs, sim, sensor, grid, planner, params, perceive_batch,
             if not len(pending):
                 break
         rows = np.concatenate(rows)
+        order = np.argsort(rows, kind="stable")  # mujoco.batch steps sorted world ids
+        rows = rows[order]
+        poses = [np.concatenate(poses)[order]]
+        arms = [np.concatenate(arms)[order]]
+        dual_ok = [np.concatenate(dual_ok)[order]]
         for i in pending:  # nothing planable: the state would never change again
             reason[i] = "failed"
             fail_note[i] = "no planable flattening action (grasp points out of reach)"

@@ -194,7 +194,13 @@ def garment_mesh(spec: GarmentSpec | str, resolution: int = 25) -> GarmentMesh:
             c = [(j, i), (j, i + 1), (j + 1, i + 1), (j + 1, i)]  # counter-clockwise (y up)
             ok = [inside[a] for a in c]
             if all(ok):
-                tris += [(c[0], c[1], c[2]), (c[0], c[2], c[3])]
+                # diagonals alternate like a chequerboard: the mesh is symmetric under
+                # reflections, so a crest bends the same way at +a and -a (one diagonal
+                # everywhere facets crests along one diagonal and not the other)
+                if (i + j) % 2 == 0:
+                    tris += [(c[0], c[1], c[2]), (c[0], c[2], c[3])]
+                else:
+                    tris += [(c[0], c[1], c[3]), (c[1], c[2], c[3])]
             elif sum(ok) == 3:
                 tris.append(tuple(q for q, o in zip(c, ok) if o))
     used = sorted({v for t in tris for v in t})

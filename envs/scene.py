@@ -45,8 +45,9 @@ class SceneConfig:
       plasticity: plastic bending on (keeps wrinkles); off for MJX parity tests.
       timestep, iterations: solver settings (DESIGN §3: 5 ms, 50 CG iterations).
       air_drag: vertex damping per unit mass, 1/s (DESIGN §3: 4).
-      garment_pos: ``(x, y)`` of the garment's centre on the table, m. Default: 0.1 m from the
-        table's centre towards the robot; the table's far quarter is beyond an MA1400's reach from
+      garment_pos: ``(x, y)`` of the garment's centre on the table, m. Default (None): up to
+        0.1 m from the table's centre towards the robot, as far as the garment still lies 2 cm
+        inside the table's near edge; the table's far quarter is beyond an MA1400's reach from
         the cell's mounts (measured with the planner's IK: grasps at y < −1.35 m fail).
       garment_yaw: rotation of the garment on the table, rad.
       camera_size: ``(height, width)`` of the Xtion-like camera, pixels (Xtion: 480 × 640).
@@ -63,7 +64,7 @@ class SceneConfig:
     timestep: float = 0.005
     iterations: int = 50
     air_drag: float = 0.0
-    garment_pos: tuple[float, float] = (0.0, -1.1)
+    garment_pos: tuple[float, float] | None = None
     garment_yaw: float = 0.0
     camera_size: tuple[int, int] = (480, 640)
     camera_fovy: float = 45.0
@@ -194,6 +195,16 @@ def _quat(R):
     return q
 
 
+def _garment_position(cell: CellSpec, flat: np.ndarray) -> tuple[float, float]:
+    """The table centre moved towards the robot by up to 0.1 m, as far as the garment's extent
+    leaves 2 cm to the table's near edge."""
+    cx, cy = cell.table_centre
+    extent = flat[:, 1].max() - flat[:, 1].min()
+    shift = min(0.1, max(0.0, (cell.table_size[1] - extent) / 2 - 0.02))
+    # the robot (turntable axis) is at the origin: towards it along y
+    return (float(cx), float(cy + math.copysign(shift, -cy)))
+
+
 def build_scene(config: SceneConfig | None = None) -> Scene:
     """Compile the cloth scene described by ``config``."""
     config = config or SceneConfig()
@@ -204,6 +215,8 @@ def build_scene(config: SceneConfig | None = None) -> Scene:
     rest_z = top + FLEX_RADIUS
     c, s = math.cos(config.garment_yaw), math.sin(config.garment_yaw)
     flat = mesh.vertices @ np.array([[c, s, 0], [-s, c, 0], [0, 0, 1.0]])
+    if config.garment_pos is None:
+        config = dataclasses.replace(config, garment_pos=_garment_position(cell, flat))
     flat = flat + np.array([config.garment_pos[0], config.garment_pos[1], rest_z + 0.0005])
     if config.selfcollide not in ("none", "auto"):
         raise ValueError(f"selfcollide must be 'none' or 'auto', got {config.selfcollide!r}")
