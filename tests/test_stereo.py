@@ -70,8 +70,8 @@ def test_known_disparity_fields_are_recovered_to_a_quarter_pixel(name):
 
 
 def test_left_right_check_rejects_an_occluded_band():
-    # a foreground strip (d = 20) over a background (d = 8): the background left of the strip's
-    # left edge is seen by the left camera only (12 px wide)
+    # a foreground strip (d = 20) over a background (d = 8): the 12 px of background just left
+    # of the strip (left x in 98..110) map behind the strip in the right view
     def f(x, y):
         return np.where((x > 110) & (x < 170), 20.0, 8.0)
 
@@ -89,10 +89,10 @@ def test_left_right_check_rejects_an_occluded_band():
     fg_r = (xs + 20 > 110) & (xs + 20 < 170)
     right = np.where(fg_r, right_fg, right_bg)
     d = f(xs, ys)
-    occluded = (xs > 170) & (xs < 170 + 12)  # background hidden behind the strip in the right view
+    occluded = (xs > 99) & (xs < 110)  # background hidden behind the strip in the right view
     r = match(left, right, MatchParams(max_disparity=32, levels=3))
     v = np.asarray(r.valid)
-    band = occluded[:, :]
+    band = occluded
     assert v[band].mean() < 0.3, v[band].mean()
     far = (np.abs(xs - 110) > 12) & (np.abs(xs - 170) > 16) & (xs > 20)
     assert v[far].mean() > 0.8
@@ -223,10 +223,10 @@ def test_tsai_hand_eye_recovers_the_camera_mount_within_a_millimetre_and_a_tenth
     obj -= obj.mean(0)
     rng = np.random.default_rng(1)
     A, B = [], []
-    for _ in range(15):
-        # gripper poses looking down at the board from 0.5–0.7 m, varied rotations
+    for _ in range(20):
+        # gripper poses looking down at the board from 0.5–0.7 m, well-spread rotations (Tsai)
         T_target_cam = _pose(
-            np.array([np.pi, 0, 0]) + rng.uniform(-0.3, 0.3, 3),
+            np.array([np.pi, 0, 0]) + rng.uniform(-0.6, 0.6, 3),
             [rng.uniform(-0.08, 0.08), rng.uniform(-0.08, 0.08), 0.0],
         )
         T_target_cam[:3, 3] += T_target_cam[:3, :3] @ np.array([0, 0, -rng.uniform(0.5, 0.7)])
@@ -304,7 +304,7 @@ def test_segmentation_of_rendered_garments_on_the_table():
     table_img = render(q_empty)
     img = render(sim.qpos_rows([0])[0])
     seg = render(sim.qpos_rows([0])[0], seg=True)
-    truth = seg[..., 1] == mujoco.mjtObj.mjOBJ_FLEX  # object type channel
+    truth = seg[..., 1] == int(mujoco.mjtObj.mjOBJ_FLEX)  # object type channel
     r.close()
     assert truth.mean() > 0.1
     tm = TableModel(seed=0).fit(table_img)
@@ -346,3 +346,41 @@ def test_cli_match_writes_the_disparity_and_refuses_bad_inputs(tmp_path, capsys)
     assert main(["match", str(tmp_path / "l.png"), str(tmp_path / "small.png"), "--out", str(out)]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 2 and "not found" in err[0] and "differ in size" in err[1]
+
+
+def test_stereo_head_depth_agrees_with_the_ideal_depth():
+    from envs import IDEAL, DepthSensor, make_scene, make_simulator
+    from envs.stereo_sensor import StereoHeadSensor
+    from envs.wrinkles import single_wrinkle
+
+    scene = make_scene("towel", resolution=17)
+    sim = make_simulator(scene, 1, nthread=1)
+    single_wrinkle(sim, 0.5, 0.03, 0.08, settle_steps=30)
+    stereo = StereoHeadSensor(scene)
+    fr = stereo.frames(sim)
+    ideal = DepthSensor(scene, IDEAL)
+    ref = ideal.frames(sim)
+    z_ideal = np.asarray(ref.depth[0])
+    K, T = np.asarray(fr.K[0], float), np.asarray(fr.T_world_cam[0], float)
+    depth, valid = np.asarray(fr.depth[0], float), np.asarray(fr.valid[0])
+    assert valid.mean() > 0.3  # the table and garment fill about half the view; the rest is dark
+    v, u = np.nonzero(valid)
+    pc = np.linalg.inv(K) @ np.stack([u, v, np.ones_like(u)]) * depth[v, u]
+    pw = T[:3, :3] @ pc + T[:3, 3:4]
+    # into the ideal camera: its depth at the pixel the point projects to
+    Ki, Ti = np.asarray(ref.K[0], float), np.asarray(ref.T_world_cam[0], float)
+    q = Ti[:3, :3].T @ (pw - Ti[:3, 3:4])
+    uv = Ki @ q
+    ui, vi = np.round(uv[0] / uv[2]).astype(int), np.round(uv[1] / uv[2]).astype(int)
+    ok = (ui >= 0) & (ui < z_ideal.shape[1]) & (vi >= 0) & (vi < z_ideal.shape[0])
+    err = np.abs(q[2][ok] - z_ideal[vi[ok], ui[ok]])
+    err = err[np.isfinite(err)]
+    # depth resolution of the simulated head (1/8 of the DSLRs): one pixel of disparity is
+    # Z² / (f B) ≈ 12 mm at 2 m; ask for a third of a pixel (median) and 1 px (90 %)
+    px = np.median(depth[valid]) ** 2 / (K[0, 0] * stereo.baseline)
+    assert np.median(err) < 0.35 * px, (np.median(err), px)
+    assert np.percentile(err, 90) < 1.0 * px
+    # the garment is there: points up to the wrinkle's height above the table
+    assert np.percentile(pw[2], 99.5) - scene.table_z > 0.015
+    stereo.close()
+    ideal.close()

@@ -178,8 +178,8 @@ def rectify(calib: StereoCalibration, alpha: float = 0.0) -> dict:
     ``cv2.remap(image, *maps, cv2.INTER_LINEAR)``.
     """
     R1, R2, P1, P2, Q, _, _ = cv2.stereoRectify(
-        calib.K1, calib.D1, calib.K2, calib.D2, tuple(calib.image_size), calib.R, calib.T,
-        flags=cv2.CALIB_ZERO_DISPARITY, alpha=alpha,
+        calib.K1, calib.D1, calib.K2, calib.D2, tuple(calib.image_size), calib.R,
+        np.asarray(calib.T, np.float64).reshape(3, 1), flags=cv2.CALIB_ZERO_DISPARITY, alpha=alpha,
     )  # fmt: skip
     ml = cv2.initUndistortRectifyMap(calib.K1, calib.D1, R1, P1, tuple(calib.image_size), cv2.CV_32FC1)
     mr = cv2.initUndistortRectifyMap(calib.K2, calib.D2, R2, P2, tuple(calib.image_size), cv2.CV_32FC1)

@@ -235,8 +235,9 @@ def _one_way(left, right, p: MatchParams):
     for level in range(p.levels - 1, -1, -1):
         dx, dy = _median(dx, p.median), _median(dy, p.median)
         L, R = pyr_l[level], pyr_r[level]
-        dx = jnp.clip(_up(dx, L.shape), p.min_disparity - p.radius, p.max_disparity + p.radius)
-        dy = jnp.clip(_up(dy, L.shape), -p.max_vertical - ry, p.max_vertical + ry)
+        s_l = 2.0**level  # this level's pixels per full-resolution pixel: 1 / s_l
+        dx = jnp.clip(_up(dx, L.shape), p.min_disparity / s_l - p.radius, p.max_disparity / s_l + p.radius)
+        dy = jnp.clip(_up(dy, L.shape), -p.max_vertical / s_l - ry, p.max_vertical / s_l + ry)
         bx = jnp.round(dx).astype(jnp.int32)
         by = jnp.round(dy).astype(jnp.int32)
         stats = _Stats(L, p.window)

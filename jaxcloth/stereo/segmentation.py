@@ -1,7 +1,9 @@
 """Garment / table segmentation: a colour GMM of the table, refined by GrabCut (paper §III).
 
-:class:`TableModel` is a Gaussian mixture (OpenCV ``cv2.ml.EM``) of the table's colour, trained
-once on pixels of the empty table (or on any pixels known to be table). :func:`segment` scores
+:class:`TableModel` is a Gaussian mixture of the table's colour (full covariances, k-means
+initialisation by ``cv2.kmeans``, then EM; OpenCV 5 moved its ``ml`` module out of the main
+package, so the few lines of EM are here), trained once on pixels of the empty table (or on any
+pixels known to be table). :func:`segment` scores
 every pixel's table log-likelihood, marks the unlikely ones as probable garment and the likely
 ones as probable table (sure table where the likelihood is high, sure garment where it is very
 low), and lets ``cv2.grabCut`` refine that mask on the image; the largest garment component
@@ -34,13 +36,15 @@ class TableModel:
 
     Args:
       components: mixture components (3).
-      seed: seed of the EM initialisation (OpenCV's RNG).
+      seed: seed of the k-means initialisation and of the pixel subsample.
+      iterations: EM iterations.
     """
 
-    def __init__(self, components: int = 3, seed: int = 0):
+    def __init__(self, components: int = 3, seed: int = 0, iterations: int = 50):
         self.components = components
         self.seed = seed
-        self.em = None
+        self.iterations = iterations
+        self.weights = self.means = self.covs = None
         self.threshold = None
 
     def fit(self, image, mask=None, *, max_pixels: int = 20000, quantile: float = 0.01) -> TableModel:
@@ -49,31 +53,50 @@ class TableModel:
         The table/garment threshold is the ``quantile`` of the training pixels' log-likelihood
         (1 %: 99 % of table pixels score above it).
         """
-        px = _pixels(image, mask)
-        if len(px) < 10 * self.components:
+        px = _pixels(image, mask).astype(np.float64)
+        k = self.components
+        if len(px) < 10 * k:
             raise ValueError(f"too few table pixels to train on: {len(px)}")
         rng = np.random.default_rng(self.seed)
         if len(px) > max_pixels:
             px = px[rng.choice(len(px), max_pixels, replace=False)]
         cv2.setRNGSeed(self.seed)
-        em = cv2.ml.EM_create()
-        em.setClustersNumber(self.components)
-        em.setCovarianceMatrixType(cv2.ml.EM_COV_MAT_GENERIC)
-        em.setTermCriteria((cv2.TERM_CRITERIA_COUNT + cv2.TERM_CRITERIA_EPS, 100, 1e-4))
-        em.trainEM(px)
-        self.em = em
+        crit = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_MAX_ITER, 50, 0.1)
+        _, labels, centres = cv2.kmeans(px.astype(np.float32), k, None, crit, 3, cv2.KMEANS_PP_CENTERS)
+        labels = labels.ravel()
+        reg = 1.0 * np.eye(3)  # (grey levels)²: keeps flat colour clusters well conditioned
+        resp = np.eye(k)[labels]
+        for _ in range(self.iterations):
+            nk = resp.sum(0) + 1e-9
+            self.weights = nk / nk.sum()
+            self.means = (resp.T @ px) / nk[:, None]
+            diff = px[:, None, :] - self.means[None]
+            self.covs = np.einsum("nk,nki,nkj->kij", resp, diff, diff) / nk[:, None, None] + reg
+            ll_k = self._component_ll(px)
+            top = ll_k.max(1, keepdims=True)
+            resp = np.exp(ll_k - top)
+            resp /= resp.sum(1, keepdims=True)
         self.threshold = float(np.quantile(self.log_likelihood_of(px), quantile))
         return self
 
+    def _component_ll(self, px):
+        inv = np.linalg.inv(self.covs)
+        _, logdet = np.linalg.slogdet(self.covs)
+        diff = px[:, None, :] - self.means[None]
+        maha = np.einsum("nki,kij,nkj->nk", diff, inv, diff)
+        return np.log(self.weights)[None] - 0.5 * (maha + logdet[None] + 3 * np.log(2 * np.pi))
+
     def log_likelihood_of(self, px: np.ndarray) -> np.ndarray:
-        if self.em is None:
+        if self.means is None:
             raise RuntimeError("TableModel is not trained: call fit() first")
-        ll = np.empty(len(px), np.float64)
+        px = np.asarray(px, np.float64)
+        out = np.empty(len(px))
         step = 65536
         for i in range(0, len(px), step):
-            r = self.em.predict2(px[i : i + step])[0]
-            ll[i : i + step] = np.asarray(r)[:, 0]
-        return ll
+            ll_k = self._component_ll(px[i : i + step])
+            top = ll_k.max(1)
+            out[i : i + step] = top + np.log(np.exp(ll_k - top[:, None]).sum(1))
+        return out
 
     def log_likelihood(self, image) -> np.ndarray:
         """``(H, W)`` table log-likelihood of every pixel."""
