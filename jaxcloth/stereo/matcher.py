@@ -32,6 +32,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jaxcloth._xla import compute_once
 from jaxcloth.geometry.filters import box_sum, correlate1d
 
 __all__ = ["MatchParams", "Disparity", "match", "to_gray"]
@@ -140,14 +141,24 @@ def _up(field, shape):
     return 2.0 * (top * (1 - wy[:, None]) + bot * wy[:, None])
 
 
+# Paeth's 19-exchange network: the 5th of 9 values (a sort network; no sort on XLA:CPU)
+_MED9 = ((1, 2), (4, 5), (7, 8), (0, 1), (3, 4), (6, 7), (1, 2), (4, 5), (7, 8), (0, 3), (5, 8), (4, 7),
+         (3, 6), (1, 4), (2, 5), (4, 7), (4, 2), (6, 4), (4, 2))  # fmt: skip
+
+
 def _median(x, size):
+    """``size`` × ``size`` median filter (edge-replicated); 3 × 3 by a sorting network."""
     if size == 1:
         return x
     r = size // 2
     xp = jnp.pad(x, r, mode="edge")
     H, W = x.shape
-    stack = jnp.stack([xp[i : i + H, j : j + W] for i in range(size) for j in range(size)])
-    return jnp.median(stack, axis=0)
+    taps = [xp[i : i + H, j : j + W] for i in range(size) for j in range(size)]
+    if size != 3:
+        return jnp.median(jnp.stack(taps), axis=0)
+    for a, b in _MED9:
+        taps[a], taps[b] = jnp.minimum(taps[a], taps[b]), jnp.maximum(taps[a], taps[b])
+    return taps[4]
 
 
 class _Stats:
@@ -264,7 +275,9 @@ def _one_way(left, right, p: MatchParams):
 
 @functools.partial(jax.jit, static_argnames=("params",))
 def _match(left, right, params: MatchParams) -> Disparity:
-    dx, dy, score, texture = _one_way(left, right, params)
+    # each search its own XLA computation (fused into one, XLA:CPU ran the pair 3× slower)
+    one_way = compute_once(functools.partial(_one_way, p=params))
+    dx, dy, score, texture = one_way(left, right)
     H, W = left.shape
     xs = jnp.arange(W)[None, :].astype(jnp.float32)
     ys = jnp.arange(H)[:, None].astype(jnp.float32)
@@ -272,7 +285,7 @@ def _match(left, right, params: MatchParams) -> Disparity:
     valid = (score >= params.min_score) & texture & inside
     if params.lr_check:
         # the right image's search, run as a left search on the mirrored pair
-        rdx, rdy, _, _ = _one_way(right[:, ::-1], left[:, ::-1], params)
+        rdx, rdy, _, _ = one_way(right[:, ::-1], left[:, ::-1])
         rdx, rdy = rdx[:, ::-1], rdy[:, ::-1]  # right pixel x matches left x + rdx, y − rdy
         bx = jnp.clip(jnp.round(xs - dx).astype(jnp.int32), 0, W - 1)
         by = jnp.clip(jnp.round(ys - dy).astype(jnp.int32), 0, H - 1)
