@@ -9,7 +9,7 @@ STAMP := $(VENV)/.installed
 export MUJOCO_GL ?= egl
 export PYTHONUNBUFFERED := 1
 
-.PHONY: demo test test-slow bench lint clean
+.PHONY: demo test test-slow bench experiments lint clean
 
 $(STAMP): pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -29,6 +29,18 @@ test-slow: $(STAMP)
 
 bench: $(STAMP)
 	$(PY) experiments/bench_perception.py
+	$(PY) experiments/bench_planning.py
+	$(PY) experiments/bench_sim.py
+	$(PY) experiments/bench_episodes.py
+	$(PY) experiments/bench_stereo.py --data ../shared/data/stereo
+
+# the paper's experiments in simulation (hours on 2 cores; each resumes where it stopped)
+experiments: $(STAMP)
+	$(PY) experiments/benchmark_single_wrinkle.py --out results/paper
+	$(PY) experiments/highly_wrinkled_towel.py --out results/paper --sensors ideal,xtion,stereo
+	$(PY) experiments/garment_types.py --out results/paper
+	$(PY) experiments/grasping.py --out results/paper/grasping
+	$(PY) experiments/sweep.py --out results/paper/sweep
 
 lint: $(STAMP)
 	$(PY) -m pip install --quiet ruff
