@@ -85,3 +85,41 @@ def test_bad_configs_are_refused_before_any_work():
         EpisodeConfig(arms="three")
     with pytest.raises(ValueError, match="max_iterations"):
         EpisodeConfig(max_iterations=0)
+
+
+def test_cli_refuses_bad_episode_arguments_with_exit_2(tmp_path, capsys):
+    from jaxcloth.cli import main
+
+    assert main(["flatten", "--garment", "scarf", "--out", str(tmp_path)]) == 2
+    assert main(["sweep", "--param", "max_wrinkles", "--values", "1,2", "--out", str(tmp_path)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 2 and "unknown garment" in err[0] and "cannot sweep" in err[1]
+
+
+def test_sweep_values_and_table():
+    from envs.sweep import parse_values, sweep_table
+
+    assert parse_values("0.9,1.1, 1.3") == [0.9, 1.1, 1.3]
+    assert parse_values("1:2:3") == [1.0, 1.5, 2.0]
+    recs = [
+        {
+            "sweep_param": "coeff_spring",
+            "sweep_value": v,
+            "rni": rni,
+            "final_coverage": c,
+            "halt_reason": "flat",
+        }
+        for v, rni, c in [
+            (1.0, 3, 0.90),
+            (1.0, 5, 0.92),
+            (1.5, 2, 0.91),
+            (1.5, 2, 0.91),
+            (2.0, 9, 0.80),
+            (2.0, 7, 0.8),
+        ]
+    ]
+    t = sweep_table(recs, "coeff_spring")
+    assert [r["value"] for r in t["rows"]] == [1.0, 1.5, 2.0]
+    assert t["rows"][0]["rni_mean"] == 4.0 and t["rows"][0]["final_coverage"] == pytest.approx(0.91)
+    # 1.0 and 1.5 tie on coverage within a standard error; 1.5 needs fewer iterations
+    assert t["best"] == 1.5
