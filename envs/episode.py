@@ -176,12 +176,28 @@ class _Writer:
         if out_dir is None:
             return
         out_dir.mkdir(parents=True, exist_ok=True)
+        # one writer per folder: a second run started on it while the first still runs would
+        # redo the first one's unfinished episodes (the lock goes with the process)
+        import fcntl
+
+        self._lock = (out_dir / ".lock").open("w")
+        try:
+            fcntl.flock(self._lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            self._lock.close()
+            raise RuntimeError(
+                f"another run is writing to {out_dir}; wait for it or use another --out"
+            ) from None
         self.jsonl = out_dir / "episodes.jsonl"
         self.csv = out_dir / "episodes.csv"
         # drop a torn trailing line left by an interrupted run
         if self.jsonl.exists():
             good = [json.dumps(r) for r in read_records(self.jsonl)]
             self.jsonl.write_text("".join(g + "\n" for g in good))
+
+    def close(self):
+        if self.out_dir is not None and not self._lock.closed:
+            self._lock.close()
 
     def write(self, rec: dict):
         if self.out_dir is None:
@@ -271,6 +287,7 @@ def run_episodes(
                 done.add((int(r["seed"]), r.get("sweep_value")))
     todo = [j for j in jobs if j not in done]
     if not todo:
+        writer.close()
         return []
     sim, sensor, grid, params = setup(config, min(batch, len(todo)), threads)
     planner = planner or Planner(params=PlannerParams(error=config.planner_error))
@@ -287,6 +304,7 @@ def run_episodes(
             records.append(r)
             bar.update(1)
     bar.close()
+    writer.close()
     if hasattr(sensor, "close"):
         sensor.close()
     return records

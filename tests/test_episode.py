@@ -123,3 +123,13 @@ def test_sweep_values_and_table():
     assert t["rows"][0]["rni_mean"] == 4.0 and t["rows"][0]["final_coverage"] == pytest.approx(0.91)
     # 1.0 and 1.5 tie on coverage within a standard error; 1.5 needs fewer iterations
     assert t["best"] == 1.5
+
+
+def test_a_second_writer_on_the_same_folder_is_refused(tmp_path):
+    from envs.episode import _Writer
+
+    first = _Writer(tmp_path)
+    with pytest.raises(RuntimeError, match="another run"):
+        _Writer(tmp_path)
+    first.close()
+    _Writer(tmp_path).close()  # free again
