@@ -3,11 +3,11 @@
     python experiments/bench_stereo.py --data ../shared/data/stereo [--json FILE] [--pairs a,b]
 
 For each of the 8 primary pairs (the data README: flagged pairs are skipped) and each method —
-jaxcloth, StereoSGBM HH and 3WAY (blockSize 5, P1 600, P2 2400) and StereoBM (blockSize 11),
+jaxcloth (1-D search on these rectified pairs), jaxcloth_2d (also ±2 px vertically), StereoSGBM HH and 3WAY (blockSize 5, P1 600, P2 2400) and StereoBM (blockSize 11),
 all run in this process with the same disparity range (the GT maximum rounded up to 16) — on
 non-occluded pixels with ground truth (occlusion from the left GT with the README's z-buffer
 test): bad-1.0 and bad-2.0 (% of pixels off by more than 1 / 2 px), MAE (px), density (valid
-fraction before filling), mean |vertical disparity| (jaxcloth only; the others are 1-D) and
+fraction before filling), mean |vertical disparity| (jaxcloth_2d; the others are 1-D) and
 Mpix/s (best of 3 runs, after a warm-up that compiles). Invalid pixels are filled per row with
 the smaller nearest valid neighbour before the error metrics, as the README's reference does.
 
@@ -140,13 +140,12 @@ def run_opencv(kind, left, right, ndisp):
     return d, raw > m.getMinDisparity() * 16 - 1, dt
 
 
-def run_jaxcloth(left, right, ndisp, params=None):
+def run_jaxcloth(left, right, ndisp, vertical=0):
     import dataclasses
 
     from jaxcloth.stereo import MatchParams, match
 
-    p = params or MatchParams()
-    p = dataclasses.replace(p, max_disparity=ndisp)
+    p = dataclasses.replace(MatchParams(), max_disparity=ndisp, max_vertical=vertical)
     lf, rf = left.astype(np.float32), right.astype(np.float32)
 
     def fn():
@@ -163,7 +162,7 @@ def main(argv=None) -> int:
     ap.add_argument("--data", type=Path, default=Path("../shared/data/stereo"))
     ap.add_argument("--json", type=Path, default=Path("results/bench_stereo.jsonl"))
     ap.add_argument("--pairs", default=",".join(PRIMARY))
-    ap.add_argument("--methods", default="jaxcloth,sgbm_hh,sgbm_3way,bm")
+    ap.add_argument("--methods", default="jaxcloth,jaxcloth_2d,sgbm_hh,sgbm_3way,bm")
     args = ap.parse_args(argv)
     if not args.data.is_dir():
         print(f"bench_stereo: error: data folder not found: {args.data}", file=sys.stderr)
@@ -181,8 +180,8 @@ def main(argv=None) -> int:
         ndisp = int(16 * np.ceil((np.nanmax(gt) + 1) / 16))
         mpix = left.size / 1e6
         for m in methods:
-            if m == "jaxcloth":
-                d, v, dy, dt = run_jaxcloth(left, right, ndisp)
+            if m.startswith("jaxcloth"):
+                d, v, dy, dt = run_jaxcloth(left, right, ndisp, vertical=2 if m == "jaxcloth_2d" else 0)
                 r = metrics(d, v, gt, occ, dy)
             else:
                 d, v, dt = run_opencv(m, left, right, ndisp)
