@@ -3,7 +3,8 @@
     python experiments/bench_stereo.py --data ../shared/data/stereo [--json FILE] [--pairs a,b]
 
 For each of the 8 primary pairs (the data README: flagged pairs are skipped) and each method —
-jaxcloth (1-D search on these rectified pairs), jaxcloth_2d (also ±2 px vertically), StereoSGBM HH and 3WAY (blockSize 5, P1 600, P2 2400) and StereoBM (blockSize 11),
+jaxcloth (1-D search on these rectified pairs), jaxcloth_2d (also ±2 px vertically),
+StereoSGBM HH and 3WAY (blockSize 5, P1 600, P2 2400) and StereoBM (blockSize 11),
 all run in this process with the same disparity range (the GT maximum rounded up to 16) — on
 non-occluded pixels with ground truth (occlusion from the left GT with the README's z-buffer
 test): bad-1.0 and bad-2.0 (% of pixels off by more than 1 / 2 px), MAE (px), density (valid
