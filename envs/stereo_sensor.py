@@ -98,9 +98,18 @@ class StereoHeadSensor:
       params: :class:`~jaxcloth.stereo.MatchParams` (the disparity range is set from the
         working volume; other fields as given).
       scale: render scale of the real head's resolution (default the scene's).
+      fill_window, fill_fraction: pinhole filling (see ``_fill_holes``; 1: off).
     """
 
-    def __init__(self, scene: Scene, params=None, *, scale: float | None = None):
+    def __init__(
+        self,
+        scene: Scene,
+        params=None,
+        *,
+        scale: float | None = None,
+        fill_window: int = 7,
+        fill_fraction: float = 0.5,
+    ):
         import cv2
 
         from jaxcloth.stereo import MatchParams, rectify
@@ -135,6 +144,8 @@ class StereoHeadSensor:
         base = params or MatchParams(levels=4, window=7)
         self.params = dataclasses.replace(base, min_disparity=dmin, max_disparity=dmax, max_vertical=0)
         self._cv2 = cv2
+        self.fill_window = fill_window
+        self.fill_fraction = fill_fraction
 
     def match_pair(self, left_rgb, right_rgb):
         """Rectify and match one rendered pair: ``(depth (H, W) m, valid (H, W))``."""
@@ -148,7 +159,23 @@ class StereoHeadSensor:
         d = np.asarray(disp.dx)
         depth = depth_from_disparity(d, self.K[0, 0], self.baseline)
         valid = np.asarray(disp.valid) & np.isfinite(depth)
-        return depth, valid
+        return self._fill_holes(depth, valid)
+
+    def _fill_holes(self, depth, valid):
+        """Fill pinholes: an invalid pixel with at least ``fill_fraction`` valid pixels in its
+        ``fill_window`` square takes their mean depth (normalised box filter) and becomes valid;
+        large holes (occlusions, the dark background) stay invalid."""
+        cv2 = self._cv2
+        if self.fill_window <= 1:
+            return depth, valid
+        w = (self.fill_window, self.fill_window)
+        v = valid.astype(np.float32)
+        num = cv2.boxFilter(np.where(valid, depth, 0.0).astype(np.float32), -1, w, normalize=False)
+        den = cv2.boxFilter(v, -1, w, normalize=False)
+        frac = den / float(w[0] * w[1])
+        fill = ~valid & (frac >= self.fill_fraction)
+        out = np.where(fill, num / np.maximum(den, 1.0), depth)
+        return out.astype(np.float32), valid | fill
 
     def frames(self, sim, ids=None, *, keys=None, frame_index=None) -> DepthFrame:
         """A batched :class:`DepthFrame` of worlds ``ids`` (``keys``/``frame_index`` are accepted
