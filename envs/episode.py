@@ -27,7 +27,6 @@ import json
 import math
 import os
 import time
-import types
 from collections.abc import Callable
 from pathlib import Path
 
@@ -226,11 +225,12 @@ def _sensor(scene, kind: str):
     raise ValueError(f"sensor must be 'ideal', 'xtion' or 'stereo', got {kind!r}")
 
 
-def _schedule(act, n_rows, lift_time: float, speed: float) -> Schedule:
-    """The simulated part of the seven poses: grasp at 'grasping', pull, put down, release."""
-    pos = act.poses[..., :3, 3]  # (n, 2, 7, 3)
-    wp = pos[:, :, 2:6]  # grasping, pulling, put_on_table, free_garment
-    used = act.arms
+def _schedule(poses, used, lift_time: float, speed: float) -> Schedule:
+    """The simulated part of the seven poses: grasp at 'grasping', pull, put down, release.
+
+    Args: ``poses`` (n, 2, 7, 4, 4) of both arms, ``used`` (n, 2) which arms act.
+    """
+    wp = poses[..., 2:6, :3, 3]  # grasping, pulling, put_on_table, free_garment: (n, 2, 4, 3)
     wp = np.where(used[:, :, None, None], wp, np.nan)
     pull_len = np.nan_to_num(np.linalg.norm(wp[:, :, 1] - wp[:, :, 0], axis=-1)).max(initial=0.0)
     durations = np.array([0.0, max(0.1, pull_len / speed), lift_time, 0.0])
@@ -389,7 +389,6 @@ def _run_batch(config, jobs, sim, sensor, grid, planner, params, perceive_batch,
     cov_hist = [[] for _ in range(n)]
     ni_hist = [[] for _ in range(n)]
     dual_its = [[] for _ in range(n)]
-    acted = np.zeros(n, int)
     fail_note = [""] * n
     while running.any():
         frames = sensor.frames(sim, ids, keys=np.asarray(seeds), frame_index=int(it.max()))
@@ -424,20 +423,16 @@ def _run_batch(config, jobs, sim, sensor, grid, planner, params, perceive_batch,
         rows = np.concatenate(rows)
         order = np.argsort(rows, kind="stable")  # mujoco.batch steps sorted world ids
         rows = rows[order]
-        poses = [np.concatenate(poses)[order]]
-        arms = [np.concatenate(arms)[order]]
-        dual_ok = [np.concatenate(dual_ok)[order]]
+        poses, arms, dual_ok = (np.concatenate(x)[order] for x in (poses, arms, dual_ok))
         for i in pending:  # nothing planable: the state would never change again
             reason[i] = "failed"
             fail_note[i] = "no planable flattening action (grasp points out of reach)"
         running[pending] = False
         if len(rows):
-            act_all = types.SimpleNamespace(poses=np.concatenate(poses), arms=np.concatenate(arms))
-            sched = _schedule(act_all, len(rows), 0.1, config.pull_speed)
+            sched = _schedule(poses, arms, 0.1, config.pull_speed)
             execute(sim, sched, rows, settle_steps=config.settle_steps, settle_speed=config.settle_speed)
-        for i, d in zip(rows, np.concatenate(dual_ok)):
+        for i, d in zip(rows, dual_ok):
             it[i] += 1
-            acted[i] += 1
             if d:
                 dual_its[i].append(int(it[i]))
         cov = coverage(grid, sim.vertices(ids))

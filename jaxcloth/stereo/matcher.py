@@ -200,20 +200,6 @@ def _search(stats, right, base_x, base_y, offsets_x, offsets_y):
     return jax.vmap(lambda oy: jax.vmap(lambda ox: one(ox, oy))(offsets_x))(offsets_y)
 
 
-def _bilinear(img, x, y):
-    """``img`` sampled at float coordinates (edge-clamped)."""
-    H, W = img.shape
-    x = jnp.clip(x, 0.0, W - 1.0)
-    y = jnp.clip(y, 0.0, H - 1.0)
-    x0 = jnp.clip(jnp.floor(x).astype(jnp.int32), 0, W - 2)
-    y0 = jnp.clip(jnp.floor(y).astype(jnp.int32), 0, H - 2)
-    wx, wy = x - x0, y - y0
-    f = img.reshape(-1)
-    i = y0 * W + x0
-    a, b, c, d = f[i], f[i + 1], f[i + W], f[i + W + 1]
-    return (a * (1 - wx) + b * wx) * (1 - wy) + (c * (1 - wx) + d * wx) * wy
-
-
 def _parabola(sm, s0, sp):
     den = sm - 2.0 * s0 + sp
     off = jnp.where(den < -1e-6, 0.5 * (sm - sp) / den, 0.0)
