@@ -260,24 +260,18 @@ def build_scene(config: SceneConfig | None = None) -> Scene:
   </equality>
 </mujoco>"""
     spec = mujoco.MjSpec.from_string(xml)
-    texture = _fabric_texture(config.texture_seed)
-    spec.add_texture(
-        name="fabric",
-        type=mujoco.mjtTexture.mjTEXTURE_2D,
-        width=texture.shape[1],
-        height=texture.shape[0],
-        nchannel=3,
-        data=texture.ravel().tolist(),
-    )
-    wood = _table_texture(config.texture_seed + 1)
-    spec.add_texture(
-        name="tabletop",
-        type=mujoco.mjtTexture.mjTEXTURE_2D,
-        width=wood.shape[1],
-        height=wood.shape[0],
-        nchannel=3,
-        data=wood.ravel().tolist(),
-    )
+    for name, texture in (
+        ("fabric", _fabric_texture(config.texture_seed)),
+        ("tabletop", _table_texture(config.texture_seed + 1)),
+    ):
+        spec.add_texture(
+            name=name,
+            type=mujoco.mjtTexture.mjTEXTURE_2D,
+            width=texture.shape[1],
+            height=texture.shape[0],
+            nchannel=3,
+            data=texture.ravel().tolist(),
+        )
     add_cell(spec, cell, movable=False, collide=False)
     spec.geom("table").material = "tabletop"
     # cameras: the Xtion-like one straight above the table centre, the stereo head's two

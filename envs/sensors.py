@@ -68,7 +68,53 @@ def camera_pose_cv(model: mujoco.MjModel, data: mujoco.MjData, camera: str) -> n
     return T
 
 
-class DepthSensor:
+def pinhole_intrinsics(size: tuple[int, int], fovy_deg: float) -> np.ndarray:
+    """``(3, 3)`` K of a MuJoCo camera rendering ``size = (height, width)`` px at vertical field of
+    view ``fovy_deg`` (square pixels, principal point at the image centre)."""
+    h, w = size
+    f = (h / 2) / math.tan(math.radians(fovy_deg) / 2)
+    return np.array([[f, 0, (w - 1) / 2], [0, f, (h - 1) / 2], [0, 0, 1.0]])
+
+
+def pose_state(model: mujoco.MjModel, data: mujoco.MjData, qpos: np.ndarray) -> None:
+    """Put one world's ``qpos`` into ``data`` with what rendering needs (kinematics, cameras and
+    lights, flex vertices)."""
+    data.qpos[:] = qpos
+    mujoco.mj_kinematics(model, data)
+    mujoco.mj_camlight(model, data)
+    mujoco.mj_flex(model, data)
+
+
+def stack_frames(depths, valids, K: np.ndarray, T_world_cam: np.ndarray) -> DepthFrame:
+    """A batched :class:`DepthFrame` of per-world depth and validity images of one camera."""
+    n = len(depths)
+    return DepthFrame(
+        depth=np.stack(depths),
+        valid=np.stack(valids),
+        K=np.broadcast_to(K.astype(np.float32), (n, 3, 3)).copy(),
+        T_world_cam=np.broadcast_to(T_world_cam.astype(np.float32), (n, 4, 4)).copy(),
+    )
+
+
+class _OwnsRenderer:
+    """Releases ``self._renderer`` on :meth:`close` and on garbage collection."""
+
+    _renderer = None
+
+    def close(self):
+        """Release the renderer (also done when the sensor is garbage collected)."""
+        if self._renderer is not None:
+            self._renderer.close()
+            self._renderer = None
+
+    def __del__(self):
+        try:
+            self.close()
+        except Exception:  # noqa: BLE001 - interpreter shutdown
+            pass
+
+
+class DepthSensor(_OwnsRenderer):
     """Renders depth frames of a batch's worlds from the scene's Xtion-like camera.
 
     Args:
@@ -96,33 +142,16 @@ class DepthSensor:
         cfg = dataclasses.replace(scene.config, camera_size=self.size)
         self.K = xtion_intrinsics(cfg)
         if camera != "xtion":
-            fovy = m.cam_fovy[m.camera(camera).id]
-            f = (self.size[0] / 2) / math.tan(math.radians(fovy) / 2)
-            self.K = np.array([[f, 0, (self.size[1] - 1) / 2], [0, f, (self.size[0] - 1) / 2], [0, 0, 1.0]])
+            self.K = pinhole_intrinsics(self.size, m.cam_fovy[m.camera(camera).id])
         mujoco.mj_kinematics(m, self._data)
         mujoco.mj_camlight(m, self._data)
         self.T_world_cam = camera_pose_cv(m, self._data, camera)
         self._frames = 0
 
-    def close(self):
-        """Release the renderer (also done when the sensor is garbage collected)."""
-        if self._renderer is not None:
-            self._renderer.close()
-            self._renderer = None
-
-    def __del__(self):
-        try:
-            self.close()
-        except Exception:  # noqa: BLE001 - interpreter shutdown
-            pass
-
     def render_depth(self, qpos: np.ndarray) -> np.ndarray:
         """Ideal depth ``(H, W)`` (metres along the optical axis, inf where nothing) of one state."""
         m, d = self.scene.model, self._data
-        d.qpos[:] = qpos
-        mujoco.mj_kinematics(m, d)
-        mujoco.mj_camlight(m, d)
-        mujoco.mj_flex(m, d)
+        pose_state(m, d, qpos)
         self._renderer.update_scene(d, camera=self.camera, scene_option=self._opt)
         depth = self._renderer.render().astype(np.float64)
         far = m.stat.extent * m.vis.map.zfar
@@ -146,13 +175,7 @@ class DepthSensor:
             depths.append(np.where(ok, z, 0.0).astype(np.float32))
             valids.append(ok)
         self._frames += 1
-        n = len(ids)
-        return DepthFrame(
-            depth=np.stack(depths),
-            valid=np.stack(valids),
-            K=np.broadcast_to(self.K.astype(np.float32), (n, 3, 3)).copy(),
-            T_world_cam=np.broadcast_to(self.T_world_cam.astype(np.float32), (n, 4, 4)).copy(),
-        )
+        return stack_frames(depths, valids, self.K, self.T_world_cam)
 
     def _sensor_model(self, z: np.ndarray, key: int, frame: int):
         cfg = self.config

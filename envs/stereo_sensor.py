@@ -23,13 +23,13 @@ import mujoco
 import numpy as np
 
 from envs.scene import Scene
-from envs.sensors import camera_pose_cv
+from envs.sensors import _OwnsRenderer, camera_pose_cv, pinhole_intrinsics, pose_state, stack_frames
 from jaxcloth.geometry import DepthFrame
 
 __all__ = ["StereoPair", "StereoHeadSensor"]
 
 
-class StereoPair:
+class StereoPair(_OwnsRenderer):
     """Renders the head's left and right images of a state and knows their calibration."""
 
     def __init__(self, scene: Scene, *, scale: float | None = None):
@@ -51,9 +51,7 @@ class StereoPair:
         mujoco.mj_camlight(m, self._data)
         self.T_world_left = camera_pose_cv(m, self._data, "stereo_left")
         self.T_world_right = camera_pose_cv(m, self._data, "stereo_right")
-        fovy = m.cam_fovy[m.camera("stereo_left").id]
-        f = (self.size[0] / 2) / math.tan(math.radians(fovy) / 2)
-        self.K = np.array([[f, 0, (self.size[1] - 1) / 2], [0, f, (self.size[0] - 1) / 2], [0, 0, 1.0]])
+        self.K = pinhole_intrinsics(self.size, m.cam_fovy[m.camera("stereo_left").id])
 
     def calibration(self):
         from jaxcloth.stereo import StereoCalibration
@@ -68,26 +66,12 @@ class StereoPair:
     def render(self, qpos: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """``(H, W, 3)`` uint8 RGB left and right images of one state."""
         m, d = self.scene.model, self._data
-        d.qpos[:] = qpos
-        mujoco.mj_kinematics(m, d)
-        mujoco.mj_camlight(m, d)
-        mujoco.mj_flex(m, d)
+        pose_state(m, d, qpos)
         out = []
         for cam in ("stereo_left", "stereo_right"):
             self._renderer.update_scene(d, camera=cam, scene_option=self._opt)
             out.append(self._renderer.render().copy())
         return out[0], out[1]
-
-    def close(self):
-        if self._renderer is not None:
-            self._renderer.close()
-            self._renderer = None
-
-    def __del__(self):
-        try:
-            self.close()
-        except Exception:  # noqa: BLE001 - interpreter shutdown
-            pass
 
 
 class StereoHeadSensor:
@@ -186,13 +170,7 @@ class StereoHeadSensor:
             depth, valid = self.match_pair(*self.pair.render(q))
             depths.append(np.where(valid, depth, 0.0).astype(np.float32))
             valids.append(valid)
-        n = len(ids)
-        return DepthFrame(
-            depth=np.stack(depths),
-            valid=np.stack(valids),
-            K=np.broadcast_to(self.K.astype(np.float32), (n, 3, 3)).copy(),
-            T_world_cam=np.broadcast_to(self.T_world_cam.astype(np.float32), (n, 4, 4)).copy(),
-        )
+        return stack_frames(depths, valids, self.K, self.T_world_cam)
 
     def close(self):
         self.pair.close()

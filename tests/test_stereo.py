@@ -274,6 +274,7 @@ def test_segmentation_of_rendered_garments_on_the_table():
     import mujoco
 
     from envs import make_scene, make_simulator
+    from envs.sensors import pose_state
     from envs.wrinkles import single_wrinkle
 
     scene = make_scene("tshirt", resolution=17)
@@ -286,10 +287,7 @@ def test_segmentation_of_rendered_garments_on_the_table():
     opt.geomgroup[3] = 0
 
     def render(qpos, seg=False):
-        d.qpos[:] = qpos
-        mujoco.mj_kinematics(m, d)
-        mujoco.mj_camlight(m, d)
-        mujoco.mj_flex(m, d)
+        pose_state(m, d, qpos)
         if seg:
             r.enable_segmentation_rendering()
         r.update_scene(d, camera="xtion", scene_option=opt)
