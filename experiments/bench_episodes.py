@@ -14,7 +14,6 @@ planning, metrics and the lockstep waiting of worlds that finished early). Appen
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import platform
 import sys
@@ -25,6 +24,7 @@ from pathlib import Path
 os.environ.setdefault("MUJOCO_GL", "egl")
 
 import numpy as np  # noqa: E402
+from _bench import append_row  # noqa: E402
 
 
 def main(argv=None) -> int:
@@ -103,9 +103,7 @@ def main(argv=None) -> int:
         f"{raw_rate:.0f} world-steps/s -> {raw_s:.0f} s of physics; runner overhead "
         f"{100 * row['overhead']:.0f} %"
     )
-    args.json.parent.mkdir(parents=True, exist_ok=True)
-    with args.json.open("a") as f:
-        f.write(json.dumps(row) + "\n")
+    append_row(args.json, row)
     return 0
 
 

@@ -18,7 +18,6 @@ same things, and appends one JSON row (machine, config, times).
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import platform
 import sys
@@ -28,6 +27,7 @@ from pathlib import Path
 import jax
 import jax.numpy as jnp
 import numpy as np
+from _bench import append_row
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import reference_numpy as ref  # noqa: E402
@@ -202,10 +202,7 @@ def main(argv=None) -> int:
         "full_perceive": full_rows,
         "full_agreement": full_agree,
     }
-    args.json.parent.mkdir(parents=True, exist_ok=True)
-    with args.json.open("a") as f:
-        f.write(json.dumps(record) + "\n")
-    print(f"  appended a row to {args.json}")
+    append_row(args.json, record)
     return 0
 
 

@@ -13,7 +13,6 @@ dual-arm success rate; appends a JSON row with ``seconds_per_world`` and ``ik_su
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import platform
 import sys
@@ -21,6 +20,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+from _bench import append_row
 
 from jaxcloth.policy import CELL, Planner, PlannerParams
 
@@ -80,10 +80,7 @@ def main(argv=None) -> int:
         "ik_success_rate": ik_rate,
         "dual_arm_success_rate": float(ok.mean()),
     }
-    args.json.parent.mkdir(parents=True, exist_ok=True)
-    with args.json.open("a") as f:
-        f.write(json.dumps(record) + "\n")
-    print(f"  appended a row to {args.json}")
+    append_row(args.json, record)
     return 0
 
 

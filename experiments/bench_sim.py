@@ -15,7 +15,6 @@
 from __future__ import annotations
 
 import argparse
-import json
 import os
 
 os.environ.setdefault("MUJOCO_GL", "egl")  # before MuJoCo is imported
@@ -27,6 +26,7 @@ from pathlib import Path
 import mujoco
 import mujoco.batch as mjb
 import numpy as np
+from _bench import append_row
 
 from envs import IDEAL, DepthSensor, highly_wrinkled, make_scene, make_simulator, pull_and_release
 
@@ -153,10 +153,7 @@ def main(argv=None) -> int:
         "rows": rows,
         "episode": ep,
     }
-    args.json.parent.mkdir(parents=True, exist_ok=True)
-    with args.json.open("a") as f:
-        f.write(json.dumps(record) + "\n")
-    print(f"  appended a row to {args.json}")
+    append_row(args.json, record)
     return 0
 
 

@@ -20,7 +20,6 @@ The data is read from its folder and never copied.
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import sys
 import time
@@ -28,6 +27,7 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+from _bench import append_row
 
 PRIMARY = (
     "mb2001_tsukuba", "mb2001_venus", "mb2003_teddy", "mb2003_cones",
@@ -209,9 +209,7 @@ def main(argv=None) -> int:
     row = dict(
         means, benchmark="stereo", time=time.strftime("%Y-%m-%dT%H:%M:%S"), pairs=args.pairs.split(",")
     )
-    args.json.parent.mkdir(parents=True, exist_ok=True)
-    with args.json.open("a") as f:
-        f.write(json.dumps(row) + "\n")
+    append_row(args.json, row)
     return 0
 
 
