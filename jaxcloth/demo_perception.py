@@ -117,19 +117,9 @@ def _plot(height, types, crest, contours, path):
     from matplotlib.colors import ListedColormap
 
     from jaxcloth.geometry import SHAPE_TYPES
+    from jaxcloth.io import SHAPE_TYPE_COLOURS
 
-    colours = [
-        "#08306b",
-        "#2171b5",
-        "#d62728",
-        "#ff9896",
-        "#bbbbbb",
-        "#ffdd71",
-        "#ffbf00",
-        "#8c564b",
-        "#e377c2",
-        "#f7f7f7",
-    ]
+    colours = list(SHAPE_TYPE_COLOURS)
     fig, ax = plt.subplots(1, 2, figsize=(12, 4.8), constrained_layout=True)
     im = ax[0].imshow(height * 100, cmap="viridis")
     fig.colorbar(im, ax=ax[0], label="height above table (cm)")

@@ -377,6 +377,21 @@ def features_to_json(features, *, source: str = "", notes: list[str] | None = No
     }
 
 
+# one colour per shape type (cup … cap, then plane), in SHAPE_TYPES order
+SHAPE_TYPE_COLOURS = (
+    "#08306b",
+    "#2171b5",
+    "#d62728",
+    "#ff9896",
+    "#bbbbbb",
+    "#ffdd71",
+    "#ffbf00",
+    "#8c564b",
+    "#e377c2",
+    "#f7f7f7",
+)
+
+
 def overlay_png(features, path: str | os.PathLike, *, top_candidates: int = 10) -> None:
     """Write a PNG of the shape types with ridges, contours, numbered wrinkles and grasp picks."""
     os.environ.setdefault("MPLBACKEND", "Agg")
@@ -387,18 +402,7 @@ def overlay_png(features, path: str | os.PathLike, *, top_candidates: int = 10) 
 
     f = features
     types = np.asarray(f.types)
-    colours = [
-        "#08306b",
-        "#2171b5",
-        "#d62728",
-        "#ff9896",
-        "#bbbbbb",
-        "#ffdd71",
-        "#ffbf00",
-        "#8c564b",
-        "#e377c2",
-        "#f7f7f7",
-    ]
+    colours = list(SHAPE_TYPE_COLOURS)
     h, w = types.shape
     fig, ax = plt.subplots(figsize=(min(14, 4 + w / 60), min(10, 1 + h / 60)), constrained_layout=True)
     ax.imshow(types, cmap=ListedColormap(colours), vmin=-0.5, vmax=9.5, interpolation="nearest")
