@@ -100,7 +100,7 @@ def bench_full(args):
     batch_all = jax.tree.map(lambda *x: jnp.stack(x), *frames)
     for b in args.batch:
         fb = jax.tree.map(lambda x, b=b: x[:b], batch_all)
-        t = time_call(lambda x: perceive_batch(x, plane_fit), fb, repeats=max(2, args.repeats // 2))
+        t = time_call(lambda x: perceive_batch(x, plane_fit), fb, repeats=args.repeats)
         vm = jax.jit(jax.vmap(perceive, in_axes=(0, None))).lower(fb, plane_fit).compile()
         tv = time_call(vm, fb, plane_fit, repeats=2)
         ms, ms_v = 1e3 * t / b, 1e3 * tv / b

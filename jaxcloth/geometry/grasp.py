@@ -139,26 +139,41 @@ def _smallest_eigenvector(cxx, cxy, cxz, cyy, cyz, czz):
 def local_normals(height, rc, to_world, normal_axis, *, window: int):
     """Surface normals at points ``rc`` (N, 2): third PCA axis of a ``window``² height patch.
 
+    ``to_world`` must be affine (a :class:`HeightMap`'s is): the patch covariance is taken in
+    grid coordinates ``(row, col, height)`` as ``(N,)`` planes and mapped to the world by the
+    map's linear part, which equals the covariance of the world points.
+
     Returns ``(N, 3)`` unit normals with positive component along ``normal_axis`` (the table
     normal, towards the camera).
     """
     h, w = height.shape
+    n = rc.shape[0]
     half = window // 2
     off = jnp.arange(-half, half + 1)
     rr = jnp.clip(rc[:, 0:1, None] + off[None, :, None], 0, h - 1)  # (N, k, 1)
     cc = jnp.clip(rc[:, 1:2, None] + off[None, None, :], 0, w - 1)  # (N, 1, k)
     rr, cc = jnp.broadcast_arrays(rr, cc)
-    z = height[rr, cc]
-    pts = to_world(rr.astype(jnp.float32), cc.astype(jnp.float32), z).reshape(rc.shape[0], -1, 3)
-    q = pts - pts.mean(1, keepdims=True)
-    x, y, zz = q[..., 0], q[..., 1], q[..., 2]
+    z = height[rr, cc].reshape(n, -1)
+    r = rr.reshape(n, -1).astype(z.dtype)
+    c = cc.reshape(n, -1).astype(z.dtype)
+    r, c, z = (a - a.mean(1, keepdims=True) for a in (r, c, z))
+    grid_cov = jnp.stack(
+        [
+            jnp.stack([jnp.sum(r * r, 1), jnp.sum(r * c, 1), jnp.sum(r * z, 1)], -1),
+            jnp.stack([jnp.sum(r * c, 1), jnp.sum(c * c, 1), jnp.sum(c * z, 1)], -1),
+            jnp.stack([jnp.sum(r * z, 1), jnp.sum(c * z, 1), jnp.sum(z * z, 1)], -1),
+        ],
+        -2,
+    )  # (N, 3, 3)
+    zero, one = jnp.zeros(()), jnp.ones(())
+    origin = to_world(zero, zero, zero)
+    lin = jnp.stack(
+        [to_world(one, zero, zero) - origin, to_world(zero, one, zero) - origin, to_world(zero, zero, one) - origin],
+        -1,
+    )  # world = origin + lin @ (row, col, height)
+    cov = jnp.einsum("ik,nkl,jl->nij", lin, grid_cov, lin)
     nx, ny, nz = _smallest_eigenvector(
-        jnp.sum(x * x, 1),
-        jnp.sum(x * y, 1),
-        jnp.sum(x * zz, 1),
-        jnp.sum(y * y, 1),
-        jnp.sum(y * zz, 1),
-        jnp.sum(zz * zz, 1),
+        cov[:, 0, 0], cov[:, 0, 1], cov[:, 0, 2], cov[:, 1, 1], cov[:, 1, 2], cov[:, 2, 2]
     )
     nrm = jnp.stack([nx, ny, nz], -1)
     return jnp.where((nrm @ normal_axis)[:, None] < 0, -nrm, nrm)

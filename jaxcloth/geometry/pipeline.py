@@ -23,6 +23,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jaxcloth._xla import compute_once
 from jaxcloth.geometry.curvature import surface_curvatures
 from jaxcloth.geometry.filters import box_sum
 from jaxcloth.geometry.frame import DepthFrame, HeightMap, default_grid_spacing, fit_table_plane, height_map
@@ -294,25 +295,31 @@ def _perceive_heights(hm: HeightMap, params: PerceptionParams) -> Features:
     # Structure (which points, which wrinkle, which direction) carries no gradient; the
     # measurements along it (heights, contour crossings, geodesics) do.
     sg = jax.lax.stop_gradient
-    pts = select_ridge_points(ridge_pts, curv.k_max, params.max_triplets)
+    pts = compute_once(functools.partial(select_ridge_points, n=params.max_triplets))(ridge_pts, curv.k_max)
     pr, pc = pts.rc[:, 0], pts.rc[:, 1]
     cdir = sg(jnp.stack([curv.dir_x[pr, pc], curv.dir_y[pr, pc]], -1))
     tangent = jnp.stack([-cdir[:, 1], cdir[:, 0]], -1)
     ridge_rc = _subpixel_ridge(sg(curv.k_max), pts.rc, cdir, spacing)
     xy = jnp.stack([ridge_rc[:, 1] * dx, ridge_rc[:, 0] * dy], -1)
-    groups = group_wrinkles(
-        pts,
-        xy,
-        tangent,
-        spacing,
-        max_segments=params.max_segments,
-        max_wrinkles=params.max_wrinkles,
-        link_distance=params.link_distance,
-        link_angle=params.link_angle,
-        split_rmse=params.split_rmse,
-        hough_min_angle=params.hough_min_angle,
-        split_depth=params.split_depth,
-        min_points=params.min_wrinkle_points,
+    def grouping(pts, xy, tangent, link_distance, link_angle, split_rmse, hough_min_angle):
+        return group_wrinkles(
+            pts,
+            xy,
+            tangent,
+            spacing,
+            max_segments=params.max_segments,
+            max_wrinkles=params.max_wrinkles,
+            link_distance=link_distance,
+            link_angle=link_angle,
+            split_rmse=split_rmse,
+            hough_min_angle=hough_min_angle,
+            split_depth=params.split_depth,
+            min_points=params.min_wrinkle_points,
+        )
+
+    # the point lists are materialised once (else XLA recomputes their gathers in every consumer)
+    groups = compute_once(grouping)(
+        pts, xy, tangent, params.link_distance, params.link_angle, params.split_rmse, params.hough_min_angle
     )
     k = params.max_wrinkles
     lab = groups.label
@@ -330,20 +337,23 @@ def _perceive_heights(hm: HeightMap, params: PerceptionParams) -> Features:
     direction = jnp.where(in_w[:, None], n_poly, cdir)
 
     max_steps = int(math.ceil(params.max_half_width / (params.step_px * min(dx, dy))))
-    trip = match_triplets(
-        h,
-        lap,
-        types,
-        valid,
-        ridge_rc,
-        direction,
-        pts.valid,
-        hm.to_world,
-        spacing,
-        max_steps=max_steps,
-        step_px=params.step_px,
-        descent_height=curv.height,
-    )
+    def triplets(h, lap, types, valid, ridge_rc, direction, point_valid, hm, descent):
+        return match_triplets(
+            h,
+            lap,
+            types,
+            valid,
+            ridge_rc,
+            direction,
+            point_valid,
+            hm.to_world,
+            spacing,
+            max_steps=max_steps,
+            step_px=params.step_px,
+            descent_height=descent,
+        )
+
+    trip = compute_once(triplets)(h, lap, types, valid, ridge_rc, direction, pts.valid, hm, curv.height)
 
     # ---- quantification per wrinkle: means over its consistent triplets (within 25 % of the
     # wrinkle's median width and height: near a crossing or an occlusion a triplet measures

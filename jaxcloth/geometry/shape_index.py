@@ -71,6 +71,23 @@ def shape_index(k_max: jnp.ndarray, k_min: jnp.ndarray) -> jnp.ndarray:
     return jnp.where(ok, (2.0 / np.pi) * jnp.arctan2(jnp.where(ok, num, 0.0), jnp.where(ok, den, 1.0)), 0.0)
 
 
+def _index_bins(k_max, k_min):
+    """``clip(floor(4·S + 4.5), 0, 8)`` of the shape index ``S`` without evaluating ``atan2``.
+
+    ``S ≥ c`` ⟺ ``atan2(num, den) ≥ cπ/2`` ⟺ ``num·cos(cπ/2) − den·sin(cπ/2) ≥ 0`` for
+    ``den = k_max − k_min ≥ 0``, so the type is the number of the eight bin edges
+    ``c = −7/8 … 7/8`` below ``S`` (one multiply-add each instead of an ``atan2``, which is the
+    costliest op of this stage on a CPU). Both curvatures zero: ``S = 0``, type 4 (saddle).
+    """
+    num = k_max + k_min
+    den = jnp.maximum(k_max - k_min, 0.0)
+    t = jnp.zeros(num.shape, jnp.int8)
+    for j in range(8):
+        phi = (j - 3.5) / 4.0 * (np.pi / 2)
+        t = t + (num * np.cos(phi) - den * np.sin(phi) >= 0).astype(jnp.int8)
+    return jnp.where((num == 0) & (den == 0), jnp.int8(4), t)
+
+
 def curvedness(k_max: jnp.ndarray, k_min: jnp.ndarray) -> jnp.ndarray:
     """Koenderink curvedness ``sqrt((k_max² + k_min²) / 2)`` in 1/m."""
     return jnp.sqrt((jnp.square(k_max) + jnp.square(k_min)) / 2.0)
@@ -135,8 +152,7 @@ def shape_types(
     Returns:
       ``(..., H, W)`` int8 labels.
     """
-    s = shape_index(k_max, k_min)
-    t = jnp.clip(jnp.floor(4.0 * s + 4.5), 0, 8).astype(jnp.int8)
+    t = _index_bins(jnp.asarray(k_max), jnp.asarray(k_min))
     flat = curvedness(k_max, k_min) < plane_eps
     if valid is not None:
         flat = flat | ~jnp.asarray(valid, bool)

@@ -33,6 +33,8 @@ import dataclasses
 import jax
 import jax.numpy as jnp
 
+from jaxcloth._xla import compute_once
+
 from jaxcloth.geometry.shape_index import SADDLE_RUT
 
 __all__ = ["Triplets", "match_triplets", "bilinear", "cross_section_length"]
@@ -149,12 +151,14 @@ def cross_section_length(height, a, b, spacing, samples: int = 64):
     """
     dy, dx = spacing
     t = jnp.linspace(0.0, 1.0, samples + 1)
-    pts = a[..., None, :] + t[:, None] * (b - a)[..., None, :]
-    z = bilinear(height, pts[..., 0], pts[..., 1])
-    d_row = jnp.diff(pts[..., 0], axis=-1) * dy
-    d_col = jnp.diff(pts[..., 1], axis=-1) * dx
+    # rows and columns as separate (..., samples + 1) planes (trailing axes of 2 are slow on CPU)
+    ar, ac, br, bc = a[..., 0:1], a[..., 1:2], b[..., 0:1], b[..., 1:2]
+    rows = ar + t * (br - ar)
+    cols = ac + t * (bc - ac)
+    z = bilinear(height, rows, cols)
+    step2 = (((br - ar) * dy) ** 2 + ((bc - ac) * dx) ** 2) / samples**2  # (..., 1) squared
     d_z = jnp.diff(z, axis=-1)
-    return jnp.sum(jnp.sqrt(d_row**2 + d_col**2 + d_z**2 + 1e-30), axis=-1)
+    return jnp.sum(jnp.sqrt(step2 + d_z**2 + 1e-30), axis=-1)
 
 
 def match_triplets(
@@ -225,9 +229,15 @@ def match_triplets(
     e = jnp.sqrt(jnp.sum(chord**2, -1) + 1e-30)
     area2 = jnp.sqrt(jnp.sum(jnp.cross(r_xyz - l_xyz, chord) ** 2, -1) + 1e-30)
     tri_h = area2 / e
-    g = cross_section_length(height, left, start, spacing, path_samples) + cross_section_length(
-        height, start, right, spacing, path_samples
-    )
+
+    # the geodesic samples the surface at path_samples points per side: the ends are computed
+    # once (else XLA re-derives each contour crossing inside every sample's gather)
+    def geodesic(height, left, start, right):
+        return cross_section_length(height, left, start, spacing, path_samples) + cross_section_length(
+            height, start, right, spacing, path_samples
+        )
+
+    g = compute_once(geodesic)(height, left, start, right)
 
     def mask(a):
         return jnp.where(ok, a, 0.0)
