@@ -168,7 +168,11 @@ def local_normals(height, rc, to_world, normal_axis, *, window: int):
     zero, one = jnp.zeros(()), jnp.ones(())
     origin = to_world(zero, zero, zero)
     lin = jnp.stack(
-        [to_world(one, zero, zero) - origin, to_world(zero, one, zero) - origin, to_world(zero, zero, one) - origin],
+        [
+            to_world(one, zero, zero) - origin,
+            to_world(zero, one, zero) - origin,
+            to_world(zero, zero, one) - origin,
+        ],
         -1,
     )  # world = origin + lin @ (row, col, height)
     cov = jnp.einsum("ik,nkl,jl->nij", lin, grid_cov, lin)

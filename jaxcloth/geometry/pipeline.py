@@ -301,6 +301,7 @@ def _perceive_heights(hm: HeightMap, params: PerceptionParams) -> Features:
     tangent = jnp.stack([-cdir[:, 1], cdir[:, 0]], -1)
     ridge_rc = _subpixel_ridge(sg(curv.k_max), pts.rc, cdir, spacing)
     xy = jnp.stack([ridge_rc[:, 1] * dx, ridge_rc[:, 0] * dy], -1)
+
     def grouping(pts, xy, tangent, link_distance, link_angle, split_rmse, hough_min_angle):
         return group_wrinkles(
             pts,
@@ -337,6 +338,7 @@ def _perceive_heights(hm: HeightMap, params: PerceptionParams) -> Features:
     direction = jnp.where(in_w[:, None], n_poly, cdir)
 
     max_steps = int(math.ceil(params.max_half_width / (params.step_px * min(dx, dy))))
+
     def triplets(h, lap, types, valid, ridge_rc, direction, point_valid, hm, descent):
         return match_triplets(
             h,

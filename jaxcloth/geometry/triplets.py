@@ -34,7 +34,6 @@ import jax
 import jax.numpy as jnp
 
 from jaxcloth._xla import compute_once
-
 from jaxcloth.geometry.shape_index import SADDLE_RUT
 
 __all__ = ["Triplets", "match_triplets", "bilinear", "cross_section_length"]
