@@ -92,9 +92,29 @@ def test_crossing_wrinkles_are_split_into_two(cross_deg):
         synthetic.Wrinkle(angle=np.deg2rad(cross_deg), height=0.01, width=0.04, length=0.3),
     ]
     f = perceive(_frame(truth, shape=(200, 260), garment=(0.5, 0.38))[0], PARAMS)
-    # at 30° the crests run within a width of each other over half their length: most triplets
-    # there measure the combined profile, so only count, direction and length are checked
-    _check(_found(f), truth, check_size=cross_deg >= 45)
+    _check(_found(f), truth)
+
+
+@pytest.mark.parametrize(
+    "first_deg, cross_deg, offset, widths",
+    [
+        (12.0, -33.0, (0.03, -0.02), (0.04, 0.04)),
+        (-20.0, 38.0, (-0.04, 0.01), (0.035, 0.045)),
+        (-80.0, -30.0, (0.02, 0.02), (0.045, 0.03)),
+        (65.0, 45.0, (0.014, 0.017), (0.038, 0.048)),
+    ],
+)
+def test_crossing_off_centre_and_unequal_widths(first_deg, cross_deg, offset, widths):
+    # the crests meet away from both centres; where two crests bend into each other the ridge
+    # pixels form two rounded V's (no junction): corners cut them and the halves are re-linked
+    truth = [
+        synthetic.Wrinkle(angle=np.deg2rad(first_deg), height=0.01, width=widths[0], length=0.3),
+        synthetic.Wrinkle(
+            center=offset, angle=np.deg2rad(first_deg + cross_deg), height=0.01, width=widths[1], length=0.26
+        ),
+    ]
+    f = perceive(_frame(truth, shape=(200, 260), garment=(0.5, 0.38))[0], PARAMS)
+    _check(_found(f), truth)
 
 
 def test_flat_garment_has_no_wrinkle_and_halts():

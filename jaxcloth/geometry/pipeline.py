@@ -73,9 +73,17 @@ class PerceptionParams:
       triplet_tolerance: a wrinkle's width, height and pull distance average its triplets
         within this fraction of its median width and height (ours: 0.25; the paper averages
         all, but near crossings and occlusions triplets measure another profile).
+      triplet_symmetry: ... and only its symmetric triplets: the two contour points' distances
+        from the ridge point differ by at most this fraction of their sum (ours: 0.1). A
+        wrinkle's cross-section is symmetric about its crest (the contours are the Laplacian's
+        zero crossings, unchanged by a slope); where another wrinkle runs within a width, one
+        contour point lies on it and the triplet is lopsided (at a 30° crossing, most are). A
+        wrinkle without any symmetric triplet averages all of them.
       mahalanobis_threshold: central-point outlier threshold (paper §V-A: 0.5).
       min_wrinkle_height: wrinkles whose mean triplet height is lower are dropped, m (ours:
         1 mm, below what the halting rule can ever act on).
+      min_wrinkle_aspect: wrinkles shorter than this times their width are dropped (ours: 1; a
+        wrinkle is elongated, and the fragments where two crests meet are not).
       garment_height: cells higher than this above the table are garment, m (ours).
 
     Static fields (recompile when changed):
@@ -86,12 +94,16 @@ class PerceptionParams:
       max_half_width: longest triplet search per side, m; step_px: search step, px;
       max_triplets, max_segments, max_wrinkles: padded sizes;
       split_depth: Hough splitting rounds (ours: 2); min_wrinkle_points: ridge points per
-      wrinkle (ours: 6); mahalanobis_window: px (paper: 32); min_neighbours: triplets in it;
+      wrinkle (ours: 6); min_wrinkle_triplets: averaged triplets a wrinkle needs (ours: 3; the
+      fragments left where two crests meet have one or two); mahalanobis_window: px (paper:
+      32); min_neighbours: triplets in it;
       normal_window: px for grasp normals; spacing: grid spacing (m, None: from the frame);
       shape: grid shape (None: the image's); plane: world table plane ``(n, d)`` as a tuple
       (None: fitted); plane_threshold: RANSAC inlier band, m; edge_margin: ridge points this
       close to the garment's outline are dropped (the outline of a flat garment is a step, not a
-      wrinkle), m (ours: 6 mm).
+      wrinkle), m (ours: 6 mm); corner_radius: ridge points with a ridge point this close whose
+      tangent differs by more than ``link_angle`` end their segment, m (ours: 1 cm; see
+      :func:`group_wrinkles`; 0 turns it off).
     """
 
     plane_eps: jnp.ndarray = _leaf(0.5)
@@ -105,8 +117,10 @@ class PerceptionParams:
     coeff_spring: jnp.ndarray = _leaf(1.10)
     halt_distance: jnp.ndarray = _leaf(0.005)
     triplet_tolerance: jnp.ndarray = _leaf(0.25)
+    triplet_symmetry: jnp.ndarray = _leaf(0.1)
     mahalanobis_threshold: jnp.ndarray = _leaf(0.5)
     min_wrinkle_height: jnp.ndarray = _leaf(0.001)
+    min_wrinkle_aspect: jnp.ndarray = _leaf(1.0)
     garment_height: jnp.ndarray = _leaf(0.001)
 
     sigma: float = _static(0.002)
@@ -122,6 +136,7 @@ class PerceptionParams:
     max_wrinkles: int = _static(32)
     split_depth: int = _static(2)
     min_wrinkle_points: int = _static(6)
+    min_wrinkle_triplets: int = _static(3)
     mahalanobis_window: int = _static(32)
     min_neighbours: int = _static(3)
     normal_window: int = _static(7)
@@ -130,6 +145,7 @@ class PerceptionParams:
     plane: tuple[float, float, float, float] | None = _static(None)
     plane_threshold: float = _static(0.01)
     edge_margin: float = _static(0.006)
+    corner_radius: float = _static(0.0075)
 
     def replace(self, **changes) -> PerceptionParams:
         """A copy with some fields changed (numbers become float32 array leaves)."""
@@ -316,6 +332,7 @@ def _perceive_heights(hm: HeightMap, params: PerceptionParams) -> Features:
             hough_min_angle=hough_min_angle,
             split_depth=params.split_depth,
             min_points=params.min_wrinkle_points,
+            corner_radius=params.corner_radius,
         )
 
     # the point lists are materialised once (else XLA recomputes their gathers in every consumer)
@@ -357,11 +374,19 @@ def _perceive_heights(hm: HeightMap, params: PerceptionParams) -> Features:
 
     trip = compute_once(triplets)(h, lap, types, valid, ridge_rc, direction, pts.valid, hm, curv.height)
 
-    # ---- quantification per wrinkle: means over its consistent triplets (within 25 % of the
-    # wrinkle's median width and height: near a crossing or an occlusion a triplet measures
-    # another profile)
-    onehot = (lab[None, :] == jnp.arange(k)[:, None]) & (in_w & trip.valid)[None, :]  # (K, N)
-    trip_lab = jnp.where(in_w & trip.valid, lab, -1)
+    # ---- quantification per wrinkle: means over its symmetric, consistent triplets (within 25 %
+    # of the wrinkle's median width and height: near a crossing or an occlusion a triplet
+    # measures another profile)
+    def side(p):
+        return jnp.sqrt(((p[:, 0] - trip.ridge[:, 0]) * dy) ** 2 + ((p[:, 1] - trip.ridge[:, 1]) * dx) ** 2)
+
+    d_left, d_right = side(trip.left), side(trip.right)
+    symmetric = jnp.abs(d_left - d_right) <= params.triplet_symmetry * (d_left + d_right)
+    in_trip = in_w & trip.valid
+    n_sym = jax.ops.segment_sum((in_trip & symmetric).astype(jnp.int32), slot, num_segments=k)
+    use = sg(in_trip & (symmetric | (n_sym[slot] == 0)))
+    onehot = (lab[None, :] == jnp.arange(k)[:, None]) & use[None, :]  # (K, N)
+    trip_lab = jnp.where(use, lab, -1)
     med_w = _group_median(sg(trip.width), trip_lab, k)
     med_h = _group_median(sg(trip.height), trip_lab, k)
     consistent = (
@@ -389,7 +414,12 @@ def _perceive_heights(hm: HeightMap, params: PerceptionParams) -> Features:
     seg = jnp.diff(curve, axis=1)
     length = jnp.sum(jnp.sqrt((seg[..., 0] * dy) ** 2 + (seg[..., 1] * dx) ** 2 + 1e-30), axis=1)
     volume = length * wh
-    ok = has_pts & (n_trip > 0) & (height >= params.min_wrinkle_height)
+    ok = (
+        has_pts
+        & (n_trip >= params.min_wrinkle_triplets)
+        & (height >= params.min_wrinkle_height)
+        & (length >= params.min_wrinkle_aspect * width)
+    )
     ends = curve[:, jnp.array([0, m_samples - 1])]
     mids = _curve_points(
         groups, u_lo[:, None] + (jnp.array([0.25, 0.5, 0.75]) * (u_hi - u_lo)[:, None]), spacing

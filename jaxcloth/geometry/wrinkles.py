@@ -152,6 +152,35 @@ def _components(nbr: jnp.ndarray, active: jnp.ndarray, max_rounds: int = 64, edg
     return jnp.where(active, lab, -1)
 
 
+def _corners(points: RidgePoints, tx, ty, radius_px: int, max_spread) -> jnp.ndarray:
+    """``(N,)`` bool: the ridge tangents within ``radius_px`` (disc) of a point, its own
+    included, spread over more than ``max_spread`` radians (sign-free directions)."""
+    h, w = points.index.shape
+    n = points.rc.shape[0]
+    off = np.array(
+        [
+            (dr, dc)
+            for dr in range(-radius_px, radius_px + 1)
+            for dc in range(-radius_px, radius_px + 1)
+            if 0 < dr * dr + dc * dc <= radius_px * radius_px
+        ],
+        np.int32,
+    ).reshape(-1, 2)
+    r = points.rc[:, 0:1] + off[None, :, 0]  # (N, M)
+    c = points.rc[:, 1:2] + off[None, :, 1]
+    inside = (r >= 0) & (r < h) & (c >= 0) & (c < w)
+    j = points.index[jnp.clip(r, 0, h - 1), jnp.clip(c, 0, w - 1)]
+    jj = jnp.clip(j, 0, n - 1)
+    cos = tx[jj] * tx[:, None] + ty[jj] * ty[:, None]
+    sin = tx[:, None] * ty[jj] - ty[:, None] * tx[jj]
+    rel = 0.5 * jnp.arctan2(2 * cos * sin, cos * cos - sin * sin)  # signed, in (-π/2, π/2]
+    there = inside & (j >= 0)
+    spread = jnp.maximum(jnp.max(jnp.where(there, rel, 0.0), 1), 0.0) - jnp.minimum(
+        jnp.min(jnp.where(there, rel, 0.0), 1), 0.0
+    )
+    return points.valid & (spread > max_spread)
+
+
 def _crossing_number(points: RidgePoints, nbr: jnp.ndarray) -> jnp.ndarray:
     """0→1 transitions around each point's 8-neighbourhood (1 end, 2 line, ≥3 junction)."""
     occ = nbr >= 0
@@ -295,7 +324,8 @@ def _link_ends(
     Each slot's two ends are its extreme points along its mean tangent; an end's outward
     tangent points from the centroid of the slot's points within 6 px to the end. Two ends of
     different slots are candidates when closer than ``link_distance`` (m), their outward tangents
-    are opposite within ``link_angle`` (deg) and the gap runs along both; each end takes its best
+    are opposite within ``link_angle`` (deg), so are the slots' mean directions, and the gap runs
+    along both; each end takes its best
     candidate (distance and bend, each against its limit) and only mutual best pairs are joined.
 
     ``origin`` (S,) forbids joining slots of one origin (the two parts of a Hough split);
@@ -357,6 +387,10 @@ def _link_ends(
     dist = jnp.sqrt(gx * gx + gy * gy)
     cos_lim = jnp.cos(jnp.deg2rad(link_angle))
     anti = -(to_x[:, None] * to_x[None, :] + to_y[:, None] * to_y[None, :])  # 1: straight continuation
+    # ... and the two slots' mean directions agree too (the ends of two crests that bend into
+    # each other at a crossing continue each other locally, their lines do not)
+    e_dx, e_dy = sdx[end_slot], sdy[end_slot]
+    line_cos = jnp.abs(e_dx[:, None] * e_dx[None, :] + e_dy[:, None] * e_dy[None, :])
     # the gap must run along both tangents: the far end lies close to each end's tangent line
     # (ends may also overlap a little, when the gap is backwards)
     lat_i = jnp.abs(gx * to_y[:, None] - gy * to_x[:, None])
@@ -373,6 +407,7 @@ def _link_ends(
         & (dist < link_distance)
         & (True if origin is None else (origin[end_slot][:, None] != origin[end_slot][None, :]))
         & (anti > cos_lim)
+        & (line_cos > cos_lim)
         & aligned
     )
     cost = jnp.where(cand, dist / link_distance + (1 - anti) / (1 - cos_lim + 1e-6), big)
@@ -404,6 +439,7 @@ def group_wrinkles(
     split_depth: int,
     min_points: int,
     hough_angles: int = 60,
+    corner_radius: float = 0.0,
 ) -> WrinkleGroups:
     """Segments, links and Hough-split wrinkles of ridge points.
 
@@ -422,6 +458,12 @@ def group_wrinkles(
         each other straight (the two halves of one wrinkle across a crossing) are re-linked.
       min_points: ridge points a wrinkle needs.
       hough_angles: static number of Hough angle bins over 180°.
+      corner_radius: static, metres: a ridge point where the tangents of the ridge points
+        within this radius spread over more than ``link_angle`` is a corner and, like a
+        junction, ends its segment (0: off). This cuts two crests that bend into each other at
+        a crossing (the ridge pixels there form two rounded V's, not an X with a junction); a
+        smoothly curved crest is cut only where its radius of curvature is below about
+        ``2 · corner_radius / link_angle`` (3.4 cm for 7.5 mm and 25°).
 
     Returns:
       :class:`WrinkleGroups`.
@@ -432,11 +474,15 @@ def group_wrinkles(
     k = max_wrinkles
     nbr = _neighbours(points)
     junction = _crossing_number(points, nbr) >= 3
+    cos_lim = jnp.cos(jnp.deg2rad(link_angle))
+    tx, ty = tangent_xy[:, 0], tangent_xy[:, 1]
+    if corner_radius > 0:
+        junction = junction | _corners(
+            points, tx, ty, int(round(corner_radius / spacing_px)), jnp.deg2rad(link_angle)
+        )
     active = points.valid & ~junction
     # neighbours join one segment only if their ridge tangents agree: cuts sharp bends
-    cos_lim = jnp.cos(jnp.deg2rad(link_angle))
     nb = jnp.clip(nbr, 0, n - 1)
-    tx, ty = tangent_xy[:, 0], tangent_xy[:, 1]
     agree = jnp.abs(tx[nb] * tx[:, None] + ty[nb] * ty[:, None]) > cos_lim
     seg = _components(nbr, active, edge_ok=agree)
     seg_slot = _compact(seg, active.astype(jnp.float32), max_segments)
