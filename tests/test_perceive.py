@@ -117,6 +117,32 @@ def test_crossing_off_centre_and_unequal_widths(first_deg, cross_deg, offset, wi
     _check(_found(f), truth)
 
 
+@pytest.mark.parametrize("cross_deg", [-33.0, 30.0, 75.0])
+def test_lower_wrinkle_crossing_under_a_higher_one_stays_one(cross_deg):
+    # the higher wrinkle hides the lower one's crest over its width: the two visible parts are
+    # re-linked because the surface over the gap stays above the lower crest
+    truth = [
+        synthetic.Wrinkle(angle=np.deg2rad(12.0), height=0.012, width=0.045, length=0.3),
+        synthetic.Wrinkle(
+            center=(0.03, -0.02), angle=np.deg2rad(12.0 + cross_deg), height=0.007, width=0.03, length=0.24
+        ),
+    ]
+    f = perceive(_frame(truth, shape=(200, 260), garment=(0.5, 0.38))[0], PARAMS)
+    _check(_found(f), truth)
+
+
+def test_collinear_wrinkles_apart_on_flat_cloth_stay_two():
+    truth = [
+        synthetic.Wrinkle(center=(-0.11, 0.0), angle=0.1, height=0.01, width=0.04, length=0.14),
+        synthetic.Wrinkle(center=(0.11, 0.022), angle=0.1, height=0.01, width=0.04, length=0.14),
+    ]
+    f = perceive(_frame(truth, shape=(200, 260), garment=(0.5, 0.38))[0], PARAMS)
+    found = _found(f)
+    assert len(found) == 2
+    for w in found:
+        assert w["length"] == pytest.approx(0.14, rel=0.1)
+
+
 def test_flat_garment_has_no_wrinkle_and_halts():
     f = perceive(_frame([])[0], PARAMS)
     assert not bool(np.any(np.asarray(f.wrinkles.valid)))

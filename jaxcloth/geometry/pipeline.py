@@ -65,6 +65,10 @@ class PerceptionParams:
         crossing leaves a gap about one wrinkle width wide in both crests: ours 3 cm).
       link_angle: degrees of tangent disagreement when linking (REFERENCE §2.5: ~30°; ours 25°
         so that wrinkles crossing at 30° are not joined).
+      bridge_distance: straight wrinkle parts up to this far apart (m) are re-linked when the
+        surface between their ends stays at least 3/4 of the lower end's height: the crest
+        runs on through the gap, over the dome where two crossing wrinkles add up or under a
+        higher wrinkle lying across it (ours: 0.1 m; 0 turns it off).
       split_rmse: polynomial RMSE that triggers Hough splitting, metres (paper Alg. 1: 2 px of
         its stereo head, ≈0.25 mm/px at 1 m, so 0.5 mm; our ridge points are sub-pixel).
       hough_min_angle: degrees between the two Hough peaks (paper Alg. 1: 20°).
@@ -112,6 +116,7 @@ class PerceptionParams:
     contour_min_slope: jnp.ndarray = _leaf(5.0)
     link_distance: jnp.ndarray = _leaf(0.03)
     link_angle: jnp.ndarray = _leaf(25.0)
+    bridge_distance: jnp.ndarray = _leaf(0.1)
     split_rmse: jnp.ndarray = _leaf(0.0005)
     hough_min_angle: jnp.ndarray = _leaf(20.0)
     coeff_spring: jnp.ndarray = _leaf(1.10)
@@ -318,7 +323,7 @@ def _perceive_heights(hm: HeightMap, params: PerceptionParams) -> Features:
     ridge_rc = _subpixel_ridge(sg(curv.k_max), pts.rc, cdir, spacing)
     xy = jnp.stack([ridge_rc[:, 1] * dx, ridge_rc[:, 0] * dy], -1)
 
-    def grouping(pts, xy, tangent, link_distance, link_angle, split_rmse, hough_min_angle):
+    def grouping(pts, xy, tangent, link_distance, link_angle, split_rmse, hough_min_angle, height, bridge):
         return group_wrinkles(
             pts,
             xy,
@@ -333,11 +338,21 @@ def _perceive_heights(hm: HeightMap, params: PerceptionParams) -> Features:
             split_depth=params.split_depth,
             min_points=params.min_wrinkle_points,
             corner_radius=params.corner_radius,
+            height=height,
+            bridge_distance=bridge,
         )
 
     # the point lists are materialised once (else XLA recomputes their gathers in every consumer)
     groups = compute_once(grouping)(
-        pts, xy, tangent, params.link_distance, params.link_angle, params.split_rmse, params.hough_min_angle
+        pts,
+        xy,
+        tangent,
+        params.link_distance,
+        params.link_angle,
+        params.split_rmse,
+        params.hough_min_angle,
+        sg(curv.height),
+        params.bridge_distance,
     )
     k = params.max_wrinkles
     lab = groups.label

@@ -317,7 +317,16 @@ def _hough_split(xy, label, k, spacing_px, n_angles, min_angle, rho_bin, n_rho=1
 
 
 def _link_ends(
-    label, xy, tangent_xy, n_slots, spacing_px, link_distance, link_angle, origin=None, whole=False
+    label,
+    xy,
+    tangent_xy,
+    n_slots,
+    spacing_px,
+    link_distance,
+    link_angle,
+    origin=None,
+    whole=False,
+    bridge=None,
 ):
     """Join slots (segments or wrinkle parts) whose ends continue each other.
 
@@ -331,6 +340,11 @@ def _link_ends(
     ``origin`` (S,) forbids joining slots of one origin (the two parts of a Hough split);
     ``whole`` uses each slot's own line (centroid and mean direction) for its ends and outward
     tangents (straight parts).
+
+    ``bridge = (height, spacing, distance, samples)`` also admits gaps up to ``distance`` (m)
+    over which the surface ``height`` (H, W) never drops below 3/4 of the lower end's height:
+    the crest continues through the gap (over the dome where two crests add up, or under a
+    higher wrinkle that occludes this one) instead of ending in flat cloth.
 
     Returns the joined labels in [0, N) (the smallest slot of each group), −1 kept.
     """
@@ -400,17 +414,37 @@ def _link_ends(
     )
     ahead = gx * to_x[:, None] + gy * to_y[:, None] > -6.0 * spacing_px
     aligned = (lat_i <= lat_tol) & (lat_j <= lat_tol) & ahead
+    reach = dist < link_distance
+    scale = link_distance
+    if bridge is not None:
+        height, (dy, dx), bridge_distance, samples = bridge
+        h_img, w_img = height.shape
+        flat_h = height.reshape(-1)
+
+        def h_at(x, y):  # nearest cell, clamped
+            r = jnp.clip(jnp.round(y / dy), 0, h_img - 1).astype(jnp.int32)
+            c = jnp.clip(jnp.round(x / dx), 0, w_img - 1).astype(jnp.int32)
+            return flat_h[r * w_img + c]
+
+        h_end = h_at(ends_x, ends_y)
+        floor_h = 0.75 * jnp.minimum(h_end[:, None], h_end[None, :])
+        lowest = jnp.full(dist.shape, jnp.inf, height.dtype)
+        for t in np.linspace(0.0, 1.0, samples + 2)[1:-1]:
+            lowest = jnp.minimum(lowest, h_at(ends_x[:, None] + t * gx, ends_y[:, None] + t * gy))
+        bridged = (dist < bridge_distance) & (lowest >= floor_h) & (floor_h > 0)
+        reach = reach | bridged
+        scale = bridge_distance
     cand = (
         end_ok[:, None]
         & end_ok[None, :]
         & (end_slot[:, None] != end_slot[None, :])
-        & (dist < link_distance)
+        & reach
         & (True if origin is None else (origin[end_slot][:, None] != origin[end_slot][None, :]))
         & (anti > cos_lim)
         & (line_cos > cos_lim)
         & aligned
     )
-    cost = jnp.where(cand, dist / link_distance + (1 - anti) / (1 - cos_lim + 1e-6), big)
+    cost = jnp.where(cand, dist / scale + (1 - anti) / (1 - cos_lim + 1e-6), big)
     best = jnp.argmin(cost, axis=1)
     has = jnp.min(cost, axis=1) < big
     mutual = has & has[best] & (best[best] == jnp.arange(2 * s))
@@ -440,6 +474,8 @@ def group_wrinkles(
     min_points: int,
     hough_angles: int = 60,
     corner_radius: float = 0.0,
+    height: jnp.ndarray | None = None,
+    bridge_distance: float = 0.0,
 ) -> WrinkleGroups:
     """Segments, links and Hough-split wrinkles of ridge points.
 
@@ -464,6 +500,9 @@ def group_wrinkles(
         a crossing (the ridge pixels there form two rounded V's, not an X with a junction); a
         smoothly curved crest is cut only where its radius of curvature is below about
         ``2 · corner_radius / link_angle`` (3.4 cm for 7.5 mm and 25°).
+      height, bridge_distance: the height map (H, W), m, and a distance, m: the final re-link
+        also joins straight parts up to ``bridge_distance`` apart when the crest continues over
+        the gap (see :func:`_link_ends`); off without a height map or at distance 0.
 
     Returns:
       :class:`WrinkleGroups`.
@@ -536,8 +575,18 @@ def group_wrinkles(
         origin = (
             jnp.full((k,), -1, jnp.int32).at[jnp.where(label >= 0, label, k)].set(before_split, mode="drop")
         )
+        bridge = None if height is None else (height, spacing, bridge_distance, 16)
         label = _link_ends(
-            label, xy, tangent_xy, k, spacing_px, 2 * link_distance, link_angle, origin=origin, whole=True
+            label,
+            xy,
+            tangent_xy,
+            k,
+            spacing_px,
+            2 * link_distance,
+            link_angle,
+            origin=origin,
+            whole=True,
+            bridge=bridge,
         )
         label = _compact(label, (label >= 0).astype(jnp.float32), k)
 
