@@ -143,6 +143,29 @@ def test_collinear_wrinkles_apart_on_flat_cloth_stay_two():
         assert w["length"] == pytest.approx(0.14, rel=0.1)
 
 
+def test_random_crossings():
+    # seeded random crossings: any first angle, crossing 30–90° either way, centres apart,
+    # unequal widths, equal heights
+    rng = np.random.default_rng(7)
+    for _ in range(16):
+        a0 = rng.uniform(-90.0, 90.0)
+        cross = rng.uniform(30.0, 90.0) * rng.choice([-1.0, 1.0])
+        height = rng.uniform(0.008, 0.012)
+        w1, w2 = rng.uniform(0.03, 0.05, 2)
+        truth = [
+            synthetic.Wrinkle(angle=np.deg2rad(a0), height=height, width=w1, length=0.3),
+            synthetic.Wrinkle(
+                center=tuple(rng.uniform(-0.04, 0.04, 2)),
+                angle=np.deg2rad(a0 + cross),
+                height=height,
+                width=w2,
+                length=0.26,
+            ),
+        ]
+        f = perceive(_frame(truth, shape=(200, 260), garment=(0.5, 0.38))[0], PARAMS)
+        _check(_found(f), truth)
+
+
 def test_flat_garment_has_no_wrinkle_and_halts():
     f = perceive(_frame([])[0], PARAMS)
     assert not bool(np.any(np.asarray(f.wrinkles.valid)))
