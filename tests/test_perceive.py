@@ -131,6 +131,16 @@ def test_lower_wrinkle_crossing_under_a_higher_one_stays_one(cross_deg):
     _check(_found(f), truth)
 
 
+def test_bridge_distance_zero_keeps_the_plain_relink():
+    # bridge_distance = 0 turns bridging off; the halves of a 30° crossing are still re-linked
+    truth = [
+        synthetic.Wrinkle(angle=0.0, height=0.01, width=0.04, length=0.3),
+        synthetic.Wrinkle(angle=np.deg2rad(30.0), height=0.01, width=0.04, length=0.3),
+    ]
+    f = perceive(_frame(truth, shape=(200, 260), garment=(0.5, 0.38))[0], PARAMS.replace(bridge_distance=0.0))
+    _check(_found(f), truth)
+
+
 def test_collinear_wrinkles_apart_on_flat_cloth_stay_two():
     truth = [
         synthetic.Wrinkle(center=(-0.11, 0.0), angle=0.1, height=0.01, width=0.04, length=0.14),

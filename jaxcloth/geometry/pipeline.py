@@ -105,8 +105,8 @@ class PerceptionParams:
       shape: grid shape (None: the image's); plane: world table plane ``(n, d)`` as a tuple
       (None: fitted); plane_threshold: RANSAC inlier band, m; edge_margin: ridge points this
       close to the garment's outline are dropped (the outline of a flat garment is a step, not a
-      wrinkle), m (ours: 6 mm); corner_radius: ridge points with a ridge point this close whose
-      tangent differs by more than ``link_angle`` end their segment, m (ours: 1 cm; see
+      wrinkle), m (ours: 6 mm); corner_radius: ridge points where the ridge tangents within
+      this radius spread over more than ``link_angle`` end their segment, m (ours: 7.5 mm; see
       :func:`group_wrinkles`; 0 turns it off).
     """
 

@@ -433,7 +433,7 @@ def _link_ends(
             lowest = jnp.minimum(lowest, h_at(ends_x[:, None] + t * gx, ends_y[:, None] + t * gy))
         bridged = (dist < bridge_distance) & (lowest >= floor_h) & (floor_h > 0)
         reach = reach | bridged
-        scale = bridge_distance
+        scale = jnp.maximum(link_distance, bridge_distance)  # bridge_distance 0: plain links
     cand = (
         end_ok[:, None]
         & end_ok[None, :]
