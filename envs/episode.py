@@ -264,11 +264,9 @@ def run_episodes(
       values: with ``config.sweep``, the parameter values: every seed runs once per value and the
         record carries ``sweep_param`` and ``sweep_value``.
     """
-    import jax
     from tqdm.auto import tqdm
 
-    from jaxcloth.geometry import perceive_batch
-    from jaxcloth.policy import Planner, PlannerParams, plan_flattening
+    from jaxcloth.policy import Planner, PlannerParams
 
     out_dir = Path(out_dir) if out_dir is not None else None
     writer = _Writer(out_dir)
@@ -291,23 +289,20 @@ def run_episodes(
         return []
     sim, sensor, grid, params = setup(config, min(batch, len(todo)), threads)
     planner = planner or Planner(params=PlannerParams(error=config.planner_error))
-    records = []
+    records = {}
     bar = tqdm(total=len(todo), desc=f"{config.garment}/{config.arms}/{config.sensor}", disable=not progress)
-    for start in range(0, len(todo), sim.nworld):
-        chunk = todo[start : start + sim.nworld]
-        p = params
-        if config.sweep:
-            p = type(params).sweep(params, **{config.sweep: [v for _, v in chunk]})
-        recs = _run_batch(config, chunk, sim, sensor, grid, planner, p, perceive_batch, plan_flattening, jax)
-        for r in recs:
-            writer.write(r)
-            records.append(r)
-            bar.update(1)
+
+    def emit(index, rec):
+        writer.write(rec)
+        records[index] = rec
+        bar.update(1)
+
+    _run_stream(config, todo, sim, sensor, grid, planner, params, emit)
     bar.close()
     writer.close()
     if hasattr(sensor, "close"):
         sensor.close()
-    return records
+    return [records[i] for i in sorted(records)]
 
 
 def setup(config: EpisodeConfig, nworld: int, threads: int | None = None):
@@ -364,51 +359,119 @@ def _wrinkle_draws(config, seeds, scene):
     return np.array(a), np.array(h), np.array(w), np.array(c)
 
 
-def _run_batch(config, jobs, sim, sensor, grid, planner, params, perceive_batch, plan_flattening, jax):
-    t0 = time.perf_counter()
-    seeds = [s for s, _ in jobs]
-    n = len(seeds)
-    ids = np.arange(n)
-    scene = sim.scene
-    sim.reset(ids)  # clears the previous batch's failure flags and step counts
+def _start(config, sim, slots, seeds):
+    """Set the initial state of the worlds ``slots`` (n,) for the episodes ``seeds`` (n,)."""
     if callable(config.start):
-        config.start(sim, np.asarray(seeds), ids)
+        config.start(sim, np.asarray(seeds), slots)
     elif config.start == "crumpled":
-        highly_wrinkled(sim, seeds=seeds, ids=ids)
+        highly_wrinkled(sim, seeds=seeds, ids=slots)
     elif config.start == "single_wrinkle":
-        a, h, w, c = _wrinkle_draws(config, seeds, scene)
-        single_wrinkle(sim, a, h, w, ids=ids, center=c)
+        a, h, w, c = _wrinkle_draws(config, seeds, sim.scene)
+        single_wrinkle(sim, a, h, w, ids=slots, center=c)
     elif config.start == "flat":
-        flat(sim, ids)
+        flat(sim, slots)
     else:
         raise ValueError(f"start must be 'crumpled', 'single_wrinkle' or 'flat', got {config.start!r}")
-    c0 = coverage(grid, sim.vertices(ids))
-    running = ~sim.failed[ids]
-    it = np.zeros(n, int)
-    reason = np.where(sim.failed[ids], "failed", "").astype(object)
-    cov_hist = [[] for _ in range(n)]
-    ni_hist = [[] for _ in range(n)]
-    dual_its = [[] for _ in range(n)]
-    fail_note = [""] * n
-    while running.any():
-        frames = sensor.frames(sim, ids, keys=np.asarray(seeds), frame_index=int(it.max()))
-        feats = perceive_batch(frames, params, per_frame=bool(config.sweep))
-        halt = np.asarray(feats.halt) & running
-        for i in np.nonzero(halt)[0]:
-            reason[i] = "flat"
-        running &= ~halt
-        capped = running & (it >= config.max_iterations)
-        for i in np.nonzero(capped)[0]:
-            reason[i] = "cap"
-        running &= ~capped
-        pending = np.nonzero(running)[0]
-        if not len(pending):
+
+
+class _Episode:
+    """Bookkeeping of one running episode (one world slot)."""
+
+    def __init__(self, job, c0):
+        self.seed, self.value = job
+        self.c0 = float(c0)
+        self.it = 0
+        self.reason = ""
+        self.fail_note = ""
+        self.cov, self.ni, self.dual = [], [], []
+        self.wall = 0.0  # this episode's share of the run's wall time, s
+
+
+def _run_stream(config, jobs, sim, sensor, grid, planner, params, emit):
+    """Run ``jobs`` ((seed, value) pairs) in the ``sim.nworld`` world slots, refilling slots as
+    episodes end; ``emit(index, record)`` gets each record when its episode ends.
+
+    One loop iteration senses and perceives every running world in one batched call (a fixed
+    batch of ``sim.nworld`` frames, one compile), plans and executes the actions of those that
+    act, and updates the metrics. Slots whose episodes ended are refilled with the next jobs
+    once at least half of them are free (or none is running): the start states of the new
+    episodes are made together, so the crumpling runs in parallel too, while the other worlds
+    wait unstepped. Each world's trajectory depends on its own episode alone (MuJoCo's batch is
+    bit-identical per world), so a record does not depend on the batch size, the slot it ran in
+    or the thread count.
+    """
+    import jax
+
+    from jaxcloth.geometry import perceive_batch
+    from jaxcloth.policy import plan_flattening
+
+    nw = sim.nworld
+    slot_ep: list[_Episode | None] = [None] * nw
+    slot_job = -np.ones(nw, int)
+    nxt = 0
+
+    def finish(w):
+        ep = slot_ep[w]
+        emit(int(slot_job[w]), _record(config, ep, sim, grid, w))
+        slot_ep[w] = None
+        slot_job[w] = -1
+
+    while True:
+        free = np.array([w for w in range(nw) if slot_ep[w] is None], int)
+        busy = nw - len(free)
+        if nxt < len(jobs) and len(free) and (2 * len(free) >= nw or busy == 0):
+            take = free[: len(jobs) - nxt]
+            new = jobs[nxt : nxt + len(take)]
+            t0 = time.perf_counter()
+            sim.reset(take)  # clears the slot's failure flag and step count
+            _start(config, sim, take, [s for s, _ in new])
+            c0 = coverage(grid, sim.vertices(take))
+            share = (time.perf_counter() - t0) / len(take)
+            for k, w in enumerate(take):
+                slot_ep[w] = _Episode(new[k], c0[k])
+                slot_ep[w].wall += share
+                slot_job[w] = nxt + k
+            nxt += len(take)
+            for w in take:
+                if sim.failed[w]:
+                    slot_ep[w].reason = "failed"
+                    finish(w)
+            continue
+        run = np.array([w for w in range(nw) if slot_ep[w] is not None], int)
+        if not len(run):
             break
+        t0 = time.perf_counter()
+        eps = [slot_ep[w] for w in run]
+        frames = sensor.frames(
+            sim, run, keys=np.array([e.seed for e in eps]), frame_index=np.array([e.it for e in eps])
+        )
+        # one fixed batch of nw frames (the idle slots repeat a running world's frame)
+        row = np.zeros(nw, int)
+        row[run] = np.arange(len(run))
+        frames = jax.tree.map(lambda x, r=row: x[r], frames)
+        p = params
+        if config.sweep:
+            vals = [slot_ep[w].value if slot_ep[w] is not None else eps[0].value for w in range(nw)]
+            p = type(params).sweep(params, **{config.sweep: vals})
+        feats = perceive_batch(frames, p, per_frame=bool(config.sweep))
+        halt = np.asarray(feats.halt)
+        ended = []
+        for w in run:
+            ep = slot_ep[w]
+            if halt[w]:
+                ep.reason = "flat"
+            elif ep.it >= config.max_iterations:
+                ep.reason = "cap"
+            if ep.reason:
+                ended.append(w)
+        pending = np.array([w for w in run if not slot_ep[w].reason], int)
+        rows, poses, arms, dual_ok = [], [], [], []
         # the largest wrinkle from its nearer side first; where no arm can act on that, from its
         # other side, then the next largest wrinkles (config.alternatives more), all within
         # this iteration
-        rows, poses, arms, dual_ok = [], [], [], []
         for rank, flip in ((r, f) for r in range(config.alternatives + 1) for f in (False, True)):
+            if not len(pending):
+                break
             plans_np = jax.tree.map(np.asarray, plan_flattening(feats, rank=rank, flip=flip))
             sub = jax.tree.map(lambda x, a=pending: x[a], plans_np)
             act = planner.plan(sub, arms=config.arms)
@@ -418,73 +481,73 @@ def _run_batch(config, jobs, sim, sensor, grid, planner, params, perceive_batch,
             arms.append(act.arms[doing])
             dual_ok.append(act.dual_success[doing])
             pending = pending[~doing]
-            if not len(pending):
-                break
-        rows = np.concatenate(rows)
-        order = np.argsort(rows, kind="stable")  # mujoco.batch steps sorted world ids
-        rows = rows[order]
-        poses, arms, dual_ok = (np.concatenate(x)[order] for x in (poses, arms, dual_ok))
-        for i in pending:  # nothing planable: the state would never change again
-            reason[i] = "failed"
-            fail_note[i] = "no planable flattening action (grasp points out of reach)"
-        running[pending] = False
+        for w in pending:  # nothing planable: the state would never change again
+            slot_ep[w].reason = "failed"
+            slot_ep[w].fail_note = "no planable flattening action (grasp points out of reach)"
+            ended.append(w)
+        if rows:
+            rows = np.concatenate(rows)
+            order = np.argsort(rows, kind="stable")  # mujoco.batch steps sorted world ids
+            rows = rows[order]
+            poses, arms, dual_ok = (np.concatenate(x)[order] for x in (poses, arms, dual_ok))
         if len(rows):
             sched = _schedule(poses, arms, 0.1, config.pull_speed)
             execute(sim, sched, rows, settle_steps=config.settle_steps, settle_speed=config.settle_speed)
-        for i, d in zip(rows, dual_ok):
-            it[i] += 1
-            if d:
-                dual_its[i].append(int(it[i]))
-        cov = coverage(grid, sim.vertices(ids))
-        ni = normalized_improvement(cov, c0)
-        for i in rows:
-            cov_hist[i].append(round(float(cov[i]), 5))
-            ni_hist[i].append(round(float(ni[i]), 5))
-        failed = running & sim.failed[ids]
-        for i in np.nonzero(failed)[0]:
-            reason[i] = "failed"
-        running &= ~failed
-    wall = time.perf_counter() - t0
-    v = sim.vertices(ids)
-    cov = coverage(grid, v)
-    iou = iou_with_flat(grid, v)
-    mh = max_wrinkle_height(scene, v)
-    out = []
-    for i, seed in enumerate(seeds):
-        hist = cov_hist[i]
-        to92 = next((k + 1 for k, c in enumerate(hist) if c >= 0.92), 0 if c0[i] >= 0.92 else None)
-        iters = int(it[i])
-        out.append(
-            {
-                "seed": int(seed),
-                "garment": config.garment,
-                "sensor": config.sensor,
-                "arms": config.arms,
-                "start": config.start_name,
-                **({"wrinkle": config.key()["wrinkle"]} if config.start == "single_wrinkle" else {}),
-                "rni": iters,
-                "halt_reason": str(reason[i] or "cap"),
-                "iterations": iters,
-                "dual_arm_iterations": dual_its[i],
-                "dual_arm_success_rate": (len(dual_its[i]) / iters)
-                if (iters and config.arms == "dual")
-                else None,
-                "initial_coverage": round(float(c0[i]), 5),
-                "final_coverage": round(float(cov[i]), 5),
-                "coverage": hist,
-                "normalized_improvement": ni_hist[i],
-                "final_iou": round(float(iou[i]), 5),
-                "final_max_wrinkle_height": round(float(mh[i]), 5),
-                "actions_to_092": to92,
-                "steps": int(sim.steps[i]),
-                "wall_time_s": round(wall / n, 3),
-                "fail_reason": (sim.fail_reason[i] or fail_note[i]) if reason[i] == "failed" else "",
-            }
-        )
-        if config.sweep:
-            out[-1]["sweep_param"] = config.sweep
-            out[-1]["sweep_value"] = jobs[i][1]
-    return out
+            cov = coverage(grid, sim.vertices(rows))
+            for w, d, c in zip(rows, dual_ok, cov):
+                ep = slot_ep[w]
+                ep.it += 1
+                if d:
+                    ep.dual.append(ep.it)
+                ep.cov.append(round(float(c), 5))
+                ep.ni.append(round(float(normalized_improvement(c, ep.c0)), 5))
+                if sim.failed[w]:
+                    ep.reason = "failed"
+                    ended.append(w)
+        share = (time.perf_counter() - t0) / len(run)
+        for w in run:
+            slot_ep[w].wall += share
+        for w in sorted(ended):
+            finish(w)
+
+
+def _record(config, ep: _Episode, sim, grid, w) -> dict:
+    """The record of the episode ``ep`` that ran in world ``w`` (its final state)."""
+    scene = sim.scene
+    v = sim.vertices([w])
+    cov = float(coverage(grid, v)[0])
+    iou = float(iou_with_flat(grid, v)[0])
+    mh = float(max_wrinkle_height(scene, v)[0])
+    hist = ep.cov
+    to92 = next((k + 1 for k, c in enumerate(hist) if c >= 0.92), 0 if ep.c0 >= 0.92 else None)
+    failed = ep.reason == "failed"
+    rec = {
+        "seed": int(ep.seed),
+        "garment": config.garment,
+        "sensor": config.sensor,
+        "arms": config.arms,
+        "start": config.start_name,
+        **({"wrinkle": config.key()["wrinkle"]} if config.start == "single_wrinkle" else {}),
+        "rni": ep.it,
+        "halt_reason": ep.reason or "cap",
+        "iterations": ep.it,
+        "dual_arm_iterations": ep.dual,
+        "dual_arm_success_rate": (len(ep.dual) / ep.it) if (ep.it and config.arms == "dual") else None,
+        "initial_coverage": round(ep.c0, 5),
+        "final_coverage": round(cov, 5),
+        "coverage": hist,
+        "normalized_improvement": ep.ni,
+        "final_iou": round(iou, 5),
+        "final_max_wrinkle_height": round(mh, 5),
+        "actions_to_092": to92,
+        "steps": int(sim.steps[w]),
+        "wall_time_s": round(ep.wall, 3),
+        "fail_reason": (sim.fail_reason[w] or ep.fail_note) if failed else "",
+    }
+    if config.sweep:
+        rec["sweep_param"] = config.sweep
+        rec["sweep_value"] = ep.value
+    return rec
 
 
 def summarize(records: list[dict]) -> dict:

@@ -161,17 +161,19 @@ class DepthSensor(_OwnsRenderer):
         """A batched :class:`DepthFrame` (leading axis = worlds) of worlds ``ids``.
 
         The noise of each image is drawn from ``(seed, key, frame)``: ``keys`` (one per world,
-        default the world index) and ``frame_index`` (default a call counter). Pass episode
-        seeds and iteration numbers to make every image depend on its episode alone.
+        default the world index) and ``frame_index`` (an int, or one per world; default a call
+        counter). Pass episode seeds and iteration numbers to make every image depend on its
+        episode alone.
         """
         ids = np.arange(sim.nworld) if ids is None else np.asarray(ids, int)
         keys = ids if keys is None else np.asarray(keys, int)
-        frame = self._frames if frame_index is None else int(frame_index)
+        frame = self._frames if frame_index is None else frame_index
+        frames = np.broadcast_to(np.asarray(frame, int), ids.shape)
         qpos = sim.qpos_rows(ids)
         depths, valids = [], []
-        for key, q in zip(keys, qpos):
+        for key, q, f in zip(keys, qpos, frames):
             z = self.render_depth(q)
-            z, ok = self._sensor_model(z, int(key), frame)
+            z, ok = self._sensor_model(z, int(key), int(f))
             depths.append(np.where(ok, z, 0.0).astype(np.float32))
             valids.append(ok)
         self._frames += 1

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 
 import pytest
@@ -33,6 +34,26 @@ def test_same_seed_same_records_with_1_and_2_threads(planner):
         assert r["halt_reason"] in ("flat", "cap")
         assert r["iterations"] == len(r["coverage"]) == len(r["normalized_improvement"])
         assert 0.5 < r["final_coverage"] <= 1.05
+
+
+def test_records_do_not_depend_on_batch_size_order_or_slot(planner):
+    # with 2 slots for 3 episodes the third runs in whichever slot frees first
+    cfg = dataclasses.replace(CFG, max_iterations=3)
+    a = {
+        r["seed"]: r
+        for r in _strip(run_episodes(cfg, [3, 4, 5], batch=2, threads=2, progress=False, planner=planner))
+    }
+    b = {
+        r["seed"]: r
+        for r in _strip(run_episodes(cfg, [5, 4, 3], batch=2, threads=2, progress=False, planner=planner))
+    }
+    c = {
+        r["seed"]: r
+        for r in _strip(run_episodes(cfg, [3, 4, 5], batch=3, threads=1, progress=False, planner=planner))
+    }
+    assert sorted(a) == [3, 4, 5]
+    assert a == b == c
+    assert len({r["rni"] for r in a.values()}) > 1  # the episodes end at different iterations
 
 
 def test_an_interrupted_run_resumes_without_loss_or_duplicates(tmp_path, planner):
