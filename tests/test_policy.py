@@ -134,6 +134,36 @@ def test_ik_reaches_reachable_targets_and_rejects_unreachable(planner):
         assert not ik.solve(far)[1].any()
 
 
+def test_the_reach_test_keeps_every_reachable_pose_and_is_tight(planner):
+    # the reach test lets IK skip poses no configuration reaches: it must never reject a pose
+    # that forward kinematics produced, and should reject poses just beyond the shell
+    rng = np.random.default_rng(2)
+    lim = np.array([[j.lower, j.upper] for j in MA1400_JOINTS])
+    for arm in ("r1", "r2"):
+        ik = planner.ik[arm]
+        T = ik.fk(rng.uniform(lim[:, 0], lim[:, 1], (20000, 6)))
+        assert ik.reachable(T).all()
+        # push each pose's T origin away from the L circle (in its meridian plane, outside the
+        # circle's radius) to 2 cm beyond the shell
+        local = ik.T_mount_inv @ T
+        circle_r, circle_z, max_dist, tool = ik._reach
+        t = local[:, :3, 3] - tool * local[:, :3, 2]
+        rho = np.hypot(t[:, 0], t[:, 1])
+        # tight: random configurations come within 1 cm of the shell
+        assert np.hypot(rho - circle_r, t[:, 2] - circle_z).max() >= max_dist - 0.01
+        keep = rho > circle_r
+        local, t, rho = local[keep], t[keep], rho[keep]
+        foot = np.stack([t[:, 0] / rho * circle_r, t[:, 1] / rho * circle_r, np.full(len(t), circle_z)], 1)
+        u = (t - foot) / np.linalg.norm(t - foot, axis=1, keepdims=True)
+        far = local.copy()
+        far[:, :3, 3] += foot + u * (max_dist + 0.02) - t
+        far = ik.T_mount @ far
+        assert not ik.reachable(far).any()
+        q, ok, pe, _ = ik.solve(far[:50])
+        assert not ok.any() and np.isnan(q).all() and np.isinf(pe).all()
+    assert max_dist == pytest.approx(0.614 + math.hypot(0.2, 0.64) + 0.03)  # |L→U| + |U→B| + |B→T|
+
+
 def test_crossed_arms_are_not_planable(planner):
     cx, cy = CELL.table_centre
     # right arm grasps on the left and the left arm on the right: the arms cross

@@ -36,7 +36,17 @@ import math
 import mujoco
 import numpy as np
 
-from jaxcloth.policy.cell import CELL, HOME, MA1400_JOINTS, CellSpec, add_cell, arm_urdf, mount_transform
+from jaxcloth.policy.cell import (
+    CELL,
+    HOME,
+    MA1400_JOINTS,
+    CellSpec,
+    add_cell,
+    arm_urdf,
+    mount_transform,
+    rpy_matrix,
+    tool_chain,
+)
 from jaxcloth.policy.poses import PoseParams, seven_poses
 
 __all__ = ["ArmIK", "CollisionChecker", "Planner", "PlannerParams", "ActionPlan", "rotate_z", "select_pair"]
@@ -86,6 +96,24 @@ def select_pair(planable: np.ndarray, ks: np.ndarray, error: str = "offset"):
     success = np.isfinite(flat[np.arange(n), best])
     i, j = np.unravel_index(best, (m, m))
     return success, i, j
+
+
+def _reach_shell(cell: CellSpec):
+    """``(circle_r, circle_z, max_dist, tool)`` of the MA1400 chain in its mount frame: the L
+    joint's origin sweeps a circle (radius, height) about S; the T joint's origin lies at most
+    ``max_dist`` from the L origin (|L→U| + the largest |U→B| over R's angle + |B→T|); the TCP is
+    ``tool`` m beyond T along the tool axis."""
+    s_, l_, u_, r_, b_, t_ = MA1400_JOINTS
+    circle_r = math.hypot(l_.xyz[0], l_.xyz[1])
+    circle_z = s_.xyz[2] + l_.xyz[2]
+    ang = np.linspace(-math.pi, math.pi, 3601)
+    c, sn = np.cos(ang), np.sin(ang)
+    bx, by, bz = b_.xyz
+    rot_b = np.stack([c * bx - sn * by, sn * bx + c * by, np.full_like(c, bz)], 1)  # Rz(q_R) xyz_B
+    u_to_b = np.linalg.norm(np.asarray(r_.xyz) + rot_b @ rpy_matrix(*r_.rpy).T, axis=1).max()
+    max_dist = float(np.linalg.norm(u_.xyz) + u_to_b + np.linalg.norm(t_.xyz))
+    tool = float(sum(xyz[2] for _, xyz, _ in tool_chain(cell)))
+    return circle_r, circle_z, max_dist, tool
 
 
 class ArmIK:
@@ -139,6 +167,19 @@ class ArmIK:
             enforce_joint_limits=True,
         )
         self.pos_tol, self.rot_tol = pos_tol, rot_tol
+        self._reach = _reach_shell(cell)
+
+    def reachable(self, poses: np.ndarray) -> np.ndarray:
+        """``(N,)`` whether world TCP poses ``(N, 4, 4)`` pass the arm's reach test: the T joint's
+        origin (the TCP moved back along the tool axis by the tool length) lies within the
+        longest L-to-T distance of the circle the L joint's origin sweeps about S. A necessary
+        condition for any IK solution (exact for this chain, 5 mm slack), so :meth:`solve` skips
+        the poses that fail it."""
+        circle_r, circle_z, max_dist, tool = self._reach
+        local = self.T_mount_inv @ np.asarray(poses, float).reshape(-1, 4, 4)
+        t = local[:, :3, 3] - tool * local[:, :3, 2]
+        d = np.hypot(np.hypot(t[:, 0], t[:, 1]) - circle_r, t[:, 2] - circle_z)
+        return d <= max_dist + 5e-3
 
     def fk(self, q: np.ndarray) -> np.ndarray:
         """World TCP poses ``(N, 4, 4)`` of joint angles ``(N, 6)`` (float64)."""
@@ -151,13 +192,22 @@ class ArmIK:
 
         Returns:
           ``(q (N, 6), ok (N,) bool, pos_err (N,) m, rot_err (N,) rad)``; ``q`` is the accepted
-          solution nearest the home pose (NaN where none).
+          solution nearest the home pose (NaN where none); poses beyond reach
+          (:meth:`reachable`) get ``pos_err`` inf and ``rot_err`` NaN without an IK run.
         """
-        torch, pk = self._torch, self._pk
         poses = np.asarray(poses, float).reshape(-1, 4, 4)
         n = len(poses)
-        if n == 0:
-            return np.zeros((0, 6)), np.zeros(0, bool), np.zeros(0), np.zeros(0)
+        q = np.full((n, 6), np.nan)
+        ok = np.zeros(n, bool)
+        pe, re = np.full(n, np.inf), np.full(n, np.nan)
+        sel = np.nonzero(self.reachable(poses))[0]  # poses beyond reach have no solution
+        if len(sel):
+            q[sel], ok[sel], pe[sel], re[sel] = self._solve(poses[sel])
+        return q, ok, pe, re
+
+    def _solve(self, poses):
+        torch, pk = self._torch, self._pk
+        n = len(poses)
         local = self.T_mount_inv @ poses
         sol = self.ik.solve(pk.Transform3d(matrix=torch.tensor(local, dtype=torch.float32)))
         cand = sol.solutions.detach().numpy().astype(float)  # (N, R, 6)
