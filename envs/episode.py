@@ -12,11 +12,15 @@ the largest wrinkles (the largest from either side, then up to ``alternatives`` 
 nothing planable the state, and so the next iteration, would repeat). RNI, the paper's "required number of
 iterations", is the number of flattening actions executed (until the halt).
 
-Records are written as JSON lines (and CSV rows) the moment an episode ends; a run started
-again with the same output path skips the seeds that are already there, so an interrupted run
-resumes with nothing lost or duplicated. Every random choice is a function of the episode's seed
-(its crumpling, its sensor noise), so the same seed gives the same record whatever the batch and
-thread count.
+The B world slots are refilled as episodes end (once at least half are free), so a long
+episode does not keep the other slots idle. Records are written as JSON lines (and CSV rows) the
+moment an episode ends; a run started again with the same output path skips the seeds that are
+already there, so an interrupted run resumes with nothing lost or duplicated. Every random
+choice is a function of the episode's seed (its crumpling, its sensor noise), so the same seed
+gives the same record at any thread count, and (tested) at any batch size, order or slot; the
+one caveat is the planner's float32 IK, whose solutions can differ in their last digits with the
+set of poses solved together, which could flip a collision check that lies within that of
+contact.
 """
 
 from __future__ import annotations
@@ -398,7 +402,7 @@ def _run_stream(config, jobs, sim, sensor, grid, planner, params, emit):
     episodes are made together, so the crumpling runs in parallel too, while the other worlds
     wait unstepped. Each world's trajectory depends on its own episode alone (MuJoCo's batch is
     bit-identical per world), so a record does not depend on the batch size, the slot it ran in
-    or the thread count.
+    or the thread count (up to the IK caveat in the module docstring).
     """
     import jax
 

@@ -1,14 +1,22 @@
 """Benchmark the closed-loop episode runner against raw ``mujoco.batch`` physics of the same steps.
 
     python experiments/bench_episodes.py [--episodes 32] [--batch 16] [--threads N] [--json FILE]
-        [--out DIR]
+        [--out DIR] [--sample-every 10]
 
 Runs ``--episodes`` crumpled 25 × 25 towel episodes (dual arm, ideal depth, cap 30) after a
-warm-up batch that compiles perception (excluded: it is paid once per process), then steps a raw
-``mujoco.batch.Batch`` of the same model (self-collision on) from the runner's final states for
-a fixed number of steps, in the same process. ``raw_s`` = the runner's total world-steps / the
-raw world-steps per second; ``overhead`` = runner wall / raw_s − 1 (sensing, perception,
-planning, metrics and the lockstep waiting of worlds that finished early). Appends one JSON row.
+warm-up batch that compiles perception (excluded: it is paid once per process), in the same
+process as its physics reference:
+
+* every simulator step call of the run is counted (world-steps, and the wall time spent inside
+  MuJoCo), and every ``--sample-every``-th call saves the states of the worlds it steps;
+* after the run, the saved states are stepped again in a raw ``mujoco.batch.Batch`` of the same
+  model, ``--batch`` worlds per call with the same step counts (no Python loop, no checks, every
+  world busy): the raw world-steps per second *on the runner's own states* (a cloth being pushed
+  or pulled costs up to 1.5× a resting one, so settled states alone would flatter the runner).
+
+``raw_s`` = the run's world-steps / that rate; ``overhead`` = runner wall / ``raw_s`` − 1: sensing,
+perception, planning, metrics, the Python stepping loop and the lockstep waits (worlds at rest
+while others settle, slots waiting for a refill). Appends one JSON row.
 """
 
 from __future__ import annotations
@@ -27,20 +35,68 @@ import numpy as np  # noqa: E402
 from _bench import append_row  # noqa: E402
 
 
+class StepRecorder:
+    """Counts a simulator's step calls and keeps the pre-step states of every ``every``-th."""
+
+    def __init__(self, every: int):
+        self.every = every
+        self.calls = 0
+        self.world_steps = 0
+        self.step_s = 0.0
+        self.samples: list[tuple[np.ndarray, int]] = []  # (states (k, S), nstep)
+
+    def wrap(self, step):
+        def recorded(sim, nstep=1, ids=None):
+            ids = np.arange(sim.nworld) if ids is None else np.atleast_1d(np.asarray(ids, int))
+            live = ids[~sim.failed[ids]]
+            if live.size and nstep > 0:
+                if self.calls % self.every == 0:
+                    self.samples.append((sim.get_state(live), int(nstep)))
+                self.calls += 1
+                self.world_steps += live.size * nstep
+            t0 = time.perf_counter()
+            step(sim, nstep, ids)
+            self.step_s += time.perf_counter() - t0
+
+        return recorded
+
+
+def replay_rate(sim, samples, batch: int) -> tuple[float, int]:
+    """Raw world-steps/s of the sampled states: rows with the same step count are stepped
+    together, ``batch`` worlds per ``mujoco.batch`` call (a short last group is padded with
+    repeats, whose steps are counted)."""
+    by_n: dict[int, list[np.ndarray]] = {}
+    for states, n in samples:
+        by_n.setdefault(n, []).extend(states)
+    total_t, total_ws = 0.0, 0
+    for n, rows in sorted(by_n.items()):
+        rows = np.asarray(rows)
+        for s in range(0, len(rows), batch):
+            part = rows[s : s + batch]
+            if len(part) < batch:
+                part = part[np.arange(batch) % len(part)]
+            sim.set_state(part)
+            t0 = time.perf_counter()
+            sim.batch.step(None, nstep=n)
+            total_t += time.perf_counter() - t0
+            total_ws += batch * n
+    return total_ws / total_t, total_ws
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--episodes", type=int, default=32)
     p.add_argument("--batch", type=int, default=16)
     p.add_argument("--threads", type=int, default=os.cpu_count())
     p.add_argument("--seed", type=int, default=10_000)
+    p.add_argument("--sample-every", type=int, default=10, help="save the states of every N-th step call")
     p.add_argument("--out", type=Path, default=None, help="keep the records here (default: a temp dir)")
     p.add_argument("--json", type=Path, default=Path("results/bench_episodes.jsonl"))
     args = p.parse_args(argv)
 
     import dataclasses
 
-    import mujoco.batch as mjb
-
+    import envs.batch
     from envs.episode import EpisodeConfig, run_episodes, setup
     from jaxcloth.policy import Planner
 
@@ -56,32 +112,27 @@ def main(argv=None) -> int:
         progress=False,
         planner=planner,
     )
-    t0 = time.perf_counter()
-    recs = run_episodes(
-        config,
-        range(args.seed, args.seed + args.episodes),
-        batch=args.batch,
-        threads=args.threads,
-        out_dir=out,
-        planner=planner,
-    )
-    wall = time.perf_counter() - t0
+    rec = StepRecorder(args.sample_every)
+    plain_step = envs.batch.NativeBatch.step
+    envs.batch.NativeBatch.step = rec.wrap(plain_step)
+    try:
+        t0 = time.perf_counter()
+        recs = run_episodes(
+            config,
+            range(args.seed, args.seed + args.episodes),
+            batch=args.batch,
+            threads=args.threads,
+            out_dir=out,
+            planner=planner,
+        )
+        wall = time.perf_counter() - t0
+    finally:
+        envs.batch.NativeBatch.step = plain_step
     steps = int(sum(r["steps"] for r in recs))
+    assert steps == rec.world_steps, (steps, rec.world_steps)
 
-    # raw physics: the same model and batch size, from crumpled states, for a fixed step count
     sim, _, _, _ = setup(config, args.batch, args.threads)
-    from envs.wrinkles import highly_wrinkled
-
-    highly_wrinkled(sim, seeds=range(args.batch))
-    raw = mjb.Batch(sim.model, nsim=args.batch, nthread=args.threads)
-    for f in sim._fields:
-        raw.bind(f)[:] = sim._views[f]
-    nstep = 200
-    raw.step(nstep=10)
-    t1 = time.perf_counter()
-    for _ in range(nstep // 10):
-        raw.step(nstep=10)
-    raw_rate = args.batch * nstep / (time.perf_counter() - t1)
+    raw_rate, replayed = replay_rate(sim, rec.samples, args.batch)
     raw_s = steps / raw_rate
     row = {
         "benchmark": "episodes",
@@ -93,15 +144,22 @@ def main(argv=None) -> int:
         "episodes_per_hour": len(recs) * 3600.0 / wall,
         "steps_per_episode": steps / max(len(recs), 1),
         "rni_mean": float(np.mean([r["rni"] for r in recs])),
+        "failed": int(sum(r["halt_reason"] == "failed" for r in recs)),
+        "in_runner_step_s": rec.step_s,
         "raw_world_steps_per_s": raw_rate,
+        "replayed_world_steps": replayed,
         "raw_s": raw_s,
+        "physics_bound_episodes_per_hour": len(recs) * 3600.0 / raw_s,
         "overhead": wall / raw_s - 1.0,
     }
     print(
         f"{row['episodes']} episodes in {wall:.0f} s -> {row['episodes_per_hour']:.0f} episodes/hour; "
-        f"{row['steps_per_episode']:.0f} steps/episode (RNI {row['rni_mean']:.2f}); raw mujoco.batch "
-        f"{raw_rate:.0f} world-steps/s -> {raw_s:.0f} s of physics; runner overhead "
-        f"{100 * row['overhead']:.0f} %"
+        f"{row['steps_per_episode']:.0f} world-steps/episode (RNI {row['rni_mean']:.2f}); "
+        f"{rec.step_s:.0f} s inside MuJoCo's step calls\n"
+        f"raw mujoco.batch on {replayed} replayed world-steps of the run's own states: "
+        f"{raw_rate:.0f} world-steps/s -> {raw_s:.0f} s of physics "
+        f"(physics bound {row['physics_bound_episodes_per_hour']:.0f} episodes/hour); "
+        f"runner overhead {100 * row['overhead']:.0f} %"
     )
     append_row(args.json, row)
     return 0
