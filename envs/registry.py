@@ -12,6 +12,8 @@ from __future__ import annotations
 import dataclasses
 from collections.abc import Callable
 
+import numpy as np
+
 from envs.scene import Scene, SceneConfig, build_scene
 
 __all__ = ["SCENES", "register", "default_config", "make_scene", "perception_params"]
@@ -63,6 +65,17 @@ def perception_params(scene: Scene, sensor: str = "ideal", **overrides):
     scale must span the facets (0.6 × the mesh spacing); a noisy Xtion needs more (the noise-based
     rule of :func:`jaxcloth.io.suggest_sigma` for its noise, about 15 mm). The table plane is
     known in simulation and given.
+
+    The contours' Laplacian needs the same facet-spanning scale: with the default 16-pixel
+    template (σ = 2 px, 3.5 mm on the sim's 1.7 mm grid) the creases between the 2 cm facets
+    put Laplacian zero crossings within millimetres of a crest, the triplet walks stop there,
+    and a 3 cm wrinkle running along the mesh rows was measured from a few lopsided triplets or
+    missed (halting at once). With ``spacing`` given (the grid, m) the template is
+    ``4 σ / spacing`` pixels wide (its Gaussian σ is half the smoothing σ, 0.3 × the mesh
+    spacing), unless ``contour_window`` is given too. Measured (ideal depth, 25 × 25 towel):
+    half the smoothing σ finds every wrinkle along the mesh rows; the full σ moves the contours
+    of small residual wrinkles outwards and keeps crumpled towels from ever halting flat
+    (12 % of 16 in 12 iterations, against 69 % at half).
     """
     from jaxcloth.geometry import PerceptionParams
 
@@ -70,5 +83,9 @@ def perception_params(scene: Scene, sensor: str = "ideal", **overrides):
     if sensor == "xtion":
         sigma = max(sigma, 0.015)
     kw = dict(sigma=round(sigma, 4), plane=(0.0, 0.0, 1.0, -scene.table_z))
+    spacing = overrides.get("spacing")
+    if spacing is not None:
+        cell = float(np.min(np.atleast_1d(spacing)))
+        kw["contour_window"] = max(16, int(round(4 * sigma / cell)))
     kw.update(overrides)
     return PerceptionParams(**kw)

@@ -210,3 +210,27 @@ def test_mjx_parity_on_a_small_towel_without_plasticity():
     dist = np.linalg.norm(mjx.vertices()[0] - a, axis=-1).mean()
     assert not mjx.failed.any()
     assert dist <= max(spread, 0.005), (dist, spread)
+
+
+def test_a_wrinkle_along_the_mesh_rows_is_seen_and_measured():
+    # crests nearly along the mesh rows (6.4°): with a contour template narrower than the 2 cm
+    # facets, the creases between facets put Laplacian zero crossings next to the crest and 3 of
+    # these 5 placements were missed altogether (perception halted at once)
+    from envs.episode import EpisodeConfig, _wrinkle_draws, setup
+    from jaxcloth.geometry import perceive_batch
+
+    cfg = EpisodeConfig(start="single_wrinkle", wrinkle=(math.radians(6.43), 0.03, 0.08))
+    sim, sensor, _, params = setup(cfg, 5, 2)
+    a, h, w, c = _wrinkle_draws(cfg, range(5), sim.scene)
+    single_wrinkle(sim, a, h, w, center=c)
+    crest = max_wrinkle_height(sim.scene, sim.vertices())
+    f = perceive_batch(sensor.frames(sim, keys=np.arange(5), frame_index=0), params)
+    sensor.close()
+    wr = jax.tree.map(np.asarray, f.wrinkles)
+    assert not np.asarray(f.halt).any()
+    np.testing.assert_array_equal(wr.valid.sum(1), 1)
+    # the contours are the profile's inflections: half the crest height, half its footprint
+    # (the settled ridge is no exact raised cosine: within 40 %)
+    np.testing.assert_allclose(wr.height[:, 0], crest / 2, rtol=0.4)
+    np.testing.assert_allclose(wr.width[:, 0], w / 2, rtol=0.4)
+    assert np.all(np.abs(np.degrees(wr.direction[:, 0]) + 6.43) <= 5.0)  # image y = world -y
