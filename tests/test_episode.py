@@ -5,10 +5,11 @@ from __future__ import annotations
 import dataclasses
 import json
 
+import numpy as np
 import pytest
 
 from envs.episode import EpisodeConfig, read_records, run_episodes, summarize
-from envs.wrinkles import single_wrinkle
+from envs.wrinkles import flat, single_wrinkle
 
 # a small towel and a short cap keep these fast; the loop is the same as the full-size one
 CFG = EpisodeConfig(resolution=13, start="single_wrinkle", wrinkle=(0.3, 0.03, 0.08), max_iterations=2)
@@ -36,24 +37,28 @@ def test_same_seed_same_records_with_1_and_2_threads(planner):
         assert 0.5 < r["final_coverage"] <= 1.05
 
 
+def wrinkle_odd_seeds(sim, seeds, ids):
+    """Flat towels for even seeds, a wrinkle for odd ones: episodes of different lengths."""
+    flat(sim, ids)
+    odd = np.asarray(ids)[np.asarray(seeds) % 2 == 1]
+    if len(odd):
+        single_wrinkle(sim, 0.3, 0.03, 0.08, ids=odd)
+
+
 def test_records_do_not_depend_on_batch_size_order_or_slot(planner):
     # with 2 slots for 3 episodes the third runs in whichever slot frees first
-    cfg = dataclasses.replace(CFG, max_iterations=3)
-    a = {
-        r["seed"]: r
-        for r in _strip(run_episodes(cfg, [3, 4, 5], batch=2, threads=2, progress=False, planner=planner))
-    }
-    b = {
-        r["seed"]: r
-        for r in _strip(run_episodes(cfg, [5, 4, 3], batch=2, threads=2, progress=False, planner=planner))
-    }
-    c = {
-        r["seed"]: r
-        for r in _strip(run_episodes(cfg, [3, 4, 5], batch=3, threads=1, progress=False, planner=planner))
-    }
+    cfg = dataclasses.replace(CFG, start=wrinkle_odd_seeds, max_iterations=3)
+
+    def run(seeds, batch, threads):
+        recs = run_episodes(cfg, seeds, batch=batch, threads=threads, progress=False, planner=planner)
+        return {r["seed"]: r for r in _strip(recs)}
+
+    a = run([3, 4, 5], 2, 2)
+    b = run([5, 4, 3], 2, 2)
+    c = run([3, 4, 5], 3, 1)
     assert sorted(a) == [3, 4, 5]
     assert a == b == c
-    assert len({r["rni"] for r in a.values()}) > 1  # the episodes end at different iterations
+    assert a[4]["rni"] < min(a[3]["rni"], a[5]["rni"])  # the flat towel's slot is refilled first
 
 
 def test_an_interrupted_run_resumes_without_loss_or_duplicates(tmp_path, planner):
