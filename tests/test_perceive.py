@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import jax
@@ -386,3 +387,24 @@ def test_gradients_of_volume_and_pull_match_finite_differences():
         eps = 2e-4
         fd = (fn(d0 + eps * v) - fn(d0 - eps * v)) / (2 * eps)
         assert float(jnp.sum(g * v)) == pytest.approx(float(fd), rel=0.02)
+
+
+@pytest.mark.parametrize("angle_deg", [0.0, 35.0])
+def test_wrinkle_with_its_far_flank_occluded_is_measured(angle_deg):
+    """A band of missing depth along one flank, over its contour (an occlusion shadow, as an
+    oblique camera sees behind a steep wrinkle): the triplet searches cross the gap on the filled
+    height, and the wrinkle is measured as without the gap; with the strict test (no gap
+    allowed) it gives no triplet."""
+    wr = synthetic.Wrinkle(angle=np.deg2rad(angle_deg), height=0.01, width=0.04, length=0.2)
+    frame, _ = _frame([wr])
+    x, y = synthetic.grid_coordinates(SHAPE, SP)
+    d = np.array([math.cos(wr.angle), math.sin(wr.angle)])
+    s = (x - wr.center[0]) * -d[1] + (y - wr.center[1]) * d[0]  # signed distance from the crest
+    shadow = (s > 0.35 * wr.width) & (s < 0.65 * wr.width)  # 12 mm over the contour at s = W/2
+    holed = dataclasses.replace(frame, valid=frame.valid & jnp.asarray(~shadow))
+    ref = _found(perceive(frame, PARAMS))
+    (w,) = _found(perceive(holed, PARAMS))
+    assert w["height"] == pytest.approx(ref[0]["height"], rel=0.05)
+    assert w["width"] == pytest.approx(ref[0]["width"], rel=0.05)
+    assert w["pull"] == pytest.approx(ref[0]["pull"], rel=0.10)
+    assert not _found(perceive(holed, PARAMS.replace(occlusion_gap=0.0)))

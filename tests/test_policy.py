@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
+import jax.numpy as jnp
 import mujoco
 import numpy as np
 import pytest
@@ -82,6 +84,23 @@ def test_straight_wrinkle_gives_perpendicular_pulls_and_contour_grasps():
     np.testing.assert_allclose(
         np.asarray(p.single_grasp_direction)[:2], [0, 1], atol=0.05
     )  # into the garment
+
+
+def test_an_occlusion_shadow_on_the_wrinkle_is_not_the_garment_contour():
+    """Missing depth along the wrinkle's flank on its near side (an oblique camera's shadow):
+    the grasp rays cross it and stop at the garment's edge, not at the shadow's rim (a grasp
+    there would pull on the wrinkle's flank and push it up)."""
+    wr = synthetic.Wrinkle(center=(0.02, 0.03), angle=0.0, height=0.01, width=0.04, length=0.2)
+    z = synthetic.wrinkled_surface((200, 260), SP, [wr], garment=(0.44, 0.34))
+    frame = synthetic.top_down_frame(z, SP)
+    _, y = synthetic.grid_coordinates((200, 260), SP)
+    s = y - wr.center[1]  # image rows: +y, towards the nearer edge
+    shadow = (s > 0.35 * wr.width) & (s < 0.65 * wr.width)
+    frame = dataclasses.replace(frame, valid=frame.valid & jnp.asarray(~shadow))
+    p = plan_flattening(perceive(frame, PerceptionParams()))
+    assert bool(p.valid)
+    np.testing.assert_allclose(np.asarray(p.dual_points)[:, 1], -0.17, atol=0.01)
+    assert np.asarray(p.single_point)[1] == pytest.approx(-0.17, abs=0.01)
 
 
 def test_diagonal_wrinkle_gives_45_degree_pulls():

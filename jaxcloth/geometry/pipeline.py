@@ -96,6 +96,9 @@ class PerceptionParams:
       majority_window: shape-type majority filter, px (ours: 5);
       contour_window: Laplace template, px (paper: 16);
       max_half_width: longest triplet search per side, m; step_px: search step, px;
+      occlusion_gap: the longest run of unmeasured cells (an occlusion shadow behind a steep
+      flank, a dropout) a triplet search may cross on the filled height, m (ours: 15 mm; 0:
+      none, the paper's strict rule, which loses every wrinkle whose far flank is hidden);
       max_triplets, max_segments, max_wrinkles: padded sizes;
       split_depth: Hough splitting rounds (ours: 2); min_wrinkle_points: ridge points per
       wrinkle (ours: 6); min_wrinkle_triplets: averaged triplets a wrinkle needs (ours: 3; the
@@ -136,6 +139,7 @@ class PerceptionParams:
     contour_window: int = _static(16)
     max_half_width: float = _static(0.06)
     step_px: float = _static(1.0)
+    occlusion_gap: float = _static(0.015)
     max_triplets: int = _static(2048)
     max_segments: int = _static(96)
     max_wrinkles: int = _static(32)
@@ -236,7 +240,8 @@ class Features:
       k_max, k_min: ``(H, W)`` principal curvatures, 1/m.
       types: ``(H, W)`` int8 shape types (0 cup … 8 cap, 9 plane).
       ridges, contours: ``(H, W)`` bool masks.
-      garment: ``(H, W)`` bool garment mask (cells above ``garment_height``).
+      garment: ``(H, W)`` bool garment mask (cells above ``garment_height`` on the filled
+        height: occlusion shadows and dropouts inside the garment are garment).
       triplets: :class:`Triplets`, ``N = max_triplets``; ``wrinkle`` gives each one's slot.
       triplet_wrinkle: ``(N,)`` int32 wrinkle index (into ``wrinkles``, −1 none).
       wrinkles: :class:`Wrinkles`, ``K = max_wrinkles``, largest volume first.
@@ -304,8 +309,10 @@ def _perceive_heights(hm: HeightMap, params: PerceptionParams) -> Features:
     lap = laplacian(h, spacing, window=params.contour_window)
     contours = _zero_crossings(lap, valid, params.contour_min_slope, spacing)
 
-    # garment mask and its outline; ridges on the outline are the garment's edge, not wrinkles
-    garment = valid & (h > params.garment_height)
+    # garment mask and its outline; ridges on the outline are the garment's edge, not wrinkles.
+    # Unmeasured cells take the filled height: an occlusion shadow behind a wrinkle is not a
+    # hole in the garment (else its rim would be an outline where grasp rays stop, on the wrinkle)
+    garment = h > params.garment_height
     margin_px = int(round(params.edge_margin / min(dx, dy)))
     if margin_px > 0:
         near_edge = box_sum(~garment, 2 * margin_px + 1) > 0
@@ -370,6 +377,7 @@ def _perceive_heights(hm: HeightMap, params: PerceptionParams) -> Features:
     direction = jnp.where(in_w[:, None], n_poly, cdir)
 
     max_steps = int(math.ceil(params.max_half_width / (params.step_px * min(dx, dy))))
+    max_gap = int(math.ceil(params.occlusion_gap / (params.step_px * min(dx, dy))))
 
     def triplets(h, lap, types, valid, ridge_rc, direction, point_valid, hm, descent):
         return match_triplets(
@@ -385,9 +393,12 @@ def _perceive_heights(hm: HeightMap, params: PerceptionParams) -> Features:
             max_steps=max_steps,
             step_px=params.step_px,
             descent_height=descent,
+            max_gap=max_gap,
         )
 
-    trip = compute_once(triplets)(h, lap, types, valid, ridge_rc, direction, pts.valid, hm, curv.height)
+    # the descent runs on the smoothed surface, across unmeasured cells on the filled height
+    descent = jnp.where(valid, curv.height, h)
+    trip = compute_once(triplets)(h, lap, types, valid, ridge_rc, direction, pts.valid, hm, descent)
 
     # ---- quantification per wrinkle: means over its symmetric, consistent triplets (within 25 %
     # of the wrinkle's median width and height: near a crossing or an occlusion a triplet

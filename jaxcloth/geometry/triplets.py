@@ -9,6 +9,12 @@ direction, or the normal of the wrinkle's polynomial once wrinkles are known) in
   rut) for more than one pixel before reaching the contour;
 * it stops at the **wrinkle contour**, the first sign change of the Laplacian (the zero crossing
   that ``wrinkle_contours`` marks), located to sub-pixel precision by linear interpolation;
+* **occlusion gaps**: unmeasured cells (an occlusion shadow behind a steep flank, a dropout)
+  are crossed on the filled height for at most ``max_gap`` steps in a row; inside a gap the
+  descent and ridge-region tests are suspended (the next measured sample is compared with the
+  last measured one) and a zero crossing there counts (it lies on the hole filling's estimate of
+  the hidden surface). Without this a wrinkle whose far flank the camera cannot see gives no
+  triplet at all; ``max_gap = 0`` restores the strict test;
 * after ``max_steps`` it fails.
 
 A triplet is valid only when both sides found a contour (paper: "only triplets whose ridge points
@@ -83,7 +89,7 @@ def bilinear(img: jnp.ndarray, rows: jnp.ndarray, cols: jnp.ndarray) -> jnp.ndar
     return (1 - fr) * ((1 - fc) * v00 + fc * v01) + fr * ((1 - fc) * v10 + fc * v11)
 
 
-def _search(height, lap, types, valid, start, step_rc, max_steps):
+def _search(height, lap, types, valid, start, step_rc, max_steps, max_gap=0):
     """Walk from ``start`` (N, 2) along ``step_rc`` (N, 2) pixels per step; find the contour.
 
     ``height`` is the surface the descent runs on. The walk itself is a ``while_loop`` that
@@ -110,27 +116,31 @@ def _search(height, lap, types, valid, start, step_rc, max_steps):
         return (k < max_steps) & jnp.any(active)
 
     def body(state):
-        k, active, found, hit_k, prev_h, prev_l, concave, level = state
+        k, active, found, hit_k, prev_h, prev_l, concave, level, gap = state
         p, hk, lk = sample(k + 1)
         inside = (p[:, 0] >= 0) & (p[:, 0] <= h_img - 1) & (p[:, 1] >= 0) & (p[:, 1] <= w_img - 1)
         ri = jnp.clip(jnp.round(p[:, 0]), 0, h_img - 1).astype(jnp.int32)
         ci = jnp.clip(jnp.round(p[:, 1]), 0, w_img - 1).astype(jnp.int32)
         f = jnp.take(flags, ri * w_img + ci)
         measured = ((f & 1) > 0) & inside
+        gap = jnp.where(measured, 0, gap + 1)
+        usable = measured | (inside & (gap <= max_gap))
         sign_change = (lk * prev_l < 0) | (lk == 0)
-        downhill = hk <= prev_h + 1e-9
-        level = jnp.where(hk < prev_h - 1e-7, 0, level + 1)
+        # descent and ridge-region tests on measured samples only, against the last measured one
+        downhill = (hk <= prev_h + 1e-9) | ~measured
+        level = jnp.where(measured, jnp.where(hk < prev_h - 1e-7, 0, level + 1), level)
         is_concave = (f & 2) > 0
-        concave = jnp.where(is_concave, concave + 1, 0)
-        hit = active & sign_change & measured
-        fail = active & ~hit & (~downhill | (concave >= 3) | (level >= 4) | ~measured)
+        concave = jnp.where(measured, jnp.where(is_concave, concave + 1, 0), concave)
+        hit = active & sign_change & usable
+        fail = active & ~hit & (~downhill | (concave >= 3) | (level >= 4) | ~usable)
         hit_k = jnp.where(hit, k, hit_k)
-        return k + 1, active & ~hit & ~fail, found | hit, hit_k, hk, lk, concave, level
+        prev_h = jnp.where(measured, hk, prev_h)
+        return k + 1, active & ~hit & ~fail, found | hit, hit_k, prev_h, lk, concave, level, gap
 
     _, h0, l0 = sample(jnp.int32(0))
     zeros = jnp.zeros(n, jnp.int32)
-    init = (jnp.int32(0), jnp.ones(n, bool), jnp.zeros(n, bool), zeros, h0, l0, zeros, zeros)
-    _, _, found, hit_k, _, _, _, _ = jax.lax.while_loop(cond, body, init)
+    init = (jnp.int32(0), jnp.ones(n, bool), jnp.zeros(n, bool), zeros, h0, l0, zeros, zeros, zeros)
+    _, _, found, hit_k, _, _, _, _, _ = jax.lax.while_loop(cond, body, init)
     # differentiable crossing between samples hit_k and hit_k + 1
     kf = hit_k.astype(start.dtype)[:, None]
     pa = start + kf * step_rc
@@ -175,6 +185,7 @@ def match_triplets(
     step_px: float = 0.5,
     path_samples: int = 32,
     descent_height: jnp.ndarray | None = None,
+    max_gap: int = 0,
 ) -> Triplets:
     """Match the two contour points of each ridge point.
 
@@ -193,6 +204,8 @@ def match_triplets(
       path_samples: static samples per half cross-section for the geodesic.
       descent_height: optional ``(H, W)`` surface for the gravity descent test (e.g. the
         smoothed height); the 3-D points and the geodesic always use ``height``.
+      max_gap: static; the most consecutive steps over unmeasured cells a walk may cross (0:
+        none, the strict test).
 
     Returns:
       :class:`Triplets`.
@@ -215,6 +228,7 @@ def match_triplets(
         jnp.concatenate([start, start]),
         jnp.concatenate([step_rc, -step_rc]),
         max_steps,
+        max_gap,
     )  # both sides in one walk
     right, left = both[:n], both[n:]
     found_r, found_l = found[:n], found[n:]
