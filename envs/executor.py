@@ -5,7 +5,12 @@ A :class:`Schedule` gives, for every world and both grippers, a list of Cartesia
 and releases. Segments are shared by all worlds (they are stepped in lockstep); between
 waypoints the grippers follow a minimum-jerk profile, so moves start and stop smoothly. A gripper
 whose waypoints are NaN stays where it is. Grasping takes the garment vertex nearest to the
-gripper (within ``grasp_radius``; none near: the grasp fails and is reported).
+gripper (within ``grasp_radius``; none near: the grasp fails and is reported). The mesh is
+coarser than a gripper's pinch (a 25 × 25 towel's vertices are 2 cm apart), so the vertex lies up
+to ~1.5 cm from the grasp point: the gripper moves onto it, and that gripper's later waypoints
+are shifted by the same offset, so the grasped cloth moves exactly as planned relative to where
+it was taken (a pull of ``d`` moves it by ``d``). Without the shift the gripper would first drag
+the vertex back to the planned grasp point and the pull would lose that offset.
 
 ``pull_and_release`` builds and runs the basic flattening move: grasp, lift, pull along the
 table, lower, release, settle.
@@ -90,6 +95,7 @@ def execute(
     if wp.shape[0] != n:
         raise ValueError(f"schedule has {wp.shape[0]} worlds, ids has {n}")
     dt = sim.model.opt.timestep
+    wp = np.array(wp)  # shifted where a grasp takes a vertex away from the grasp point
     grasped = np.zeros((n, 2), bool)
     gvert = -np.ones((n, 2), int)
     steps = np.zeros(n, np.int64)
@@ -114,7 +120,11 @@ def execute(
                 verts = sim.vertices(ids[gr])
                 v, ok = nearest_vertex(verts, target[gr, g], grasp_radius)
                 if ok.any():
-                    sim.grasp(g, v[ok], ids[gr[ok]])
+                    sim.grasp(g, v[ok], ids[gr[ok]])  # the gripper moves onto the vertex
+                    took = gr[ok]
+                    offset = verts[ok, v[ok]] - target[took, g]  # (m, 3)
+                    wp[took, g, k + 1 :] += offset[:, None, :]
+                    start[took, g] = verts[ok, v[ok]]
                 grasped[gr[ok], g] = True
                 gvert[gr[ok], g] = v[ok]
     if settle_steps:

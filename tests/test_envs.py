@@ -113,6 +113,25 @@ def test_pull_moves_the_grasped_vertex(towel):
     assert not sim.failed.any()
 
 
+def test_a_pull_moves_the_cloth_by_its_distance_when_the_vertex_is_off_the_grasp_point(towel):
+    """The seven poses grasp 1 cm inside the edge; the nearest vertex (2 cm mesh) is the edge
+    vertex 9 mm away. With a wrinkle to take up the slack (a crest along y), the pull's 12 mm
+    must move that vertex, and the half of the towel behind it, 12 mm (not 12 − 9)."""
+    sim = make_simulator(towel, 1, nthread=1)
+    single_wrinkle(sim, math.pi / 2, 0.03, 0.08)
+    v0 = sim.vertices()
+    edge = int(np.argmin(v0[0, :, 0] + 10 * np.abs(v0[0, :, 1] - v0[0, :, 1].mean())))
+    grasp = np.full((1, 2, 3), np.nan)
+    grasp[:, 0] = v0[:, edge] + np.array([0.009, 0.0, 0.0])  # 9 mm inside the left edge
+    pulls = np.zeros((1, 2, 3))
+    pulls[:, 0, 0] = -0.012  # 12 mm outwards
+    res = pull_and_release(sim, grasp, pulls, settle_steps=100)
+    assert res["grasp_vertex"][0, 0] == edge
+    moved = sim.vertices()[0, edge] - v0[0, edge]
+    assert moved[0] == pytest.approx(-0.012, abs=0.003)  # it springs back ~2 mm on release
+    assert abs(moved[1]) < 0.002
+
+
 def test_native_is_bit_identical_with_1_and_2_threads(towel):
     out = []
     for threads in (1, 2):
