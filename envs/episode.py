@@ -150,6 +150,8 @@ class EpisodeConfig:
         k = {"garment": self.garment, "sensor": self.sensor, "arms": self.arms, "start": self.start_name}
         if self.start == "single_wrinkle":
             k["wrinkle"] = [round(float(x), 6) for x in self.wrinkle]
+        if self.perception:  # overridden perception parameters: a run with others is another run
+            k["perception"] = {str(n): v for n, v in self.perception}
         if self.sweep:
             k["sweep_param"] = self.sweep
         return k
@@ -532,6 +534,7 @@ def _record(config, ep: _Episode, sim, grid, w) -> dict:
         "arms": config.arms,
         "start": config.start_name,
         **({"wrinkle": config.key()["wrinkle"]} if config.start == "single_wrinkle" else {}),
+        **({"perception": config.key()["perception"]} if config.perception else {}),
         "rni": ep.it,
         "halt_reason": ep.reason or "cap",
         "iterations": ep.it,

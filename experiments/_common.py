@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import math
 import os
 from pathlib import Path
@@ -23,12 +24,22 @@ def parser(doc: str, episodes: int, out: str) -> argparse.ArgumentParser:
     p.add_argument("--out", type=Path, default=Path(out), help="output folder (resumes there)")
     p.add_argument("--max-iterations", type=int, default=30, help="iteration cap")
     p.add_argument("--resolution", type=int, default=25, help="garment vertices per side")
+    p.add_argument(
+        "--coeff-spring",
+        type=float,
+        default=None,
+        help="Coeff_spring of the pull distance (default: the paper's 1.10); records carry it",
+    )
     return p
 
 
 def run(config: EpisodeConfig, args, planner=None, seeds=None) -> list[dict]:
     """Run (or resume) one condition; returns all its records for these seeds."""
     seeds = list(range(args.seed, args.seed + args.episodes)) if seeds is None else list(seeds)
+    if getattr(args, "coeff_spring", None) is not None:
+        config = dataclasses.replace(
+            config, perception=tuple(config.perception) + (("coeff_spring", float(args.coeff_spring)),)
+        )
     run_episodes(config, seeds, batch=args.batch, threads=args.threads, out_dir=args.out, planner=planner)
     key = config.key()
     want = set(seeds)
