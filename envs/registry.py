@@ -76,13 +76,24 @@ def perception_params(scene: Scene, sensor: str = "ideal", **overrides):
     half the smoothing σ finds every wrinkle along the mesh rows; the full σ moves the contours
     of small residual wrinkles outwards and keeps crumpled towels from ever halting flat
     (12 % of 16 in 12 iterations, against 69 % at half).
+
+    ``coeff_spring`` is 2.2, twice the paper's 1.10. The pull distance is the excess length
+    G − E between the two wrinkle contours, which are the inflection lines; on a cosine
+    profile (the sim's placed wrinkles, and the shape a buckled cloth takes) they bound exactly
+    half of the profile's excess length (the slope² of a cosine has equal mass on each quarter
+    period), so the paper's coefficient pulls out about half a wrinkle. Measured (25 × 25 towel,
+    ideal depth, dual arm): single wrinkles at the benchmark's 8 angles × 5, RNI 2.02 ± 0.57 at
+    1.10 (12 % at RNI 1) and 1.00 ± 0 at 2.2 (all); 16 crumpled towels (cap 12): RNI 10.0, 50 %
+    halted flat, coverage 0.804 → 0.944 at 1.10; 8.19, 88 %, 0.978 at 2.2; 6.06, 94 %, 0.987 at
+    3.0. The paper's value stays the default of :class:`PerceptionParams` (real depth maps,
+    whose noise lengthens the measured geodesic); sweep it for other garments or sensors.
     """
     from jaxcloth.geometry import PerceptionParams
 
     sigma = 0.6 * scene.mesh.spacing
     if sensor == "xtion":
         sigma = max(sigma, 0.015)
-    kw = dict(sigma=round(sigma, 4), plane=(0.0, 0.0, 1.0, -scene.table_z))
+    kw = dict(sigma=round(sigma, 4), plane=(0.0, 0.0, 1.0, -scene.table_z), coeff_spring=2.2)
     spacing = overrides.get("spacing")
     if spacing is not None:
         cell = float(np.min(np.atleast_1d(spacing)))

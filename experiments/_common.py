@@ -28,7 +28,8 @@ def parser(doc: str, episodes: int, out: str) -> argparse.ArgumentParser:
         "--coeff-spring",
         type=float,
         default=None,
-        help="Coeff_spring of the pull distance (default: the paper's 1.10); records carry it",
+        help="Coeff_spring of the pull distance (default: the sim's 2.2, twice the paper's 1.10; "
+        "see envs.registry.perception_params); records carry it",
     )
     return p
 
