@@ -151,7 +151,11 @@ class EpisodeConfig:
         if self.start == "single_wrinkle":
             k["wrinkle"] = [round(float(x), 6) for x in self.wrinkle]
         if self.perception:  # overridden perception parameters: a run with others is another run
-            k["perception"] = {str(n): v for n, v in self.perception}
+            # as JSON gives them back (tuples as lists, NumPy values as Python ones), so that a
+            # resumed run recognises its own records
+            k["perception"] = json.loads(
+                json.dumps({str(n): v for n, v in self.perception}, default=lambda o: o.tolist())
+            )
         if self.sweep:
             k["sweep_param"] = self.sweep
         return k
@@ -527,14 +531,15 @@ def _record(config, ep: _Episode, sim, grid, w) -> dict:
     hist = ep.cov
     to92 = next((k + 1 for k, c in enumerate(hist) if c >= 0.92), 0 if ep.c0 >= 0.92 else None)
     failed = ep.reason == "failed"
+    key = config.key()
     rec = {
         "seed": int(ep.seed),
         "garment": config.garment,
         "sensor": config.sensor,
         "arms": config.arms,
         "start": config.start_name,
-        **({"wrinkle": config.key()["wrinkle"]} if config.start == "single_wrinkle" else {}),
-        **({"perception": config.key()["perception"]} if config.perception else {}),
+        **({"wrinkle": key["wrinkle"]} if config.start == "single_wrinkle" else {}),
+        **({"perception": key["perception"]} if config.perception else {}),
         "rni": ep.it,
         "halt_reason": ep.reason or "cap",
         "iterations": ep.it,
