@@ -6,18 +6,32 @@ counterpart:
 
 1. Gaussian pyramids of both images (``levels`` halvings, 5-tap binomial blur).
 2. Coarsest level: exhaustive search over horizontal disparities ``[min, max] / 2^L`` and
-   vertical disparities ``±max_vertical / 2^L`` with zero-mean normalised cross-correlation
-   (ZNCC) over a ``window`` × ``window`` window (box filters).
-3. Each finer level: the field is upsampled ×2 (values ×2), rounded, and a residual ``±radius``
-   (x) × ``±radius_y`` (y) is searched around it per pixel (the right image gathered at the
-   propagated offsets), again by ZNCC.
-4. Between levels the field is smoothed with a ``median`` × ``median`` median filter; at the
-   finest level a parabola through the correlation scores refines x and y to sub-pixel.
-5. A left-right check (the same search from the right image) rejects occlusions and
-   mismatches; ``valid`` also needs a ZNCC score above ``min_score`` and image texture.
+   vertical disparities ``±max_vertical / 2^L``.
+3. Each finer level: the field is upsampled ×2 (values ×2) and a residual ``±radius`` (x) ×
+   ``±radius_y`` (y) is searched around it per pixel (the right image gathered at the
+   propagated offsets).
+4. The matching cost of a candidate is the census-transform Hamming distance averaged over an
+   ``aggregate`` × ``aggregate`` box (``cost="census"``, the default), or ``1 − ZNCC`` over a
+   ``window`` × ``window`` box (``cost="zncc"``, C3D's correlation). For a 2-D search each
+   horizontal candidate takes its best vertical one.
+5. Semi-global smoothing (Hirschmüller's SGM, four paths: left, right, up, down) of the cost
+   volume on the levels from ``sgm_from`` up (default: all but the finest): a neighbour's
+   disparity one pixel away costs ``P1``, farther ``P2``. On a residual level the candidates
+   of neighbouring pixels sit around different propagated disparities, so each path compares
+   absolute disparities, and the smoothing is exact SGM restricted to the searched candidates.
+6. Between levels the field is smoothed with a ``median`` × ``median`` median filter; at the
+   finest level a parabola through the (smoothed) costs refines x and y to sub-pixel, and the
+   field is median-filtered once more.
+7. Valid: textured (``min_texture``), inside the right image, and consistent with the same
+   search run from the right image (left-right check; rejects occlusions and mismatches).
 
 Convention (the CLI's and the data's): left pixel ``(x, y)`` matches right pixel
 ``(x − d, y − d_y)``; ``d`` is channel 0, ``d_y`` channel 1 of :attr:`Disparity.field`.
+
+Census with SGM is the default because it measured best on the benchmark's 8 primary pairs
+(``experiments/bench_stereo.py``, mean bad-2.0): 5.4 % with these defaults, 4.8 % with SGM on
+the finest level too (``sgm_from=0``, half the speed), 7.7 % for ZNCC (window 5) with the same
+smoothing, and 11.2 % for ZNCC without SGM; OpenCV's StereoSGBM gave 7.5 %.
 
 Every size is static (``MatchParams`` is hashable): ``match`` jits once per image size and
 ``jax.vmap`` runs it over a batch of pairs.
@@ -25,12 +39,14 @@ Every size is static (``MatchParams`` is hashable): ``match`` jits once per imag
 
 from __future__ import annotations
 
+import concurrent.futures
 import dataclasses
 import functools
 
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax import lax
 
 from jaxcloth._xla import compute_once
 from jaxcloth.geometry.filters import box_sum, correlate1d
@@ -38,6 +54,7 @@ from jaxcloth.geometry.filters import box_sum, correlate1d
 __all__ = ["MatchParams", "Disparity", "match", "to_gray"]
 
 _BINOMIAL = np.array([1.0, 4.0, 6.0, 4.0, 1.0]) / 16.0
+_COSTS = ("census", "zncc")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -49,12 +66,18 @@ class MatchParams:
       min_disparity: smallest, px (negative for verged heads).
       max_vertical: vertical disparity searched either way, px (0 for rectified pairs).
       levels: pyramid halvings (the coarsest level is 1 / 2^levels of the image).
-      window: ZNCC window side, px at every level (odd).
+      cost: ``"census"`` (Hamming distance of census transforms) or ``"zncc"`` (1 − ZNCC).
+      window: census window side, or ZNCC window side, px at every level (odd; census ≤ 9).
+      aggregate: box over which census costs are averaged, px (odd; 1: none).
+      zncc_weight: ZNCC cost scale, ``zncc_weight · (1 − ZNCC)`` (cost units of ``P1``/``P2``).
+      P1: SGM penalty for a 1-px disparity step between neighbours (census: bits).
+      P2: SGM penalty for a larger step (a discontinuity).
+      sgm_from: the finest level whose costs SGM smooths (0: every level; slower, more accurate).
       radius: horizontal residual searched at each finer level, px of that level.
       radius_y: vertical residual searched at each finer level (0 when ``max_vertical`` is 0).
-      median: median filter side between levels (1: none).
-      min_score: smallest ZNCC score of a valid match.
-      min_texture: smallest standard deviation of the left window (image units) of a valid match.
+      median: median filter side between levels and after the finest (1: none; 3 or 5).
+      min_texture: smallest standard deviation of the left image over a ``window`` box (image
+        units) of a valid match: on a flat patch every candidate costs the same.
       lr_tolerance: largest left-right disagreement of a valid match, px.
       lr_check: run the left-right check.
     """
@@ -62,12 +85,17 @@ class MatchParams:
     max_disparity: int = 64
     min_disparity: int = 0
     max_vertical: int = 0
-    levels: int = 3
+    levels: int = 2
+    cost: str = "census"
     window: int = 7
+    aggregate: int = 3
+    zncc_weight: float = 7.0
+    P1: float = 1.1
+    P2: float = 13.0
+    sgm_from: int = 1
     radius: int = 2
     radius_y: int = 1
     median: int = 3
-    min_score: float = 0.3
     min_texture: float = 1.0
     lr_tolerance: float = 1.0
     lr_check: bool = True
@@ -77,12 +105,18 @@ class MatchParams:
             raise ValueError(
                 f"max_disparity ({self.max_disparity}) must exceed min_disparity ({self.min_disparity})"
             )
-        if self.window < 3 or self.window % 2 == 0:
-            raise ValueError(f"window must be odd and >= 3, got {self.window}")
+        if self.cost not in _COSTS:
+            raise ValueError(f"cost must be one of {_COSTS}, got {self.cost!r}")
+        if self.window < 3 or self.window % 2 == 0 or (self.cost == "census" and self.window > 9):
+            raise ValueError(f"window must be odd, >= 3 (and <= 9 for census), got {self.window}")
+        if self.aggregate < 1 or self.aggregate % 2 == 0:
+            raise ValueError(f"aggregate must be odd and >= 1, got {self.aggregate}")
         if self.levels < 0 or self.radius < 1 or self.radius_y < 0 or self.max_vertical < 0:
             raise ValueError("levels >= 0, radius >= 1, radius_y >= 0 and max_vertical >= 0 are required")
-        if self.median < 1 or self.median % 2 == 0:
-            raise ValueError(f"median must be odd and >= 1, got {self.median}")
+        if self.median not in (1, 3, 5):
+            raise ValueError(f"median must be 1, 3 or 5, got {self.median}")
+        if not (0 <= self.P1 <= self.P2):
+            raise ValueError(f"0 <= P1 <= P2 is required, got P1={self.P1}, P2={self.P2}")
 
 
 @jax.tree_util.register_dataclass
@@ -93,13 +127,14 @@ class Disparity:
     Attributes:
       dx: ``(H, W)`` horizontal disparity ``d``, px (left x matches right x − d); NaN invalid.
       dy: ``(H, W)`` vertical disparity ``d_y``, px (left y matches right y − d_y); NaN invalid.
-      score: ``(H, W)`` ZNCC score of the match in [-1, 1].
+      cost: ``(H, W)`` matching cost of the chosen disparity before smoothing (census: mean
+        Hamming distance in bits; ZNCC: ``zncc_weight · (1 − ZNCC)``); lower is better.
       valid: ``(H, W)`` bool.
     """
 
     dx: jnp.ndarray
     dy: jnp.ndarray
-    score: jnp.ndarray
+    cost: jnp.ndarray
     valid: jnp.ndarray
 
     @property
@@ -161,126 +196,232 @@ def _median(x, size):
     return taps[4]
 
 
-class _Stats:
-    """Window sums of the left image for ZNCC."""
-
-    def __init__(self, left, window):
-        self.n = float(window * window)
-        self.w = window
-        self.left = left
-        self.sl = box_sum(left, window)
-        self.vl = box_sum(left * left, window) - self.sl * self.sl / self.n
-
-    def score(self, warped):
-        sr = box_sum(warped, self.w)
-        vr = box_sum(warped * warped, self.w) - sr * sr / self.n
-        cov = box_sum(self.left * warped, self.w) - self.sl * sr / self.n
-        return cov / jnp.sqrt(jnp.maximum(self.vl * vr, 1e-12))
+def _census(img, window):
+    """Census transform: ``(n_words, H, W)`` uint32, bit set where a neighbour is darker than
+    the centre (edge-replicated), ``window² − 1`` bits in 32-bit words."""
+    H, W = img.shape
+    r = window // 2
+    xp = jnp.pad(img, r, mode="edge")
+    words, code, bit = [], jnp.zeros((H, W), jnp.uint32), 0
+    for i in range(window):
+        for j in range(window):
+            if i == r and j == r:
+                continue
+            code = code | ((xp[i : i + H, j : j + W] < img).astype(jnp.uint32) << bit)
+            bit += 1
+            if bit == 32:
+                words.append(code)
+                code, bit = jnp.zeros((H, W), jnp.uint32), 0
+    if bit:
+        words.append(code)
+    return jnp.stack(words)
 
 
 def _gather(right, bx, by):
-    """right[by, bx] with clipping; ``(H, W)`` integer index maps; also in-bounds."""
-    H, W = right.shape
+    """``right[..., by, bx]`` with clipping; ``(H, W)`` integer index maps; also in-bounds."""
+    H, W = right.shape[-2:]
     inb = (bx >= 0) & (bx < W) & (by >= 0) & (by < H)
-    idx = jnp.clip(by, 0, H - 1) * W + jnp.clip(bx, 0, W - 1)
-    return right.reshape(-1)[idx.reshape(-1)].reshape(bx.shape), inb
+    idx = (jnp.clip(by, 0, H - 1) * W + jnp.clip(bx, 0, W - 1)).reshape(-1)
+    flat = right.reshape(*right.shape[:-2], H * W)
+    return flat[..., idx].reshape(right.shape), inb
 
 
-def _search(stats, right, base_x, base_y, offsets_x, offsets_y):
-    """ZNCC over integer offsets around integer base maps: scores ``(ny, nx, H, W)``."""
-    H, W = right.shape
+class _CensusCost:
+    def __init__(self, left, right, p: MatchParams):
+        self.cl, self.cr = _census(left, p.window), _census(right, p.window)
+        self.bad = float(p.window * p.window - 1)  # outside the right image: every bit differs
+        self.agg = p.aggregate
+
+    def __call__(self, bx, by):
+        g, inb = _gather(self.cr, bx, by)
+        c = jnp.sum(lax.population_count(self.cl ^ g), 0).astype(jnp.float32)
+        return jnp.where(inb, c, self.bad)
+
+    def aggregate(self, costs):
+        return box_sum(costs, self.agg) / float(self.agg**2) if self.agg > 1 else costs
+
+
+class _ZNCCCost:
+    def __init__(self, left, right, p: MatchParams):
+        self.left, self.right, self.w, self.n = left, right, p.window, float(p.window**2)
+        self.weight = p.zncc_weight
+        self.sl = box_sum(left, p.window)
+        self.vl = box_sum(left * left, p.window) - self.sl * self.sl / self.n
+
+    def __call__(self, bx, by):
+        g, inb = _gather(self.right, bx, by)
+        sr = box_sum(g, self.w)
+        vr = box_sum(g * g, self.w) - sr * sr / self.n
+        cov = box_sum(self.left * g, self.w) - self.sl * sr / self.n
+        z = cov / jnp.sqrt(jnp.maximum(self.vl * vr, 1e-12))
+        return jnp.where(inb, self.weight * (1.0 - z), 2.0 * self.weight)
+
+    def aggregate(self, costs):
+        return costs  # the ZNCC window is its aggregation
+
+
+def _volume(cost, base_x, base_y, offsets_x, offsets_y):
+    """Costs of the candidates ``base + offset``: ``(len(offsets_x), H, W)`` (each horizontal
+    candidate at its best vertical offset) and the index of that vertical offset."""
+    H, W = base_x.shape
     xs = jnp.arange(W)[None, :]
     ys = jnp.arange(H)[:, None]
+    rows = []
+    for oy in offsets_y:
+        rows.append(jnp.stack([cost(xs - base_x - ox, ys - base_y - oy) for ox in offsets_x]))
+    vol = cost.aggregate(jnp.stack(rows))  # (ny, nx, H, W)
+    if len(offsets_y) == 1:
+        return vol[0], jnp.zeros((len(offsets_x), H, W), jnp.int32)
+    return jnp.min(vol, 0), jnp.argmin(vol, 0)
 
-    def one(ox, oy):
-        w, inb = _gather(right, xs - base_x - ox, ys - base_y - oy)
-        s = stats.score(w)
-        return jnp.where(inb, s, -2.0)
 
-    return jax.vmap(lambda oy: jax.vmap(lambda ox: one(ox, oy))(offsets_x))(offsets_y)
+def _level_volume(left, right, base_x, base_y, p, offsets_x, offsets_y):
+    cost = (_CensusCost if p.cost == "census" else _ZNCCCost)(left, right, p)
+    return _volume(cost, base_x, base_y, offsets_x, offsets_y)
+
+
+def _sgm_paths(C, base, P1, P2, shifted):
+    """Both SGM paths along the last axis: ``C (K, M, N)`` costs of the candidates
+    ``base + k`` (``base (M, N)`` int); returns the sum of the two path costs ``(K, M, N)``."""
+    K, M, N = C.shape
+    # the forward path over columns 0..N−1 and the backward path, stacked along M
+    c = jnp.concatenate([C, C[..., ::-1]], 1)  # (K, 2M, N)
+    xs = jnp.moveaxis(c, -1, 0)  # (N, K, 2M)
+    inf = jnp.float32(jnp.inf)
+    if shifted:
+        b = jnp.concatenate([base, base[:, ::-1]], 0)  # (2M, N)
+        # this pixel's candidate k is the previous pixel's k + db
+        db = jnp.concatenate([jnp.zeros_like(b[:, :1]), b[:, 1:] - b[:, :-1]], 1).T  # (N, 2M)
+        shifts = range(-(K + 1), K + 2)  # larger steps share no candidate: like K + 1
+        db = jnp.clip(db, shifts[0], shifts[-1])
+        svals = jnp.asarray(list(shifts), jnp.int32)[:, None, None]
+    else:
+        db = jnp.zeros((N, 1), jnp.int32)
+
+    def step(prev, inp):
+        cost, d = inp  # (K, 2M), (2M,)
+        m = jnp.min(prev, 0)
+        edge = jnp.full((K + 2, prev.shape[1]), inf)
+        pad = jnp.concatenate([edge, prev, edge], 0)  # prev[i] at i + K + 2
+        if shifted:  # u[j + 1] = prev[j + d] for j = −1..K (inf outside), one shift per lane
+            win = jnp.stack([pad[s + K + 1 : s + 2 * K + 3] for s in shifts])  # (2K + 3, K + 2, 2M)
+            u = jnp.min(jnp.where(d[None, None, :] == svals, win, inf), 0)
+        else:
+            u = pad[K + 1 : 2 * K + 3]
+        out = cost + jnp.minimum(jnp.minimum(u[1 : K + 1], jnp.minimum(u[:K], u[2:]) + P1), m + P2) - m
+        return out, out
+
+    _, Ls = lax.scan(step, xs[0], (xs[1:], db[1:]))
+    Ls = jnp.concatenate([xs[:1], Ls], 0)  # (N, K, 2M)
+    S = Ls[:, :, :M] + Ls[::-1, :, M:]  # forward + backward at each column
+    return jnp.moveaxis(S, 0, -1)
+
+
+def _sgm(C, base, P1, P2, shifted):
+    """Four-path SGM of ``C (K, H, W)``: the summed path costs ``(K, H, W)``."""
+    horizontal = _sgm_paths(C, base, P1, P2, shifted)
+    vertical = _sgm_paths(C.transpose(0, 2, 1), base.T, P1, P2, shifted).transpose(0, 2, 1)
+    return horizontal + vertical
 
 
 def _parabola(sm, s0, sp):
     den = sm - 2.0 * s0 + sp
-    off = jnp.where(den < -1e-6, 0.5 * (sm - sp) / den, 0.0)
+    off = jnp.where(den > 1e-6, 0.5 * (sm - sp) / den, 0.0)
     return jnp.clip(off, -0.5, 0.5)
 
 
+def _pick(S, k):
+    return jnp.take_along_axis(S, k[None], 0)[0]
+
+
 def _one_way(left, right, p: MatchParams):
-    """Coarse-to-fine search from ``left`` to ``right``: (dx, dy, score, texture_ok)."""
+    """Coarse-to-fine search from ``left`` to ``right``: (dx, dy, cost)."""
     pyr_l, pyr_r = [left], [right]
     for _ in range(p.levels):
         pyr_l.append(_down(pyr_l[-1]))
         pyr_r.append(_down(pyr_r[-1]))
-    scale = 2**p.levels
-    lo = int(np.floor(p.min_disparity / scale))
-    hi = int(np.ceil(p.max_disparity / scale))
-    vy = int(np.ceil(p.max_vertical / scale))
-    L, R = pyr_l[-1], pyr_r[-1]
-    stats = _Stats(L, p.window)
-    zero = jnp.zeros(L.shape, jnp.int32)
-    ox = jnp.arange(lo, hi + 1)
-    oy = jnp.arange(-vy, vy + 1)
-    scores = _search(stats, R, zero, zero, ox, oy)  # (ny, nx, h, w)
-    flat = scores.reshape(-1, *L.shape)
-    best = jnp.argmax(flat, 0)
-    dx = ox[best % len(ox)].astype(jnp.float32)
-    dy = oy[best // len(ox)].astype(jnp.float32)
+    Cost = _CensusCost if p.cost == "census" else _ZNCCCost
     ry = p.radius_y if p.max_vertical > 0 else 0
-    rx = jnp.arange(-p.radius, p.radius + 1)
-    rys = jnp.arange(-ry, ry + 1)
-    for level in range(p.levels - 1, -1, -1):
-        dx, dy = _median(dx, p.median), _median(dy, p.median)
+    dx = dy = None
+    for level in range(p.levels, -1, -1):
         L, R = pyr_l[level], pyr_r[level]
-        s_l = 2.0**level  # this level's pixels per full-resolution pixel: 1 / s_l
-        dx = jnp.clip(_up(dx, L.shape), p.min_disparity / s_l - p.radius, p.max_disparity / s_l + p.radius)
-        dy = jnp.clip(_up(dy, L.shape), -p.max_vertical / s_l - ry, p.max_vertical / s_l + ry)
-        bx = jnp.round(dx).astype(jnp.int32)
-        by = jnp.round(dy).astype(jnp.int32)
-        stats = _Stats(L, p.window)
-        scores = _search(stats, R, bx, by, rx, rys)  # (2ry+1, 2r+1, H, W)
-        flat = scores.reshape(-1, *L.shape)
-        best = jnp.argmax(flat, 0)
-        kx, ky = best % len(rx), best // len(rx)
-        s0 = jnp.max(flat, 0)
-        fx, fy = bx + rx[kx], by + rys[ky]
-        if level == 0:  # sub-pixel: parabolas through the scores one pixel either side
-            one = jnp.arange(-1, 2)
-            sx = _search(stats, R, fx, fy, one, jnp.zeros(1, jnp.int32))[0]  # (3, H, W)
-            dx = fx.astype(jnp.float32) + _parabola(sx[0], sx[1], sx[2])
-            if p.max_vertical > 0:
-                sy = _search(stats, R, fx, fy, jnp.zeros(1, jnp.int32), one)[:, 0]
-                dy = fy.astype(jnp.float32) + _parabola(sy[0], sy[1], sy[2])
-            else:
-                dy = fy.astype(jnp.float32)
+        s_l = 2.0**level  # full-resolution pixels per pixel of this level
+        if dx is None:  # coarsest: the whole range
+            lo = int(np.floor(p.min_disparity / s_l))
+            hi = int(np.ceil(p.max_disparity / s_l))
+            vy = int(np.ceil(p.max_vertical / s_l))
+            bx = jnp.full(L.shape, lo, jnp.int32)
+            by = jnp.zeros(L.shape, jnp.int32)
+            ox, oy = range(hi - lo + 1), range(-vy, vy + 1)
         else:
-            dx, dy = fx.astype(jnp.float32), fy.astype(jnp.float32)
-    texture = jnp.sqrt(jnp.maximum(stats.vl / stats.n, 0.0)) >= p.min_texture
-    return dx, dy, s0, texture
+            dx = jnp.clip(_up(dx, L.shape), p.min_disparity / s_l, p.max_disparity / s_l)
+            dy = jnp.clip(_up(dy, L.shape), -p.max_vertical / s_l, p.max_vertical / s_l)
+            bx = jnp.round(dx).astype(jnp.int32) - p.radius
+            by = jnp.round(dy).astype(jnp.int32)
+            ox, oy = range(2 * p.radius + 1), range(-ry, ry + 1)
+        # each stage materialised once (XLA:CPU would recompute the gathers in every consumer)
+        volume = functools.partial(_level_volume, p=p, offsets_x=ox, offsets_y=oy)
+        C, ky = compute_once(volume)(L, R, bx, by)  # (K, h, w)
+        K = C.shape[0]
+        if level >= p.sgm_from:
+            S = compute_once(functools.partial(_sgm, P1=p.P1, P2=p.P2, shifted=dx is not None))(C, bx)
+        else:
+            S = C
+        k = jnp.argmin(S, 0)
+        fx = bx + k
+        fy = by + jnp.asarray(list(oy), jnp.int32)[_pick(ky, k)]
+        if level > 0:
+            dx = _median(fx.astype(jnp.float32), p.median)
+            dy = _median(fy.astype(jnp.float32), p.median)
+            continue
+        inner = (k > 0) & (k < K - 1)
+        sub = _parabola(_pick(S, jnp.maximum(k - 1, 0)), _pick(S, k), _pick(S, jnp.minimum(k + 1, K - 1)))
+        dx = _median(fx + jnp.where(inner, sub, 0.0), p.median)
+        dy = fy.astype(jnp.float32)
+        if ry > 0:  # vertical sub-pixel: a parabola through the costs one row either side
+            cost = Cost(L, R, p)
+            xs, ys = jnp.arange(L.shape[1])[None], jnp.arange(L.shape[0])[:, None]
+            cy = cost.aggregate(jnp.stack([cost(xs - fx, ys - fy - o) for o in (-1, 0, 1)]))
+            dy = dy + _parabola(cy[0], cy[1], cy[2])
+        return dx, _median(dy, p.median), _pick(C, k)
+
+
+def _check(left, dx, dy, cost, back, params: MatchParams) -> Disparity:
+    """The valid mask (textured, inside the right image, left-right consistent); NaN where invalid."""
+    H, W = dx.shape
+    xs = jnp.arange(W)[None, :].astype(jnp.float32)
+    ys = jnp.arange(H)[:, None].astype(jnp.float32)
+    valid = (xs - dx >= 0) & (xs - dx <= W - 1) & (ys - dy >= 0) & (ys - dy <= H - 1)
+    if params.min_texture > 0:
+        n = float(params.window**2)
+        s1 = box_sum(left, params.window)
+        var = (box_sum(left * left, params.window) - s1 * s1 / n) / n
+        valid &= var >= params.min_texture**2
+    if back is not None:
+        rdx, rdy = back[0][:, ::-1], back[1][:, ::-1]  # right x matches left x + rdx, y − rdy
+        bx = jnp.clip(jnp.round(xs - dx).astype(jnp.int32), 0, W - 1)
+        by = jnp.clip(jnp.round(ys - dy).astype(jnp.int32), 0, H - 1)
+        agree = (jnp.abs(rdx[by, bx] - dx) <= params.lr_tolerance) & (
+            jnp.abs(-rdy[by, bx] - dy) <= params.lr_tolerance
+        )
+        valid &= agree
+    nan = jnp.float32(jnp.nan)
+    return Disparity(jnp.where(valid, dx, nan), jnp.where(valid, dy, nan), cost, valid)
 
 
 @functools.partial(jax.jit, static_argnames=("params",))
 def _match(left, right, params: MatchParams) -> Disparity:
-    # each search its own XLA computation (fused into one, XLA:CPU ran the pair 3× slower)
+    # each search its own XLA computation (fused into one, XLA:CPU ran the pair 3x slower)
     one_way = compute_once(functools.partial(_one_way, p=params))
-    dx, dy, score, texture = one_way(left, right)
-    H, W = left.shape
-    xs = jnp.arange(W)[None, :].astype(jnp.float32)
-    ys = jnp.arange(H)[:, None].astype(jnp.float32)
-    inside = (xs - dx >= 0) & (xs - dx <= W - 1) & (ys - dy >= 0) & (ys - dy <= H - 1)
-    valid = (score >= params.min_score) & texture & inside
-    if params.lr_check:
-        # the right image's search, run as a left search on the mirrored pair
-        rdx, rdy, _, _ = one_way(right[:, ::-1], left[:, ::-1])
-        rdx, rdy = rdx[:, ::-1], rdy[:, ::-1]  # right pixel x matches left x + rdx, y − rdy
-        bx = jnp.clip(jnp.round(xs - dx).astype(jnp.int32), 0, W - 1)
-        by = jnp.clip(jnp.round(ys - dy).astype(jnp.int32), 0, H - 1)
-        back_x = rdx[by, bx]
-        back_y = -rdy[by, bx]
-        agree = (jnp.abs(back_x - dx) <= params.lr_tolerance) & (jnp.abs(back_y - dy) <= params.lr_tolerance)
-        valid &= agree
-    nan = jnp.float32(jnp.nan)
-    return Disparity(jnp.where(valid, dx, nan), jnp.where(valid, dy, nan), score, valid)
+    dx, dy, cost = one_way(left, right)
+    # the right image's search, run as a left search on the mirrored pair
+    back = one_way(right[:, ::-1], left[:, ::-1])[:2] if params.lr_check else None
+    return _check(left, dx, dy, cost, back, params)
+
+
+_one_way_jit = jax.jit(_one_way, static_argnames=("p",))
+_check_jit = jax.jit(_check, static_argnames=("params",))
+_POOL = concurrent.futures.ThreadPoolExecutor(2, thread_name_prefix="jaxcloth-match")
 
 
 def match(left, right, params: MatchParams | None = None) -> Disparity:
@@ -288,23 +429,35 @@ def match(left, right, params: MatchParams | None = None) -> Disparity:
 
     Args:
       left, right: ``(H, W)`` grey images (or ``(H, W, 3)`` RGB: converted with :func:`to_gray`),
-        same size, any dtype (float32 inside); under ``jax.vmap`` pass ``(H, W)`` float arrays.
+        same size, any dtype (float32 inside); under ``jax.vmap`` / ``jax.jit`` pass ``(H, W)``
+        float arrays.
       params: :class:`MatchParams`.
 
     Returns:
       :class:`Disparity` of the left image.
+
+    Called on concrete arrays, the two searches of the left-right check run on two threads
+    (XLA:CPU runs one computation's loops on one core); traced, they are one computation.
+    Both give the same numbers.
     """
     params = MatchParams() if params is None else params
-    if not isinstance(left, jax.core.Tracer):
-        left, right = to_gray(left), to_gray(right)
-        if left.shape != right.shape:
-            raise ValueError(f"left and right images differ in size: {left.shape} vs {right.shape}")
-        if not (np.all(np.isfinite(left)) and np.all(np.isfinite(right))):
-            raise ValueError("images contain NaN or inf")
-        min_side = params.window * 2**params.levels
-        if min(left.shape) < min_side:
-            raise ValueError(
-                f"image {left.shape} too small for {params.levels} levels and a {params.window}-px window "
-                f"(needs >= {min_side} px a side)"
-            )
-    return _match(jnp.asarray(left, jnp.float32), jnp.asarray(right, jnp.float32), params)
+    if isinstance(left, jax.core.Tracer) or isinstance(right, jax.core.Tracer):
+        return _match(left, right, params)
+    left, right = to_gray(left), to_gray(right)
+    if left.shape != right.shape:
+        raise ValueError(f"left and right images differ in size: {left.shape} vs {right.shape}")
+    if not (np.all(np.isfinite(left)) and np.all(np.isfinite(right))):
+        raise ValueError("images contain NaN or inf")
+    min_side = max(params.window, params.aggregate, 5) * 2**params.levels
+    if min(left.shape) < min_side:
+        raise ValueError(
+            f"image {left.shape} too small for {params.levels} levels and a {params.window}-px window "
+            f"(needs >= {min_side} px a side)"
+        )
+    lf, rf = jnp.asarray(left), jnp.asarray(right)
+    fwd = _POOL.submit(lambda: jax.block_until_ready(_one_way_jit(lf, rf, p=params)))
+    back = None
+    if params.lr_check:
+        back = _one_way_jit(rf[:, ::-1], lf[:, ::-1], p=params)[:2]
+    dx, dy, cost = fwd.result()
+    return _check_jit(lf, dx, dy, cost, back, params=params)
