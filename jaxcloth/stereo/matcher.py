@@ -29,9 +29,10 @@ Convention (the CLI's and the data's): left pixel ``(x, y)`` matches right pixel
 ``(x − d, y − d_y)``; ``d`` is channel 0, ``d_y`` channel 1 of :attr:`Disparity.field`.
 
 Census with SGM is the default because it measured best on the benchmark's 8 primary pairs
-(``experiments/bench_stereo.py``, mean bad-2.0): 5.4 % with these defaults, 4.8 % with SGM on
-the finest level too (``sgm_from=0``, half the speed), 7.7 % for ZNCC (window 5) with the same
-smoothing, and 11.2 % for ZNCC without SGM; OpenCV's StereoSGBM gave 7.5 %.
+(``experiments/bench_stereo.py``, mean bad-2.0): 5.6 % with these defaults, 5.4 % with
+``radius=2`` (0.75× the speed), 4.8 % with ``radius=2, sgm_from=0`` (a third of the speed),
+7.7 % for ZNCC (window 5) with the same smoothing and 11.2 % for ZNCC without it; OpenCV's
+StereoSGBM gave 7.5 % on the same pairs.
 
 Every size is static (``MatchParams`` is hashable): ``match`` jits once per image size and
 ``jax.vmap`` runs it over a batch of pairs.
@@ -93,7 +94,7 @@ class MatchParams:
     P1: float = 1.1
     P2: float = 13.0
     sgm_from: int = 1
-    radius: int = 2
+    radius: int = 1
     radius_y: int = 1
     median: int = 3
     min_texture: float = 1.0
