@@ -52,11 +52,17 @@ FIELDS = {
 }
 
 
+@pytest.mark.parametrize("cost", ["census", "zncc"])
 @pytest.mark.parametrize("name", list(FIELDS))
-def test_known_disparity_fields_are_recovered_to_a_quarter_pixel(name):
+def test_known_disparity_fields_are_recovered_to_a_quarter_pixel(name, cost):
     f, dy = FIELDS[name]
     left, right, d = _pair(f, dy)
-    p = MatchParams(max_disparity=32, levels=3, max_vertical=3 if dy else 0)
+    p = MatchParams(
+        max_disparity=32,
+        levels=3,
+        max_vertical=3 if dy else 0,
+        cost=cost,
+    )
     r = match(left, right, p)
     v = np.asarray(r.valid)
     assert v.mean() > 0.75
@@ -67,6 +73,59 @@ def test_known_disparity_fields_are_recovered_to_a_quarter_pixel(name):
     field = np.asarray(r.field)
     assert field.shape == (H, W, 2) and field.dtype == np.float32
     assert np.all(np.isnan(field[~v])) and np.all(np.isfinite(field[v]))
+
+
+def _sgm_reference(C, base, P1, P2):
+    """Four-path SGM by loops: C (K, H, W) costs of the absolute disparities base + k."""
+    K, H, W = C.shape
+    total = np.zeros_like(C, dtype=np.float64)
+    for dy, dx in ((0, 1), (0, -1), (1, 0), (-1, 0)):
+        L = np.zeros_like(total)
+        ys = range(H) if dy >= 0 else range(H - 1, -1, -1)
+        xs = range(W) if dx >= 0 else range(W - 1, -1, -1)
+        for y in ys:
+            for x in xs:
+                py, px = y - dy, x - dx
+                if not (0 <= py < H and 0 <= px < W):
+                    L[:, y, x] = C[:, y, x]
+                    continue
+                prev = L[:, py, px]
+                step = np.abs((base[y, x] + np.arange(K))[:, None] - (base[py, px] + np.arange(K))[None, :])
+                pen = np.where(step == 0, 0.0, np.where(step == 1, P1, P2))
+                L[:, y, x] = C[:, y, x] + np.min(prev[None, :] + pen, 1) - prev.min()
+        total += L
+    return total
+
+
+@pytest.mark.parametrize("K", [1, 3, 5])
+def test_sgm_on_residual_candidates_equals_loops_over_absolute_disparities(K):
+    from jaxcloth.stereo.matcher import _sgm
+
+    rng = np.random.default_rng(K)
+    C = rng.uniform(0, 20, (K, 9, 11)).astype(np.float32)
+    # a smooth base with steps of every size, up to far beyond the candidate window
+    base = (np.cumsum(rng.integers(-1, 2, (9, 11)), 1) + np.where(rng.random((9, 11)) < 0.15, 9, 0)).astype(
+        np.int32
+    )
+    got = np.asarray(_sgm(jnp.asarray(C), jnp.asarray(base), 1.5, 9.0, shifted=True))
+    np.testing.assert_allclose(got, _sgm_reference(C, base, 1.5, 9.0), rtol=1e-5, atol=1e-4)
+    const = np.full_like(base, 4)
+    got = np.asarray(_sgm(jnp.asarray(C), jnp.asarray(const), 1.5, 9.0, shifted=False))
+    np.testing.assert_allclose(got, _sgm_reference(C, const, 1.5, 9.0), rtol=1e-5, atol=1e-4)
+
+
+def test_census_costs_are_hamming_distances_of_the_windows():
+    from jaxcloth.stereo.matcher import _census
+
+    rng = np.random.default_rng(0)
+    img = rng.integers(0, 6, (12, 14)).astype(np.float32)  # ties: equal is not darker
+    codes = np.asarray(_census(jnp.asarray(img), 7))
+    assert codes.shape == (2, 12, 14) and codes.dtype == np.uint32
+    pad = np.pad(img, 3, mode="edge")
+    for y, x in ((0, 0), (5, 7), (11, 13)):
+        bits = [pad[y + i, x + j] < img[y, x] for i in range(7) for j in range(7) if (i, j) != (3, 3)]
+        want = [sum(int(b) << k for k, b in enumerate(bits[w * 32 : (w + 1) * 32])) for w in range(2)]
+        assert [int(c) for c in codes[:, y, x]] == want
 
 
 def test_left_right_check_rejects_an_occluded_band():

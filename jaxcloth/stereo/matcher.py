@@ -20,8 +20,9 @@ counterpart:
    of neighbouring pixels sit around different propagated disparities, so each path compares
    absolute disparities, and the smoothing is exact SGM restricted to the searched candidates.
 6. Between levels the field is smoothed with a ``median`` × ``median`` median filter; at the
-   finest level a parabola through the (smoothed) costs refines x and y to sub-pixel, and the
-   field is median-filtered once more.
+   finest level a fit through the costs one pixel either side refines x and y to sub-pixel
+   (census: two lines of opposite slope, as its costs grow linearly with the shift; ZNCC: a
+   parabola), and the field is median-filtered once more.
 7. Valid: textured (``min_texture``), inside the right image, and consistent with the same
    search run from the right image (left-right check; rejects occlusions and mismatches).
 
@@ -31,8 +32,8 @@ Convention (the CLI's and the data's): left pixel ``(x, y)`` matches right pixel
 Census with SGM is the default because it measured best on the benchmark's 8 primary pairs
 (``experiments/bench_stereo.py``, mean bad-2.0): 5.6 % with these defaults, 5.4 % with
 ``radius=2`` (0.75× the speed), 4.8 % with ``radius=2, sgm_from=0`` (a third of the speed),
-7.7 % for ZNCC (window 5) with the same smoothing and 11.2 % for ZNCC without it; OpenCV's
-StereoSGBM gave 7.5 % on the same pairs.
+8.1 % and 10.3 % for ZNCC (windows 5 and 7) with the same smoothing, and 11.2 % for the
+ZNCC search without SGM that this module had before; OpenCV's StereoSGBM gave 7.5 %.
 
 Every size is static (``MatchParams`` is hashable): ``match`` jits once per image size and
 ``jax.vmap`` runs it over a batch of pairs.
@@ -90,7 +91,7 @@ class MatchParams:
     cost: str = "census"
     window: int = 7
     aggregate: int = 3
-    zncc_weight: float = 7.0
+    zncc_weight: float = 14.0
     P1: float = 1.1
     P2: float = 13.0
     sgm_from: int = 1
@@ -325,6 +326,15 @@ def _sgm(C, base, P1, P2, shifted):
     return horizontal + vertical
 
 
+def _equiangular(sm, s0, sp):
+    """Sub-pixel offset of the minimum of a V (two lines of opposite slope) through the costs
+    at −1, 0, +1: unbiased for costs that grow linearly with the shift (census, SAD), where a
+    parabola pulls the estimate towards the integer."""
+    den = 2.0 * (jnp.maximum(sm, sp) - s0)
+    off = jnp.where(den > 1e-6, (sm - sp) / den, 0.0)
+    return jnp.clip(off, -0.5, 0.5)
+
+
 def _parabola(sm, s0, sp):
     den = sm - 2.0 * s0 + sp
     off = jnp.where(den > 1e-6, 0.5 * (sm - sp) / den, 0.0)
@@ -376,14 +386,15 @@ def _one_way(left, right, p: MatchParams):
             dy = _median(fy.astype(jnp.float32), p.median)
             continue
         inner = (k > 0) & (k < K - 1)
-        sub = _parabola(_pick(S, jnp.maximum(k - 1, 0)), _pick(S, k), _pick(S, jnp.minimum(k + 1, K - 1)))
+        fit = _equiangular if p.cost == "census" else _parabola
+        sub = fit(_pick(S, jnp.maximum(k - 1, 0)), _pick(S, k), _pick(S, jnp.minimum(k + 1, K - 1)))
         dx = _median(fx + jnp.where(inner, sub, 0.0), p.median)
         dy = fy.astype(jnp.float32)
         if ry > 0:  # vertical sub-pixel: a parabola through the costs one row either side
             cost = Cost(L, R, p)
             xs, ys = jnp.arange(L.shape[1])[None], jnp.arange(L.shape[0])[:, None]
             cy = cost.aggregate(jnp.stack([cost(xs - fx, ys - fy - o) for o in (-1, 0, 1)]))
-            dy = dy + _parabola(cy[0], cy[1], cy[2])
+            dy = dy + fit(cy[0], cy[1], cy[2])
         return dx, _median(dy, p.median), _pick(C, k)
 
 
