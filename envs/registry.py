@@ -63,8 +63,14 @@ def perception_params(scene: Scene, sensor: str = "ideal", **overrides):
 
     The rendered cloth is a triangle mesh: its curvature lives on the edges, so the smoothing
     scale must span the facets (0.6 × the mesh spacing); a noisy Xtion needs more (the noise-based
-    rule of :func:`jaxcloth.io.suggest_sigma` for its noise, about 15 mm). The table plane is
-    known in simulation and given.
+    rule of :func:`jaxcloth.io.suggest_sigma` for its noise, about 15 mm), and so does the stereo
+    head. The head's depth also moves by a few millimetres between neighbouring pixels (one
+    pixel of disparity is 12 mm at 2 m, and the matcher's sub-pixel error is about 0.2 px), so
+    the height map's orthographic resampling does not settle to its 2 mm tolerance in whole
+    bands of cells, which then count as unmeasured: on a single 3 cm wrinkle 59 % of the grid
+    was measured and no wrinkle was found at −45°, −6°, 19° or 45°; with a 1 cm tolerance and
+    σ = 15 mm, 76 % and one wrinkle at each angle (1.0 cm triplet height; 1.2 cm with ideal
+    depth). The table plane is known in simulation and given.
 
     The contours' Laplacian needs the same facet-spanning scale: with the default 16-pixel
     template (σ = 2 px, 3.5 mm on the sim's 1.7 mm grid) the creases between the 2 cm facets
@@ -91,9 +97,11 @@ def perception_params(scene: Scene, sensor: str = "ideal", **overrides):
     from jaxcloth.geometry import PerceptionParams
 
     sigma = 0.6 * scene.mesh.spacing
-    if sensor == "xtion":
+    if sensor in ("xtion", "stereo"):
         sigma = max(sigma, 0.015)
     kw = dict(sigma=round(sigma, 4), plane=(0.0, 0.0, 1.0, -scene.table_z), coeff_spring=2.2)
+    if sensor == "stereo":
+        kw["resample_tolerance"] = 0.01
     spacing = overrides.get("spacing")
     if spacing is not None:
         cell = float(np.min(np.atleast_1d(spacing)))

@@ -4,9 +4,8 @@ repeated with seeded placements. Paper: RNI 1 in every task, dual-arm planning s
 
     python experiments/benchmark_single_wrinkle.py [--episodes 5] [--seed 0] [--threads N] [--out DIR]
 
-``--episodes`` is the repeats per angle. Ideal depth (the stereo head's sensor is the stereo
-issue's); writes DIR/episodes.jsonl (resumes), DIR/benchmark_single_wrinkle.txt and
-DIR/single_wrinkle.png.
+``--episodes`` is the repeats per angle; ``--sensor`` is ideal (default), xtion or stereo.
+Writes DIR/episodes.jsonl (resumes), DIR/benchmark_single_wrinkle.txt and DIR/single_wrinkle.png.
 """
 
 from __future__ import annotations
@@ -46,7 +45,8 @@ def main(argv=None) -> int:
         rows.append(summary_row(f"task {i + 1} ({a:+.1f}°)", recs, paper_rni=1.0))
     allrecs = [r for g in groups.values() for r in g]
     rows.append(summary_row("all", allrecs, paper_rni=1.0, paper_dual=0.85))
-    text = print_table("Single-wrinkle benchmark (dual arm, ideal depth)", SUMMARY_HEADER, rows)
+    depth = {"ideal": "ideal depth", "xtion": "Xtion", "stereo": "stereo head"}[args.sensor]
+    text = print_table(f"Single-wrinkle benchmark (dual arm, {depth})", SUMMARY_HEADER, rows)
     rni1 = float(np.mean([r["rni"] == 1 for r in allrecs]))
     line = f"episodes with RNI = 1: {100 * rni1:.0f} % (paper: 100 %)"
     print(line)

@@ -3,11 +3,11 @@ planning success. Paper (Table: RNI in highly wrinkled experiments, 10 towels pe
 stereo head dual 4.7 (65.9 % dual-arm success) / single 8.6; Xtion dual 9.5 (46.3 %) / single 13.1.
 
     python experiments/highly_wrinkled_towel.py [--episodes 10] [--seed 0] [--threads N] [--out DIR]
-        [--sensors ideal,xtion]
+        [--sensors stereo,xtion,ideal]
 
-The stereo-head sensor comes with the stereo issue; until then the conditions are ideal depth and
-the Xtion model. Writes DIR/episodes.jsonl (resumes), DIR/highly_wrinkled_towel.txt,
-DIR/highly_wrinkled.png.
+The conditions are the paper's two sensors (the simulated stereo head, matched by
+:mod:`jaxcloth.stereo`, and the Xtion model) and ideal depth. Writes DIR/episodes.jsonl
+(resumes), DIR/highly_wrinkled_towel.txt, DIR/highly_wrinkled.png.
 """
 
 from __future__ import annotations
@@ -29,7 +29,7 @@ PAPER = {  # (sensor, arms): (RNI, dual-arm success)
 
 def main(argv=None) -> int:
     p = parser(__doc__, episodes=10, out="results/highly_wrinkled")
-    p.add_argument("--sensors", default="ideal,xtion", help="comma-separated: ideal, xtion, stereo")
+    p.add_argument("--sensors", default="stereo,xtion,ideal", help="comma-separated: stereo, xtion, ideal")
     args = p.parse_args(argv)
     from jaxcloth.policy import Planner
 

@@ -99,6 +99,9 @@ class PerceptionParams:
       occlusion_gap: the longest run of unmeasured cells (an occlusion shadow behind a steep
       flank, a dropout) a triplet search may cross on the filled height, m (ours: 15 mm; 0:
       none, the paper's strict rule, which loses every wrinkle whose far flank is hidden);
+      resample_tolerance: a height-map cell whose orthographic resampling still moves by more
+        than this after its last iteration is unmeasured, m (ours: 2 mm; see
+        :func:`~jaxcloth.geometry.height_map`; noisy depth needs more);
       max_triplets, max_segments, max_wrinkles: padded sizes;
       split_depth: Hough splitting rounds (ours: 2); min_wrinkle_points: ridge points per
       wrinkle (ours: 6); min_wrinkle_triplets: averaged triplets a wrinkle needs (ours: 3; the
@@ -140,6 +143,7 @@ class PerceptionParams:
     max_half_width: float = _static(0.06)
     step_px: float = _static(1.0)
     occlusion_gap: float = _static(0.015)
+    resample_tolerance: float = _static(0.002)
     max_triplets: int = _static(2048)
     max_segments: int = _static(96)
     max_wrinkles: int = _static(32)
@@ -561,6 +565,7 @@ def _height_map(frame: DepthFrame, params: PerceptionParams, spacing) -> HeightM
         plane=plane,
         spacing=spacing,
         shape=params.shape,
+        tolerance=params.resample_tolerance,
         plane_fit=dict(inlier_threshold=params.plane_threshold),
     )
 
