@@ -390,7 +390,7 @@ def _one_way(left, right, p: MatchParams):
         sub = fit(_pick(S, jnp.maximum(k - 1, 0)), _pick(S, k), _pick(S, jnp.minimum(k + 1, K - 1)))
         dx = _median(fx + jnp.where(inner, sub, 0.0), p.median)
         dy = fy.astype(jnp.float32)
-        if ry > 0:  # vertical sub-pixel: a parabola through the costs one row either side
+        if ry > 0:  # vertical sub-pixel: the same fit through the costs one row either side
             cost = Cost(L, R, p)
             xs, ys = jnp.arange(L.shape[1])[None], jnp.arange(L.shape[0])[:, None]
             cy = cost.aggregate(jnp.stack([cost(xs - fx, ys - fy - o) for o in (-1, 0, 1)]))
