@@ -179,6 +179,12 @@ def test_bad_inputs_are_refused():
         match(np.zeros((20, 20)), np.zeros((20, 20)), MatchParams(levels=3))
     with pytest.raises(ValueError, match="max_disparity"):
         MatchParams(max_disparity=0)
+    with pytest.raises(ValueError, match="cost must be one of"):
+        MatchParams(cost="sad")
+    with pytest.raises(ValueError, match="P1 <= P2"):
+        MatchParams(P1=20.0, P2=10.0)
+    with pytest.raises(ValueError, match="aggregate"):
+        MatchParams(aggregate=4)
     with pytest.raises(ValueError, match="NaN"):
         b = a.copy()
         b[3, 3] = np.nan
