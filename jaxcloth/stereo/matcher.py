@@ -383,7 +383,7 @@ def _one_way(left, right, p: MatchParams):
         fy = by + jnp.asarray(list(oy), jnp.int32)[_pick(ky, k)]
         if level > 0:
             dx = _median(fx.astype(jnp.float32), p.median)
-            dy = _median(fy.astype(jnp.float32), p.median)
+            dy = _median(fy.astype(jnp.float32), p.median) if p.max_vertical > 0 else fy.astype(jnp.float32)
             continue
         inner = (k > 0) & (k < K - 1)
         fit = _equiangular if p.cost == "census" else _parabola
@@ -395,7 +395,7 @@ def _one_way(left, right, p: MatchParams):
             xs, ys = jnp.arange(L.shape[1])[None], jnp.arange(L.shape[0])[:, None]
             cy = cost.aggregate(jnp.stack([cost(xs - fx, ys - fy - o) for o in (-1, 0, 1)]))
             dy = dy + fit(cy[0], cy[1], cy[2])
-        return dx, _median(dy, p.median), _pick(C, k)
+        return dx, (_median(dy, p.median) if p.max_vertical > 0 else dy), _pick(C, k)  # d_y = 0: no median
 
 
 def _check(left, dx, dy, cost, back, params: MatchParams) -> Disparity:
