@@ -70,7 +70,8 @@ def perception_params(scene: Scene, sensor: str = "ideal", **overrides):
     bands of cells, which then count as unmeasured: on a single 3 cm wrinkle 59 % of the grid
     was measured, and perception found no wrinkle at −45° or 19° (σ = 12 mm; at 0° one of
     1.8 mm) nor at −45°, −6°, 19° or 45° (σ = 20 mm); with a 1 cm tolerance and σ = 15 mm, 76 %
-    and one wrinkle at each of these angles (1.0 cm triplet height; 1.2 cm with ideal depth). The table plane is known in simulation and given.
+    and one wrinkle at each of these angles (1.0 cm triplet height; 1.2 cm with ideal depth).
+    The table plane is known in simulation and given.
 
     The contours' Laplacian needs the same facet-spanning scale: with the default 16-pixel
     template (σ = 2 px, 3.5 mm on the sim's 1.7 mm grid) the creases between the 2 cm facets
