@@ -65,7 +65,7 @@ def perception_params(scene: Scene, sensor: str = "ideal", **overrides):
     scale must span the facets (0.6 × the mesh spacing); a noisy Xtion needs more (the noise-based
     rule of :func:`jaxcloth.io.suggest_sigma` for its noise, about 15 mm), and so does the stereo
     head. The head's depth also moves by a few millimetres between neighbouring pixels (one
-    pixel of disparity is 12 mm at 2 m, and the matcher's sub-pixel error is about 0.2 px), so
+    pixel of disparity is 12 mm at 2 m, and the matcher's sub-pixel noise is 0.1–0.2 px), so
     the height map's orthographic resampling does not settle to its 2 mm tolerance in whole
     bands of cells, which then count as unmeasured: on a single 3 cm wrinkle 59 % of the grid
     was measured, and perception found no wrinkle at −45° or 19° (σ = 12 mm; at 0° one of
