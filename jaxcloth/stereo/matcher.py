@@ -277,9 +277,12 @@ def _volume(cost, base_x, base_y, offsets_x, offsets_y):
     return jnp.min(vol, 0), jnp.argmin(vol, 0)
 
 
+def _cost_model(left, right, p: MatchParams):
+    return (_CensusCost if p.cost == "census" else _ZNCCCost)(left, right, p)
+
+
 def _level_volume(left, right, base_x, base_y, p, offsets_x, offsets_y):
-    cost = (_CensusCost if p.cost == "census" else _ZNCCCost)(left, right, p)
-    return _volume(cost, base_x, base_y, offsets_x, offsets_y)
+    return _volume(_cost_model(left, right, p), base_x, base_y, offsets_x, offsets_y)
 
 
 def _sgm_paths(C, base, P1, P2, shifted):
@@ -351,7 +354,6 @@ def _one_way(left, right, p: MatchParams):
     for _ in range(p.levels):
         pyr_l.append(_down(pyr_l[-1]))
         pyr_r.append(_down(pyr_r[-1]))
-    Cost = _CensusCost if p.cost == "census" else _ZNCCCost
     ry = p.radius_y if p.max_vertical > 0 else 0
     dx = dy = None
     for level in range(p.levels, -1, -1):
@@ -391,7 +393,7 @@ def _one_way(left, right, p: MatchParams):
         dx = _median(fx + jnp.where(inner, sub, 0.0), p.median)
         dy = fy.astype(jnp.float32)
         if ry > 0:  # vertical sub-pixel: the same fit through the costs one row either side
-            cost = Cost(L, R, p)
+            cost = _cost_model(L, R, p)  # recomputed: the volume's lives inside its compute_once
             xs, ys = jnp.arange(L.shape[1])[None], jnp.arange(L.shape[0])[:, None]
             cy = cost.aggregate(jnp.stack([cost(xs - fx, ys - fy - o) for o in (-1, 0, 1)]))
             dy = dy + fit(cy[0], cy[1], cy[2])
