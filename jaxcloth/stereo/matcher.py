@@ -292,31 +292,33 @@ def _sgm_paths(C, base, P1, P2, shifted):
     # the forward path over columns 0..N−1 and the backward path, stacked along M
     c = jnp.concatenate([C, C[..., ::-1]], 1)  # (K, 2M, N)
     xs = jnp.moveaxis(c, -1, 0)  # (N, K, 2M)
-    inf = jnp.float32(jnp.inf)
     if shifted:
+        # This pixel's candidate i and the previous pixel's candidate j differ by db + i − j
+        # in absolute disparity (db: the step of the base), so the transition penalties
+        # T[i, j] (0, P1 or P2) are known before the scan, and a step is a (K, K) min-plus
+        # product. Any j may be reached for P2, so min_j(prev_j + T[i, j]) ≤ min(prev) + P2.
         b = jnp.concatenate([base, base[:, ::-1]], 0)  # (2M, N)
-        # this pixel's candidate k is the previous pixel's k + db
         db = jnp.concatenate([jnp.zeros_like(b[:, :1]), b[:, 1:] - b[:, :-1]], 1).T  # (N, 2M)
-        shifts = range(-(K + 1), K + 2)  # larger steps share no candidate: like K + 1
-        db = jnp.clip(db, shifts[0], shifts[-1])
-        svals = jnp.asarray(list(shifts), jnp.int32)[:, None, None]
+        delta = jnp.abs(db[:, None, :] + jnp.arange(-(K - 1), K)[None, :, None])  # (N, 2K − 1, 2M)
+        T = jnp.where(delta == 0, 0.0, jnp.where(delta == 1, P1, P2)).astype(jnp.float32)
+        T = T[:, np.subtract.outer(np.arange(K), np.arange(K)) + K - 1]  # (N, K, K, 2M)
+
+        def step(prev, inp):
+            cost, t = inp  # (K, 2M), (K, K, 2M)
+            out = cost + jnp.min(prev[None] + t, 1) - jnp.min(prev, 0)
+            return out, out
+
+        _, Ls = lax.scan(step, xs[0], (xs[1:], T[1:]))
     else:
-        db = jnp.zeros((N, 1), jnp.int32)
+        edge = jnp.full((1, 2 * M), jnp.inf, jnp.float32)
 
-    def step(prev, inp):
-        cost, d = inp  # (K, 2M), (2M,)
-        m = jnp.min(prev, 0)
-        edge = jnp.full((K + 2, prev.shape[1]), inf)
-        pad = jnp.concatenate([edge, prev, edge], 0)  # prev[i] at i + K + 2
-        if shifted:  # u[j + 1] = prev[j + d] for j = −1..K (inf outside), one shift per lane
-            win = jnp.stack([pad[s + K + 1 : s + 2 * K + 3] for s in shifts])  # (2K + 3, K + 2, 2M)
-            u = jnp.min(jnp.where(d[None, None, :] == svals, win, inf), 0)
-        else:
-            u = pad[K + 1 : 2 * K + 3]
-        out = cost + jnp.minimum(jnp.minimum(u[1 : K + 1], jnp.minimum(u[:K], u[2:]) + P1), m + P2) - m
-        return out, out
+        def step(prev, cost):
+            m = jnp.min(prev, 0)
+            pad = jnp.concatenate([edge, prev, edge], 0)  # neighbours d ± 1 (inf outside)
+            out = cost + jnp.minimum(jnp.minimum(prev, jnp.minimum(pad[:-2], pad[2:]) + P1), m + P2) - m
+            return out, out
 
-    _, Ls = lax.scan(step, xs[0], (xs[1:], db[1:]))
+        _, Ls = lax.scan(step, xs[0], xs[1:])
     Ls = jnp.concatenate([xs[:1], Ls], 0)  # (N, K, 2M)
     S = Ls[:, :, :M] + Ls[::-1, :, M:]  # forward + backward at each column
     return jnp.moveaxis(S, 0, -1)
