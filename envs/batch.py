@@ -4,7 +4,7 @@
 
 * ``reset(ids=None)`` / ``get_state(ids=None)`` / ``set_state(states, ids=None)``: worlds back to
   the flat garment, or to saved states (``(n, state_size)`` float64 rows: ``mjSTATE_INTEGRATION``
-  plus which vertex each gripper holds);
+  plus which vertex each gripper holds); ``steps`` ``(nworld,)`` and ``set_steps(counts, ids)``;
 * ``vertices(ids=None)`` ``(n, V, 3)`` and ``vertex_speeds(ids=None)`` ``(n,)`` (max over vertices);
   ``set_vertices(positions, ids=None)``;
 * ``set_grippers(positions, ids=None)`` ``(n, 2, 3)`` mocap targets; ``grasp(gripper, vertices, ids)``
@@ -64,6 +64,10 @@ class _Common:
     def steps(self) -> np.ndarray:
         """``(nworld,)`` simulation steps each world has taken."""
         return self._steps
+
+    def set_steps(self, counts, ids=None):
+        """Set the step counts of the worlds ``ids`` (with a restored state: the steps behind it)."""
+        self._steps[_ids(ids, self.nworld)] = np.asarray(counts, np.int64)
 
     def _check(self, ids, qpos, qvel, qacc, time_before, time_after):
         """Flag worlds of ``ids`` that went unstable (arrays are rows of those ids)."""

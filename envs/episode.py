@@ -25,6 +25,7 @@ contact.
 
 from __future__ import annotations
 
+import collections
 import csv
 import dataclasses
 import json
@@ -419,6 +420,11 @@ def _run_stream(config, jobs, sim, sensor, grid, planner, params, emit):
     slot_ep: list[_Episode | None] = [None] * nw
     slot_job = -np.ones(nw, int)
     nxt = 0
+    # A seed that runs again later (a sweep: once per value) keeps its start: the world state
+    # after the start and its step count. Restoring it continues bit-identically
+    # (``set_state``), and the crumpled start is half an episode's physics.
+    uses = collections.Counter(s for s, _ in jobs)
+    starts: dict[int, tuple[np.ndarray, int]] = {}
 
     def finish(w):
         ep = slot_ep[w]
@@ -434,8 +440,21 @@ def _run_stream(config, jobs, sim, sensor, grid, planner, params, emit):
             new = jobs[nxt : nxt + len(take)]
             t0 = time.perf_counter()
             sim.reset(take)  # clears the slot's failure flag and step count
-            _start(config, sim, take, [s for s, _ in new])
+            seeds_new = [s for s, _ in new]
+            kept = np.array([s in starts for s in seeds_new], bool)
+            fresh = take[~kept]
+            if len(fresh):
+                _start(config, sim, fresh, [s for s, k in zip(seeds_new, kept) if not k])
+            if kept.any():
+                sim.set_state(np.stack([starts[s][0] for s in np.asarray(seeds_new)[kept]]), take[kept])
+                sim.set_steps([starts[s][1] for s in np.asarray(seeds_new)[kept]], take[kept])
             c0 = coverage(grid, sim.vertices(take))
+            for k, (w, s) in enumerate(zip(take, seeds_new)):
+                uses[s] -= 1
+                if not kept[k] and uses[s] > 0 and not sim.failed[w]:
+                    starts[s] = (sim.get_state([w])[0], int(sim.steps[w]))
+                elif uses[s] == 0:
+                    starts.pop(s, None)
             share = (time.perf_counter() - t0) / len(take)
             for k, w in enumerate(take):
                 slot_ep[w] = _Episode(new[k], c0[k])

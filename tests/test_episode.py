@@ -159,3 +159,27 @@ def test_a_second_writer_on_the_same_folder_is_refused(tmp_path):
         _Writer(tmp_path)
     first.close()
     _Writer(tmp_path).close()  # free again
+
+
+def test_a_sweep_restores_each_seeds_start_exactly(planner, monkeypatch):
+    # every seed runs once per value; its crumpled start is made once and restored for the
+    # other values: the records must equal runs that make every start afresh
+    import envs.episode as episode
+
+    cfg = EpisodeConfig(resolution=13, max_iterations=2, sweep="coeff_spring")
+    values = [1.1, 2.2]
+    started = []
+    make = episode._start
+    monkeypatch.setattr(
+        episode, "_start", lambda c, sim, slots, seeds: (started.extend(seeds), make(c, sim, slots, seeds))
+    )
+    swept = run_episodes(cfg, [5, 6], values=values, batch=2, threads=2, progress=False, planner=planner)
+    assert sorted(started) == [5, 6]  # the second value's starts were restored
+    alone = [
+        r
+        for v in values
+        for r in run_episodes(cfg, [5, 6], values=[v], batch=2, threads=2, progress=False, planner=planner)
+    ]
+    key = lambda r: (r["sweep_value"], r["seed"])  # noqa: E731
+    assert _strip(sorted(swept, key=key)) == _strip(sorted(alone, key=key))
+    assert len(swept) == 4 and all(r["steps"] > 0 for r in swept)
