@@ -5,8 +5,8 @@ array leaf (``coeff_spring``, ``halt_distance``, ``mahalanobis_threshold``, the 
 thresholds, ...). Worlds with different values share a batch: perception runs once per
 iteration for the whole batch with one parameter row per world (one compiled call, no
 recompiling per value). Each seed's start is simulated once and restored for its other values
-(``run_episodes`` keeps the start state of a seed that runs again). Results go to ``OUT/episodes.jsonl`` as episodes finish, so a sweep
-resumes where it stopped.
+(``run_episodes`` keeps the start state of a seed that runs again). Results go to
+``OUT/episodes.jsonl`` as episodes finish, so a sweep resumes where it stopped.
 
 The best value is the one with the highest mean final coverage; ties (within one standard error
 of the best) go to the lower mean RNI.

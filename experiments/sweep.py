@@ -5,9 +5,10 @@ halting threshold, the Mahalanobis threshold and the curvature thresholds (ridge
         [--params coeff_spring,halt_distance,mahalanobis_threshold,min_k_max,plane_eps]
 
 ``--episodes`` is per value: 5 parameters × 5 values × 40 seeds = 1,000 episodes. Every seed
-runs once per value (the same crumpled starts for every value: paired comparisons; each
-seed's start is made once and restored bit-exactly for its other values, which halves the physics). Worlds with
-different values share a batch and one compiled perception call (``perceive_batch`` with one
+runs once per value (the same crumpled starts for every value: paired comparisons). Within a
+parameter, each seed's start is simulated once and restored bit-exactly for its other values
+(a crumpled start is about half of an episode's physics). Worlds with different values share
+a batch and one compiled perception call (``perceive_batch`` with one
 parameter row per world). Writes DIR/episodes.jsonl as episodes finish (resumes),
 DIR/sweep_<param>.json, DIR/sweep.png and prints the table per parameter with the best value.
 """
