@@ -20,11 +20,16 @@ __all__ = ["compute_once"]
 
 
 def _predicate(args):
-    """A scalar that is always True but that XLA cannot constant-fold (``x == x or x != x``)."""
-    for leaf in jax.tree.leaves(args):
-        if jnp.issubdtype(leaf.dtype, jnp.floating) and leaf.size:
-            e = leaf.reshape(-1)[0]
-            return (e == e) | (e != e)
+    """A scalar that is always True but that XLA cannot constant-fold (``x == x or x != x`` of a
+    float element; an integer element is bit-cast to float first)."""
+    leaves = [x for x in jax.tree.leaves(args) if x.size]
+    for leaf in sorted(leaves, key=lambda x: not jnp.issubdtype(x.dtype, jnp.floating)):
+        e = leaf.reshape(-1)[0]
+        if not jnp.issubdtype(e.dtype, jnp.floating):
+            if e.dtype.itemsize != 4:
+                continue
+            e = lax.bitcast_convert_type(e, jnp.float32)
+        return (e == e) | (e != e)
     return None
 
 

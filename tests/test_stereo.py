@@ -128,6 +128,38 @@ def test_census_costs_are_hamming_distances_of_the_windows():
         assert [int(c) for c in codes[:, y, x]] == want
 
 
+def test_census_candidate_costs_match_a_direct_count_and_mask_the_outside():
+    from jaxcloth.stereo.matcher import MatchParams, _census, _cost_model
+
+    rng = np.random.default_rng(1)
+    left, right = (rng.uniform(0, 9, (10, 13)).astype(np.float32) for _ in range(2))
+    bx = rng.integers(-2, 6, (10, 13)).astype(np.int32)
+    by = rng.integers(-1, 2, (10, 13)).astype(np.int32)
+    for window in (5, 7):
+        p = MatchParams(window=window, aggregate=1)
+        got = np.asarray(_cost_model(jnp.asarray(left), jnp.asarray(right), p).candidates(bx, by, 3))
+        cl, cr = (np.asarray(_census(jnp.asarray(i), window)) for i in (left, right))
+        for k in range(3):
+            for y in range(10):
+                for x in range(13):
+                    xr, yr = x - bx[y, x] - k, y - by[y, x]
+                    if 0 <= xr < 13 and 0 <= yr < 10:
+                        want = sum(
+                            bin(int(a) ^ int(b)).count("1") for a, b in zip(cl[:, y, x], cr[:, yr, xr])
+                        )
+                    else:
+                        want = window * window - 1  # outside the right image
+                    assert got[k, y, x] == want
+
+
+def test_compute_once_is_a_barrier_for_integer_only_inputs():
+    from jaxcloth._xla import compute_once
+
+    args = jnp.ones(4, jnp.uint32), jnp.ones(4, jnp.uint32)
+    hlo = jax.jit(compute_once(lambda a, b: a ^ b)).lower(*args).as_text()
+    assert "stablehlo.case" in hlo or "stablehlo.if" in hlo  # a conditional: XLA cannot fuse across it
+
+
 def test_left_right_check_rejects_an_occluded_band():
     # a foreground strip (d = 20) over a background (d = 8): the 12 px of background just left
     # of the strip (left x in 98..110) map behind the strip in the right view

@@ -219,39 +219,74 @@ def _census(img, window):
     return jnp.stack(words)
 
 
-def _gather(right, bx, by):
-    """``right[..., by, bx]`` with clipping; ``(H, W)`` integer index maps; also in-bounds."""
-    H, W = right.shape[-2:]
-    inb = (bx >= 0) & (bx < W) & (by >= 0) & (by < H)
-    idx = (jnp.clip(by, 0, H - 1) * W + jnp.clip(bx, 0, W - 1)).reshape(-1)
-    flat = right.reshape(*right.shape[:-2], H * W)
-    return flat[..., idx].reshape(right.shape), inb
+def _gather(image, bx, by):
+    """``image[..., y − by, x − bx]`` (clipped) and whether it lies inside ``(H, W)``; ``bx``, ``by``
+    ``(H, W)`` int."""
+    H, W = image.shape[-2:]
+    cx, cy = jnp.arange(W)[None, :] - bx, jnp.arange(H)[:, None] - by
+    inb = (cx >= 0) & (cx < W) & (cy >= 0) & (cy < H)
+    idx = (jnp.clip(cy, 0, H - 1) * W + jnp.clip(cx, 0, W - 1)).reshape(-1)
+    flat = image.reshape(*image.shape[:-2], H * W)
+    return flat[..., idx].reshape(image.shape), inb
 
 
+@jax.tree_util.register_pytree_node_class
 class _CensusCost:
-    def __init__(self, left, right, p: MatchParams):
-        self.cl, self.cr = _census(left, p.window), _census(right, p.window)
-        self.bad = float(p.window * p.window - 1)  # outside the right image: every bit differs
-        self.agg = p.aggregate
+    """Census costs: the Hamming distance of ``window`` × ``window`` census codes, averaged over
+    an ``aggregate`` box. A pytree (the codes are its leaves): computed once per level."""
 
-    def __call__(self, bx, by):
-        g, inb = _gather(self.cr, bx, by)
-        c = jnp.sum(lax.population_count(self.cl ^ g), 0).astype(jnp.float32)
-        return jnp.where(inb, c, self.bad)
+    def __init__(self, cl, cr, window, aggregate):
+        self.cl, self.cr, self.window, self.agg = cl, cr, window, aggregate
+        self.bad = float(window * window - 1)  # outside the right image: every bit differs
+
+    @classmethod
+    def of(cls, left, right, p: MatchParams):
+        return cls(_census(left, p.window), _census(right, p.window), p.window, p.aggregate)
+
+    def tree_flatten(self):
+        return (self.cl, self.cr), (self.window, self.agg)
+
+    @classmethod
+    def tree_unflatten(cls, aux, leaves):
+        return cls(*leaves, *aux)
+
+    def candidates(self, bx, by, n):
+        """Unaggregated costs ``(n, H, W)`` of the disparities ``bx + k`` (right x − bx − k, y − by)."""
+        out = []
+        for k in range(n):
+            g, inb = _gather(self.cr, bx + k, by)
+            c = jnp.sum(lax.population_count(self.cl ^ g), 0).astype(jnp.float32)
+            out.append(jnp.where(inb, c, self.bad))
+        return jnp.stack(out)
 
     def aggregate(self, costs):
         return box_sum(costs, self.agg) / float(self.agg**2) if self.agg > 1 else costs
 
 
+@jax.tree_util.register_pytree_node_class
 class _ZNCCCost:
-    def __init__(self, left, right, p: MatchParams):
-        self.left, self.right, self.w, self.n = left, right, p.window, float(p.window**2)
-        self.weight = p.zncc_weight
-        self.sl = box_sum(left, p.window)
-        self.vl = box_sum(left * left, p.window) - self.sl * self.sl / self.n
+    """``zncc_weight · (1 − ZNCC)`` over a ``window`` box (box filters); a pytree like census."""
 
-    def __call__(self, bx, by):
-        g, inb = _gather(self.right, bx, by)
+    def __init__(self, left, right, sl, vl, window, weight):
+        self.left, self.right, self.sl, self.vl = left, right, sl, vl
+        self.w, self.n, self.weight = window, float(window**2), weight
+
+    @classmethod
+    def of(cls, left, right, p: MatchParams):
+        n = float(p.window**2)
+        sl = box_sum(left, p.window)
+        return cls(left, right, sl, box_sum(left * left, p.window) - sl * sl / n, p.window, p.zncc_weight)
+
+    def tree_flatten(self):
+        return (self.left, self.right, self.sl, self.vl), (self.w, self.weight)
+
+    @classmethod
+    def tree_unflatten(cls, aux, leaves):
+        return cls(*leaves, *aux)
+
+    def candidates(self, bx, by, n):
+        g, inb = zip(*(_gather(self.right, bx + k, by) for k in range(n)))
+        g, inb = jnp.stack(g), jnp.stack(inb)  # (n, H, W)
         sr = box_sum(g, self.w)
         vr = box_sum(g * g, self.w) - sr * sr / self.n
         cov = box_sum(self.left * g, self.w) - self.sl * sr / self.n
@@ -262,27 +297,17 @@ class _ZNCCCost:
         return costs  # the ZNCC window is its aggregation
 
 
-def _volume(cost, base_x, base_y, offsets_x, offsets_y):
-    """Costs of the candidates ``base + offset``: ``(len(offsets_x), H, W)`` (each horizontal
-    candidate at its best vertical offset) and the index of that vertical offset."""
-    H, W = base_x.shape
-    xs = jnp.arange(W)[None, :]
-    ys = jnp.arange(H)[:, None]
-    rows = []
-    for oy in offsets_y:
-        rows.append(jnp.stack([cost(xs - base_x - ox, ys - base_y - oy) for ox in offsets_x]))
-    vol = cost.aggregate(jnp.stack(rows))  # (ny, nx, H, W)
+def _volume(cost, base_x, base_y, n, offsets_y):
+    """Costs of the candidates ``base_x + k`` (``k < n``): ``(n, H, W)`` (each horizontal
+    candidate at its best vertical offset ``base_y + offsets_y``) and the index of that offset."""
+    vol = cost.aggregate(jnp.stack([cost.candidates(base_x, base_y + oy, n) for oy in offsets_y]))
     if len(offsets_y) == 1:
-        return vol[0], jnp.zeros((len(offsets_x), H, W), jnp.int32)
+        return vol[0], jnp.zeros(vol.shape[1:], jnp.int32)
     return jnp.min(vol, 0), jnp.argmin(vol, 0)
 
 
 def _cost_model(left, right, p: MatchParams):
-    return (_CensusCost if p.cost == "census" else _ZNCCCost)(left, right, p)
-
-
-def _level_volume(left, right, base_x, base_y, p, offsets_x, offsets_y):
-    return _volume(_cost_model(left, right, p), base_x, base_y, offsets_x, offsets_y)
+    return (_CensusCost if p.cost == "census" else _ZNCCCost).of(left, right, p)
 
 
 def _sgm_paths(C, base, P1, P2, shifted):
@@ -367,16 +392,17 @@ def _one_way(left, right, p: MatchParams):
             vy = int(np.ceil(p.max_vertical / s_l))
             bx = jnp.full(L.shape, lo, jnp.int32)
             by = jnp.zeros(L.shape, jnp.int32)
-            ox, oy = range(hi - lo + 1), range(-vy, vy + 1)
+            nx, oy = hi - lo + 1, range(-vy, vy + 1)
         else:
             dx = jnp.clip(_up(dx, L.shape), p.min_disparity / s_l, p.max_disparity / s_l)
             dy = jnp.clip(_up(dy, L.shape), -p.max_vertical / s_l, p.max_vertical / s_l)
             bx = jnp.round(dx).astype(jnp.int32) - p.radius
             by = jnp.round(dy).astype(jnp.int32)
-            ox, oy = range(2 * p.radius + 1), range(-ry, ry + 1)
-        # each stage materialised once (XLA:CPU would recompute the gathers in every consumer)
-        volume = functools.partial(_level_volume, p=p, offsets_x=ox, offsets_y=oy)
-        C, ky = compute_once(volume)(L, R, bx, by)  # (K, h, w)
+            nx, oy = 2 * p.radius + 1, range(-ry, ry + 1)
+        # each stage materialised once (XLA:CPU would recompute the census codes in every
+        # gather, and the gathers in every consumer)
+        cost = compute_once(functools.partial(_cost_model, p=p))(L, R)
+        C, ky = compute_once(functools.partial(_volume, n=nx, offsets_y=oy))(cost, bx, by)  # (K, h, w)
         K = C.shape[0]
         if level >= p.sgm_from:
             S = compute_once(functools.partial(_sgm, P1=p.P1, P2=p.P2, shifted=dx is not None))(C, bx)
@@ -395,9 +421,7 @@ def _one_way(left, right, p: MatchParams):
         dx = _median(fx + jnp.where(inner, sub, 0.0), p.median)
         dy = fy.astype(jnp.float32)
         if ry > 0:  # vertical sub-pixel: the same fit through the costs one row either side
-            cost = _cost_model(L, R, p)  # recomputed: the volume's lives inside its compute_once
-            xs, ys = jnp.arange(L.shape[1])[None], jnp.arange(L.shape[0])[:, None]
-            cy = cost.aggregate(jnp.stack([cost(xs - fx, ys - fy - o) for o in (-1, 0, 1)]))
+            cy = cost.aggregate(jnp.concatenate([cost.candidates(fx, fy + o, 1) for o in (-1, 0, 1)]))
             dy = dy + fit(cy[0], cy[1], cy[2])
         return dx, (_median(dy, p.median) if p.max_vertical > 0 else dy), _pick(C, k)  # d_y = 0: no median
 
