@@ -221,8 +221,15 @@ def _census(img, window):
 
 def _gather(image, bx, by):
     """``image[..., y − by, x − bx]`` (clipped) and whether it lies inside ``(H, W)``; ``bx``, ``by``
-    ``(H, W)`` int."""
+    ``(H, W)`` int arrays, or Python ints (a shift: no gather)."""
     H, W = image.shape[-2:]
+    if isinstance(bx, int) and isinstance(by, int):
+        # edge-padded by the shift either side: pixel (y, x) of the cut holds image[y − by, x − bx]
+        pad = jnp.pad(image, [(0, 0)] * (image.ndim - 2) + [(abs(by),) * 2, (abs(bx),) * 2], mode="edge")
+        oy, ox = abs(by) - by, abs(bx) - bx
+        cx, cy = np.arange(W)[None, :] - bx, np.arange(H)[:, None] - by
+        inb = jnp.asarray((cx >= 0) & (cx < W) & (cy >= 0) & (cy < H))
+        return pad[..., oy : oy + H, ox : ox + W], inb
     cx, cy = jnp.arange(W)[None, :] - bx, jnp.arange(H)[:, None] - by
     inb = (cx >= 0) & (cx < W) & (cy >= 0) & (cy < H)
     idx = (jnp.clip(cy, 0, H - 1) * W + jnp.clip(cx, 0, W - 1)).reshape(-1)
@@ -390,8 +397,7 @@ def _one_way(left, right, p: MatchParams):
             lo = int(np.floor(p.min_disparity / s_l))
             hi = int(np.ceil(p.max_disparity / s_l))
             vy = int(np.ceil(p.max_vertical / s_l))
-            bx = jnp.full(L.shape, lo, jnp.int32)
-            by = jnp.zeros(L.shape, jnp.int32)
+            bx, by = lo, 0  # the same candidates everywhere: shifts, not gathers
             nx, oy = hi - lo + 1, range(-vy, vy + 1)
         else:
             dx = jnp.clip(_up(dx, L.shape), p.min_disparity / s_l, p.max_disparity / s_l)
@@ -402,10 +408,14 @@ def _one_way(left, right, p: MatchParams):
         # each stage materialised once (XLA:CPU would recompute the census codes in every
         # gather, and the gathers in every consumer)
         cost = compute_once(functools.partial(_cost_model, p=p))(L, R)
-        C, ky = compute_once(functools.partial(_volume, n=nx, offsets_y=oy))(cost, bx, by)  # (K, h, w)
+        if dx is None:
+            C, ky = compute_once(functools.partial(_volume, base_x=bx, base_y=by, n=nx, offsets_y=oy))(cost)
+        else:
+            C, ky = compute_once(functools.partial(_volume, n=nx, offsets_y=oy))(cost, bx, by)  # (K, h, w)
         K = C.shape[0]
         if level >= p.sgm_from:
-            S = compute_once(functools.partial(_sgm, P1=p.P1, P2=p.P2, shifted=dx is not None))(C, bx)
+            base = jnp.zeros(L.shape, jnp.int32) if dx is None else bx  # the coarsest: unshifted
+            S = compute_once(functools.partial(_sgm, P1=p.P1, P2=p.P2, shifted=dx is not None))(C, base)
         else:
             S = C
         k = jnp.argmin(S, 0)
