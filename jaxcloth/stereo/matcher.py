@@ -464,12 +464,17 @@ def _match(left, right, params: MatchParams) -> Disparity:
     # each search its own XLA computation (fused into one, XLA:CPU ran the pair 3x slower)
     one_way = compute_once(functools.partial(_one_way, p=params))
     dx, dy, cost = one_way(left, right)
-    # the right image's search, run as a left search on the mirrored pair
-    back = one_way(right[:, ::-1], left[:, ::-1])[:2] if params.lr_check else None
+    back = compute_once(functools.partial(_back, p=params))(left, right) if params.lr_check else None
     return _check(left, dx, dy, cost, back, params)
 
 
+def _back(left, right, p: MatchParams):
+    """The right image's search, run as a left search on the mirrored pair: (dx, dy) mirrored."""
+    return _one_way(right[:, ::-1], left[:, ::-1], p)[:2]
+
+
 _one_way_jit = jax.jit(_one_way, static_argnames=("p",))
+_back_jit = jax.jit(_back, static_argnames=("p",))
 _check_jit = jax.jit(_check, static_argnames=("params",))
 _POOL = concurrent.futures.ThreadPoolExecutor(2, thread_name_prefix="jaxcloth-match")
 
@@ -508,6 +513,6 @@ def match(left, right, params: MatchParams | None = None) -> Disparity:
     fwd = _POOL.submit(lambda: jax.block_until_ready(_one_way_jit(lf, rf, p=params)))
     back = None
     if params.lr_check:
-        back = _one_way_jit(rf[:, ::-1], lf[:, ::-1], p=params)[:2]
+        back = _back_jit(lf, rf, p=params)
     dx, dy, cost = fwd.result()
     return _check_jit(lf, dx, dy, cost, back, params=params)
