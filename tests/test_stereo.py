@@ -191,6 +191,13 @@ def test_left_right_check_rejects_an_occluded_band():
     assert np.median(err) < 0.2
     r_nolr = match(left, right, MatchParams(max_disparity=32, levels=3, lr_check=False))
     assert np.asarray(r_nolr.valid)[band].mean() > v[band].mean() + 0.3
+    # the uniqueness constraint alone: the band's right pixels are claimed by the strip (it is
+    # weaker than the left-right check: a band pixel matched at the strip's disparity wins its
+    # right pixel from the background instead)
+    r_occ = match(left, right, MatchParams(max_disparity=32, levels=3, lr_check=False, occlusion_check=True))
+    v_occ = np.asarray(r_occ.valid)
+    assert v_occ[band].mean() < np.asarray(r_nolr.valid)[band].mean() - 0.4
+    assert v_occ[far].mean() > 0.8
 
 
 def test_vmap_over_pairs_equals_separate_calls():
@@ -203,12 +210,37 @@ def test_vmap_over_pairs_equals_separate_calls():
         np.testing.assert_allclose(np.asarray(batched[i]), np.asarray(match(a, b, p).dx), atol=1e-5)
 
 
+def test_stripes_partition_the_rows_and_match_like_the_whole_image():
+    from jaxcloth.stereo.matcher import _bands
+
+    for Hn, n, m in ((192, 2, 32), (375, 3, 16), (100, 4, 40), (50, 2, 100)):
+        h, bands = _bands(Hn, MatchParams(stripes=n, stripe_margin=m))
+        assert [c0 for _, c0, _ in bands][0] == 0 and bands[-1][2] == Hn
+        assert all(a[2] == b[1] for a, b in zip(bands, bands[1:]))  # cores tile the rows
+        for s0, c0, c1 in bands:  # each band holds its core, with the margin unless at an edge
+            assert 0 <= s0 and s0 + h <= Hn and s0 <= c0 and c1 <= s0 + h
+            assert c0 - s0 >= min(m, c0) and s0 + h - c1 >= min(m, Hn - c1)
+    left, right, d = _pair(FIELDS["slanted plane"][0])
+    p = MatchParams(max_disparity=32, levels=3, stripes=2)
+    r = match(left, right, p)
+    v = np.asarray(r.valid)
+    assert v.mean() > 0.75
+    assert np.abs(np.asarray(r.dx) - d)[v].mean() < 0.25
+    # traced, the bands run under vmap in one computation: the same numbers
+    traced = jax.jit(lambda a, b: match(a, b, p).dx)(jnp.asarray(left), jnp.asarray(right))
+    np.testing.assert_allclose(np.asarray(traced), np.asarray(r.dx), atol=1e-5)
+
+
 def test_bad_inputs_are_refused():
     a = np.zeros((64, 64), np.float32)
     with pytest.raises(ValueError, match="differ in size"):
         match(a, np.zeros((64, 60), np.float32))
     with pytest.raises(ValueError, match="too small"):
         match(np.zeros((20, 20)), np.zeros((20, 20)), MatchParams(levels=3))
+    with pytest.raises(ValueError, match="bands of 28 rows too small"):
+        match(np.zeros((80, 80)), np.zeros((80, 80)), MatchParams(levels=3, stripes=4, stripe_margin=4))
+    with pytest.raises(ValueError, match="stripes"):
+        MatchParams(stripes=0)
     with pytest.raises(ValueError, match="max_disparity"):
         MatchParams(max_disparity=0)
     with pytest.raises(ValueError, match="cost must be one of"):

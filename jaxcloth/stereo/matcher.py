@@ -81,7 +81,14 @@ class MatchParams:
       min_texture: smallest standard deviation of the left image over a ``window`` box (image
         units) of a valid match: on a flat patch every candidate costs the same.
       lr_tolerance: largest left-right disagreement of a valid match, px.
-      lr_check: run the left-right check.
+      lr_check: run the left-right check (a second search, from the right image).
+      occlusion_check: reject a match whose right pixel is also the match of a larger
+        disparity (the uniqueness constraint: it is occluded), within ``lr_tolerance``; no
+        second search, so about half the work of the left-right check.
+      stripes: match ``stripes`` bands of rows independently (each with ``stripe_margin`` rows
+        of context either side; on two threads when called eagerly, like StereoSGBM's 3WAY
+        mode), and join them. SGM's vertical paths end at a band's edge, inside the margin.
+      stripe_margin: rows of context either side of a band, px.
     """
 
     max_disparity: int = 64
@@ -101,6 +108,9 @@ class MatchParams:
     min_texture: float = 1.0
     lr_tolerance: float = 1.0
     lr_check: bool = True
+    occlusion_check: bool = False
+    stripes: int = 1
+    stripe_margin: int = 32
 
     def __post_init__(self):
         if self.max_disparity <= self.min_disparity:
@@ -119,6 +129,10 @@ class MatchParams:
             raise ValueError(f"median must be 1, 3 or 5, got {self.median}")
         if not (0 <= self.P1 <= self.P2):
             raise ValueError(f"0 <= P1 <= P2 is required, got P1={self.P1}, P2={self.P2}")
+        if self.stripes < 1 or self.stripe_margin < 0:
+            raise ValueError(
+                f"stripes >= 1 and stripe_margin >= 0 are required, got {self.stripes}, {self.stripe_margin}"
+            )
 
 
 @jax.tree_util.register_dataclass
@@ -447,6 +461,11 @@ def _check(left, dx, dy, cost, back, params: MatchParams) -> Disparity:
         s1 = box_sum(left, params.window)
         var = (box_sum(left * left, params.window) - s1 * s1 / n) / n
         valid &= var >= params.min_texture**2
+    if params.occlusion_check:  # the largest disparity that claims each right pixel wins it
+        rx = jnp.clip(jnp.round(xs - dx).astype(jnp.int32), 0, W - 1)
+        ry = jnp.clip(jnp.round(ys - dy).astype(jnp.int32), 0, H - 1)
+        claim = jnp.full((H, W), -jnp.inf, jnp.float32).at[ry, rx].max(jnp.where(valid, dx, -jnp.inf))
+        valid &= dx >= claim[ry, rx] - params.lr_tolerance
     if back is not None:
         rdx, rdy = back[0][:, ::-1], back[1][:, ::-1]  # right x matches left x + rdx, y − rdy
         bx = jnp.clip(jnp.round(xs - dx).astype(jnp.int32), 0, W - 1)
@@ -459,12 +478,47 @@ def _check(left, dx, dy, cost, back, params: MatchParams) -> Disparity:
     return Disparity(jnp.where(valid, dx, nan), jnp.where(valid, dy, nan), cost, valid)
 
 
+def _bands(H: int, p: MatchParams):
+    """The row bands of ``p.stripes``: their height and ``(start, core_start, core_end)`` each
+    (one band: the whole image)."""
+    if p.stripes == 1:
+        return H, [(0, 0, H)]
+    core = -(-H // p.stripes)
+    h = min(H, core + 2 * p.stripe_margin)
+    cores = [(i * core, min(H, (i + 1) * core)) for i in range(p.stripes) if i * core < H]
+    return h, [(max(0, min(c0 - p.stripe_margin, H - h)), c0, c1) for c0, c1 in cores]
+
+
+def _join(parts, bands):
+    """The core rows of each band's ``(..., h, W)`` result, stacked back into the image."""
+    return jnp.concatenate([x[c0 - s0 : c1 - s0] for x, (s0, c0, c1) in zip(parts, bands)], 0)
+
+
+def _check_size(shape, p: MatchParams):
+    h, _ = _bands(shape[0], p)
+    min_side = max(p.window, p.aggregate, 5) * 2**p.levels
+    if min(h, shape[1]) < min_side:
+        what = f"bands of {h} rows" if p.stripes > 1 else f"image {tuple(shape)}"
+        raise ValueError(
+            f"{what} too small for {p.levels} levels and a {p.window}-px window "
+            f"(needs >= {min_side} px a side)"
+        )
+
+
 @functools.partial(jax.jit, static_argnames=("params",))
 def _match(left, right, params: MatchParams) -> Disparity:
-    # each search its own XLA computation (fused into one, XLA:CPU ran the pair 3x slower)
-    one_way = compute_once(functools.partial(_one_way, p=params))
-    dx, dy, cost = one_way(left, right)
-    back = compute_once(functools.partial(_back, p=params))(left, right) if params.lr_check else None
+    _check_size(left.shape, params)
+    h, bands = _bands(left.shape[0], params)
+
+    def search(fn):  # each search its own XLA computation (fused, XLA:CPU ran the pair 3x slower)
+        run = compute_once(functools.partial(fn, p=params))
+        if len(bands) == 1:
+            return run(left, right)
+        out = jax.vmap(run)(*(jnp.stack([x[s0 : s0 + h] for s0, _, _ in bands]) for x in (left, right)))
+        return tuple(_join(list(o), bands) for o in out)
+
+    dx, dy, cost = search(_one_way)
+    back = search(_back) if params.lr_check else None
     return _check(left, dx, dy, cost, back, params)
 
 
@@ -491,9 +545,9 @@ def match(left, right, params: MatchParams | None = None) -> Disparity:
     Returns:
       :class:`Disparity` of the left image.
 
-    Called on concrete arrays, the two searches of the left-right check run on two threads
-    (XLA:CPU runs one computation's loops on one core); traced, they are one computation.
-    Both give the same numbers.
+    Called on concrete arrays, the searches (the left-right check's two, times the
+    ``stripes`` bands) run on two threads (XLA:CPU runs one computation's loops on one core);
+    traced, they are one computation (the bands under ``vmap``). Both give the same numbers.
     """
     params = MatchParams() if params is None else params
     if isinstance(left, jax.core.Tracer) or isinstance(right, jax.core.Tracer):
@@ -503,16 +557,18 @@ def match(left, right, params: MatchParams | None = None) -> Disparity:
         raise ValueError(f"left and right images differ in size: {left.shape} vs {right.shape}")
     if not (np.all(np.isfinite(left)) and np.all(np.isfinite(right))):
         raise ValueError("images contain NaN or inf")
-    min_side = max(params.window, params.aggregate, 5) * 2**params.levels
-    if min(left.shape) < min_side:
-        raise ValueError(
-            f"image {left.shape} too small for {params.levels} levels and a {params.window}-px window "
-            f"(needs >= {min_side} px a side)"
-        )
-    lf, rf = jnp.asarray(left), jnp.asarray(right)
-    fwd = _POOL.submit(lambda: jax.block_until_ready(_one_way_jit(lf, rf, p=params)))
-    back = None
-    if params.lr_check:
-        back = _back_jit(lf, rf, p=params)
-    dx, dy, cost = fwd.result()
-    return _check_jit(lf, dx, dy, cost, back, params=params)
+    _check_size(left.shape, params)
+    h, bands = _bands(left.shape[0], params)
+    searches = [_one_way_jit] + ([_back_jit] if params.lr_check else [])
+    tasks = [(fn, s0) for fn in searches for s0, _, _ in bands]
+
+    def run(task):
+        fn, s0 = task
+        return jax.block_until_ready(fn(left[s0 : s0 + h], right[s0 : s0 + h], p=params))
+
+    done = list(_POOL.map(run, tasks))
+    n = len(bands)
+    if n > 1:  # the bands' core rows, joined
+        done = [tuple(_join(parts, bands) for parts in zip(*done[i : i + n])) for i in range(0, len(done), n)]
+    dx, dy, cost = done[0]
+    return _check_jit(left, dx, dy, cost, done[1] if params.lr_check else None, params=params)
