@@ -4,6 +4,8 @@
 
 For each of the 8 primary pairs (the data README: flagged pairs are skipped) and each method —
 jaxcloth (1-D search on these rectified pairs), jaxcloth_2d (also ±2 px vertically),
+jaxcloth_fast (the occlusion check instead of the left-right check's second search, and two
+row bands on the two cores: ``MatchParams(lr_check=False, occlusion_check=True, stripes=2)``),
 StereoSGBM HH and 3WAY (blockSize 5, P1 600, P2 2400) and StereoBM (blockSize 11),
 all run in this process with the same disparity range (the GT maximum rounded up to 16) — on
 non-occluded pixels with ground truth (occlusion from the left GT with the README's z-buffer
@@ -141,12 +143,15 @@ def run_opencv(kind, left, right, ndisp):
     return d, raw > m.getMinDisparity() * 16 - 1, dt
 
 
-def run_jaxcloth(left, right, ndisp, vertical=0):
+FAST = dict(lr_check=False, occlusion_check=True, stripes=2)
+
+
+def run_jaxcloth(left, right, ndisp, **overrides):
     import dataclasses
 
     from jaxcloth.stereo import MatchParams, match
 
-    p = dataclasses.replace(MatchParams(), max_disparity=ndisp, max_vertical=vertical)
+    p = dataclasses.replace(MatchParams(), max_disparity=ndisp, **overrides)
     lf, rf = left.astype(np.float32), right.astype(np.float32)
 
     def fn():
@@ -163,7 +168,7 @@ def main(argv=None) -> int:
     ap.add_argument("--data", type=Path, default=Path("../shared/data/stereo"))
     ap.add_argument("--json", type=Path, default=Path("results/bench_stereo.jsonl"))
     ap.add_argument("--pairs", default=",".join(PRIMARY))
-    ap.add_argument("--methods", default="jaxcloth,jaxcloth_2d,sgbm_hh,sgbm_3way,bm")
+    ap.add_argument("--methods", default="jaxcloth,jaxcloth_2d,jaxcloth_fast,sgbm_hh,sgbm_3way,bm")
     args = ap.parse_args(argv)
     if not args.data.is_dir():
         print(f"bench_stereo: error: data folder not found: {args.data}", file=sys.stderr)
@@ -182,7 +187,8 @@ def main(argv=None) -> int:
         mpix = left.size / 1e6
         for m in methods:
             if m.startswith("jaxcloth"):
-                d, v, dy, dt = run_jaxcloth(left, right, ndisp, vertical=2 if m == "jaxcloth_2d" else 0)
+                extra = FAST if m == "jaxcloth_fast" else {"max_vertical": 2} if m == "jaxcloth_2d" else {}
+                d, v, dy, dt = run_jaxcloth(left, right, ndisp, **extra)
                 r = metrics(d, v, gt, occ, dy)
             else:
                 d, v, dt = run_opencv(m, left, right, ndisp)
@@ -200,12 +206,13 @@ def main(argv=None) -> int:
             f"  {m:10} bad1 {r['bad1']:6.2f} %  bad2 {r['bad2']:6.2f} %  MAE {r['mae']:.3f}  "
             f"density {r['density']:.3f}  {r['mpix_s']:.2f} Mpix/s"
         )
-    if "jaxcloth" in means and "sgbm_3way" in means:
-        j, s = means["jaxcloth"], means["sgbm_3way"]
-        print(
-            f"  jaxcloth / SGBM 3WAY throughput: {j['mpix_s'] / s['mpix_s']:.2f}x; "
-            f"bad-2.0 {j['bad2']:.2f} vs {s['bad2']:.2f}"
-        )
+    for name in ("jaxcloth", "jaxcloth_fast"):
+        if name in means and "sgbm_3way" in means:
+            j, s = means[name], means["sgbm_3way"]
+            print(
+                f"  {name} / SGBM 3WAY throughput: {j['mpix_s'] / s['mpix_s']:.2f}x; "
+                f"bad-2.0 {j['bad2']:.2f} vs {s['bad2']:.2f}"
+            )
     row = dict(
         means, benchmark="stereo", time=time.strftime("%Y-%m-%dT%H:%M:%S"), pairs=args.pairs.split(",")
     )
