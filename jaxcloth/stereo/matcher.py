@@ -347,21 +347,23 @@ def _sgm_paths(C, base, P1, P2, shifted):
     xs = jnp.moveaxis(c, -1, 0)  # (N, K, 2M)
     if shifted:
         # This pixel's candidate i and the previous pixel's candidate j differ by db + i − j
-        # in absolute disparity (db: the step of the base), so the transition penalties
-        # T[i, j] (0, P1 or P2) are known before the scan, and a step is a (K, K) min-plus
-        # product. Any j may be reached for P2, so min_j(prev_j + T[i, j]) ≤ min(prev) + P2.
+        # in absolute disparity (db: the step of the base), so a step is a (K, K) min-plus
+        # product with the penalties T[i, j] (0, P1 or P2) of those differences, made per step
+        # from its 2K − 1 diagonals (cheaper than a precomputed (N, K, K, 2M) array). Any j may
+        # be reached for P2, so min_j(prev_j + T[i, j]) ≤ min(prev) + P2.
         b = jnp.concatenate([base, base[:, ::-1]], 0)  # (2M, N)
-        db = jnp.concatenate([jnp.zeros_like(b[:, :1]), b[:, 1:] - b[:, :-1]], 1).T  # (N, 2M)
-        delta = jnp.abs(db[:, None, :] + jnp.arange(-(K - 1), K)[None, :, None])  # (N, 2K − 1, 2M)
-        T = jnp.where(delta == 0, 0.0, jnp.where(delta == 1, P1, P2)).astype(jnp.float32)
-        T = T[:, np.subtract.outer(np.arange(K), np.arange(K)) + K - 1]  # (N, K, K, 2M)
+        db = (b[:, 1:] - b[:, :-1]).T  # (N − 1, 2M)
+        diag = jnp.arange(-(K - 1), K)[:, None]  # i − j
+        pick = np.subtract.outer(np.arange(K), np.arange(K)) + K - 1  # (K, K) → its diagonal
 
         def step(prev, inp):
-            cost, t = inp  # (K, 2M), (K, K, 2M)
+            cost, d = inp  # (K, 2M), (2M,)
+            delta = jnp.abs(d[None] + diag)  # (2K − 1, 2M)
+            t = jnp.where(delta == 0, 0.0, jnp.where(delta == 1, P1, P2)).astype(jnp.float32)[pick]
             out = cost + jnp.min(prev[None] + t, 1) - jnp.min(prev, 0)
             return out, out
 
-        _, Ls = lax.scan(step, xs[0], (xs[1:], T[1:]))
+        _, Ls = lax.scan(step, xs[0], (xs[1:], db))
     else:
         edge = jnp.full((1, 2 * M), jnp.inf, jnp.float32)
 
