@@ -182,21 +182,19 @@ def _down(img):
 
 
 def _up(field, shape):
-    """Sample a coarse field at (y / 2, x / 2) (the decimation keeps even pixels), values × 2."""
-    h, w = field.shape
-    H, W = shape
+    """Sample a coarse field at (y / 2, x / 2) (the decimation keeps even pixels), values × 2:
+    even pixels take the coarse value, odd ones the mean of their two neighbours (the last
+    clipped), by slices (no gathers)."""
 
-    def axis_weights(n_out, n_in):
-        t = jnp.arange(n_out) / 2.0
-        i0 = jnp.clip(jnp.floor(t).astype(jnp.int32), 0, n_in - 1)
-        i1 = jnp.clip(i0 + 1, 0, n_in - 1)
-        return i0, i1, t - jnp.floor(t)
+    def axis(f, n_out, ax):
+        sl = functools.partial(lax.slice_in_dim, f, axis=ax)
+        nxt = jnp.concatenate([sl(1, None), sl(-1, None)], ax)  # the next pixel (the last: itself)
+        both = jnp.stack([f, 0.5 * (f + nxt)], ax + 1)  # (..., n, 2, ...): even, odd
+        shape = list(f.shape)
+        shape[ax] *= 2
+        return lax.slice_in_dim(both.reshape(shape), 0, n_out, axis=ax)
 
-    y0, y1, wy = axis_weights(H, h)
-    x0, x1, wx = axis_weights(W, w)
-    top = field[y0][:, x0] * (1 - wx) + field[y0][:, x1] * wx
-    bot = field[y1][:, x0] * (1 - wx) + field[y1][:, x1] * wx
-    return 2.0 * (top * (1 - wy[:, None]) + bot * wy[:, None])
+    return 2.0 * axis(axis(field, shape[0], 0), shape[1], 1)
 
 
 # Paeth's 19-exchange network: the 5th of 9 values (a sort network; no sort on XLA:CPU)
