@@ -476,11 +476,13 @@ def _check(left, dx, dy, cost, back, params: MatchParams) -> Disparity:
     if back is not None:
         rdx, rdy = back[0][:, ::-1], back[1][:, ::-1]  # right x matches left x + rdx, y − rdy
         bx = jnp.clip(jnp.round(xs - dx).astype(jnp.int32), 0, W - 1)
-        by = jnp.clip(jnp.round(ys - dy).astype(jnp.int32), 0, H - 1)
-        agree = (jnp.abs(rdx[by, bx] - dx) <= params.lr_tolerance) & (
-            jnp.abs(-rdy[by, bx] - dy) <= params.lr_tolerance
-        )
-        valid &= agree
+        if params.max_vertical == 0:  # a rectified search: d_y = 0 both ways
+            valid &= jnp.abs(jnp.take_along_axis(rdx, bx, 1) - dx) <= params.lr_tolerance
+        else:
+            by = jnp.clip(jnp.round(ys - dy).astype(jnp.int32), 0, H - 1)
+            valid &= (jnp.abs(rdx[by, bx] - dx) <= params.lr_tolerance) & (
+                jnp.abs(-rdy[by, bx] - dy) <= params.lr_tolerance
+            )
     nan = jnp.float32(jnp.nan)
     return Disparity(jnp.where(valid, dx, nan), jnp.where(valid, dy, nan), cost, valid)
 
