@@ -441,7 +441,10 @@ def _one_way(left, right, p: MatchParams):
             S = C
         k = jnp.argmin(S, 0)
         fx = bx + k
-        fy = by + jnp.asarray(list(oy), jnp.int32)[_pick(ky, k)]
+        if len(oy) == 1:  # one vertical offset (a rectified search): nothing to pick
+            fy = jnp.full(k.shape, by + oy[0], jnp.int32)
+        else:
+            fy = by + jnp.asarray(list(oy), jnp.int32)[_pick(ky, k)]
         if level > 0:
             dx = _median(fx.astype(jnp.float32), p.median)
             dy = _median(fy.astype(jnp.float32), p.median) if p.max_vertical > 0 else fy.astype(jnp.float32)
