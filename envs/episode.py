@@ -17,10 +17,13 @@ episode does not keep the other slots idle. Records are written as JSON lines (a
 moment an episode ends; a run started again with the same output path skips the seeds that are
 already there, so an interrupted run resumes with nothing lost or duplicated. Every random
 choice is a function of the episode's seed (its crumpling, its sensor noise), so the same seed
-gives the same record at any thread count, and (tested) at any batch size, order or slot; the
-one caveat is the planner's float32 IK, whose solutions can differ in their last digits with the
-set of poses solved together, which could flip a collision check that lies within that of
-contact.
+gives the same record at any thread count (tested). Across batch compositions it is not
+guaranteed: the small case of the tests gives the same records at any batch size, order or
+slot, but on crumpled 25 × 25 towels 36 of 40 seeds ended differently (the same statistics)
+when batched with other episodes in other slots, and a seed run alone differed from both.
+Last-digit differences that depend on the batch (the planner's float32 IK solves the poses of
+the batch together; XLA's vectorised perception may round a slot differently) grow in the
+chaotic cloth dynamics; which of them matters was not traced.
 """
 
 from __future__ import annotations
