@@ -471,20 +471,19 @@ def _check(left, dx, dy, cost, back, params: MatchParams) -> Disparity:
         s1 = box_sum(left, params.window)
         var = (box_sum(left * left, params.window) - s1 * s1 / n) / n
         valid &= var >= params.min_texture**2
+    # the right pixel of each match (nearest, clipped)
+    rx = jnp.clip(jnp.round(xs - dx).astype(jnp.int32), 0, W - 1)
+    ry = jnp.clip(jnp.round(ys - dy).astype(jnp.int32), 0, H - 1)
     if params.occlusion_check:  # the largest disparity that claims each right pixel wins it
-        rx = jnp.clip(jnp.round(xs - dx).astype(jnp.int32), 0, W - 1)
-        ry = jnp.clip(jnp.round(ys - dy).astype(jnp.int32), 0, H - 1)
         claim = jnp.full((H, W), -jnp.inf, jnp.float32).at[ry, rx].max(jnp.where(valid, dx, -jnp.inf))
         valid &= dx >= claim[ry, rx] - params.lr_tolerance
     if back is not None:
         rdx, rdy = back[0][:, ::-1], back[1][:, ::-1]  # right x matches left x + rdx, y − rdy
-        bx = jnp.clip(jnp.round(xs - dx).astype(jnp.int32), 0, W - 1)
         if params.max_vertical == 0:  # a rectified search: d_y = 0 both ways
-            valid &= jnp.abs(jnp.take_along_axis(rdx, bx, 1) - dx) <= params.lr_tolerance
+            valid &= jnp.abs(jnp.take_along_axis(rdx, rx, 1) - dx) <= params.lr_tolerance
         else:
-            by = jnp.clip(jnp.round(ys - dy).astype(jnp.int32), 0, H - 1)
-            valid &= (jnp.abs(rdx[by, bx] - dx) <= params.lr_tolerance) & (
-                jnp.abs(-rdy[by, bx] - dy) <= params.lr_tolerance
+            valid &= (jnp.abs(rdx[ry, rx] - dx) <= params.lr_tolerance) & (
+                jnp.abs(-rdy[ry, rx] - dy) <= params.lr_tolerance
             )
     nan = jnp.float32(jnp.nan)
     return Disparity(jnp.where(valid, dx, nan), jnp.where(valid, dy, nan), cost, valid)
