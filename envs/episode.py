@@ -449,8 +449,9 @@ def _run_stream(config, jobs, sim, sensor, grid, planner, params, emit):
             if len(fresh):
                 _start(config, sim, fresh, [s for s, k in zip(seeds_new, kept) if not k])
             if kept.any():
-                sim.set_state(np.stack([starts[s][0] for s in np.asarray(seeds_new)[kept]]), take[kept])
-                sim.set_steps([starts[s][1] for s in np.asarray(seeds_new)[kept]], take[kept])
+                states, steps = zip(*(starts[s] for s, k in zip(seeds_new, kept) if k))
+                sim.set_state(np.stack(states), take[kept])
+                sim.set_steps(steps, take[kept])
             c0 = coverage(grid, sim.vertices(take))
             for k, (w, s) in enumerate(zip(take, seeds_new)):
                 uses[s] -= 1
