@@ -143,7 +143,12 @@ def run_opencv(kind, left, right, ndisp):
     return d, raw > m.getMinDisparity() * 16 - 1, dt
 
 
-FAST = dict(lr_check=False, occlusion_check=True, stripes=2)
+# MatchParams overrides of the jaxcloth methods
+JAXCLOTH = {
+    "jaxcloth": {},
+    "jaxcloth_2d": {"max_vertical": 2},
+    "jaxcloth_fast": {"lr_check": False, "occlusion_check": True, "stripes": 2},
+}
 
 
 def run_jaxcloth(left, right, ndisp, **overrides):
@@ -173,8 +178,12 @@ def main(argv=None) -> int:
     if not args.data.is_dir():
         print(f"bench_stereo: error: data folder not found: {args.data}", file=sys.stderr)
         return 2
-    cv2.setNumThreads(os.cpu_count() or 1)
     methods = args.methods.split(",")
+    unknown = [m for m in methods if m not in (*JAXCLOTH, "sgbm_hh", "sgbm_3way", "bm")]
+    if unknown:
+        print(f"bench_stereo: error: unknown method(s): {', '.join(unknown)}", file=sys.stderr)
+        return 2
+    cv2.setNumThreads(os.cpu_count() or 1)
     per = {m: [] for m in methods}
     print(
         f"{'pair':24} {'method':10} {'bad1%':>7} {'bad2%':>7} {'MAE':>6} {'dens':>5} {'|dy|':>5} "
@@ -186,9 +195,8 @@ def main(argv=None) -> int:
         ndisp = int(16 * np.ceil((np.nanmax(gt) + 1) / 16))
         mpix = left.size / 1e6
         for m in methods:
-            if m.startswith("jaxcloth"):
-                extra = FAST if m == "jaxcloth_fast" else {"max_vertical": 2} if m == "jaxcloth_2d" else {}
-                d, v, dy, dt = run_jaxcloth(left, right, ndisp, **extra)
+            if m in JAXCLOTH:
+                d, v, dy, dt = run_jaxcloth(left, right, ndisp, **JAXCLOTH[m])
                 r = metrics(d, v, gt, occ, dy)
             else:
                 d, v, dt = run_opencv(m, left, right, ndisp)
