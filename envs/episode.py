@@ -47,7 +47,15 @@ from envs.scene import build_scene
 from envs.sensors import IDEAL, DepthSensor, XtionConfig
 from envs.wrinkles import flat, highly_wrinkled, single_wrinkle
 
-__all__ = ["EpisodeConfig", "run_episodes", "setup", "read_records", "summarize", "RECORD_FIELDS"]
+__all__ = [
+    "EpisodeConfig",
+    "StartCache",
+    "run_episodes",
+    "setup",
+    "read_records",
+    "summarize",
+    "RECORD_FIELDS",
+]
 
 RECORD_FIELDS = (
     "seed",
@@ -145,6 +153,14 @@ class EpisodeConfig:
                 )
         if self.max_iterations < 1:
             raise ValueError(f"max_iterations must be >= 1, got {self.max_iterations}")
+
+    def start_key(self) -> tuple:
+        """What a start state depends on: the garment, its resolution and the start (with its
+        wrinkle draws); with the seed, the key of :class:`StartCache`."""
+        k = (self.garment, self.resolution, self.start)
+        if self.start == "single_wrinkle":
+            k += (tuple(round(float(x), 9) for x in self.wrinkle), self.wrinkle_jitter)
+        return k
 
     @property
     def start_name(self) -> str:
@@ -263,6 +279,7 @@ def run_episodes(
     progress: bool = True,
     planner=None,
     values=None,
+    starts: StartCache | None = None,
 ) -> list[dict]:
     """Run one episode per seed (per seed and swept value), ``batch`` worlds at a time; returns
     the new records.
@@ -277,6 +294,10 @@ def run_episodes(
       planner: a :class:`~jaxcloth.policy.Planner` to reuse (built if None).
       values: with ``config.sweep``, the parameter values: every seed runs once per value and the
         record carries ``sweep_param`` and ``sweep_value``.
+      starts: a :class:`StartCache` kept across calls (a sweep of several parameters over the
+        same seeds): starts found there are restored instead of simulated, and every start made
+        is added. Without one, a seed that runs more than once in this call (once per value)
+        still has its start simulated once.
     """
     from tqdm.auto import tqdm
 
@@ -311,7 +332,7 @@ def run_episodes(
         records[index] = rec
         bar.update(1)
 
-    _run_stream(config, todo, sim, sensor, grid, planner, params, emit)
+    _run_stream(config, todo, sim, sensor, grid, planner, params, emit, starts)
     bar.close()
     writer.close()
     if hasattr(sensor, "close"):
@@ -388,6 +409,30 @@ def _start(config, sim, slots, seeds):
         raise ValueError(f"start must be 'crumpled', 'single_wrinkle' or 'flat', got {config.start!r}")
 
 
+class StartCache:
+    """Episode start states kept for reuse: ``(config.start_key(), seed)`` → (the world's full
+    physics state after the start, its step count). Restoring one with ``set_state`` continues
+    bit-identically to simulating the start again. A sweep passes one cache to the
+    :func:`run_episodes` call of every parameter, so each seed's crumpled start is simulated
+    once for the whole sweep. A state is ``mujoco.mj_stateSize`` float64 numbers (tens of kB
+    for a 25 × 25 towel)."""
+
+    def __init__(self):
+        self._states: dict[tuple, tuple[np.ndarray, int]] = {}
+
+    def __len__(self) -> int:
+        return len(self._states)
+
+    def get(self, config: EpisodeConfig, seed: int) -> tuple[np.ndarray, int] | None:
+        return self._states.get((config.start_key(), int(seed)))
+
+    def put(self, config: EpisodeConfig, seed: int, state: np.ndarray, steps: int) -> None:
+        self._states[(config.start_key(), int(seed))] = (np.array(state, copy=True), int(steps))
+
+    def drop(self, config: EpisodeConfig, seed: int) -> None:
+        self._states.pop((config.start_key(), int(seed)), None)
+
+
 class _Episode:
     """Bookkeeping of one running episode (one world slot)."""
 
@@ -401,7 +446,7 @@ class _Episode:
         self.wall = 0.0  # this episode's share of the run's wall time, s
 
 
-def _run_stream(config, jobs, sim, sensor, grid, planner, params, emit):
+def _run_stream(config, jobs, sim, sensor, grid, planner, params, emit, cache=None):
     """Run ``jobs`` ((seed, value) pairs) in the ``sim.nworld`` world slots, refilling slots as
     episodes end; ``emit(index, record)`` gets each record when its episode ends.
 
@@ -423,11 +468,13 @@ def _run_stream(config, jobs, sim, sensor, grid, planner, params, emit):
     slot_ep: list[_Episode | None] = [None] * nw
     slot_job = -np.ones(nw, int)
     nxt = 0
-    # A seed that runs again later (a sweep: once per value) keeps its start: the world state
-    # after the start and its step count. Restoring it continues bit-identically
-    # (``set_state``), and the crumpled start is half an episode's physics.
+    # A seed that runs again (a sweep: once per value) keeps its start: the world state after
+    # the start and its step count. Restoring it continues bit-identically (``set_state``), and
+    # the crumpled start is half an episode's physics. A caller's cache keeps every start;
+    # this call's own drops a seed's start after its last use.
+    own = cache is None
+    cache = StartCache() if own else cache
     uses = collections.Counter(s for s, _ in jobs)
-    starts: dict[int, tuple[np.ndarray, int]] = {}
 
     def finish(w):
         ep = slot_ep[w]
@@ -444,21 +491,21 @@ def _run_stream(config, jobs, sim, sensor, grid, planner, params, emit):
             t0 = time.perf_counter()
             sim.reset(take)  # clears the slot's failure flag and step count
             seeds_new = [s for s, _ in new]
-            kept = np.array([s in starts for s in seeds_new], bool)
+            kept = np.array([cache.get(config, s) is not None for s in seeds_new], bool)
             fresh = take[~kept]
             if len(fresh):
                 _start(config, sim, fresh, [s for s, k in zip(seeds_new, kept) if not k])
             if kept.any():
-                states, steps = zip(*(starts[s] for s, k in zip(seeds_new, kept) if k))
+                states, steps = zip(*(cache.get(config, s) for s, k in zip(seeds_new, kept) if k))
                 sim.set_state(np.stack(states), take[kept])
                 sim.set_steps(steps, take[kept])
             c0 = coverage(grid, sim.vertices(take))
             for k, (w, s) in enumerate(zip(take, seeds_new)):
                 uses[s] -= 1
-                if not kept[k] and uses[s] > 0 and not sim.failed[w]:
-                    starts[s] = (sim.get_state([w])[0], int(sim.steps[w]))
-                elif uses[s] == 0:
-                    starts.pop(s, None)
+                if not kept[k] and (uses[s] > 0 or not own) and not sim.failed[w]:
+                    cache.put(config, s, sim.get_state([w])[0], int(sim.steps[w]))
+                elif uses[s] == 0 and own:
+                    cache.drop(config, s)
             share = (time.perf_counter() - t0) / len(take)
             for k, w in enumerate(take):
                 slot_ep[w] = _Episode(new[k], c0[k])

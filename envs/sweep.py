@@ -5,7 +5,8 @@ array leaf (``coeff_spring``, ``halt_distance``, ``mahalanobis_threshold``, the 
 thresholds, ...). Worlds with different values share a batch: perception runs once per
 iteration for the whole batch with one parameter row per world (one compiled call, no
 recompiling per value). Each seed's start is simulated once and restored for its other values
-(``run_episodes`` keeps the start state of a seed that runs again). Results go to
+(``run_episodes`` keeps the start state of a seed that runs again; a shared
+:class:`~envs.episode.StartCache` carries them from one parameter's sweep to the next). Results go to
 ``OUT/episodes.jsonl`` as episodes finish, so a sweep resumes where it stopped.
 
 The best value is the one with the highest mean final coverage; ties (within one standard error
@@ -21,7 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
-from envs.episode import EpisodeConfig, read_records, run_episodes
+from envs.episode import EpisodeConfig, StartCache, read_records, run_episodes
 
 __all__ = ["run_sweep", "sweep_table", "plot_sweep", "parse_values"]
 
@@ -76,9 +77,11 @@ def run_sweep(
     threads: int | None = None,
     progress: bool = True,
     planner=None,
+    starts: StartCache | None = None,
 ) -> dict:
     """Run (or resume) a sweep of ``param`` over ``values`` × ``seeds``; returns :func:`sweep_table`
-    and writes it to ``OUT/sweep_<param>.json``."""
+    and writes it to ``OUT/sweep_<param>.json``. Pass one :class:`~envs.episode.StartCache` to the
+    sweeps of several parameters over the same seeds to simulate each seed's start once."""
     out_dir = Path(out_dir)
     cfg = dataclasses.replace(config, sweep=param)
     run_episodes(
@@ -90,6 +93,7 @@ def run_sweep(
         out_dir=out_dir,
         progress=progress,
         planner=planner,
+        starts=starts,
     )
     wanted = {round(float(v), 9) for v in values}
     recs = [r for r in read_records(out_dir / "episodes.jsonl") if r.get("sweep_value") in wanted]

@@ -5,9 +5,9 @@ halting threshold, the Mahalanobis threshold and the curvature thresholds (ridge
         [--params coeff_spring,halt_distance,mahalanobis_threshold,min_k_max,plane_eps]
 
 ``--episodes`` is per value: 5 parameters × 5 values × 40 seeds = 1,000 episodes. Every seed
-runs once per value (the same crumpled starts for every value: paired comparisons). Within a
-parameter, each seed's start is simulated once and restored bit-exactly for its other values
-(a crumpled start is about half of an episode's physics). Worlds with different values share
+runs once per value (the same crumpled starts for every value: paired comparisons). Each seed's
+start is simulated once for the whole sweep and restored bit-exactly for its other values and
+parameters (a crumpled start is about half of an episode's physics). Worlds with different values share
 a batch and one compiled perception call (``perceive_batch`` with one
 parameter row per world). Writes DIR/episodes.jsonl as episodes finish (resumes),
 DIR/sweep_<param>.json, DIR/sweep.png and prints the table per parameter with the best value.
@@ -20,7 +20,7 @@ import sys
 
 from _common import fmt, parser, print_table
 
-from envs.episode import EpisodeConfig
+from envs.episode import EpisodeConfig, StartCache
 from envs.sweep import plot_sweep, run_sweep
 
 # values per parameter (the paper's default first in each comment)
@@ -44,11 +44,20 @@ def main(argv=None) -> int:
     seeds = range(args.seed, args.seed + args.episodes)
     base = EpisodeConfig(sensor=args.sensor, resolution=args.resolution, max_iterations=args.max_iterations)
     tables = []
+    starts = StartCache()  # each seed's start, simulated once for every parameter
     for name in args.params.split(","):
         if name not in GRID:
             raise SystemExit(f"error: no value grid for {name!r}; known: {', '.join(GRID)}")
         t = run_sweep(
-            base, name, GRID[name], seeds, args.out, batch=args.batch, threads=args.threads, planner=planner
+            base,
+            name,
+            GRID[name],
+            seeds,
+            args.out,
+            batch=args.batch,
+            threads=args.threads,
+            planner=planner,
+            starts=starts,
         )
         tables.append(t)
         rows = [

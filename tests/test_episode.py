@@ -8,7 +8,7 @@ import json
 import numpy as np
 import pytest
 
-from envs.episode import EpisodeConfig, read_records, run_episodes, summarize
+from envs.episode import EpisodeConfig, StartCache, read_records, run_episodes, summarize
 from envs.wrinkles import flat, single_wrinkle
 
 # a small towel and a short cap keep these fast; the loop is the same as the full-size one
@@ -183,3 +183,30 @@ def test_a_sweep_restores_each_seeds_start_exactly(planner, monkeypatch):
     key = lambda r: (r["sweep_value"], r["seed"])  # noqa: E731
     assert _strip(sorted(swept, key=key)) == _strip(sorted(alone, key=key))
     assert len(swept) == 4 and all(r["steps"] > 0 for r in swept)
+
+
+def test_a_shared_start_cache_carries_starts_across_parameters(planner, monkeypatch):
+    # a sweep of several parameters passes one StartCache: the second parameter's episodes
+    # restore the first's starts, and their records equal runs that make every start afresh
+    import envs.episode as episode
+
+    started = []
+    make = episode._start
+    monkeypatch.setattr(
+        episode, "_start", lambda c, sim, slots, seeds: (started.extend(seeds), make(c, sim, slots, seeds))
+    )
+    cache = StartCache()
+    first = EpisodeConfig(resolution=13, max_iterations=2, sweep="coeff_spring")
+    second = EpisodeConfig(resolution=13, max_iterations=2, sweep="halt_distance")
+    kw = dict(batch=2, threads=2, progress=False, planner=planner)
+    run_episodes(first, [5, 6], values=[2.2], starts=cache, **kw)
+    assert sorted(started) == [5, 6] and len(cache) == 2
+    cached = run_episodes(second, [5, 6], values=[0.005], starts=cache, **kw)
+    assert sorted(started) == [5, 6]  # nothing simulated again
+    fresh = run_episodes(second, [5, 6], values=[0.005], **kw)
+    assert sorted(started) == [5, 5, 6, 6]
+    key = lambda r: r["seed"]  # noqa: E731
+    assert _strip(sorted(cached, key=key)) == _strip(sorted(fresh, key=key))
+    # another start is another key: a flat start of the same seeds is simulated
+    run_episodes(EpisodeConfig(resolution=13, max_iterations=1, start="flat"), [5], starts=cache, **kw)
+    assert started[-1:] == [5] and len(cache) == 3
