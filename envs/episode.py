@@ -16,14 +16,13 @@ The B world slots are refilled as episodes end (once at least half are free), so
 episode does not keep the other slots idle. Records are written as JSON lines (and CSV rows) the
 moment an episode ends; a run started again with the same output path skips the seeds that are
 already there, so an interrupted run resumes with nothing lost or duplicated. Every random
-choice is a function of the episode's seed (its crumpling, its sensor noise), so the same seed
-gives the same record at any thread count (tested). Across batch compositions it is not
-guaranteed: the small case of the tests gives the same records at any batch size, order or
-slot, but on crumpled 25 × 25 towels 36 of 40 seeds ended differently (the same statistics)
-when batched with other episodes in other slots, and a seed run alone differed from both.
-Last-digit differences that depend on the batch (the planner's float32 IK solves the poses of
-the batch together; XLA's vectorised perception may round a slot differently) grow in the
-chaotic cloth dynamics; which of them matters was not traced.
+choice is a function of the episode's seed (its crumpling, its sensor noise), and each world
+moves on its own schedule (its pull takes its own time, and settles at its own rest), so the
+same seed gives the same record at any thread count, batch size, batch composition and slot
+(tested on small cases; on crumpled 25 × 25 towels a seed gave the same record alone, in a batch
+of 4 and refilling a slot of a batch of 2). Before 2026-12-15 a batch's pulls all took as long
+as its longest, so a record depended on its batch mates (36 of 40 seeds of a sweep differed
+from the same seeds in another run, with the same statistics).
 """
 
 from __future__ import annotations
@@ -262,8 +261,11 @@ def _schedule(poses, used, lift_time: float, speed: float) -> Schedule:
     """
     wp = poses[..., 2:6, :3, 3]  # grasping, pulling, put_on_table, free_garment: (n, 2, 4, 3)
     wp = np.where(used[:, :, None, None], wp, np.nan)
-    pull_len = np.nan_to_num(np.linalg.norm(wp[:, :, 1] - wp[:, :, 0], axis=-1)).max(initial=0.0)
-    durations = np.array([0.0, max(0.1, pull_len / speed), lift_time, 0.0])
+    pull_len = np.nan_to_num(np.linalg.norm(wp[:, :, 1] - wp[:, :, 0], axis=-1)).max(axis=1)  # (n,)
+    # per world: a world's pull does not wait for (or slow down to) another world's
+    durations = np.zeros((len(wp), 4))
+    durations[:, 1] = np.maximum(0.1, pull_len / speed)
+    durations[:, 2] = lift_time
     grasp_at = np.where(used, 0, -1)
     release_at = np.where(used, 2, -1)
     return Schedule(wp, durations, grasp_at, release_at)

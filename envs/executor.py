@@ -2,8 +2,10 @@
 
 A :class:`Schedule` gives, for every world and both grippers, a list of Cartesian waypoints
 (metres, world frame) with a duration per segment and the waypoint at which each gripper grasps
-and releases. Segments are shared by all worlds (they are stepped in lockstep); between
-waypoints the grippers follow a minimum-jerk profile, so moves start and stop smoothly. A gripper
+and releases. Each world keeps its own segment durations: the worlds go through the segments
+together, and a world whose segment is over waits, unstepped, for the others' (so a world's
+motion does not depend on the other worlds of its batch). Between waypoints the grippers follow
+a minimum-jerk profile, so moves start and stop smoothly. A gripper
 whose waypoints are NaN stays where it is. Grasping takes the garment vertex nearest to the
 gripper (within ``grasp_radius``; none near: the grasp fails and is reported). The mesh is
 coarser than a gripper's pinch (a 25 × 25 towel's vertices are 2 cm apart), so the vertex lies up
@@ -19,7 +21,6 @@ table, lower, release, settle.
 from __future__ import annotations
 
 import dataclasses
-import math
 
 import numpy as np
 
@@ -38,8 +39,8 @@ class Schedule:
 
     Attributes:
       waypoints: ``(n, 2, K, 3)`` gripper positions, m; NaN: that gripper does not move.
-      durations: ``(K,)`` seconds to reach each waypoint from the previous one (the first from
-        wherever the gripper is; 0 teleports it).
+      durations: ``(n, K)`` (or ``(K,)``, the same for every world) seconds to reach each
+        waypoint from the previous one (the first from wherever the gripper is; 0 teleports it).
       grasp_at: ``(n, 2)`` index of the waypoint after which the gripper grasps (−1: never).
       release_at: ``(n, 2)`` index of the waypoint after which it releases (−1: never).
     """
@@ -54,10 +55,12 @@ class Schedule:
         self.durations = np.asarray(self.durations, float)
         if self.waypoints.ndim != 4 or self.waypoints.shape[1] != 2 or self.waypoints.shape[3] != 3:
             raise ValueError(f"waypoints must be (n, 2, K, 3), got {self.waypoints.shape}")
-        if self.durations.shape != (self.waypoints.shape[2],):
+        n, _, k, _ = self.waypoints.shape
+        if self.durations.shape not in ((k,), (n, k)):
             raise ValueError(
-                f"durations must be (K,) = ({self.waypoints.shape[2]},), got {self.durations.shape}"
+                f"durations must be (K,) = ({k},) or (n, K) = ({n}, {k}), got {self.durations.shape}"
             )
+        self.durations = np.broadcast_to(self.durations, (n, k)).copy()
         if np.any(self.durations < 0):
             raise ValueError("durations must be >= 0 seconds")
         self.grasp_at = np.asarray(self.grasp_at, int).reshape(self.waypoints.shape[0], 2)
@@ -100,15 +103,18 @@ def execute(
     gvert = -np.ones((n, 2), int)
     steps = np.zeros(n, np.int64)
     start = sim.grippers(ids)
-    for k, dur in enumerate(schedule.durations):
+    nsteps = np.ceil(schedule.durations / dt).astype(np.int64)  # (n, K); 0: teleport
+    for k in range(wp.shape[2]):
         target = np.where(np.isnan(wp[:, :, k]), start, wp[:, :, k])
-        nstep = int(math.ceil(dur / dt)) if dur > 0 else 0
-        if nstep == 0:
-            sim.set_grippers(target, ids)
-        for i in range(nstep):
-            s = min_jerk((i + 1) / nstep)
-            sim.set_grippers(start + (target - start) * s, ids)
-            sim.step(1, ids)
+        nstep = nsteps[:, k]
+        jump = nstep == 0
+        if jump.any():
+            sim.set_grippers(target[jump], ids[jump])
+        for i in range(int(nstep.max(initial=0))):
+            on = nstep > i  # the worlds still in this segment; the others wait unstepped
+            s = min_jerk((i + 1) / nstep[on])[:, None, None]
+            sim.set_grippers(start[on] + (target[on] - start[on]) * s, ids[on])
+            sim.step(1, ids[on])
         steps += nstep
         start = target
         for g in range(2):
@@ -153,7 +159,8 @@ def pull_and_release(
       pulls: ``(n, 2, 3)`` pull vector per gripper (its xy is used), m.
       ids: worlds.
       lift: height above the grasp point during the pull, m.
-      speed: pull speed, m/s (the pull takes ``|pull| / speed``, at least 0.1 s).
+      speed: pull speed, m/s (a world's pull takes its longer gripper's ``|pull| / speed``, at
+        least 0.1 s).
       lift_time: seconds to lift and to lower.
       grasp_radius, settle_steps, settle_speed: see :func:`execute` and ``sim.settle``.
     """
@@ -164,8 +171,16 @@ def pull_and_release(
     moved = up + pulls
     down = moved - np.array([0, 0, lift])
     wp = np.stack([grasp_points, up, moved, down], 2)  # (n, 2, 4, 3)
-    dist = np.nan_to_num(np.linalg.norm(pulls[..., :2], axis=-1), nan=0.0).max()
-    durations = np.array([0.0, lift_time, max(0.1, dist / speed), lift_time])
+    dist = np.nan_to_num(np.linalg.norm(pulls[..., :2], axis=-1), nan=0.0).max(axis=1)  # (n,)
+    durations = np.stack(
+        [
+            np.zeros_like(dist),
+            np.full_like(dist, lift_time),
+            np.maximum(0.1, dist / speed),
+            np.full_like(dist, lift_time),
+        ],
+        1,
+    )
     idle = np.isnan(grasp_points[..., 0])
     grasp_at = np.where(idle, -1, 0)
     release_at = np.where(idle, -1, 3)

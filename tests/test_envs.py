@@ -146,6 +146,26 @@ def test_native_is_bit_identical_with_1_and_2_threads(towel):
     np.testing.assert_array_equal(out[0], out[1])
 
 
+def test_a_worlds_pull_does_not_depend_on_the_other_worlds_of_its_batch(towel):
+    # each world pulls at its own speed: a 4 cm pull beside a 20 cm one (which takes 5x longer)
+    # ends in the state the 4 cm pull reaches alone, bit for bit
+    def pulled(lengths):
+        n = len(lengths)
+        sim = make_simulator(towel, n, nthread=2)
+        flat(sim)
+        grasp = np.full((n, 2, 3), np.nan)
+        grasp[:, 0] = sim.vertices()[:, 0]
+        pulls = np.zeros((n, 2, 3))
+        pulls[:, 0, 0] = -np.asarray(lengths)
+        res = pull_and_release(sim, grasp, pulls, settle_steps=40)
+        return sim.get_state([0])[0], res["steps"]
+
+    alone, steps_alone = pulled([0.04])
+    batched, steps = pulled([0.04, 0.20])
+    np.testing.assert_array_equal(batched, alone)
+    assert steps[0] == steps_alone[0] < steps[1]
+
+
 def test_state_save_restore_and_replay_are_exact(towel):
     sim = make_simulator(towel, 2, nthread=2)
     single_wrinkle(sim, -0.4, 0.02, 0.06, settle_steps=20)
