@@ -38,16 +38,21 @@ def test_same_seed_same_records_with_1_and_2_threads(planner):
 
 
 def wrinkle_odd_seeds(sim, seeds, ids):
-    """Flat towels for even seeds, a wrinkle for odd ones: episodes of different lengths."""
+    """Flat towels for even seeds, a wrinkle for odd ones (its size and so its pull distance
+    differ with the seed): episodes of different lengths and pulls of different durations."""
     flat(sim, ids)
-    odd = np.asarray(ids)[np.asarray(seeds) % 2 == 1]
-    if len(odd):
-        single_wrinkle(sim, 0.3, 0.03, 0.08, ids=odd)
+    seeds = np.asarray(seeds)
+    odd = seeds % 2 == 1
+    if odd.any():
+        size = 1.0 + 0.25 * (seeds[odd] % 4 == 1)  # seeds 1, 5, 9, ...: a larger wrinkle
+        single_wrinkle(sim, 0.3, 0.024 * size, 0.064 * size, ids=np.asarray(ids)[odd])
 
 
 def test_records_do_not_depend_on_batch_size_order_or_slot(planner):
-    # with 2 slots for 3 episodes the third runs in whichever slot frees first
-    cfg = dataclasses.replace(CFG, start=wrinkle_odd_seeds, max_iterations=3)
+    # with 2 slots for 3 episodes the third runs in whichever slot frees first; with 3, the two
+    # wrinkles (of different sizes) are pulled together, and at 0.1 m/s their pulls take
+    # different times (3-4 cm: above the 0.1 s minimum)
+    cfg = dataclasses.replace(CFG, start=wrinkle_odd_seeds, max_iterations=3, pull_speed=0.1)
 
     def run(seeds, batch, threads):
         recs = run_episodes(cfg, seeds, batch=batch, threads=threads, progress=False, planner=planner)
@@ -56,8 +61,10 @@ def test_records_do_not_depend_on_batch_size_order_or_slot(planner):
     a = run([3, 4, 5], 2, 2)
     b = run([5, 4, 3], 2, 2)
     c = run([3, 4, 5], 3, 1)
+    alone = run([3], 1, 1)
     assert sorted(a) == [3, 4, 5]
     assert a == b == c
+    assert alone[3] == a[3]
     assert a[4]["rni"] < min(a[3]["rni"], a[5]["rni"])  # the flat towel's slot is refilled first
 
 
