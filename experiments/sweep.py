@@ -4,7 +4,10 @@ halting threshold, the Mahalanobis threshold and the curvature thresholds (ridge
     python experiments/sweep.py [--episodes 40] [--seed 0] [--threads N] [--out DIR]
         [--params coeff_spring,halt_distance,mahalanobis_threshold,min_k_max,plane_eps]
 
-``--episodes`` is per value: 5 parameters × 5 values × 40 seeds = 1,000 episodes. Every seed
+``--episodes`` is per value: 5 parameters × 5 values × 40 seeds = 1,000 episodes. The
+Mahalanobis threshold (paper §V-A) filters grasp candidates for picking a garment up; the
+flattening heuristic grasps at contour points instead, so its records do not change with it
+(the same records at every value: a check that nothing else reads it). Every seed
 runs once per value (the same crumpled starts for every value: paired comparisons). Each seed's
 start is simulated once for the whole sweep and restored bit-exactly for its other values and
 parameters (a crumpled start is about half of an episode's physics). Worlds with different values share
@@ -27,7 +30,9 @@ from envs.sweep import plot_sweep, run_sweep
 GRID = {
     "coeff_spring": [1.1, 1.65, 2.2, 2.75, 3.3],  # paper 1.10; the sim's default 2.2 (envs.registry)
     "halt_distance": [0.003, 0.005, 0.0075, 0.01, 0.015],  # m; paper 0.5 cm
-    "mahalanobis_threshold": [0.25, 0.5, 1.0, 2.0, 4.0],  # paper 0.5
+    # paper 0.5; it selects grasp candidates (the grasping strategy, grasping.py), which the
+    # flattening heuristic does not use: its rows measure that flattening ignores it
+    "mahalanobis_threshold": [0.25, 0.5, 1.0, 2.0, 4.0],
     "min_k_max": [0.5, 1.0, 2.0, 4.0, 8.0],  # 1/m; ridge threshold on k_max (ours 1.0)
     "plane_eps": [0.25, 0.5, 1.0, 2.0, 4.0],  # 1/m; curvedness below which a pixel is plane (ours 0.5)
 }
