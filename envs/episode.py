@@ -493,12 +493,13 @@ def _run_stream(config, jobs, sim, sensor, grid, planner, params, emit, cache=No
             t0 = time.perf_counter()
             sim.reset(take)  # clears the slot's failure flag and step count
             seeds_new = [s for s, _ in new]
-            kept = np.array([cache.get(config, s) is not None for s in seeds_new], bool)
+            cached = [cache.get(config, s) for s in seeds_new]
+            kept = np.array([c is not None for c in cached], bool)
             fresh = take[~kept]
             if len(fresh):
                 _start(config, sim, fresh, [s for s, k in zip(seeds_new, kept) if not k])
             if kept.any():
-                states, steps = zip(*(cache.get(config, s) for s, k in zip(seeds_new, kept) if k))
+                states, steps = zip(*(c for c in cached if c is not None))
                 sim.set_state(np.stack(states), take[kept])
                 sim.set_steps(steps, take[kept])
             c0 = coverage(grid, sim.vertices(take))
