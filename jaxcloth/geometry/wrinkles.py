@@ -14,7 +14,8 @@ All on a padded list of ``N`` ridge points (static), with static maxima for segm
    ``v`` across it, metres), by weighted least squares; its RMSE is reported in pixels.
 4. **Hough splitting** (paper Algorithm 1): a wrinkle whose fit RMSE exceeds ``split_rmse`` is
    transformed to Hough space; the two largest peaks at least ``hough_min_angle`` apart give two
-   lines and each point joins the nearer line. Repeated ``split_depth`` times (a split needs a
+   lines and each point joins the nearer line; the second peak must hold more points than a
+   line across a wrinkle can (ours; see ``_hough_split``). Repeated ``split_depth`` times (a split needs a
    free wrinkle slot); then parts that continue each other straight are linked again, which
    reunites the two halves of each wrinkle at a crossing where two crests had bent into each
    other. Ridge points carry sub-pixel positions, so a straight wrinkle's RMSE is far below a
@@ -272,7 +273,13 @@ def _hough_split(xy, label, k, spacing_px, n_angles, min_angle, rho_bin, n_rho=1
 
     Each point votes once per angle into its own wrinkle's ``(angle, rho)`` accumulator (rho
     measured from the wrinkle's centroid, pixels); the two largest peaks at least ``min_angle``
-    degrees apart give two lines, and each point joins the nearer one.
+    degrees apart give two lines, and each point joins the nearer one. A line that crosses a
+    wrinkle at ``min_angle`` or more collects the points of at most ``rho_bin / sin(min_angle)``
+    pixels of it (≈ 9 px at 20°, whatever the wrinkle's length), so the second peak must hold
+    more than twice that many points: it is then a second direction the points run along
+    (paper: "the two main directions of the joined wrinkles"), not a line across one long,
+    slightly wavy wrinkle (a 45 cm crest faceted by a 2 cm mesh fits with an RMSE just above
+    ``split_rmse`` and has a 12-point peak across it, against 203 along it).
 
     Args:
       xy: ``(N, 2)`` points, metres; label: ``(N,)`` slot in [0, k) or −1.
@@ -295,6 +302,8 @@ def _hough_split(xy, label, k, spacing_px, n_angles, min_angle, rho_bin, n_rho=1
         num_segments=k * n_angles * n_rho,
     ).reshape(k, n_angles, n_rho)
 
+    min_votes = 2.0 * rho_bin / jnp.sin(jnp.radians(jnp.maximum(min_angle, 1.0)))
+
     def peaks(a):
         best = jnp.argmax(a)
         a1, r1 = best // n_rho, best % n_rho
@@ -302,7 +311,7 @@ def _hough_split(xy, label, k, spacing_px, n_angles, min_angle, rho_bin, n_rho=1
         da = jnp.minimum(da, n_angles - da) * (180.0 / n_angles)
         a2m = jnp.where((da >= min_angle)[:, None], a, -1.0)
         second = jnp.argmax(a2m)
-        return a1, r1, second // n_rho, second % n_rho, a2m.reshape(-1)[second] > 0
+        return a1, r1, second // n_rho, second % n_rho, a2m.reshape(-1)[second] > min_votes
 
     a1, r1, a2, r2, ok = jax.vmap(peaks)(acc)
 
