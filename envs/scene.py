@@ -17,6 +17,16 @@ keep the model small, so inactive grasps cost nothing.
 bending (``yield``) so wrinkles stay, air drag as damping 4 s⁻¹ × vertex mass on each vertex's
 slide joints, no elasticity damping (it destabilises Euler), self-collision optional
 (``selfcollide="auto"`` for crumpled starts).
+
+**Table contact** (``table_contact``). By default (``"vertex"``) each cloth vertex carries a sphere
+of the flex radius that touches the table, and the flex's own collision is kept for cloth–cloth
+contact only (``contype``/``conaffinity`` bit 2, which the table does not carry). MuJoCo's
+element contact (``"element"``) collides every triangle with the table box and makes 2–4 contacts
+per triangle: 3,456 on a flat 25 × 25 towel against 625, and 1,740 against 357 on a crumpled one,
+so the constraint solver does ~4× the rows. Measured on one core (MuJoCo 4.0.1): 4.5 → 1.2 ms per
+step flat, 11.0 → 3.1 ms crumpled. Both rest the cloth at the same height (table top + flex
+radius) with the same friction; they differ only where the table's edge passes between two
+vertices (2 cm apart on a 25 × 25 towel), which the vertex spheres let through.
 """
 
 from __future__ import annotations
@@ -42,6 +52,9 @@ class SceneConfig:
       garment: registered garment name (``envs.garments.GARMENTS``).
       resolution: the garment has about ``resolution²`` vertices (25: a 25 × 25 towel).
       selfcollide: cloth–cloth contact ("none" or "auto"; DESIGN §3: "auto" for crumpled starts).
+      table_contact: how the cloth touches the table: "vertex" (a sphere of the flex radius at
+        each vertex, the default) or "element" (MuJoCo's flex-element contact, ~3.5× the cost
+        per step; see the module docstring).
       plasticity: plastic bending on (keeps wrinkles); off for MJX parity tests.
       timestep, iterations: solver settings (DESIGN §3: 5 ms, 50 CG iterations).
       air_drag: vertex damping per unit mass, 1/s (DESIGN §3: 4).
@@ -60,6 +73,7 @@ class SceneConfig:
     garment: str = "towel"
     resolution: int = 25
     selfcollide: str = "none"
+    table_contact: str = "vertex"
     plasticity: bool = True
     timestep: float = 0.005
     iterations: int = 50
@@ -220,6 +234,11 @@ def build_scene(config: SceneConfig | None = None) -> Scene:
     flat = flat + np.array([config.garment_pos[0], config.garment_pos[1], rest_z + 0.0005])
     if config.selfcollide not in ("none", "auto"):
         raise ValueError(f"selfcollide must be 'none' or 'auto', got {config.selfcollide!r}")
+    if config.table_contact not in ("vertex", "element"):
+        raise ValueError(f"table_contact must be 'vertex' or 'element', got {config.table_contact!r}")
+    vertex_contact = config.table_contact == "vertex"
+    # vertex contact: the flex collides only with itself (bit 2, which no other geom carries)
+    flex_bits = 'contype="2" conaffinity="2"' if vertex_contact else ""
     yield_attr = f'yield="0 {gspec.yield_strain}"' if config.plasticity else ""
     point = " ".join(f"{v:.6f}" for v in flat.ravel())
     element = " ".join(str(i) for i in mesh.triangles.ravel())
@@ -249,7 +268,7 @@ def build_scene(config: SceneConfig | None = None) -> Scene:
       <elasticity young="{gspec.young}" poisson="0.2" thickness="{gspec.thickness}" elastic2d="bend"
                   damping="0" {yield_attr}/>
       <contact condim="3" friction="{gspec.friction} 0.005 0.0001" selfcollide="{config.selfcollide}"
-               solref="0.01 1"/>
+               solref="0.01 1" {flex_bits}/>
     </flexcomp>
   </worldbody>
   <equality>
@@ -273,6 +292,20 @@ def build_scene(config: SceneConfig | None = None) -> Scene:
             data=texture.ravel().tolist(),
         )
     add_cell(spec, cell, movable=False, collide=False)
+    if vertex_contact:
+        # contype 1 meets the table (conaffinity 1); conaffinity 0: never each other or the flex
+        for i in range(len(mesh.vertices)):
+            spec.body(f"cloth_{i}").add_geom(
+                type=mujoco.mjtGeom.mjGEOM_SPHERE,
+                size=[FLEX_RADIUS, 0, 0],
+                contype=1,
+                conaffinity=0,
+                condim=3,
+                friction=[gspec.friction, 0.005, 0.0001],
+                solref=[0.01, 1],
+                mass=0.0,
+                group=3,
+            )
     spec.geom("table").material = "tabletop"
     # cameras: the Xtion-like one straight above the table centre, the stereo head's two
     cx, cy = config.garment_pos
