@@ -132,6 +132,48 @@ def test_a_pull_moves_the_cloth_by_its_distance_when_the_vertex_is_off_the_grasp
     assert abs(moved[1]) < 0.002
 
 
+@pytest.mark.parametrize("contact", ["vertex", "element"])
+def test_table_contact_rests_slides_and_keeps_cloth_cloth_contact(contact):
+    """Vertex spheres and flex elements rest the cloth at the table top + flex radius, slide it
+    by a pull's distance, and leave cloth-cloth contact on: a half folded over from 2 cm lies
+    on the other half (two flex radii above it), not through it."""
+    from envs.scene import FLEX_RADIUS
+
+    scene = make_scene("towel_crumpled", resolution=13, table_contact=contact)
+    sim = make_simulator(scene, 1, nthread=1)
+    flat(sim)
+    v0 = sim.vertices()
+    np.testing.assert_allclose(v0[0, :, 2], scene.rest_z, atol=5e-4)
+    edge = int(np.argmin(v0[0, :, 0] + 10 * np.abs(v0[0, :, 1] - v0[0, :, 1].mean())))
+    grasp = np.full((1, 2, 3), np.nan)
+    grasp[:, 0] = v0[:, edge]
+    pulls = np.zeros((1, 2, 3))
+    pulls[:, 0, 0] = -0.08
+    pull_and_release(sim, grasp, pulls, settle_steps=100)
+    moved = sim.vertices()[0] - v0[0]
+    assert moved[edge, 0] == pytest.approx(-0.08, abs=0.01)
+    assert np.mean(moved[:, 0]) < -0.02  # the cloth slides with it, against friction
+    # fold the right half over the left one, 2 cm up, and let it fall
+    sim.reset()
+    v = sim.vertices()
+    x = v[0, :, 0]
+    mid = np.median(x)
+    upper = x > mid + 1e-6
+    v[0, upper, 0] = 2 * mid - x[upper]
+    v[0, upper, 2] += 0.02
+    sim.set_vertices(v)
+    sim.step(300)
+    assert not sim.failed.any()
+    z = sim.vertices()[0, :, 2] - scene.rest_z
+    assert np.median(z[upper]) > 1.5 * FLEX_RADIUS, np.median(z[upper])
+    assert np.all(np.abs(z[~upper]) < 0.002)
+
+
+def test_table_contact_names_bad_values():
+    with pytest.raises(ValueError, match="table_contact"):
+        make_scene("towel", table_contact="mesh")
+
+
 def test_native_is_bit_identical_with_1_and_2_threads(towel):
     out = []
     for threads in (1, 2):
