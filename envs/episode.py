@@ -62,6 +62,7 @@ RECORD_FIELDS = (
     "sensor",
     "arms",
     "start",
+    "table_contact",
     "rni",
     "halt_reason",
     "iterations",
@@ -107,6 +108,9 @@ class EpisodeConfig:
       alternatives: where no arm can act on the largest wrinkle (from either side), try up to this
         many next-largest ones in the same iteration; if none is planable the episode ends
         ``failed`` (its state would never change again).
+      table_contact: how the cloth touches the table (:class:`envs.scene.SceneConfig`:
+        ``"vertex"`` spheres, the default, or MuJoCo's flex ``"element"`` contact); records
+        carry it, so a resumed run never mixes the two.
       sweep: name of a :class:`~jaxcloth.geometry.PerceptionParams` array leaf swept by
         :func:`run_episodes`'s ``values`` (worlds with different values share one batch and one
         compiled perception call).
@@ -127,6 +131,7 @@ class EpisodeConfig:
     planner_error: str = "offset"
     crop: float | None = 0.8
     alternatives: int = 2
+    table_contact: str = "vertex"
     sweep: str | None = None
 
     def __post_init__(self):
@@ -150,13 +155,15 @@ class EpisodeConfig:
                     f"cannot sweep {self.sweep!r}: not an array leaf of PerceptionParams "
                     f"({', '.join(PerceptionParams.sweep_names())})"
                 )
+        if self.table_contact not in ("vertex", "element"):
+            raise ValueError(f"table_contact must be 'vertex' or 'element', got {self.table_contact!r}")
         if self.max_iterations < 1:
             raise ValueError(f"max_iterations must be >= 1, got {self.max_iterations}")
 
     def start_key(self) -> tuple:
         """What a start state depends on: the garment, its resolution and the start (with its
         wrinkle draws); with the seed, the key of :class:`StartCache`."""
-        k = (self.garment, self.resolution, self.start)
+        k = (self.garment, self.resolution, self.start, self.table_contact)
         if self.start == "single_wrinkle":
             k += (tuple(round(float(x), 9) for x in self.wrinkle), self.wrinkle_jitter)
         return k
@@ -166,7 +173,13 @@ class EpisodeConfig:
         return self.start if isinstance(self.start, str) else getattr(self.start, "__name__", "custom")
 
     def key(self) -> dict:
-        k = {"garment": self.garment, "sensor": self.sensor, "arms": self.arms, "start": self.start_name}
+        k = {
+            "garment": self.garment,
+            "sensor": self.sensor,
+            "arms": self.arms,
+            "start": self.start_name,
+            "table_contact": self.table_contact,
+        }
         if self.start == "single_wrinkle":
             k["wrinkle"] = [round(float(x), 6) for x in self.wrinkle]
         if self.perception:  # overridden perception parameters: a run with others is another run
@@ -357,7 +370,11 @@ def setup(config: EpisodeConfig, nworld: int, threads: int | None = None):
     from jaxcloth.geometry import default_grid_spacing
 
     scene_name = f"{config.garment}_crumpled" if config.start == "crumpled" else config.garment
-    scene = build_scene(dataclasses.replace(default_config(scene_name), resolution=config.resolution))
+    scene = build_scene(
+        dataclasses.replace(
+            default_config(scene_name), resolution=config.resolution, table_contact=config.table_contact
+        )
+    )
     sim = make_simulator(scene, nworld, nthread=threads)
     sensor = _sensor(scene, config.sensor)
     grid = CoverageGrid(scene)
@@ -611,6 +628,7 @@ def _record(config, ep: _Episode, sim, grid, w) -> dict:
         "sensor": config.sensor,
         "arms": config.arms,
         "start": config.start_name,
+        "table_contact": config.table_contact,
         **({"wrinkle": key["wrinkle"]} if config.start == "single_wrinkle" else {}),
         **({"perception": key["perception"]} if config.perception else {}),
         "rni": ep.it,

@@ -130,6 +130,7 @@ def _episode_config(args, **extra):
         start=args.start,
         max_iterations=args.max_iterations,
         resolution=args.resolution,
+        table_contact=args.table_contact,
         **extra,
     )
 
@@ -186,6 +187,12 @@ def _episode_args(p, episodes: int):
     p.add_argument("--seed", type=int, default=0, help="first episode seed (seeds S, S+1, ...)")
     p.add_argument("--max-iterations", type=int, default=30, help="iteration cap")
     p.add_argument("--resolution", type=int, default=25, help="garment vertices per side")
+    p.add_argument(
+        "--table-contact",
+        default="vertex",
+        choices=("vertex", "element"),
+        help="cloth-table contact: vertex spheres (default) or MuJoCo's flex elements (3.5x slower)",
+    )
     p.add_argument("--batch", type=int, default=16, help="worlds simulated together")
     p.add_argument("--threads", type=int, default=None, help="MuJoCo threads (default: all CPUs)")
 

@@ -83,6 +83,11 @@ def test_an_interrupted_run_resumes_without_loss_or_duplicates(tmp_path, planner
     assert len((out / "episodes.csv").read_text().splitlines()) == 1 + 2
     # the same seeds again: nothing to do
     assert run_episodes(CFG, [0, 1], out_dir=out, progress=False, planner=planner) == []
+    # another table contact is another physics: its run does not take these records as its own
+    other = dataclasses.replace(CFG, table_contact="element")
+    again = run_episodes(other, [0], batch=2, threads=2, out_dir=out, progress=False, planner=planner)
+    assert [r["table_contact"] for r in again] == ["element"]
+    assert {r["table_contact"] for r in first + second} == {"vertex"}
     # the resumed record equals a fresh run of that seed
     fresh = run_episodes(CFG, [1], batch=2, threads=2, progress=False, planner=planner)
     assert _strip(fresh) == _strip([r for r in recs if r["seed"] == 1])
@@ -118,6 +123,8 @@ def test_bad_configs_are_refused_before_any_work():
         EpisodeConfig(arms="three")
     with pytest.raises(ValueError, match="max_iterations"):
         EpisodeConfig(max_iterations=0)
+    with pytest.raises(ValueError, match="table_contact"):
+        EpisodeConfig(table_contact="mesh")
 
 
 def test_cli_refuses_bad_episode_arguments_with_exit_2(tmp_path, capsys):
