@@ -42,7 +42,7 @@ import numpy as np
 from envs.executor import Schedule, execute
 from envs.metrics import CoverageGrid, coverage, iou_with_flat, max_wrinkle_height, normalized_improvement
 from envs.registry import default_config, perception_params
-from envs.scene import build_scene
+from envs.scene import TABLE_CONTACTS, build_scene
 from envs.sensors import IDEAL, DepthSensor, XtionConfig
 from envs.wrinkles import flat, highly_wrinkled, single_wrinkle
 
@@ -155,8 +155,8 @@ class EpisodeConfig:
                     f"cannot sweep {self.sweep!r}: not an array leaf of PerceptionParams "
                     f"({', '.join(PerceptionParams.sweep_names())})"
                 )
-        if self.table_contact not in ("vertex", "element"):
-            raise ValueError(f"table_contact must be 'vertex' or 'element', got {self.table_contact!r}")
+        if self.table_contact not in TABLE_CONTACTS:
+            raise ValueError(f"table_contact must be one of {TABLE_CONTACTS}, got {self.table_contact!r}")
         if self.max_iterations < 1:
             raise ValueError(f"max_iterations must be >= 1, got {self.max_iterations}")
 

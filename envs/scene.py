@@ -40,7 +40,17 @@ import numpy as np
 from envs.garments import GarmentMesh, GarmentSpec, garment, garment_mesh
 from jaxcloth.policy.cell import CELL, CellSpec, add_cell, rpy_matrix, turntable_transform
 
-__all__ = ["SceneConfig", "Scene", "build_scene", "xtion_intrinsics", "stereo_camera_poses"]
+__all__ = [
+    "SceneConfig",
+    "Scene",
+    "TABLE_CONTACTS",
+    "build_scene",
+    "xtion_intrinsics",
+    "stereo_camera_poses",
+]
+
+#: the ways the cloth can touch the table (``SceneConfig.table_contact``)
+TABLE_CONTACTS = ("vertex", "element")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -127,6 +137,9 @@ class Scene:
 
 
 FLEX_RADIUS = 0.004
+#: torsional and rolling friction, and solref, of the cloth's contacts (flex and vertex spheres)
+_SPIN_ROLL_FRICTION = (0.005, 0.0001)
+_CONTACT_SOLREF = (0.01, 1.0)
 
 
 def _table_texture(seed: int, size: int = 256) -> np.ndarray:
@@ -234,11 +247,13 @@ def build_scene(config: SceneConfig | None = None) -> Scene:
     flat = flat + np.array([config.garment_pos[0], config.garment_pos[1], rest_z + 0.0005])
     if config.selfcollide not in ("none", "auto"):
         raise ValueError(f"selfcollide must be 'none' or 'auto', got {config.selfcollide!r}")
-    if config.table_contact not in ("vertex", "element"):
-        raise ValueError(f"table_contact must be 'vertex' or 'element', got {config.table_contact!r}")
+    if config.table_contact not in TABLE_CONTACTS:
+        raise ValueError(f"table_contact must be one of {TABLE_CONTACTS}, got {config.table_contact!r}")
     vertex_contact = config.table_contact == "vertex"
     # vertex contact: the flex collides only with itself (bit 2, which no other geom carries)
     flex_bits = 'contype="2" conaffinity="2"' if vertex_contact else ""
+    spin_roll = " ".join(str(v) for v in _SPIN_ROLL_FRICTION)
+    solref = " ".join(str(v) for v in _CONTACT_SOLREF)
     yield_attr = f'yield="0 {gspec.yield_strain}"' if config.plasticity else ""
     point = " ".join(f"{v:.6f}" for v in flat.ravel())
     element = " ".join(str(i) for i in mesh.triangles.ravel())
@@ -267,8 +282,8 @@ def build_scene(config: SceneConfig | None = None) -> Scene:
       <edge equality="true" solref="0.01 1" solimp="0.95 0.99 0.001 0.5 2"/>
       <elasticity young="{gspec.young}" poisson="0.2" thickness="{gspec.thickness}" elastic2d="bend"
                   damping="0" {yield_attr}/>
-      <contact condim="3" friction="{gspec.friction} 0.005 0.0001" selfcollide="{config.selfcollide}"
-               solref="0.01 1" {flex_bits}/>
+      <contact condim="3" friction="{gspec.friction} {spin_roll}" selfcollide="{config.selfcollide}"
+               solref="{solref}" {flex_bits}/>
     </flexcomp>
   </worldbody>
   <equality>
@@ -301,8 +316,8 @@ def build_scene(config: SceneConfig | None = None) -> Scene:
                 contype=1,
                 conaffinity=0,
                 condim=3,
-                friction=[gspec.friction, 0.005, 0.0001],
-                solref=[0.01, 1],
+                friction=[gspec.friction, *_SPIN_ROLL_FRICTION],
+                solref=list(_CONTACT_SOLREF),
                 mass=0.0,
                 group=3,
             )

@@ -15,8 +15,8 @@ All on a padded list of ``N`` ridge points (static), with static maxima for segm
 4. **Hough splitting** (paper Algorithm 1): a wrinkle whose fit RMSE exceeds ``split_rmse`` is
    transformed to Hough space; the two largest peaks at least ``hough_min_angle`` apart give two
    lines and each point joins the nearer line; the second peak must hold more points than a
-   line across a wrinkle can (ours; see ``_hough_split``). Repeated ``split_depth`` times (a split needs a
-   free wrinkle slot); then parts that continue each other straight are linked again, which
+   line across a wrinkle can (ours; see ``_hough_split``). Repeated ``split_depth`` times (a
+   split needs a free wrinkle slot); then parts that continue each other straight are linked again, which
    reunites the two halves of each wrinkle at a crossing where two crests had bent into each
    other. Ridge points carry sub-pixel positions, so a straight wrinkle's RMSE is far below a
    pixel and the metric threshold separates one wrinkle from two joined ones.
