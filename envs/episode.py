@@ -545,15 +545,18 @@ def _run_stream(config, jobs, sim, sensor, grid, planner, params, emit, cache=No
         frames = sensor.frames(
             sim, run, keys=np.array([e.seed for e in eps]), frame_index=np.array([e.it for e in eps])
         )
-        # one fixed batch of nw frames (the idle slots repeat a running world's frame)
+        # one fixed batch of nw frames (one compile); the idle slots repeat a running world's
+        # frame and are masked out, so they cost nothing
         row = np.zeros(nw, int)
         row[run] = np.arange(len(run))
         frames = jax.tree.map(lambda x, r=row: x[r], frames)
+        active = np.zeros(nw, bool)
+        active[run] = True
         p = params
         if config.sweep:
             vals = [slot_ep[w].value if slot_ep[w] is not None else eps[0].value for w in range(nw)]
             p = type(params).sweep(params, **{config.sweep: vals})
-        feats = perceive_batch(frames, p, per_frame=bool(config.sweep))
+        feats = perceive_batch(frames, p, per_frame=bool(config.sweep), active=active)
         halt = np.asarray(feats.halt)
         ended = []
         for w in run:

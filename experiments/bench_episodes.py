@@ -43,6 +43,7 @@ class StepRecorder:
         self.calls = 0
         self.world_steps = 0
         self.step_s = 0.0
+        self.step_cpu_s = 0.0
         self.samples: list[tuple[np.ndarray, int]] = []  # (states (k, S), nstep)
 
     def wrap(self, step):
@@ -54,21 +55,22 @@ class StepRecorder:
                     self.samples.append((sim.get_state(live), int(nstep)))
                 self.calls += 1
                 self.world_steps += live.size * nstep
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.process_time()
             step(sim, nstep, ids)
             self.step_s += time.perf_counter() - t0
+            self.step_cpu_s += time.process_time() - c0
 
         return recorded
 
 
-def replay_rate(sim, samples, batch: int) -> tuple[float, int]:
-    """Raw world-steps/s of the sampled states: rows with the same step count are stepped
-    together, ``batch`` worlds per ``mujoco.batch`` call (a short last group is padded with
-    repeats, whose steps are counted)."""
+def replay_rate(sim, samples, batch: int) -> tuple[float, int, float]:
+    """Raw world-steps/s, world-steps replayed and cores busy (process CPU s per wall s) of the
+    sampled states: rows with the same step count are stepped together, ``batch`` worlds per
+    ``mujoco.batch`` call (a short last group is padded with repeats, whose steps are counted)."""
     by_n: dict[int, list[np.ndarray]] = {}
     for states, n in samples:
         by_n.setdefault(n, []).extend(states)
-    total_t, total_ws = 0.0, 0
+    total_t, total_cpu, total_ws = 0.0, 0.0, 0
     for n, rows in sorted(by_n.items()):
         rows = np.asarray(rows)
         for s in range(0, len(rows), batch):
@@ -76,11 +78,12 @@ def replay_rate(sim, samples, batch: int) -> tuple[float, int]:
             if len(part) < batch:
                 part = part[np.arange(batch) % len(part)]
             sim.set_state(part)
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.process_time()
             sim.batch.step(None, nstep=n)
             total_t += time.perf_counter() - t0
+            total_cpu += time.process_time() - c0
             total_ws += batch * n
-    return total_ws / total_t, total_ws
+    return total_ws / total_t, total_ws, total_cpu / total_t
 
 
 def main(argv=None) -> int:
@@ -116,6 +119,7 @@ def main(argv=None) -> int:
     plain_step = envs.batch.NativeBatch.step
     envs.batch.NativeBatch.step = rec.wrap(plain_step)
     try:
+        cpu0 = time.process_time()
         t0 = time.perf_counter()
         recs = run_episodes(
             config,
@@ -126,13 +130,14 @@ def main(argv=None) -> int:
             planner=planner,
         )
         wall = time.perf_counter() - t0
+        cpu = time.process_time() - cpu0
     finally:
         envs.batch.NativeBatch.step = plain_step
     steps = int(sum(r["steps"] for r in recs))
     assert steps == rec.world_steps, (steps, rec.world_steps)
 
     sim, _, _, _ = setup(config, args.batch, args.threads)
-    raw_rate, replayed = replay_rate(sim, rec.samples, args.batch)
+    raw_rate, replayed, raw_busy = replay_rate(sim, rec.samples, args.batch)
     raw_s = steps / raw_rate
     row = {
         "benchmark": "episodes",
@@ -146,8 +151,12 @@ def main(argv=None) -> int:
         "rni_mean": float(np.mean([r["rni"] for r in recs])),
         "failed": int(sum(r["halt_reason"] == "failed" for r in recs)),
         "in_runner_step_s": rec.step_s,
+        "in_runner_step_busy_cores": rec.step_cpu_s / max(rec.step_s, 1e-9),
+        "cpu_s": cpu,
+        "busy_cores": cpu / wall,
         "raw_world_steps_per_s": raw_rate,
         "replayed_world_steps": replayed,
+        "raw_busy_cores": raw_busy,
         "raw_s": raw_s,
         "physics_bound_episodes_per_hour": len(recs) * 3600.0 / raw_s,
         "overhead": wall / raw_s - 1.0,
@@ -155,9 +164,10 @@ def main(argv=None) -> int:
     print(
         f"{row['episodes']} episodes in {wall:.0f} s -> {row['episodes_per_hour']:.0f} episodes/hour; "
         f"{row['steps_per_episode']:.0f} world-steps/episode (RNI {row['rni_mean']:.2f}); "
-        f"{rec.step_s:.0f} s inside MuJoCo's step calls\n"
+        f"{rec.step_s:.0f} s inside MuJoCo's step calls "
+        f"({rec.step_cpu_s / max(rec.step_s, 1e-9):.2f} cores busy); {cpu / wall:.2f} cores busy on average\n"
         f"raw mujoco.batch on {replayed} replayed world-steps of the run's own states: "
-        f"{raw_rate:.0f} world-steps/s -> {raw_s:.0f} s of physics "
+        f"{raw_rate:.0f} world-steps/s ({raw_busy:.2f} cores busy) -> {raw_s:.0f} s of physics "
         f"(physics bound {row['physics_bound_episodes_per_hour']:.0f} episodes/hour); "
         f"runner overhead {100 * row['overhead']:.0f} %"
     )

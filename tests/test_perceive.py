@@ -329,6 +329,17 @@ def test_vmap_over_frames_equals_a_loop():
         )
         np.testing.assert_array_equal(np.asarray(fb.wrinkles.valid[i]), np.asarray(fi.wrinkles.valid))
         assert bool(fb.halt[i]) == bool(fi.halt)
+    # a masked-out frame is skipped (all zeros); the others come out as without the mask
+    assert np.asarray(fb.wrinkles.valid).any(axis=1).all()
+    fm = perceive_batch(batch, SMALL, active=np.array([False, True]))
+    assert not np.asarray(fm.wrinkles.valid[0]).any() and not bool(fm.halt[0])
+    assert float(np.abs(np.asarray(fm.k_max[0])).max()) == 0.0
+    for a, b in zip(jax.tree.leaves(fm), jax.tree.leaves(fb)):
+        np.testing.assert_array_equal(np.asarray(a)[1], np.asarray(b)[1])
+    with pytest.raises(ValueError, match="active must have shape"):
+        perceive_batch(batch, SMALL, active=np.ones(3, bool))
+    with pytest.raises(ValueError, match="active must be bool"):
+        perceive_batch(batch, SMALL, active=np.ones(2, int))
 
 
 def test_per_frame_parameters_in_one_batch_equal_separate_calls():

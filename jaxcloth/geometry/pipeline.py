@@ -612,16 +612,31 @@ def perceive(frame: DepthFrame, params: PerceptionParams | None = None) -> Featu
 
 
 @functools.partial(jax.jit, static_argnames=("spacing", "per_frame"))
-def _perceive_map(frames: DepthFrame, params: PerceptionParams, spacing, per_frame: bool) -> Features:
+def _perceive_map(
+    frames: DepthFrame, params: PerceptionParams, spacing, per_frame: bool, active: jnp.ndarray
+) -> Features:
+    def one(frame, p):
+        return _perceive_heights(_height_map(frame, p, spacing), p)
+
+    def skipped(frame, p):
+        out = jax.eval_shape(one, frame, p)
+        return jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), out)
+
+    def body(a):
+        frame, p, on = a
+        return jax.lax.cond(on, one, skipped, frame, p)
+
     if per_frame:
-        return jax.lax.map(
-            lambda a: _perceive_heights(_height_map(a[0], a[1], spacing), a[1]), (frames, params)
-        )
-    return jax.lax.map(lambda fr: _perceive_heights(_height_map(fr, params, spacing), params), frames)
+        return jax.lax.map(body, (frames, params, active))
+    return jax.lax.map(lambda a: body((a[0], params, a[1])), (frames, active))
 
 
 def perceive_batch(
-    frames: DepthFrame, params: PerceptionParams | None = None, *, per_frame: bool = False
+    frames: DepthFrame,
+    params: PerceptionParams | None = None,
+    *,
+    per_frame: bool = False,
+    active=None,
 ) -> Features:
     """``perceive`` over a batch of frames with leading axis B (needs ``params.spacing``).
 
@@ -635,17 +650,32 @@ def perceive_batch(
       params: shared parameters, or with ``per_frame`` one value per frame in every array leaf
         (leading axis B, e.g. from :meth:`PerceptionParams.sweep`): frame ``i`` is perceived with
         parameter row ``i``, in the same compiled call.
+      active: optional ``(B,)`` bool: frames where it is False are not perceived (their
+        features are all zeros, ``halt`` False) and cost nothing. A fixed batch size with some
+        slots idle (an episode runner whose worlds finish at different times) then keeps one
+        compiled function without paying for the idle slots; the active frames' features are
+        the same as without the mask.
+
+    Returns:
+      :class:`Features` with leading axis B.
     """
     params = PerceptionParams() if params is None else params
     if params.spacing is None:
         raise ValueError("perceive_batch needs params.spacing (the grid spacing, metres)")
+    b = frames.depth.shape[0]
     if per_frame:
-        b = frames.depth.shape[0]
         for name, leaf in _array_leaves(params).items():
             if jnp.shape(leaf)[:1] != (b,):
                 raise ValueError(f"per_frame params: leaf {name!r} has shape {jnp.shape(leaf)}, needs ({b},)")
+    if active is None:
+        active = jnp.ones(b, bool)
+    else:
+        if jnp.shape(active) != (b,):
+            raise ValueError(f"active must have shape ({b},) (one flag per frame), got {jnp.shape(active)}")
+        if not jnp.issubdtype(jnp.result_type(active), jnp.bool_):
+            raise ValueError(f"active must be bool, got dtype {jnp.result_type(active)}")
     spacing = params.spacing if np.isscalar(params.spacing) else tuple(float(s) for s in params.spacing)
-    return _perceive_map(frames, params, spacing, per_frame)
+    return _perceive_map(frames, params, spacing, per_frame, jnp.asarray(active))
 
 
 def _array_leaves(params: PerceptionParams) -> dict:
