@@ -23,6 +23,16 @@ same seed gives the same record at any thread count, batch size, batch compositi
 of 4 and refilling a slot of a batch of 2). Before 2026-12-15 a batch's pulls all took as long
 as its longest, so a record depended on its batch mates (36 of 40 seeds of a sweep differed
 from the same seeds in another run, with the same statistics).
+
+**Worker processes** (``workers``). One process keeps the 2 cores of these machines busy only
+1.7 of the time on average: the IK (one torch thread), the rendering and the Python between
+the batched calls run on one core while the other waits. ``workers = 2`` runs two processes,
+each with its own batch, MuJoCo threads (``threads // workers``) and compiled perception, on
+disjoint seeds; their cores interleave. Measured on these machines (32 crumpled towel episodes,
+the same seeds): 124 s in one process (16 worlds, 2 threads), 108 s in two (8 worlds and one
+thread each), with the same CPU time (210 s). The records are the same (they do not depend on
+the batch or the slot); the parent process writes them as they arrive, so resuming works as
+before.
 """
 
 from __future__ import annotations
@@ -32,8 +42,11 @@ import csv
 import dataclasses
 import json
 import math
+import multiprocessing
 import os
+import queue
 import time
+import traceback
 from collections.abc import Callable
 from pathlib import Path
 
@@ -295,6 +308,7 @@ def run_episodes(
     planner=None,
     values=None,
     starts: StartCache | None = None,
+    workers: int = 1,
 ) -> list[dict]:
     """Run one episode per seed (per seed and swept value), ``batch`` worlds at a time; returns
     the new records.
@@ -302,8 +316,9 @@ def run_episodes(
     Args:
       config: the :class:`EpisodeConfig`.
       seeds: episode seeds.
-      batch: worlds simulated together.
-      threads: MuJoCo threads (default: all CPUs).
+      batch: worlds simulated together (in each worker process).
+      threads: MuJoCo threads in all (default: all CPUs), ``threads // workers`` (at least 1)
+        per worker.
       out_dir: write ``episodes.jsonl`` / ``episodes.csv`` there, and skip seeds already there.
       progress: show a tqdm progress bar.
       planner: a :class:`~jaxcloth.policy.Planner` to reuse (built if None).
@@ -313,15 +328,23 @@ def run_episodes(
         same seeds): starts found there are restored instead of simulated, and every start made
         is added. Without one, a seed that runs more than once in this call (once per value)
         still has its start simulated once.
+      workers: processes that run the episodes (see the module docstring); each gets every
+        job of its seeds (seeds dealt round-robin), so a seed's start is still simulated once.
+        A ``planner`` is rebuilt in each from its ``params``; ``starts`` needs ``workers = 1``
+        (a cache lives in one process).
     """
     from tqdm.auto import tqdm
 
     from jaxcloth.policy import Planner, PlannerParams
 
-    out_dir = Path(out_dir) if out_dir is not None else None
-    writer = _Writer(out_dir)
+    if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
+        raise ValueError(f"workers must be a positive int, got {workers!r}")
+    if workers > 1 and starts is not None:
+        raise ValueError("a StartCache lives in one process: give starts or workers > 1, not both")
     if (values is None) != (config.sweep is None):
         raise ValueError("give config.sweep (a PerceptionParams leaf) and values together")
+    out_dir = Path(out_dir) if out_dir is not None else None
+    writer = _Writer(out_dir)
     jobs = (
         [(int(s), None) for s in seeds]
         if values is None
@@ -337,8 +360,7 @@ def run_episodes(
     if not todo:
         writer.close()
         return []
-    sim, sensor, grid, params = setup(config, min(batch, len(todo)), threads)
-    planner = planner or Planner(params=PlannerParams(error=config.planner_error))
+    planner_params = planner.params if planner is not None else PlannerParams(error=config.planner_error)
     records = {}
     bar = tqdm(total=len(todo), desc=f"{config.garment}/{config.arms}/{config.sensor}", disable=not progress)
 
@@ -347,12 +369,86 @@ def run_episodes(
         records[index] = rec
         bar.update(1)
 
-    _run_stream(config, todo, sim, sensor, grid, planner, params, emit, starts)
-    bar.close()
-    writer.close()
-    if hasattr(sensor, "close"):
-        sensor.close()
+    try:
+        order = list(dict.fromkeys(s for s, _ in todo))  # the seeds, first appearance first
+        workers = min(workers, len(order))
+        if workers > 1:
+            per = max(1, (threads or os.cpu_count() or 1) // workers)
+            shares = [set(order[i::workers]) for i in range(workers)]
+            parts = [[(i, j) for i, j in enumerate(todo) if j[0] in share] for share in shares]
+            _run_workers(config, parts, batch, per, planner_params, emit)
+        else:
+            sim, sensor, grid, params = setup(config, min(batch, len(todo)), threads)
+            planner = planner or Planner(params=planner_params)
+            try:
+                _run_stream(config, todo, sim, sensor, grid, planner, params, emit, starts)
+            finally:
+                if hasattr(sensor, "close"):
+                    sensor.close()
+    finally:
+        bar.close()
+        writer.close()
     return [records[i] for i in sorted(records)]
+
+
+def _worker(config, part, batch, threads, planner_params, out):
+    """A worker process of :func:`run_episodes`: runs ``part`` ((index, job) pairs) and puts
+    ``("record", index, record)`` on ``out`` as episodes end, then ``("done", None, None)`` (or
+    ``("error", None, traceback)``)."""
+    try:
+        from jaxcloth.policy import Planner
+
+        sim, sensor, grid, params = setup(config, min(batch, len(part)), threads)
+        planner = Planner(params=planner_params)
+        jobs = [j for _, j in part]
+
+        def emit(k, rec):
+            out.put(("record", part[k][0], rec))
+
+        _run_stream(config, jobs, sim, sensor, grid, planner, params, emit)
+        if hasattr(sensor, "close"):
+            sensor.close()
+        out.put(("done", None, None))
+    except BaseException:
+        out.put(("error", None, traceback.format_exc()))
+
+
+def _run_workers(config, parts, batch, threads, planner_params, emit):
+    """Run each of ``parts`` in its own spawned process (JAX and MuJoCo's thread pools do not
+    survive a fork); ``emit`` gets the records in this process as they arrive. A worker that
+    fails or dies stops the run (its finished episodes are written: a rerun resumes)."""
+    ctx = multiprocessing.get_context("spawn")
+    out = ctx.Queue()
+    procs = [
+        ctx.Process(target=_worker, args=(config, part, batch, threads, planner_params, out), daemon=True)
+        for part in parts
+    ]
+    for proc in procs:
+        proc.start()
+    running = len(procs)
+    try:
+        while running:
+            try:
+                kind, index, payload = out.get(timeout=1.0)
+            except queue.Empty:
+                dead = [proc.exitcode for proc in procs if proc.exitcode not in (None, 0)]
+                if dead:
+                    raise RuntimeError(
+                        f"an episode worker process died (exit code {dead[0]}); the finished "
+                        "episodes are written, run again to resume"
+                    ) from None
+                continue
+            if kind == "record":
+                emit(index, payload)
+            elif kind == "done":
+                running -= 1
+            else:
+                raise RuntimeError(f"an episode worker process failed:\n{payload}")
+    finally:
+        for proc in procs:
+            if proc.is_alive():
+                proc.terminate()
+            proc.join()
 
 
 def setup(config: EpisodeConfig, nworld: int, threads: int | None = None):

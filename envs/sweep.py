@@ -78,10 +78,13 @@ def run_sweep(
     progress: bool = True,
     planner=None,
     starts: StartCache | None = None,
+    workers: int = 1,
 ) -> dict:
     """Run (or resume) a sweep of ``param`` over ``values`` × ``seeds``; returns :func:`sweep_table`
     and writes it to ``OUT/sweep_<param>.json``. Pass one :class:`~envs.episode.StartCache` to the
-    sweeps of several parameters over the same seeds to simulate each seed's start once."""
+    sweeps of several parameters over the same seeds to simulate each seed's start once (one
+    process). With ``workers`` > 1 (no ``starts``) each worker simulates its seeds' starts once
+    per call, for all the values."""
     out_dir = Path(out_dir)
     cfg = dataclasses.replace(config, sweep=param)
     run_episodes(
@@ -94,6 +97,7 @@ def run_sweep(
         progress=progress,
         planner=planner,
         starts=starts,
+        workers=workers,
     )
     wanted = {round(float(v), 9) for v in values}
     recs = [r for r in read_records(out_dir / "episodes.jsonl") if r.get("sweep_value") in wanted]

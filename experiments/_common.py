@@ -20,7 +20,10 @@ def parser(doc: str, episodes: int, out: str) -> argparse.ArgumentParser:
     p.add_argument("--episodes", type=int, default=episodes, help=f"episodes per condition ({episodes})")
     p.add_argument("--seed", type=int, default=0, help="first seed (seeds S, S+1, ...)")
     p.add_argument("--threads", type=int, default=None, help="MuJoCo threads (default: all CPUs)")
-    p.add_argument("--batch", type=int, default=16, help="worlds simulated together")
+    p.add_argument("--batch", type=int, default=16, help="worlds simulated together (per worker)")
+    p.add_argument(
+        "--workers", type=int, default=1, help="processes sharing the episodes (threads split between them)"
+    )
     p.add_argument("--out", type=Path, default=Path(out), help="output folder (resumes there)")
     p.add_argument("--max-iterations", type=int, default=30, help="iteration cap")
     p.add_argument("--resolution", type=int, default=25, help="garment vertices per side")
@@ -41,7 +44,15 @@ def run(config: EpisodeConfig, args, planner=None, seeds=None) -> list[dict]:
         config = dataclasses.replace(
             config, perception=tuple(config.perception) + (("coeff_spring", float(args.coeff_spring)),)
         )
-    run_episodes(config, seeds, batch=args.batch, threads=args.threads, out_dir=args.out, planner=planner)
+    run_episodes(
+        config,
+        seeds,
+        batch=args.batch,
+        threads=args.threads,
+        out_dir=args.out,
+        planner=planner,
+        workers=getattr(args, "workers", 1),
+    )
     key = config.key()
     want = set(seeds)
     return [

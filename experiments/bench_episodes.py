@@ -1,7 +1,7 @@
 """Benchmark the closed-loop episode runner against raw ``mujoco.batch`` physics of the same steps.
 
     python experiments/bench_episodes.py [--episodes 32] [--batch 16] [--threads N] [--json FILE]
-        [--out DIR] [--sample-every 10]
+        [--out DIR] [--sample-every 10] [--workers W [--worker-batch B]]
 
 Runs ``--episodes`` crumpled 25 × 25 towel episodes (dual arm, ideal depth, cap 30) after a
 warm-up batch that compiles perception (excluded: it is paid once per process), in the same
@@ -17,6 +17,13 @@ process as its physics reference:
 ``raw_s`` = the run's world-steps / that rate; ``overhead`` = runner wall / ``raw_s`` − 1: sensing,
 perception, planning, metrics, the Python stepping loop and the lockstep waits (worlds at rest
 while others settle, slots waiting for a refill). Appends one JSON row.
+
+With ``--workers W`` (> 1) the same seeds run once more in ``W`` worker processes
+(``run_episodes(workers=W)``, ``--worker-batch`` worlds and ``threads // W`` MuJoCo threads each),
+timed from the call to the last record: that includes the workers' start (imports, scene,
+perception compile, which the one-process run pays in its excluded warm-up; its time is
+reported as ``warmup_s`` for comparison). The records must equal the one-process run's, and the
+run's overhead is taken against the same raw physics.
 """
 
 from __future__ import annotations
@@ -95,6 +102,8 @@ def main(argv=None) -> int:
     p.add_argument("--sample-every", type=int, default=10, help="save the states of every N-th step call")
     p.add_argument("--out", type=Path, default=None, help="keep the records here (default: a temp dir)")
     p.add_argument("--json", type=Path, default=Path("results/bench_episodes.jsonl"))
+    p.add_argument("--workers", type=int, default=1, help="also run the seeds in this many processes")
+    p.add_argument("--worker-batch", type=int, default=8, help="worlds per worker process")
     args = p.parse_args(argv)
 
     import dataclasses
@@ -107,6 +116,7 @@ def main(argv=None) -> int:
     planner = Planner()
     out = args.out or Path(tempfile.mkdtemp(prefix="bench_episodes_"))
     # warm-up: compile perception and the planner's paths on one short batch
+    t_warm = time.perf_counter()
     run_episodes(
         dataclasses.replace(config, max_iterations=1),
         range(args.batch),
@@ -115,6 +125,7 @@ def main(argv=None) -> int:
         progress=False,
         planner=planner,
     )
+    warmup_s = time.perf_counter() - t_warm
     rec = StepRecorder(args.sample_every)
     plain_step = envs.batch.NativeBatch.step
     envs.batch.NativeBatch.step = rec.wrap(plain_step)
@@ -160,7 +171,30 @@ def main(argv=None) -> int:
         "raw_s": raw_s,
         "physics_bound_episodes_per_hour": len(recs) * 3600.0 / raw_s,
         "overhead": wall / raw_s - 1.0,
+        "warmup_s": warmup_s,
     }
+    if args.workers > 1:
+        t0 = time.perf_counter()
+        wrecs = run_episodes(
+            config,
+            range(args.seed, args.seed + args.episodes),
+            batch=args.worker_batch,
+            threads=args.threads,
+            progress=False,
+            planner=planner,
+            workers=args.workers,
+        )
+        wwall = time.perf_counter() - t0
+        strip = [{k: v for k, v in r.items() if k != "wall_time_s"} for r in recs]
+        same = strip == [{k: v for k, v in r.items() if k != "wall_time_s"} for r in wrecs]
+        row["workers"] = {
+            "workers": args.workers,
+            "batch_per_worker": args.worker_batch,
+            "wall_s": wwall,
+            "episodes_per_hour": len(wrecs) * 3600.0 / wwall,
+            "overhead": wwall / raw_s - 1.0,
+            "same_records": same,
+        }
     print(
         f"{row['episodes']} episodes in {wall:.0f} s -> {row['episodes_per_hour']:.0f} episodes/hour; "
         f"{row['steps_per_episode']:.0f} world-steps/episode (RNI {row['rni_mean']:.2f}); "
@@ -171,8 +205,16 @@ def main(argv=None) -> int:
         f"(physics bound {row['physics_bound_episodes_per_hour']:.0f} episodes/hour); "
         f"runner overhead {100 * row['overhead']:.0f} %"
     )
+    if args.workers > 1:
+        w = row["workers"]
+        print(
+            f"{args.workers} worker processes ({args.worker_batch} worlds each): {w['wall_s']:.0f} s "
+            f"including their start (the one-process warm-up took {warmup_s:.0f} s) -> "
+            f"{w['episodes_per_hour']:.0f} episodes/hour; overhead {100 * w['overhead']:.0f} %; "
+            f"records {'identical' if w['same_records'] else 'DIFFERENT'}"
+        )
     append_row(args.json, row)
-    return 0
+    return 0 if args.workers == 1 or row["workers"]["same_records"] else 1
 
 
 if __name__ == "__main__":

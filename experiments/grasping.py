@@ -134,6 +134,8 @@ def main(argv=None) -> int:
     p.add_argument("--grip-radius", type=float, default=0.015, help="m (see the success criterion)")
     p.add_argument("--garments", default=",".join(GARMENTS))
     args = p.parse_args(argv)
+    if args.workers != 1:
+        raise SystemExit("error: grasping.py runs its trials in one process; --workers is not supported")
     from jaxcloth.policy import Planner
 
     planner = Planner()

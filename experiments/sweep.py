@@ -49,7 +49,9 @@ def main(argv=None) -> int:
     seeds = range(args.seed, args.seed + args.episodes)
     base = EpisodeConfig(sensor=args.sensor, resolution=args.resolution, max_iterations=args.max_iterations)
     tables = []
-    starts = StartCache()  # each seed's start, simulated once for every parameter
+    # each seed's start, simulated once for every parameter (one process; with --workers, once
+    # per parameter in each worker)
+    starts = StartCache() if args.workers == 1 else None
     for name in args.params.split(","):
         if name not in GRID:
             raise SystemExit(f"error: no value grid for {name!r}; known: {', '.join(GRID)}")
@@ -63,6 +65,7 @@ def main(argv=None) -> int:
             threads=args.threads,
             planner=planner,
             starts=starts,
+            workers=args.workers,
         )
         tables.append(t)
         rows = [

@@ -140,7 +140,9 @@ def _flatten(args) -> int:
 
     config = _episode_config(args)
     seeds = range(args.seed, args.seed + args.episodes)
-    run_episodes(config, seeds, batch=args.batch, threads=args.threads, out_dir=args.out)
+    run_episodes(
+        config, seeds, batch=args.batch, threads=args.threads, out_dir=args.out, workers=args.workers
+    )
     key = config.key()
     recs = [
         r
@@ -219,6 +221,13 @@ def main(argv: list[str] | None = None) -> int:
     p.set_defaults(func=_perceive)
     p = sub.add_parser("flatten", help="closed-loop flattening episodes in simulation")
     _episode_args(p, 16)
+    p.add_argument(
+        "--workers",
+        type=int,
+        default=1,
+        help="processes, each with its own batch and threads/workers MuJoCo threads (2 keeps both "
+        "cores of a 2-core machine busy: ~15%% more episodes/hour); same records",
+    )
     p.add_argument("--out", default="results/flatten", help="output folder (episodes.jsonl, .csv)")
     p.set_defaults(func=_flatten)
     p = sub.add_parser("sweep", help="sweep one perception parameter over flattening episodes")

@@ -37,6 +37,29 @@ def test_same_seed_same_records_with_1_and_2_threads(planner):
         assert 0.5 < r["final_coverage"] <= 1.05
 
 
+def failing_start(sim, seeds, ids):
+    raise ValueError("this start fails on purpose")
+
+
+def test_worker_processes_give_the_same_records_and_resume(tmp_path, planner):
+    out = tmp_path / "run"
+    one = run_episodes(CFG, [4, 3], batch=2, threads=2, progress=False, planner=planner)
+    two = run_episodes(
+        CFG, [4, 3], batch=2, threads=2, workers=2, out_dir=out, progress=False, planner=planner
+    )
+    assert _strip(two) == _strip(one)  # in job order, whichever worker ran them
+    assert sorted(r["seed"] for r in read_records(out / "episodes.jsonl")) == [3, 4]
+    assert run_episodes(CFG, [3, 4], workers=2, out_dir=out, progress=False) == []  # all done
+    # a worker's error stops the run with the worker's traceback
+    bad = dataclasses.replace(CFG, start=failing_start)
+    with pytest.raises(RuntimeError, match="(?s)worker process failed.*fails on purpose"):
+        run_episodes(bad, [0, 1], batch=1, threads=2, workers=2, progress=False)
+    with pytest.raises(ValueError, match="workers must be a positive int"):
+        run_episodes(CFG, [0], workers=0, progress=False)
+    with pytest.raises(ValueError, match="StartCache lives in one process"):
+        run_episodes(CFG, [0], workers=2, starts=StartCache(), progress=False)
+
+
 def wrinkle_odd_seeds(sim, seeds, ids):
     """Flat towels for even seeds, a wrinkle for odd ones (its size and so its pull distance
     differ with the seed): episodes of different lengths and pulls of different durations."""
