@@ -29,9 +29,11 @@ from the same seeds in another run, with the same statistics).
 the batched calls run on one core while the other waits. ``workers = 2`` runs two processes,
 each with its own batch, MuJoCo threads (``threads // workers``) and compiled perception, on
 disjoint seeds; their cores interleave. Measured on these machines (32 crumpled towel episodes,
-the same seeds): 124 s in one process (16 worlds, 2 threads), 108 s in two (8 worlds and one
-thread each), with the same CPU time (210 s). The records are the same (they do not depend on
-the batch or the slot); the parent process writes them as they arrive, so resuming works as
+the same seeds, after each process's compile): 124 s in one process (16 worlds, 2 threads),
+108 s in two (8 worlds and one thread each), with the same CPU time (210 s). Each worker pays
+its own start (imports, scene, perception compile: 30–50 s, in parallel), so workers pay off on
+runs of more than a few dozen episodes. The records are the same (they do not depend on the
+batch or the slot); the parent process writes them as they arrive, so resuming works as
 before.
 """
 
@@ -391,10 +393,10 @@ def run_episodes(
     return [records[i] for i in sorted(records)]
 
 
-def _worker(config, part, batch, threads, planner_params, out):
-    """A worker process of :func:`run_episodes`: runs ``part`` ((index, job) pairs) and puts
-    ``("record", index, record)`` on ``out`` as episodes end, then ``("done", None, None)`` (or
-    ``("error", None, traceback)``)."""
+def _worker(rank, config, part, batch, threads, planner_params, out):
+    """Worker ``rank`` of :func:`run_episodes`: runs ``part`` ((index, job) pairs) and puts
+    ``("record", index, record)`` on ``out`` as episodes end, then ``("done", rank, None)`` (or
+    ``("error", rank, traceback)``)."""
     try:
         from jaxcloth.policy import Planner
 
@@ -408,9 +410,9 @@ def _worker(config, part, batch, threads, planner_params, out):
         _run_stream(config, jobs, sim, sensor, grid, planner, params, emit)
         if hasattr(sensor, "close"):
             sensor.close()
-        out.put(("done", None, None))
+        out.put(("done", rank, None))
     except BaseException:
-        out.put(("error", None, traceback.format_exc()))
+        out.put(("error", rank, traceback.format_exc()))
 
 
 def _run_workers(config, parts, batch, threads, planner_params, emit):
@@ -420,18 +422,19 @@ def _run_workers(config, parts, batch, threads, planner_params, emit):
     ctx = multiprocessing.get_context("spawn")
     out = ctx.Queue()
     procs = [
-        ctx.Process(target=_worker, args=(config, part, batch, threads, planner_params, out), daemon=True)
-        for part in parts
+        ctx.Process(target=_worker, args=(r, config, part, batch, threads, planner_params, out), daemon=True)
+        for r, part in enumerate(parts)
     ]
     for proc in procs:
         proc.start()
-    running = len(procs)
+    finished = set()
     try:
-        while running:
+        while len(finished) < len(procs):
             try:
                 kind, index, payload = out.get(timeout=1.0)
             except queue.Empty:
-                dead = [proc.exitcode for proc in procs if proc.exitcode not in (None, 0)]
+                # (a worker that is done may exit any way it likes)
+                dead = [p.exitcode for r, p in enumerate(procs) if r not in finished and not p.is_alive()]
                 if dead:
                     raise RuntimeError(
                         f"an episode worker process died (exit code {dead[0]}); the finished "
@@ -441,7 +444,7 @@ def _run_workers(config, parts, batch, threads, planner_params, emit):
             if kind == "record":
                 emit(index, payload)
             elif kind == "done":
-                running -= 1
+                finished.add(index)
             else:
                 raise RuntimeError(f"an episode worker process failed:\n{payload}")
     finally:
