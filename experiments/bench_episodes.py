@@ -113,6 +113,7 @@ def main(argv=None) -> int:
     from jaxcloth.policy import Planner
 
     config = EpisodeConfig()
+    seeds = range(args.seed, args.seed + args.episodes)
     planner = Planner()
     out = args.out or Path(tempfile.mkdtemp(prefix="bench_episodes_"))
     # warm-up: compile perception and the planner's paths on one short batch
@@ -133,12 +134,7 @@ def main(argv=None) -> int:
         cpu0 = time.process_time()
         t0 = time.perf_counter()
         recs = run_episodes(
-            config,
-            range(args.seed, args.seed + args.episodes),
-            batch=args.batch,
-            threads=args.threads,
-            out_dir=out,
-            planner=planner,
+            config, seeds, batch=args.batch, threads=args.threads, out_dir=out, planner=planner
         )
         wall = time.perf_counter() - t0
         cpu = time.process_time() - cpu0
@@ -176,17 +172,14 @@ def main(argv=None) -> int:
     if args.workers > 1:
         t0 = time.perf_counter()
         wrecs = run_episodes(
-            config,
-            range(args.seed, args.seed + args.episodes),
-            batch=args.worker_batch,
-            threads=args.threads,
-            progress=False,
-            planner=planner,
-            workers=args.workers,
+            config, seeds, batch=args.worker_batch, threads=args.threads, workers=args.workers, progress=False
         )
         wwall = time.perf_counter() - t0
-        strip = [{k: v for k, v in r.items() if k != "wall_time_s"} for r in recs]
-        same = strip == [{k: v for k, v in r.items() if k != "wall_time_s"} for r in wrecs]
+
+        def strip(records):
+            return [{k: v for k, v in r.items() if k != "wall_time_s"} for r in records]
+
+        same = strip(recs) == strip(wrecs)
         row["workers"] = {
             "workers": args.workers,
             "batch_per_worker": args.worker_batch,
