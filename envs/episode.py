@@ -18,11 +18,17 @@ moment an episode ends; a run started again with the same output path skips the 
 already there, so an interrupted run resumes with nothing lost or duplicated. Every random
 choice is a function of the episode's seed (its crumpling, its sensor noise), and each world
 moves on its own schedule (its pull takes its own time, and settles at its own rest), so the
-same seed gives the same record at any thread count, batch size, batch composition and slot
-(tested on small cases; on crumpled 25 × 25 towels a seed gave the same record alone, in a batch
-of 4 and refilling a slot of a batch of 2). Before 2026-12-15 a batch's pulls all took as long
-as its longest, so a record depended on its batch mates (36 of 40 seeds of a sweep differed
-from the same seeds in another run, with the same statistics).
+same seed gives the same record at any thread count (bit-identical physics), and at any batch
+size, batch composition and slot up to one caveat: the planner's IK. pytorch-kinematics stops a
+batched solve when every problem in it has a converged restart, so which restarts of a pose
+have converged when it stops, and so the one nearest home that is kept, depends on the other
+poses solved with it (the first 40 of 300 poses solved alone differ by up to 0.03 rad; with
+``early_stopping_any_converged=False`` they are bit-identical, at 1.6–1.8× the IK time). A
+planability decision near its threshold can then differ. Measured: 1 of 1,000 crumpled-towel
+records (seed 143) differs between one process of 16 worlds and two workers of 8 (the same
+summary to the printed digits); the tests' small cases agree exactly. Before 2026-12-15 a
+batch's pulls all took as long as its longest, so a record depended on its batch mates (36 of
+40 seeds of a sweep differed from the same seeds in another run, with the same statistics).
 
 **Worker processes** (``workers``). One process keeps the 2 cores of these machines busy only
 1.7 of the time on average: the IK (one torch thread), the rendering and the Python between
@@ -32,9 +38,10 @@ disjoint seeds; their cores interleave. Measured on these machines (32 crumpled 
 the same seeds, after each process's compile): 124 s in one process (16 worlds, 2 threads),
 108 s in two (8 worlds and one thread each), with the same CPU time (210 s). Each worker pays
 its own start (imports, scene, perception compile: 30–50 s, in parallel), so workers pay off on
-runs of more than a few dozen episodes. The records are the same (they do not depend on the
-batch or the slot); the parent process writes them as they arrive, so resuming works as
-before.
+runs of more than a few dozen episodes. The records are the same as in one process (up to the
+IK caveat above); the parent process writes them as they arrive, so resuming works as before.
+1,000 crumpled towels (25 × 25, dual arm, ideal depth) took 3,090 s in two workers (1,165
+episodes/hour).
 """
 
 from __future__ import annotations
@@ -575,7 +582,7 @@ def _run_stream(config, jobs, sim, sensor, grid, planner, params, emit, cache=No
     episodes are made together, so the crumpling runs in parallel too, while the other worlds
     wait unstepped. Each world's trajectory depends on its own episode alone (MuJoCo's batch is
     bit-identical per world), so a record does not depend on the batch size, the slot it ran in
-    or the thread count (up to the IK caveat in the module docstring).
+    or the thread count (up to the IK caveat in the module docstring: the IK's batch).
     """
     import jax
 
