@@ -387,17 +387,22 @@ def run_episodes(
             parts = [[(i, j) for i, j in enumerate(todo) if j[0] in share] for share in shares]
             _run_workers(config, parts, batch, per, planner_params, emit)
         else:
-            sim, sensor, grid, params = setup(config, min(batch, len(todo)), threads)
-            planner = planner or Planner(params=planner_params)
-            try:
-                _run_stream(config, todo, sim, sensor, grid, planner, params, emit, starts)
-            finally:
-                if hasattr(sensor, "close"):
-                    sensor.close()
+            _run_local(config, todo, batch, threads, planner or Planner(params=planner_params), emit, starts)
     finally:
         bar.close()
         writer.close()
     return [records[i] for i in sorted(records)]
+
+
+def _run_local(config, jobs, batch, threads, planner, emit, starts=None):
+    """Run ``jobs`` in this process: the sim, sensor and perception of ``config`` for
+    ``min(batch, len(jobs))`` worlds, then :func:`_run_stream`; the sensor is closed after."""
+    sim, sensor, grid, params = setup(config, min(batch, len(jobs)), threads)
+    try:
+        _run_stream(config, jobs, sim, sensor, grid, planner, params, emit, starts)
+    finally:
+        if hasattr(sensor, "close"):
+            sensor.close()
 
 
 def _worker(rank, config, part, batch, threads, planner_params, out):
@@ -407,16 +412,11 @@ def _worker(rank, config, part, batch, threads, planner_params, out):
     try:
         from jaxcloth.policy import Planner
 
-        sim, sensor, grid, params = setup(config, min(batch, len(part)), threads)
-        planner = Planner(params=planner_params)
-        jobs = [j for _, j in part]
-
         def emit(k, rec):
             out.put(("record", part[k][0], rec))
 
-        _run_stream(config, jobs, sim, sensor, grid, planner, params, emit)
-        if hasattr(sensor, "close"):
-            sensor.close()
+        jobs = [j for _, j in part]
+        _run_local(config, jobs, batch, threads, Planner(params=planner_params), emit)
         out.put(("done", rank, None))
     except BaseException:
         out.put(("error", rank, traceback.format_exc()))
