@@ -70,6 +70,7 @@ from envs.wrinkles import flat, highly_wrinkled, single_wrinkle
 
 __all__ = [
     "EpisodeConfig",
+    "EpisodePool",
     "StartCache",
     "run_episodes",
     "setup",
@@ -318,6 +319,7 @@ def run_episodes(
     values=None,
     starts: StartCache | None = None,
     workers: int = 1,
+    pool: EpisodePool | None = None,
 ) -> list[dict]:
     """Run one episode per seed (per seed and swept value), ``batch`` worlds at a time; returns
     the new records.
@@ -341,6 +343,8 @@ def run_episodes(
         job of its seeds (seeds dealt round-robin), so a seed's start is still simulated once.
         A ``planner`` is rebuilt in each from its ``params``; ``starts`` needs ``workers = 1``
         (a cache lives in one process).
+      pool: an :class:`EpisodePool` to run in (instead of ``workers``): its workers, threads and
+        start states serve every call that is given it.
     """
     from tqdm.auto import tqdm
 
@@ -350,6 +354,11 @@ def run_episodes(
         raise ValueError(f"workers must be a positive int, got {workers!r}")
     if workers > 1 and starts is not None:
         raise ValueError("a StartCache lives in one process: give starts or workers > 1, not both")
+    if pool is not None:
+        if not isinstance(pool, EpisodePool):
+            raise TypeError(f"pool must be an EpisodePool, got {type(pool).__name__}")
+        if workers != 1 or threads is not None or starts is not None:
+            raise ValueError("a pool has its own workers, threads and start states: give pool alone")
     if (values is None) != (config.sweep is None):
         raise ValueError("give config.sweep (a PerceptionParams leaf) and values together")
     out_dir = Path(out_dir) if out_dir is not None else None
@@ -380,12 +389,15 @@ def run_episodes(
 
     try:
         order = list(dict.fromkeys(s for s, _ in todo))  # the seeds, first appearance first
-        workers = min(workers, len(order))
-        if workers > 1:
-            per = max(1, (threads or os.cpu_count() or 1) // workers)
-            shares = [set(order[i::workers]) for i in range(workers)]
-            parts = [[(i, j) for i, j in enumerate(todo) if j[0] in share] for share in shares]
-            _run_workers(config, parts, batch, per, planner_params, emit)
+        n = pool.workers if pool is not None else min(workers, len(order))
+        # seeds dealt round-robin, every job of a seed in one worker
+        shares = [set(order[i::n]) for i in range(n)]
+        parts = [[(i, j) for i, j in enumerate(todo) if j[0] in share] for share in shares]
+        if pool is not None:
+            pool.run(config, parts, batch, planner_params, emit)
+        elif n > 1:
+            with EpisodePool(n, threads=threads) as own:
+                own.run(config, parts, batch, planner_params, emit)
         else:
             _run_local(config, todo, batch, threads, planner or Planner(params=planner_params), emit, starts)
     finally:
@@ -401,64 +413,183 @@ def _run_local(config, jobs, batch, threads, planner, emit, starts=None):
     try:
         _run_stream(config, jobs, sim, sensor, grid, planner, params, emit, starts)
     finally:
-        if hasattr(sensor, "close"):
-            sensor.close()
+        _close_sensor(sensor)
 
 
-def _worker(rank, config, part, batch, threads, planner_params, out):
-    """Worker ``rank`` of :func:`run_episodes`: runs ``part`` ((index, job) pairs) and puts
-    ``("record", index, record)`` on ``out`` as episodes end, then ``("done", rank, None)`` (or
-    ``("error", rank, traceback)``)."""
+def _setup_key(config: EpisodeConfig, threads: int) -> tuple:
+    """What :func:`setup` builds depends on, but for the number of worlds (a pool worker keeps
+    one setup per key)."""
+    return (
+        config.garment,
+        config.start == "crumpled",
+        config.resolution,
+        config.table_contact,
+        config.sensor,
+        config.crop,
+        repr(config.perception),
+        threads,
+    )
+
+
+def _pool_worker(rank, tasks, out, threads, keep_starts):
+    """Worker ``rank`` of an :class:`EpisodePool`. Each task ``(call, config, part, batch,
+    planner_params)`` runs ``part`` ((index, job) pairs) and puts ``("record", rank, call, index,
+    record)`` on ``out`` as episodes end, then ``("done", rank, call, None, kept)`` (``kept``: the
+    start states it keeps) or ``("error", rank, call, None, traceback)``; ``None`` ends the
+    worker. Planners, setups (sim, sensor, compiled perception) and, with ``keep_starts``, the
+    start states are kept for the next tasks."""
+    from jaxcloth.policy import Planner
+
+    planners = {}
+    setups: collections.OrderedDict = collections.OrderedDict()
+    starts = StartCache() if keep_starts else None
     try:
-        from jaxcloth.policy import Planner
-
-        def emit(k, rec):
-            out.put(("record", part[k][0], rec))
-
-        jobs = [j for _, j in part]
-        _run_local(config, jobs, batch, threads, Planner(params=planner_params), emit)
-        out.put(("done", rank, None))
-    except BaseException:
-        out.put(("error", rank, traceback.format_exc()))
-
-
-def _run_workers(config, parts, batch, threads, planner_params, emit):
-    """Run each of ``parts`` in its own spawned process (JAX and MuJoCo's thread pools do not
-    survive a fork); ``emit`` gets the records in this process as they arrive. A worker that
-    fails or dies stops the run (its finished episodes are written: a rerun resumes)."""
-    ctx = multiprocessing.get_context("spawn")
-    out = ctx.Queue()
-    procs = [
-        ctx.Process(target=_worker, args=(r, config, part, batch, threads, planner_params, out), daemon=True)
-        for r, part in enumerate(parts)
-    ]
-    for proc in procs:
-        proc.start()
-    finished = set()
-    try:
-        while len(finished) < len(procs):
+        while (task := tasks.get()) is not None:
+            call, config, part, batch, planner_params = task
             try:
-                kind, index, payload = out.get(timeout=1.0)
-            except queue.Empty:
-                # (a worker that is done may exit any way it likes)
-                dead = [p.exitcode for r, p in enumerate(procs) if r not in finished and not p.is_alive()]
-                if dead:
-                    raise RuntimeError(
-                        f"an episode worker process died (exit code {dead[0]}); the finished "
-                        "episodes are written, run again to resume"
-                    ) from None
-                continue
-            if kind == "record":
-                emit(index, payload)
-            elif kind == "done":
-                finished.add(index)
-            else:
-                raise RuntimeError(f"an episode worker process failed:\n{payload}")
+                if planner_params not in planners:
+                    planners[planner_params] = Planner(params=planner_params)
+                # a kept setup serves a call that needs no more worlds than it has and asks for
+                # no fewer (a short call runs in the worlds of a longer one: no new compile)
+                key, need = _setup_key(config, threads), min(batch, len(part))
+                if key not in setups or not need <= setups[key][0].nworld <= batch:
+                    if key in setups:
+                        _close_sensor(setups.pop(key)[1])
+                    setups[key] = setup(config, need, threads)
+                    while len(setups) > _POOL_SETUPS:
+                        _close_sensor(setups.popitem(last=False)[1][1])
+                setups.move_to_end(key)
+                sim, sensor, grid, params = setups[key]
+
+                def emit(k, rec, call=call, part=part):
+                    out.put(("record", rank, call, part[k][0], rec))
+
+                jobs = [j for _, j in part]
+                _run_stream(config, jobs, sim, sensor, grid, planners[planner_params], params, emit, starts)
+                out.put(("done", rank, call, None, len(starts) if starts is not None else 0))
+            except BaseException:
+                out.put(("error", rank, call, None, traceback.format_exc()))
     finally:
-        for proc in procs:
+        for _, sensor, _, _ in setups.values():
+            _close_sensor(sensor)
+
+
+_POOL_SETUPS = 4  # setups (scene and batch shapes) a pool worker keeps
+
+
+def _close_sensor(sensor):
+    if hasattr(sensor, "close"):
+        sensor.close()
+
+
+class EpisodePool:
+    """Worker processes that stay up for several :func:`run_episodes` calls (``pool=``).
+
+    ``run_episodes(workers=N)`` starts N processes per call, and each pays its start (imports,
+    scene, perception compile: 30–50 s). A pool pays it once: its workers keep their planners
+    and, per scene and batch shape, their simulator, sensor and compiled perception, so a sweep
+    of several parameters, or an experiment of several conditions, starts them once. With
+    ``keep_starts`` each worker also keeps the start state of every seed it ran (a
+    :class:`StartCache` per worker; a seed goes to the same worker in every call over the same
+    seeds), so a seed's start is simulated once for all the calls.
+
+    Args:
+      workers: processes (>= 1).
+      threads: MuJoCo threads in all (default: all CPUs), ``threads // workers`` (at least 1)
+        per worker.
+      keep_starts: keep the start states across calls (memory: one ``mj_stateSize`` state,
+        tens of kB, per seed).
+
+    Use it as a context manager, or call :meth:`close`. A worker's error or death in a call
+    stops that call with a ``RuntimeError`` and closes the pool (the finished episodes are
+    written: a rerun with a new pool resumes).
+    """
+
+    def __init__(self, workers: int = 2, *, threads: int | None = None, keep_starts: bool = False):
+        if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
+            raise ValueError(f"workers must be a positive int, got {workers!r}")
+        if threads is not None and (isinstance(threads, bool) or not isinstance(threads, int) or threads < 1):
+            raise ValueError(f"threads must be a positive int or None, got {threads!r}")
+        self.workers = workers
+        self.threads = max(1, (threads or os.cpu_count() or 1) // workers)
+        self.keep_starts = bool(keep_starts)
+        # spawned: JAX's and MuJoCo's thread pools do not survive a fork
+        ctx = multiprocessing.get_context("spawn")
+        self._out = ctx.Queue()
+        self._tasks = [ctx.Queue() for _ in range(workers)]
+        self._procs = [
+            ctx.Process(
+                target=_pool_worker,
+                args=(r, self._tasks[r], self._out, self.threads, self.keep_starts),
+                daemon=True,
+            )
+            for r in range(workers)
+        ]
+        for proc in self._procs:
+            proc.start()
+        self._calls = 0
+        self._closed = False
+        self.starts_kept = [0] * workers  # start states each worker keeps (after its last call)
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+    def close(self, timeout: float = 10.0) -> None:
+        """End the workers (those that do not end within ``timeout`` s are terminated)."""
+        if self._closed:
+            return
+        self._closed = True
+        for proc, tasks in zip(self._procs, self._tasks):
+            if proc.is_alive():
+                tasks.put(None)
+        deadline = time.monotonic() + timeout
+        for proc in self._procs:
+            proc.join(max(0.0, deadline - time.monotonic()))
             if proc.is_alive():
                 proc.terminate()
-            proc.join()
+                proc.join()
+
+    def run(self, config: EpisodeConfig, parts, batch: int, planner_params, emit) -> None:
+        """Run ``parts[r]`` ((index, job) pairs) in worker ``r``; ``emit(index, record)`` gets the
+        records in this process as they arrive."""
+        if self._closed:
+            raise RuntimeError("this EpisodePool is closed")
+        if len(parts) > self.workers:
+            raise ValueError(f"{len(parts)} parts for {self.workers} workers")
+        self._calls += 1
+        call = self._calls
+        busy = set()
+        for r, part in enumerate(parts):
+            if part:
+                self._tasks[r].put((call, config, list(part), batch, planner_params))
+                busy.add(r)
+        try:
+            while busy:
+                try:
+                    kind, rank, got, index, payload = self._out.get(timeout=1.0)
+                except queue.Empty:
+                    dead = [p.exitcode for r, p in enumerate(self._procs) if r in busy and not p.is_alive()]
+                    if dead:
+                        raise RuntimeError(
+                            f"an episode worker process died (exit code {dead[0]}); the finished "
+                            "episodes are written, run again to resume"
+                        ) from None
+                    continue
+                if got != call:
+                    continue
+                if kind == "record":
+                    emit(index, payload)
+                elif kind == "done":
+                    busy.discard(rank)
+                    self.starts_kept[rank] = payload
+                else:
+                    raise RuntimeError(f"an episode worker process failed:\n{payload}")
+        except BaseException:
+            self.close(timeout=0.0)
+            raise
 
 
 def setup(config: EpisodeConfig, nworld: int, threads: int | None = None):

@@ -79,12 +79,14 @@ def run_sweep(
     planner=None,
     starts: StartCache | None = None,
     workers: int = 1,
+    pool=None,
 ) -> dict:
     """Run (or resume) a sweep of ``param`` over ``values`` × ``seeds``; returns :func:`sweep_table`
     and writes it to ``OUT/sweep_<param>.json``. Pass one :class:`~envs.episode.StartCache` to the
     sweeps of several parameters over the same seeds to simulate each seed's start once (one
     process). With ``workers`` > 1 (no ``starts``) each worker simulates its seeds' starts once
-    per call, for all the values."""
+    per call, for all the values; an :class:`~envs.episode.EpisodePool` (``pool``, alone) made
+    with ``keep_starts`` keeps them, and its compiled workers, for the sweeps of every parameter."""
     out_dir = Path(out_dir)
     cfg = dataclasses.replace(config, sweep=param)
     run_episodes(
@@ -98,6 +100,7 @@ def run_sweep(
         planner=planner,
         starts=starts,
         workers=workers,
+        pool=pool,
     )
     wanted = {round(float(v), 9) for v in values}
     recs = [r for r in read_records(out_dir / "episodes.jsonl") if r.get("sweep_value") in wanted]

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import atexit
 import dataclasses
 import math
 import os
@@ -12,7 +13,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")  # before MuJoCo is imported
 
 import numpy as np  # noqa: E402
 
-from envs.episode import EpisodeConfig, read_records, run_episodes, summarize  # noqa: E402
+from envs.episode import EpisodeConfig, EpisodePool, read_records, run_episodes, summarize  # noqa: E402
 
 
 def parser(doc: str, episodes: int, out: str) -> argparse.ArgumentParser:
@@ -37,6 +38,21 @@ def parser(doc: str, episodes: int, out: str) -> argparse.ArgumentParser:
     return p
 
 
+_POOL: list[EpisodePool] = []
+
+
+def _pool(args) -> EpisodePool | None:
+    """With ``--workers`` > 1, the script's worker processes: started at its first condition and
+    kept for the others (each worker keeps its compiled perception), closed at exit."""
+    workers = getattr(args, "workers", 1)
+    if workers <= 1:
+        return None
+    if not _POOL:
+        _POOL.append(EpisodePool(workers, threads=args.threads))
+        atexit.register(_POOL[0].close)
+    return _POOL[0]
+
+
 def run(config: EpisodeConfig, args, planner=None, seeds=None) -> list[dict]:
     """Run (or resume) one condition; returns all its records for these seeds."""
     seeds = list(range(args.seed, args.seed + args.episodes)) if seeds is None else list(seeds)
@@ -44,14 +60,15 @@ def run(config: EpisodeConfig, args, planner=None, seeds=None) -> list[dict]:
         config = dataclasses.replace(
             config, perception=tuple(config.perception) + (("coeff_spring", float(args.coeff_spring)),)
         )
+    pool = _pool(args)
     run_episodes(
         config,
         seeds,
         batch=args.batch,
-        threads=args.threads,
+        threads=None if pool else args.threads,
         out_dir=args.out,
         planner=planner,
-        workers=getattr(args, "workers", 1),
+        pool=pool,
     )
     key = config.key()
     want = set(seeds)

@@ -10,20 +10,22 @@ flattening heuristic grasps at contour points instead, so its records do not cha
 (the same records at every value: a check that nothing else reads it). Every seed
 runs once per value (the same crumpled starts for every value: paired comparisons). Each seed's
 start is simulated once for the whole sweep and restored bit-exactly for its other values and
-parameters (a crumpled start is about half of an episode's physics). Worlds with different values share
-a batch and one compiled perception call (``perceive_batch`` with one
-parameter row per world). Writes DIR/episodes.jsonl as episodes finish (resumes),
+parameters (a crumpled start is about half of an episode's physics); with ``--workers`` the
+worker processes start once and keep the starts of their seeds for every parameter. Worlds
+with different values share a batch and one compiled perception call (``perceive_batch`` with
+one parameter row per world). Writes DIR/episodes.jsonl as episodes finish (resumes),
 DIR/sweep_<param>.json, DIR/sweep.png and prints the table per parameter with the best value.
 """
 
 from __future__ import annotations
 
+import contextlib
 import json
 import sys
 
 from _common import fmt, parser, print_table
 
-from envs.episode import EpisodeConfig, StartCache
+from envs.episode import EpisodeConfig, EpisodePool, StartCache
 from envs.sweep import plot_sweep, run_sweep
 
 # values per parameter (the paper's default first in each comment)
@@ -49,44 +51,52 @@ def main(argv=None) -> int:
     seeds = range(args.seed, args.seed + args.episodes)
     base = EpisodeConfig(sensor=args.sensor, resolution=args.resolution, max_iterations=args.max_iterations)
     tables = []
-    # each seed's start, simulated once for every parameter (one process; with --workers, once
-    # per parameter in each worker)
-    starts = StartCache() if args.workers == 1 else None
-    for name in args.params.split(","):
-        if name not in GRID:
-            raise SystemExit(f"error: no value grid for {name!r}; known: {', '.join(GRID)}")
-        t = run_sweep(
-            base,
-            name,
-            GRID[name],
-            seeds,
-            args.out,
-            batch=args.batch,
-            threads=args.threads,
-            planner=planner,
-            starts=starts,
-            workers=args.workers,
-        )
-        tables.append(t)
-        rows = [
-            [
-                f"{r['value']:g}",
-                str(r["episodes"]),
-                f"{fmt(r['rni_mean'])} ± {fmt(r['rni_se'])}",
-                f"{fmt(r['final_coverage'], '.3f')} ± {fmt(r['coverage_se'], '.3f')}",
-                fmt(r["halted_flat"], ".0f", pct=True),
-                str(r["failed"]),
-            ]
-            for r in t["rows"]
-        ]
-        print_table(
-            f"sweep {name} (best: {t['best']:g})",
-            ["value", "episodes", "RNI ± s.e.", "final coverage ± s.e.", "halted flat", "failed"],
-            rows,
-        )
+    with contextlib.ExitStack() as stack:
+        # each seed's start, simulated once for every parameter: a StartCache in one process, or
+        # each worker's own (the pool's workers, compiled once, serve every parameter)
+        pool = None
+        if args.workers > 1:
+            pool = stack.enter_context(EpisodePool(args.workers, threads=args.threads, keep_starts=True))
+        starts = StartCache() if pool is None else None
+        for name in args.params.split(","):
+            if name not in GRID:
+                raise SystemExit(f"error: no value grid for {name!r}; known: {', '.join(GRID)}")
+            t = run_sweep(
+                base,
+                name,
+                GRID[name],
+                seeds,
+                args.out,
+                batch=args.batch,
+                threads=None if pool else args.threads,
+                planner=planner,
+                starts=starts,
+                pool=pool,
+            )
+            tables.append(t)
+            _print(name, t)
     (args.out / "sweep.json").write_text(json.dumps(tables, indent=2))
     plot_sweep(tables, args.out / "sweep.png")
     return 0
+
+
+def _print(name: str, t: dict) -> None:
+    rows = [
+        [
+            f"{r['value']:g}",
+            str(r["episodes"]),
+            f"{fmt(r['rni_mean'])} ± {fmt(r['rni_se'])}",
+            f"{fmt(r['final_coverage'], '.3f')} ± {fmt(r['coverage_se'], '.3f')}",
+            fmt(r["halted_flat"], ".0f", pct=True),
+            str(r["failed"]),
+        ]
+        for r in t["rows"]
+    ]
+    print_table(
+        f"sweep {name} (best: {t['best']:g})",
+        ["value", "episodes", "RNI ± s.e.", "final coverage ± s.e.", "halted flat", "failed"],
+        rows,
+    )
 
 
 if __name__ == "__main__":

@@ -8,7 +8,7 @@ import json
 import numpy as np
 import pytest
 
-from envs.episode import EpisodeConfig, StartCache, read_records, run_episodes, summarize
+from envs.episode import EpisodeConfig, EpisodePool, StartCache, read_records, run_episodes, summarize
 from envs.wrinkles import flat, single_wrinkle
 
 # a small towel and a short cap keep these fast; the loop is the same as the full-size one
@@ -43,19 +43,34 @@ def failing_start(sim, seeds, ids):
 
 def test_worker_processes_give_the_same_records_and_resume(tmp_path, planner):
     out = tmp_path / "run"
-    one = run_episodes(CFG, [4, 3], batch=2, threads=2, progress=False, planner=planner)
-    two = run_episodes(
-        CFG, [4, 3], batch=2, threads=2, workers=2, out_dir=out, progress=False, planner=planner
-    )
-    assert _strip(two) == _strip(one)  # in job order, whichever worker ran them
-    assert sorted(r["seed"] for r in read_records(out / "episodes.jsonl")) == [3, 4]
-    assert run_episodes(CFG, [3, 4], workers=2, out_dir=out, progress=False) == []  # all done
-    # a worker's error stops the run with the worker's traceback
+    halt = dataclasses.replace(CFG, sweep="halt_distance")
+    ridge = dataclasses.replace(CFG, sweep="min_k_max")
+
+    def local(cfg, values):
+        return run_episodes(cfg, [4, 3], values=values, batch=2, threads=2, progress=False, planner=planner)
+
+    vals = [0.005, 0.02]
+    with EpisodePool(2, threads=2, keep_starts=True) as pool:
+        two = run_episodes(halt, [4, 3], values=vals, batch=2, out_dir=out, pool=pool, progress=False)
+        assert _strip(two) == _strip(local(halt, vals))  # in job order, from either worker
+        assert sorted(r["seed"] for r in read_records(out / "episodes.jsonl")) == [3, 3, 4, 4]
+        assert run_episodes(halt, [3, 4], values=[0.02, 0.005], out_dir=out, progress=False, pool=pool) == []
+        # the same workers again (compiled), with the starts they kept from the first call
+        again = run_episodes(ridge, [4, 3], values=[2.0], batch=2, progress=False, pool=pool)
+        assert _strip(again) == _strip(local(ridge, [2.0]))
+        assert pool.starts_kept == [1, 1]
+        with pytest.raises(ValueError, match="give pool alone"):
+            run_episodes(CFG, [5], threads=2, pool=pool, progress=False)
+    with pytest.raises(RuntimeError, match="EpisodePool is closed"):
+        run_episodes(CFG, [5], pool=pool, progress=False)
+    # workers=N (a pool for the call): a worker's error stops the run with the worker's traceback
     bad = dataclasses.replace(CFG, start=failing_start)
     with pytest.raises(RuntimeError, match="(?s)worker process failed.*fails on purpose"):
         run_episodes(bad, [0, 1], batch=1, threads=2, workers=2, progress=False)
     with pytest.raises(ValueError, match="workers must be a positive int"):
         run_episodes(CFG, [0], workers=0, progress=False)
+    with pytest.raises(ValueError, match="workers must be a positive int"):
+        EpisodePool(0)
     with pytest.raises(ValueError, match="StartCache lives in one process"):
         run_episodes(CFG, [0], workers=2, starts=StartCache(), progress=False)
 
