@@ -40,6 +40,9 @@ the same seeds, after each process's compile): 124 s in one process (16 worlds, 
 its own start (imports, scene, perception compile: 30–50 s, in parallel), so workers pay off on
 runs of more than a few dozen episodes. The records are the same as in one process (up to the
 IK caveat above); the parent process writes them as they arrive, so resuming works as before.
+An :class:`EpisodePool` keeps the workers up across calls (``run_episodes(pool=...)``): they
+start and compile once for a sweep of several parameters or an experiment of several
+conditions, and with ``keep_starts`` they keep each seed's start for all of them.
 1,000 crumpled towels (25 × 25, dual arm, ideal depth) took 3,090 s in two workers (1,165
 episodes/hour).
 """
@@ -435,16 +438,25 @@ def _pool_worker(rank, tasks, out, threads, keep_starts):
     """Worker ``rank`` of an :class:`EpisodePool`. Each task ``(call, config, part, batch,
     planner_params)`` runs ``part`` ((index, job) pairs) and puts ``("record", rank, call, index,
     record)`` on ``out`` as episodes end, then ``("done", rank, call, None, kept)`` (``kept``: the
-    start states it keeps) or ``("error", rank, call, None, traceback)``; ``None`` ends the
-    worker. Planners, setups (sim, sensor, compiled perception) and, with ``keep_starts``, the
-    start states are kept for the next tasks."""
+    start states it keeps) or ``("error", rank, call, None, traceback)``; ``None`` (or the
+    parent's death) ends the worker. Planners, setups (sim, sensor, compiled perception) and,
+    with ``keep_starts``, the start states are kept for the next tasks."""
     from jaxcloth.policy import Planner
 
     planners = {}
     setups: collections.OrderedDict = collections.OrderedDict()
     starts = StartCache() if keep_starts else None
+    parent = os.getppid()
     try:
-        while (task := tasks.get()) is not None:
+        while True:
+            try:
+                task = tasks.get(timeout=2.0)
+            except queue.Empty:
+                if os.getppid() != parent:  # the parent died without closing the pool
+                    break
+                continue
+            if task is None:
+                break
             call, config, part, batch, planner_params = task
             try:
                 if planner_params not in planners:
