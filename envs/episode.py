@@ -31,20 +31,20 @@ batch's pulls all took as long as its longest, so a record depended on its batch
 40 seeds of a sweep differed from the same seeds in another run, with the same statistics).
 
 **Worker processes** (``workers``). One process keeps the 2 cores of these machines busy only
-1.7 of the time on average: the IK (one torch thread), the rendering and the Python between
-the batched calls run on one core while the other waits. ``workers = 2`` runs two processes,
-each with its own batch, MuJoCo threads (``threads // workers``) and compiled perception, on
-disjoint seeds; their cores interleave. Measured on these machines (32 crumpled towel episodes,
-the same seeds, after each process's compile): 124 s in one process (16 worlds, 2 threads),
-108 s in two (8 worlds and one thread each), with the same CPU time (210 s). Each worker pays
-its own start (imports, scene, perception compile: 30–50 s, in parallel), so workers pay off on
-runs of more than a few dozen episodes. The records are the same as in one process (up to the
-IK caveat above); the parent process writes them as they arrive, so resuming works as before.
-An :class:`EpisodePool` keeps the workers up across calls (``run_episodes(pool=...)``): they
-start and compile once for a sweep of several parameters or an experiment of several
-conditions, and with ``keep_starts`` they keep each seed's start for all of them.
-1,000 crumpled towels (25 × 25, dual arm, ideal depth) took 3,090 s in two workers (1,165
-episodes/hour).
+1.7 of the time on average: the IK (one torch thread), the rendering and the Python between the
+batched calls run on one core while the other waits. ``workers = 2`` runs two processes, each
+with its own batch, MuJoCo threads (``threads // workers``) and compiled perception, on
+disjoint seeds (handed out as their slots free); their cores interleave. Measured on these
+machines (32 crumpled towel episodes, the same seeds, after each process's compile): 124 s in
+one process (16 worlds, 2 threads), 108 s in two (8 worlds and one thread each), with the same
+CPU time (210 s). Each worker pays its own start (imports, scene, perception compile: 30–50 s,
+in parallel), so workers pay off on runs of more than a few dozen episodes. The records are the
+same as in one process (up to the IK caveat above); the parent process writes them as they
+arrive, so resuming works as before. An :class:`EpisodePool` keeps the workers up across calls
+(``run_episodes(pool=...)``): they start and compile once for a sweep of several parameters or
+an experiment of several conditions, and with ``keep_starts`` they keep each seed's start for
+all of them. 1,000 crumpled towels (25 × 25, dual arm, ideal depth) took 3,090 s in two workers
+(1,165 episodes/hour).
 """
 
 from __future__ import annotations
@@ -342,8 +342,9 @@ def run_episodes(
         same seeds): starts found there are restored instead of simulated, and every start made
         is added. Without one, a seed that runs more than once in this call (once per value)
         still has its start simulated once.
-      workers: processes that run the episodes (see the module docstring); each gets every
-        job of its seeds (seeds dealt round-robin), so a seed's start is still simulated once.
+      workers: processes that run the episodes (see the module docstring), handed seeds as
+        their slots free (:meth:`EpisodePool.run`), every job of a seed to one worker, so a
+        seed's start is still simulated once.
         A ``planner`` is rebuilt in each from its ``params``; ``starts`` needs ``workers = 1``
         (a cache lives in one process).
       pool: an :class:`EpisodePool` to run in (instead of ``workers``): its workers, threads and
@@ -391,16 +392,12 @@ def run_episodes(
         bar.update(1)
 
     try:
-        order = list(dict.fromkeys(s for s, _ in todo))  # the seeds, first appearance first
-        n = pool.workers if pool is not None else min(workers, len(order))
-        # seeds dealt round-robin, every job of a seed in one worker
-        shares = [set(order[i::n]) for i in range(n)]
-        parts = [[(i, j) for i, j in enumerate(todo) if j[0] in share] for share in shares]
+        n = min(workers, len({s for s, _ in todo}))
         if pool is not None:
-            pool.run(config, parts, batch, planner_params, emit)
+            pool.run(config, list(enumerate(todo)), batch, planner_params, emit)
         elif n > 1:
             with EpisodePool(n, threads=threads) as own:
-                own.run(config, parts, batch, planner_params, emit)
+                own.run(config, list(enumerate(todo)), batch, planner_params, emit)
         else:
             _run_local(config, todo, batch, threads, planner or Planner(params=planner_params), emit, starts)
     finally:
@@ -414,7 +411,7 @@ def _run_local(config, jobs, batch, threads, planner, emit, starts=None):
     ``min(batch, len(jobs))`` worlds, then :func:`_run_stream`; the sensor is closed after."""
     sim, sensor, grid, params = setup(config, min(batch, len(jobs)), threads)
     try:
-        _run_stream(config, jobs, sim, sensor, grid, planner, params, emit, starts)
+        _run_stream(config, _Jobs(enumerate(jobs)), sim, sensor, grid, planner, params, emit, starts)
     finally:
         _close_sensor(sensor)
 
@@ -435,35 +432,39 @@ def _setup_key(config: EpisodeConfig, threads: int) -> tuple:
 
 
 def _pool_worker(rank, tasks, out, threads, keep_starts):
-    """Worker ``rank`` of an :class:`EpisodePool`. Each task ``(call, config, part, batch,
-    planner_params)`` runs ``part`` ((index, job) pairs) and puts ``("record", rank, call, index,
-    record)`` on ``out`` as episodes end, then ``("done", rank, call, None, kept)`` (``kept``: the
-    start states it keeps) or ``("error", rank, call, None, traceback)``; ``None`` (or the
-    parent's death) ends the worker. Planners, setups (sim, sensor, compiled perception) and,
-    with ``keep_starts``, the start states are kept for the next tasks."""
+    """Worker ``rank`` of an :class:`EpisodePool`.
+
+    A task ``("task", call, config, total, batch, planner_params)`` runs jobs that the worker asks
+    the parent for as its world slots free: it puts ``("want", rank, call, n, None)`` on ``out``
+    and gets ``("jobs", call, pairs)`` back (whole seeds; ``[]``: none left). It puts
+    ``("record", rank, call, index, record)`` as episodes end, then ``("done", rank, call, None,
+    kept)`` (``kept``: the start states it keeps) or ``("error", rank, call, None, traceback)``.
+    ``None`` (or the parent's death) ends the worker. Planners, setups (sim, sensor, compiled
+    perception) and, with ``keep_starts``, the start states are kept for the next tasks."""
     from jaxcloth.policy import Planner
 
     planners = {}
     setups: collections.OrderedDict = collections.OrderedDict()
     starts = StartCache() if keep_starts else None
     parent = os.getppid()
-    try:
+
+    def get():
         while True:
             try:
-                task = tasks.get(timeout=2.0)
+                return tasks.get(timeout=2.0)
             except queue.Empty:
                 if os.getppid() != parent:  # the parent died without closing the pool
-                    break
-                continue
-            if task is None:
-                break
-            call, config, part, batch, planner_params = task
+                    return None
+
+    try:
+        while (task := get()) is not None:
+            _, call, config, total, batch, planner_params = task
             try:
                 if planner_params not in planners:
                     planners[planner_params] = Planner(params=planner_params)
                 # a kept setup serves a call that needs no more worlds than it has and asks for
                 # no fewer (a short call runs in the worlds of a longer one: no new compile)
-                key, need = _setup_key(config, threads), min(batch, len(part))
+                key, need = _setup_key(config, threads), min(batch, total)
                 if key not in setups or not need <= setups[key][0].nworld <= batch:
                     if key in setups:
                         _close_sensor(setups.pop(key)[1])
@@ -473,10 +474,17 @@ def _pool_worker(rank, tasks, out, threads, keep_starts):
                 setups.move_to_end(key)
                 sim, sensor, grid, params = setups[key]
 
-                def emit(k, rec, call=call, part=part):
-                    out.put(("record", rank, call, part[k][0], rec))
+                def request(n, call=call):
+                    out.put(("want", rank, call, n, None))
+                    reply = get()
+                    if reply is None or reply[0] != "jobs" or reply[1] != call:
+                        raise RuntimeError(f"episode worker {rank}: no jobs came from the parent")
+                    return reply[2]
 
-                jobs = [j for _, j in part]
+                def emit(index, rec, call=call):
+                    out.put(("record", rank, call, index, rec))
+
+                jobs = _Jobs(request=request)
                 _run_stream(config, jobs, sim, sensor, grid, planners[planner_params], params, emit, starts)
                 out.put(("done", rank, call, None, len(starts) if starts is not None else 0))
             except BaseException:
@@ -502,8 +510,9 @@ class EpisodePool:
     and, per scene and batch shape, their simulator, sensor and compiled perception, so a sweep
     of several parameters, or an experiment of several conditions, starts them once. With
     ``keep_starts`` each worker also keeps the start state of every seed it ran (a
-    :class:`StartCache` per worker; a seed goes to the same worker in every call over the same
-    seeds), so a seed's start is simulated once for all the calls.
+    :class:`StartCache` per worker; a worker is handed the seeds it ran before first), so a
+    seed's start is simulated once for all the calls, unless another worker that ran out of
+    its own seeds takes it.
 
     Args:
       workers: processes (>= 1).
@@ -542,6 +551,7 @@ class EpisodePool:
         self._calls = 0
         self._closed = False
         self.starts_kept = [0] * workers  # start states each worker keeps (after its last call)
+        self._home: dict[int, int] = {}  # the worker that last ran each seed
 
     def __enter__(self):
         return self
@@ -564,20 +574,40 @@ class EpisodePool:
                 proc.terminate()
                 proc.join()
 
-    def run(self, config: EpisodeConfig, parts, batch: int, planner_params, emit) -> None:
-        """Run ``parts[r]`` ((index, job) pairs) in worker ``r``; ``emit(index, record)`` gets the
-        records in this process as they arrive."""
+    def run(self, config: EpisodeConfig, jobs, batch: int, planner_params, emit) -> None:
+        """Run ``jobs`` ((index, (seed, value)) pairs) in the workers; ``emit(index, record)`` gets
+        the records in this process as they arrive.
+
+        The jobs are handed out as the workers' slots free (load balancing: a worker that drew
+        short episodes takes more), a seed's jobs together (its start is simulated once), each
+        worker first getting the seeds it ran in earlier calls (whose starts it may keep), and
+        at most an even share of what is left per request (so the last jobs spread over the
+        workers)."""
         if self._closed:
             raise RuntimeError("this EpisodePool is closed")
-        if len(parts) > self.workers:
-            raise ValueError(f"{len(parts)} parts for {self.workers} workers")
         self._calls += 1
         call = self._calls
-        busy = set()
-        for r, part in enumerate(parts):
-            if part:
-                self._tasks[r].put((call, config, list(part), batch, planner_params))
-                busy.add(r)
+        groups: dict[int, list] = {}
+        for index, job in jobs:
+            groups.setdefault(job[0], []).append((index, job))
+        left = sum(len(g) for g in groups.values())
+
+        def hand_out(rank, n):
+            nonlocal left
+            share = min(n, -(-left // self.workers))
+            order = sorted(groups, key=lambda s: (self._home.get(s, -1) != rank, s in self._home))
+            pairs = []
+            for seed in order:
+                if len(pairs) >= share:
+                    break
+                pairs += groups.pop(seed)
+                self._home[seed] = rank
+            left -= len(pairs)
+            return pairs
+
+        for tasks in self._tasks:
+            tasks.put(("task", call, config, len(jobs), batch, planner_params))
+        busy = set(range(self.workers))
         try:
             while busy:
                 try:
@@ -592,7 +622,9 @@ class EpisodePool:
                     continue
                 if got != call:
                     continue
-                if kind == "record":
+                if kind == "want":
+                    self._tasks[rank].put(("jobs", call, hand_out(rank, index)))
+                elif kind == "record":
                     emit(index, payload)
                 elif kind == "done":
                     busy.discard(rank)
@@ -714,8 +746,31 @@ class _Episode:
         self.wall = 0.0  # this episode's share of the run's wall time, s
 
 
+class _Jobs:
+    """The jobs of one stream, ``(index, (seed, value))`` pairs: a fixed list, and/or pulled with
+    ``request(n)``, which returns whole seeds (every job of a seed at once) and ``[]`` when none
+    are left. ``uses`` counts the jobs of each seed that are here or were taken."""
+
+    def __init__(self, pairs=(), request=None):
+        self._buf = collections.deque(pairs)
+        self._request = request
+        self.uses = collections.Counter(job[0] for _, job in self._buf)
+
+    def more(self) -> bool:
+        return bool(self._buf) or self._request is not None
+
+    def take(self, n: int) -> list:
+        if len(self._buf) < n and self._request is not None:
+            got = self._request(n - len(self._buf))
+            if not got:
+                self._request = None
+            self._buf.extend(got)
+            self.uses.update(job[0] for _, job in got)
+        return [self._buf.popleft() for _ in range(min(n, len(self._buf)))]
+
+
 def _run_stream(config, jobs, sim, sensor, grid, planner, params, emit, cache=None):
-    """Run ``jobs`` ((seed, value) pairs) in the ``sim.nworld`` world slots, refilling slots as
+    """Run ``jobs`` (a :class:`_Jobs`) in the ``sim.nworld`` world slots, refilling slots as
     episodes end; ``emit(index, record)`` gets each record when its episode ends.
 
     One loop iteration senses and perceives every running world in one batched call (a fixed
@@ -735,14 +790,13 @@ def _run_stream(config, jobs, sim, sensor, grid, planner, params, emit, cache=No
     nw = sim.nworld
     slot_ep: list[_Episode | None] = [None] * nw
     slot_job = -np.ones(nw, int)
-    nxt = 0
     # A seed that runs again (a sweep: once per value) keeps its start: the world state after
     # the start and its step count. Restoring it continues bit-identically (``set_state``), and
     # the crumpled start is half an episode's physics. A caller's cache keeps every start;
     # this call's own drops a seed's start after its last use.
     own = cache is None
     cache = StartCache() if own else cache
-    uses = collections.Counter(s for s, _ in jobs)
+    uses = jobs.uses
 
     def finish(w):
         ep = slot_ep[w]
@@ -753,12 +807,12 @@ def _run_stream(config, jobs, sim, sensor, grid, planner, params, emit, cache=No
     while True:
         free = np.array([w for w in range(nw) if slot_ep[w] is None], int)
         busy = nw - len(free)
-        if nxt < len(jobs) and len(free) and (2 * len(free) >= nw or busy == 0):
-            take = free[: len(jobs) - nxt]
-            new = jobs[nxt : nxt + len(take)]
+        new = jobs.take(len(free)) if jobs.more() and len(free) and (2 * len(free) >= nw or busy == 0) else []
+        if new:
+            take = free[: len(new)]
             t0 = time.perf_counter()
             sim.reset(take)  # clears the slot's failure flag and step count
-            seeds_new = [s for s, _ in new]
+            seeds_new = [job[0] for _, job in new]
             cached = [cache.get(config, s) for s in seeds_new]
             kept = np.array([c is not None for c in cached], bool)
             fresh = take[~kept]
@@ -777,10 +831,9 @@ def _run_stream(config, jobs, sim, sensor, grid, planner, params, emit, cache=No
                     cache.drop(config, s)
             share = (time.perf_counter() - t0) / len(take)
             for k, w in enumerate(take):
-                slot_ep[w] = _Episode(new[k], c0[k])
+                slot_ep[w] = _Episode(new[k][1], c0[k])
                 slot_ep[w].wall += share
-                slot_job[w] = nxt + k
-            nxt += len(take)
+                slot_job[w] = new[k][0]
             for w in take:
                 if sim.failed[w]:
                     slot_ep[w].reason = "failed"

@@ -58,7 +58,7 @@ def test_worker_processes_give_the_same_records_and_resume(tmp_path, planner):
         # the same workers again (compiled), with the starts they kept from the first call
         again = run_episodes(ridge, [4, 3], values=[2.0], batch=2, progress=False, pool=pool)
         assert _strip(again) == _strip(local(ridge, [2.0]))
-        assert pool.starts_kept == [1, 1]
+        assert pool.starts_kept == [1, 1]  # one seed each, kept
         with pytest.raises(ValueError, match="give pool alone"):
             run_episodes(CFG, [5], threads=2, pool=pool, progress=False)
     with pytest.raises(RuntimeError, match="EpisodePool is closed"):
