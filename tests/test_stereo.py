@@ -114,6 +114,18 @@ def test_sgm_on_residual_candidates_equals_loops_over_absolute_disparities(K):
     np.testing.assert_allclose(got, _sgm_reference(C, const, 1.5, 9.0), rtol=1e-5, atol=1e-4)
 
 
+@pytest.mark.parametrize("shape", [(12, 14), (13, 11)])
+def test_pyramid_level_is_the_binomial_blur_at_the_even_pixels(shape):
+    from scipy import ndimage
+
+    from jaxcloth.stereo.matcher import _BINOMIAL, _down
+
+    img = np.random.default_rng(2).uniform(0, 255, shape).astype(np.float32)
+    rows = ndimage.correlate1d(img, _BINOMIAL, 0, mode="nearest")
+    blur = ndimage.correlate1d(rows, _BINOMIAL, 1, mode="nearest")
+    np.testing.assert_allclose(np.asarray(_down(jnp.asarray(img))), blur[::2, ::2], rtol=1e-6, atol=1e-4)
+
+
 def test_census_costs_are_hamming_distances_of_the_windows():
     from jaxcloth.stereo.matcher import _census
 

@@ -58,7 +58,7 @@ import numpy as np
 from jax import lax
 
 from jaxcloth._xla import compute_once
-from jaxcloth.geometry.filters import box_sum, correlate1d
+from jaxcloth.geometry.filters import box_sum
 
 __all__ = ["MatchParams", "Disparity", "match", "to_gray"]
 
@@ -177,8 +177,19 @@ def to_gray(image) -> np.ndarray:
 
 
 def _down(img):
-    b = correlate1d(correlate1d(img, _BINOMIAL, -2, "nearest"), _BINOMIAL, -1, "nearest")
-    return b[..., ::2, ::2]
+    """Blur with the 5-tap binomial (edge-replicated) and keep the even pixels: the blur is
+    computed at those pixels only (strided slices; equal to blurring, then decimating)."""
+    H, W = img.shape[-2:]
+    xp = jnp.pad(img, [(0, 0)] * (img.ndim - 2) + [(2, 2), (2, 2)], mode="edge")
+
+    def blur(a, axis, n):  # outputs at the even pixels 0, 2, ..., 2(n − 1) of ``axis``
+        def tap(k):
+            return lax.slice_in_dim(a, 2 + k, 2 + k + 2 * n - 1, stride=2, axis=axis)
+
+        w0, w1, w2 = (np.float32(w) for w in _BINOMIAL[2:])
+        return tap(0) * w0 + (tap(1) + tap(-1)) * w1 + (tap(2) + tap(-2)) * w2
+
+    return blur(blur(xp, -2, (H + 1) // 2), -1, (W + 1) // 2)
 
 
 def _up(field, shape):
