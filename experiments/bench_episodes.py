@@ -23,7 +23,8 @@ of ``W`` worker processes (``--worker-batch`` worlds and ``threads // W`` MuJoCo
 Like the one-process run, the pool is warmed up first on a short batch in every worker (its
 start and compile, ``start_s``, are reported apart: a sweep or an experiment pays them once),
 then timed from the call to the last record. Its overhead is taken against the same raw
-physics. The records are compared with the one-process run's (they may differ by the IK
+physics, and against the raw rate replayed again right after it (the VM's speed drifts by up
+to ~25 % within a run). The records are compared with the one-process run's (they may differ by the IK
 caveat of ``envs/episode.py``; the differing seeds are listed).
 """
 
@@ -192,6 +193,9 @@ def main(argv=None) -> int:
 
         same = strip(recs) == strip(wrecs)
         differ = [a["seed"] for a, b in zip(strip(recs), strip(wrecs)) if a != b]
+        # the VM's speed drifts: the raw rate again, right after the pool's run
+        raw_after, _, _ = replay_rate(sim, rec.samples, args.batch)
+        raw_s_after = steps / raw_after
         row["workers"] = {
             "workers": args.workers,
             "batch_per_worker": args.worker_batch,
@@ -199,6 +203,8 @@ def main(argv=None) -> int:
             "wall_s": wwall,
             "episodes_per_hour": len(wrecs) * 3600.0 / wwall,
             "overhead": wwall / raw_s - 1.0,
+            "raw_world_steps_per_s_after": raw_after,
+            "overhead_against_raw_after": wwall / raw_s_after - 1.0,
             "same_records": same,
             "differing_seeds": differ,
         }
@@ -218,7 +224,9 @@ def main(argv=None) -> int:
             f"{args.workers} worker processes ({args.worker_batch} worlds each, started and compiled in "
             f"{w['start_s']:.0f} s; the one-process warm-up took {warmup_s:.0f} s): {w['wall_s']:.0f} s "
             f"-> {w['episodes_per_hour']:.0f} episodes/hour; overhead {100 * w['overhead']:.0f} % over the "
-            f"same raw physics; records {'identical' if w['same_records'] else 'DIFFERENT'}"
+            f"same raw physics ({100 * w['overhead_against_raw_after']:.0f} % against the raw rate measured "
+            f"again after it, {w['raw_world_steps_per_s_after']:.0f} world-steps/s); records "
+            f"{'identical' if w['same_records'] else 'DIFFERENT'}"
         )
         if w["differing_seeds"]:
             print(f"differing seeds {w['differing_seeds']}: the IK caveat of envs/episode.py")
