@@ -497,6 +497,24 @@ def _pool_worker(rank, tasks, out, threads, keep_starts):
 _POOL_SETUPS = 4  # setups (scene and batch shapes) a pool worker keeps
 
 
+def _hand_out(groups: dict, home: dict, rank: int, n: int, workers: int) -> list:
+    """The jobs for worker ``rank``, which has ``n`` free slots: whole seeds taken from
+    ``groups`` (seed → its (index, job) pairs, in order; taken ones are removed), first the
+    seeds ``home`` (seed → worker that last ran it; updated) gives to ``rank``, then seeds of no
+    worker, then other workers' seeds, until ``min(n, ⌈jobs left / workers⌉)`` jobs are reached
+    (a seed is never split, so it may be more). ``[]`` when none are left."""
+    left = sum(len(g) for g in groups.values())
+    share = min(n, -(-left // workers))
+    order = sorted(groups, key=lambda s: (home.get(s, -1) != rank, s in home))  # stable
+    pairs = []
+    for seed in order:
+        if len(pairs) >= share:
+            break
+        pairs += groups.pop(seed)
+        home[seed] = rank
+    return pairs
+
+
 def _close_sensor(sensor):
     if hasattr(sensor, "close"):
         sensor.close()
@@ -590,20 +608,6 @@ class EpisodePool:
         groups: dict[int, list] = {}
         for index, job in jobs:
             groups.setdefault(job[0], []).append((index, job))
-        left = sum(len(g) for g in groups.values())
-
-        def hand_out(rank, n):
-            nonlocal left
-            share = min(n, -(-left // self.workers))
-            order = sorted(groups, key=lambda s: (self._home.get(s, -1) != rank, s in self._home))
-            pairs = []
-            for seed in order:
-                if len(pairs) >= share:
-                    break
-                pairs += groups.pop(seed)
-                self._home[seed] = rank
-            left -= len(pairs)
-            return pairs
 
         for tasks in self._tasks:
             tasks.put(("task", call, config, len(jobs), batch, planner_params))
@@ -623,7 +627,8 @@ class EpisodePool:
                 if got != call:
                     continue
                 if kind == "want":
-                    self._tasks[rank].put(("jobs", call, hand_out(rank, index)))
+                    pairs = _hand_out(groups, self._home, rank, index, self.workers)
+                    self._tasks[rank].put(("jobs", call, pairs))
                 elif kind == "record":
                     emit(index, payload)
                 elif kind == "done":

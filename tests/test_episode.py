@@ -75,6 +75,32 @@ def test_worker_processes_give_the_same_records_and_resume(tmp_path, planner):
         run_episodes(CFG, [0], workers=2, starts=StartCache(), progress=False)
 
 
+def test_jobs_are_handed_out_as_whole_seeds_own_seeds_first_at_most_an_even_share():
+    from envs.episode import _hand_out
+
+    def groups(seeds, values=1):  # as run_episodes orders them: values × seeds
+        out = {}
+        for i, (v, s) in enumerate((v, s) for v in range(values) for s in seeds):
+            out.setdefault(s, []).append((i, (s, v)))
+        return out
+
+    home: dict = {}
+    g = groups([5, 6, 7, 8], values=2)  # 8 jobs, 2 per seed
+    a = _hand_out(g, home, 0, 8, 2)  # an even share: 4 of the 8
+    assert sorted({job[0] for _, job in a}) == [5, 6] and len(a) == 4
+    b = _hand_out(g, home, 1, 1, 2)  # one free slot, but a seed is never split
+    assert [job[0] for _, job in b] == [7, 7]
+    assert [job[0] for _, job in _hand_out(g, home, 1, 5, 2)] == [8, 8]
+    assert _hand_out(g, home, 0, 3, 2) == [] and not g  # none left
+    assert home == {5: 0, 6: 0, 7: 1, 8: 1}
+    # the next call: each worker first gets the seeds it ran, then new ones, then the others'
+    g = groups([5, 6, 7, 8, 9])
+    assert [job[0] for _, job in _hand_out(g, home, 1, 2, 2)] == [7, 8]
+    assert [job[0] for _, job in _hand_out(g, home, 1, 1, 2)] == [9]
+    assert [job[0] for _, job in _hand_out(g, home, 1, 1, 2)] == [5]  # taken from worker 0
+    assert home[5] == 1 and list(g) == [6]
+
+
 def wrinkle_odd_seeds(sim, seeds, ids):
     """Flat towels for even seeds, a wrinkle for odd ones (its size and so its pull distance
     differ with the seed): episodes of different lengths and pulls of different durations."""
