@@ -354,8 +354,7 @@ def run_episodes(
 
     from jaxcloth.policy import Planner, PlannerParams
 
-    if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
-        raise ValueError(f"workers must be a positive int, got {workers!r}")
+    _check_positive_int("workers", workers)
     if workers > 1 and starts is not None:
         raise ValueError("a StartCache lives in one process: give starts or workers > 1, not both")
     if pool is not None:
@@ -416,21 +415,6 @@ def _run_local(config, jobs, batch, threads, planner, emit, starts=None):
         _close_sensor(sensor)
 
 
-def _setup_key(config: EpisodeConfig, threads: int) -> tuple:
-    """What :func:`setup` builds depends on, but for the number of worlds (a pool worker keeps
-    one setup per key)."""
-    return (
-        config.garment,
-        config.start == "crumpled",
-        config.resolution,
-        config.table_contact,
-        config.sensor,
-        config.crop,
-        repr(config.perception),
-        threads,
-    )
-
-
 def _pool_worker(rank, tasks, out, threads, keep_starts):
     """Worker ``rank`` of an :class:`EpisodePool`.
 
@@ -462,17 +446,7 @@ def _pool_worker(rank, tasks, out, threads, keep_starts):
             try:
                 if planner_params not in planners:
                     planners[planner_params] = Planner(params=planner_params)
-                # a kept setup serves a call that needs no more worlds than it has and asks for
-                # no fewer (a short call runs in the worlds of a longer one: no new compile)
-                key, need = _setup_key(config, threads), min(batch, total)
-                if key not in setups or not need <= setups[key][0].nworld <= batch:
-                    if key in setups:
-                        _close_sensor(setups.pop(key)[1])
-                    setups[key] = setup(config, need, threads)
-                    while len(setups) > _POOL_SETUPS:
-                        _close_sensor(setups.popitem(last=False)[1][1])
-                setups.move_to_end(key)
-                sim, sensor, grid, params = setups[key]
+                sim, sensor, grid, params = _kept_setup(setups, config, min(batch, total), batch, threads)
 
                 def request(n, call=call):
                     out.put(("want", rank, call, n, None))
@@ -497,6 +471,22 @@ def _pool_worker(rank, tasks, out, threads, keep_starts):
 _POOL_SETUPS = 4  # setups (scene and batch shapes) a pool worker keeps
 
 
+def _kept_setup(setups: collections.OrderedDict, config, need: int, batch: int, threads: int):
+    """:func:`setup` of ``config`` from a worker's ``setups`` (``_setup_key`` → setup, least
+    recently used first), made and kept if missing. A kept setup serves a call that needs no
+    more worlds than it has and asks for no fewer (a short call runs in the worlds of a longer
+    one: no new compile); at most ``_POOL_SETUPS`` are kept (the sensors of dropped ones closed)."""
+    key = _setup_key(config, threads)
+    if key not in setups or not need <= setups[key][0].nworld <= batch:
+        if key in setups:
+            _close_sensor(setups.pop(key)[1])
+        setups[key] = setup(config, need, threads)
+        while len(setups) > _POOL_SETUPS:
+            _close_sensor(setups.popitem(last=False)[1][1])
+    setups.move_to_end(key)
+    return setups[key]
+
+
 def _hand_out(groups: dict, home: dict, rank: int, n: int, workers: int) -> list:
     """The jobs for worker ``rank``, which has ``n`` free slots: whole seeds taken from
     ``groups`` (seed → its (index, job) pairs, in order; taken ones are removed), first the
@@ -513,6 +503,11 @@ def _hand_out(groups: dict, home: dict, rank: int, n: int, workers: int) -> list
         pairs += groups.pop(seed)
         home[seed] = rank
     return pairs
+
+
+def _check_positive_int(name: str, value, alternatives: str = "") -> None:
+    if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+        raise ValueError(f"{name} must be a positive int{alternatives}, got {value!r}")
 
 
 def _close_sensor(sensor):
@@ -545,10 +540,9 @@ class EpisodePool:
     """
 
     def __init__(self, workers: int = 2, *, threads: int | None = None, keep_starts: bool = False):
-        if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
-            raise ValueError(f"workers must be a positive int, got {workers!r}")
-        if threads is not None and (isinstance(threads, bool) or not isinstance(threads, int) or threads < 1):
-            raise ValueError(f"threads must be a positive int or None, got {threads!r}")
+        _check_positive_int("workers", workers)
+        if threads is not None:
+            _check_positive_int("threads", threads, " or None")
         self.workers = workers
         self.threads = max(1, (threads or os.cpu_count() or 1) // workers)
         self.keep_starts = bool(keep_starts)
@@ -648,7 +642,8 @@ def setup(config: EpisodeConfig, nworld: int, threads: int | None = None):
     a fixed metric grid (the ideal frame's spacing) and, with ``config.crop``, a square crop of
     the table (one static shape: one compile for every frame).
 
-    Returns ``(sim, sensor, grid, params)``.
+    Returns ``(sim, sensor, grid, params)``. (:func:`_setup_key` lists the fields of ``config``
+    read here: keep the two in step.)
     """
     import jax
 
@@ -673,6 +668,21 @@ def setup(config: EpisodeConfig, nworld: int, threads: int | None = None):
         shape = (side, side)
     params = perception_params(scene, config.sensor, spacing=spacing, shape=shape, **dict(config.perception))
     return sim, sensor, grid, params
+
+
+def _setup_key(config: EpisodeConfig, threads: int) -> tuple:
+    """What :func:`setup` builds depends on, but for the number of worlds (a pool worker keeps
+    one setup per key): the fields of ``config`` that :func:`setup` reads."""
+    return (
+        config.garment,
+        config.start == "crumpled",
+        config.resolution,
+        config.table_contact,
+        config.sensor,
+        config.crop,
+        repr(config.perception),
+        threads,
+    )
 
 
 def _wrinkle_draws(config, seeds, scene):
