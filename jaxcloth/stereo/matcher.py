@@ -551,7 +551,20 @@ def _back(left, right, p: MatchParams):
 
 _one_way_jit = jax.jit(_one_way, static_argnames=("p",))
 _back_jit = jax.jit(_back, static_argnames=("p",))
-_check_jit = jax.jit(_check, static_argnames=("params",))
+
+
+@functools.partial(jax.jit, static_argnames=("params",))
+def _finish(left, forward, back, params: MatchParams) -> Disparity:
+    """Join the bands' results and check them, in one computation: ``forward`` holds one
+    ``(dx, dy, cost)`` per band, ``back`` one ``(dx, dy)`` per band (or is None)."""
+    _, bands = _bands(left.shape[0], params)
+
+    def joined(parts):
+        return parts[0] if len(bands) == 1 else tuple(_join(list(p), bands) for p in zip(*parts))
+
+    return _check(left, *joined(forward), None if back is None else joined(back), params)
+
+
 _POOL = concurrent.futures.ThreadPoolExecutor(2, thread_name_prefix="jaxcloth-match")
 
 
@@ -590,7 +603,4 @@ def match(left, right, params: MatchParams | None = None) -> Disparity:
 
     done = list(_POOL.map(run, tasks))
     n = len(bands)
-    if n > 1:  # the bands' core rows, joined
-        done = [tuple(_join(parts, bands) for parts in zip(*done[i : i + n])) for i in range(0, len(done), n)]
-    dx, dy, cost = done[0]
-    return _check_jit(left, dx, dy, cost, done[1] if params.lr_check else None, params=params)
+    return _finish(left, done[:n], done[n:] if params.lr_check else None, params=params)
