@@ -35,12 +35,13 @@ Convention (the CLI's and the data's): left pixel ``(x, y)`` matches right pixel
 ``(x − d, y − d_y)``; ``d`` is channel 0, ``d_y`` channel 1 of :attr:`Disparity.field`.
 
 Census with SGM is the default because it measured best on the benchmark's 8 primary pairs
-(``experiments/bench_stereo.py``, mean bad-2.0): 5.6 % with these defaults (9.2 Mpix/s on two
-cores), 6.3 % with ``lr_check=False, occlusion_check=True, stripes=2`` (12.5 Mpix/s), 5.4 %
+(``experiments/bench_stereo.py``, mean bad-2.0): 5.6 % with these defaults (9.7 Mpix/s on two
+cores), 6.3 % with ``lr_check=False, occlusion_check=True, stripes=2`` (15.9 Mpix/s), 5.4 %
 with ``radius=2`` (0.75× the speed, measured before the last speed-ups), 4.8 % with
 ``radius=2, sgm_from=0`` (a third of the speed, likewise), 8.1 % and 10.3 % for ZNCC (windows 5
 and 7) with the same smoothing, and 11.2 % for the ZNCC search without SGM that this module had
-before; OpenCV's StereoSGBM gave 7.5 % (HH, 5.6 Mpix/s) and 7.6 % (3WAY, 22.8 Mpix/s).
+before; OpenCV's StereoSGBM gave 7.5 % (HH, 5.6 Mpix/s) and 7.6 % (3WAY, 23.6 Mpix/s in the
+same run as the two speeds above).
 
 Every size is static (``MatchParams`` is hashable): ``match`` jits once per image size and
 ``jax.vmap`` runs it over a batch of pairs.
@@ -95,7 +96,9 @@ class MatchParams:
       stripes: match ``stripes`` bands of rows independently (each with ``stripe_margin`` rows
         of context either side; on two threads when called eagerly, like StereoSGBM's 3WAY
         mode), and join them. SGM's vertical paths end at a band's edge, inside the margin.
-      stripe_margin: rows of context either side of a band, px.
+      stripe_margin: rows of context either side of a band, px; None: ``4 · 2^levels`` (four
+        rows of the coarsest level; on the benchmark 2, 3, 4 and 8 coarsest rows gave the same
+        mean bad-2.0 within 0.02 points).
     """
 
     max_disparity: int = 64
@@ -117,7 +120,7 @@ class MatchParams:
     lr_check: bool = True
     occlusion_check: bool = False
     stripes: int = 1
-    stripe_margin: int = 32
+    stripe_margin: int | None = None
 
     def __post_init__(self):
         if self.max_disparity <= self.min_disparity:
@@ -136,7 +139,7 @@ class MatchParams:
             raise ValueError(f"median must be 1, 3 or 5, got {self.median}")
         if not (0 <= self.P1 <= self.P2):
             raise ValueError(f"0 <= P1 <= P2 is required, got P1={self.P1}, P2={self.P2}")
-        if self.stripes < 1 or self.stripe_margin < 0:
+        if self.stripes < 1 or (self.stripe_margin is not None and self.stripe_margin < 0):
             raise ValueError(
                 f"stripes >= 1 and stripe_margin >= 0 are required, got {self.stripes}, {self.stripe_margin}"
             )
@@ -505,10 +508,11 @@ def _bands(H: int, p: MatchParams):
     (one band: the whole image)."""
     if p.stripes == 1:
         return H, [(0, 0, H)]
+    margin = 4 * 2**p.levels if p.stripe_margin is None else p.stripe_margin
     core = -(-H // p.stripes)
-    h = min(H, core + 2 * p.stripe_margin)
+    h = min(H, core + 2 * margin)
     cores = [(i * core, min(H, (i + 1) * core)) for i in range(p.stripes) if i * core < H]
-    return h, [(max(0, min(c0 - p.stripe_margin, H - h)), c0, c1) for c0, c1 in cores]
+    return h, [(max(0, min(c0 - margin, H - h)), c0, c1) for c0, c1 in cores]
 
 
 def _join(parts, bands):
