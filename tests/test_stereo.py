@@ -145,7 +145,7 @@ def test_census_candidate_costs_match_a_direct_count_and_mask_the_outside():
 
     rng = np.random.default_rng(1)
     left, right = (rng.uniform(0, 9, (10, 13)).astype(np.float32) for _ in range(2))
-    bx = rng.integers(-2, 6, (10, 13)).astype(np.int32)
+    bx = rng.integers(-6, 6, (10, 13)).astype(np.int32)  # some beyond either side of the image
     by = rng.integers(-1, 2, (10, 13)).astype(np.int32)
     for window in (5, 7):
         p = MatchParams(window=window, aggregate=1)
@@ -162,6 +162,24 @@ def test_census_candidate_costs_match_a_direct_count_and_mask_the_outside():
                     else:
                         want = window * window - 1  # outside the right image
                     assert got[k, y, x] == want
+
+
+def test_gathered_runs_are_the_clipped_pixels_of_each_candidate():
+    from jaxcloth.stereo.matcher import _gather_run
+
+    rng = np.random.default_rng(4)
+    img = rng.uniform(0, 1, (2, 9, 11)).astype(np.float32)
+    bx = rng.integers(-14, 14, (9, 11)).astype(np.int32)
+    by = rng.integers(-3, 4, (9, 11)).astype(np.int32)
+    for n in (1, 3, 4):
+        g, inb = (np.asarray(a) for a in _gather_run(jnp.asarray(img), bx, by, n))
+        assert g.shape == (2, 9, 11, n) and inb.shape == (9, 11, n)
+        ys, xs = np.mgrid[:9, :11]
+        for k in range(n):
+            cx, cy = xs - bx - k, ys - by
+            # every value (inside or not) is the clipped pixel: the ZNCC box sums read them all
+            np.testing.assert_array_equal(g[..., k], img[:, np.clip(cy, 0, 8), np.clip(cx, 0, 10)])
+            np.testing.assert_array_equal(inb[..., k], (cx >= 0) & (cx < 11) & (cy >= 0) & (cy < 9))
 
 
 def test_compute_once_is_a_barrier_for_integer_only_inputs():

@@ -270,6 +270,23 @@ def _gather(image, bx, by):
     return flat[..., idx].reshape(image.shape), inb
 
 
+def _gather_run(image, bx, by, n):
+    """``image[..., y − by, x − bx − k]`` for ``k < n`` (clipped, like :func:`_gather`):
+    ``(..., H, W, n)``, and whether each lies inside ``(H, W)``: ``(H, W, n)``. One gather of
+    ``n`` neighbouring pixels per ``(y, x)`` from the image's runs ``runs[..., y, x', k] =
+    image[..., y, x' − k]`` (``n`` edge-padded copies), instead of ``n`` gathers."""
+    H, W = image.shape[-2:]
+    lead = [(0, 0)] * (image.ndim - 1)
+    runs = jnp.stack([jnp.pad(image, lead + [(k, n - 1 - k)], mode="edge") for k in range(n)], -1)
+    Wp = W + n - 1
+    cx, cy = jnp.arange(W)[None, :] - bx, jnp.arange(H)[:, None] - by
+    idx = (jnp.clip(cy, 0, H - 1) * Wp + jnp.clip(cx, 0, Wp - 1)).reshape(-1)
+    g = runs.reshape(*image.shape[:-2], H * Wp, n)[..., idx, :].reshape(*image.shape, n)
+    k = np.arange(n)
+    inb = (cx[..., None] - k >= 0) & (cx[..., None] - k < W) & ((cy >= 0) & (cy < H))[..., None]
+    return g, inb
+
+
 @jax.tree_util.register_pytree_node_class
 class _CensusCost:
     """Census costs: the Hamming distance of ``window`` × ``window`` census codes, averaged over
@@ -292,8 +309,12 @@ class _CensusCost:
 
     def candidates(self, bx, by, n):
         """Unaggregated costs ``(n, H, W)`` of the disparities ``bx + k`` (right x − bx − k, y − by)."""
+        if not (isinstance(bx, int) and isinstance(by, int)):
+            g, inb = _gather_run(self.cr, bx, by, n)  # (n_words, H, W, n)
+            c = jnp.sum(lax.population_count(self.cl[..., None] ^ g), 0).astype(jnp.float32)
+            return jnp.moveaxis(jnp.where(inb, c, self.bad), -1, 0)
         out = []
-        for k in range(n):
+        for k in range(n):  # shifts
             g, inb = _gather(self.cr, bx + k, by)
             c = jnp.sum(lax.population_count(self.cl ^ g), 0).astype(jnp.float32)
             out.append(jnp.where(inb, c, self.bad))
@@ -325,8 +346,11 @@ class _ZNCCCost:
         return cls(*leaves, *aux)
 
     def candidates(self, bx, by, n):
-        g, inb = zip(*(_gather(self.right, bx + k, by) for k in range(n)))
-        g, inb = jnp.stack(g), jnp.stack(inb)  # (n, H, W)
+        if isinstance(bx, int) and isinstance(by, int):  # shifts
+            g, inb = zip(*(_gather(self.right, bx + k, by) for k in range(n)))
+            g, inb = jnp.stack(g), jnp.stack(inb)  # (n, H, W)
+        else:
+            g, inb = (jnp.moveaxis(a, -1, 0) for a in _gather_run(self.right, bx, by, n))
         sr = box_sum(g, self.w)
         vr = box_sum(g * g, self.w) - sr * sr / self.n
         cov = box_sum(self.left * g, self.w) - self.sl * sr / self.n
