@@ -374,21 +374,26 @@ def _cost_model(left, right, p: MatchParams):
     return (_CensusCost if p.cost == "census" else _ZNCCCost).of(left, right, p)
 
 
-def _sgm_paths(C, base, P1, P2, shifted):
-    """Both SGM paths along the last axis: ``C (K, M, N)`` costs of the candidates
-    ``base + k`` (``base (M, N)`` int); returns the sum of the two path costs ``(K, M, N)``."""
-    K, M, N = C.shape
-    # the forward path over columns 0..N−1 and the backward path, stacked along M
-    c = jnp.concatenate([C, C[..., ::-1]], 1)  # (K, 2M, N)
-    xs = jnp.moveaxis(c, -1, 0)  # (N, K, 2M)
+def _sgm_paths(C, base, P1, P2, shifted, axis):
+    """Both SGM paths along ``axis`` (1: columns, 2: rows) of ``C (K, H, W)``, the costs of the
+    candidates ``base + k`` (``base (H, W)`` int); returns the sum of the two path costs
+    ``(K, H, W)``. The scan runs over the path's pixels, the forward and the backward path side
+    by side in its lanes (``(K, 2M)`` a step), and starts from zero path costs with no step,
+    so its first output is the cost itself."""
+    K = C.shape[0]
+    xs = jnp.moveaxis(C, axis, 0)  # (N, K, M)
+    M = xs.shape[-1]
+    xs = jnp.concatenate([xs, xs[::-1]], -1)  # (N, K, 2M): forward lanes, then backward
+    P1, P2 = np.float32(P1), np.float32(P2)
     if shifted:
         # This pixel's candidate i and the previous pixel's candidate j differ by db + i − j
         # in absolute disparity (db: the step of the base), so a step is a (K, K) min-plus
         # product with the penalties T[i, j] (0, P1 or P2) of those differences, made per step
         # from its 2K − 1 diagonals (cheaper than a precomputed (N, K, K, 2M) array). Any j may
         # be reached for P2, so min_j(prev_j + T[i, j]) ≤ min(prev) + P2.
-        b = jnp.concatenate([base, base[:, ::-1]], 0)  # (2M, N)
-        db = (b[:, 1:] - b[:, :-1]).T  # (N − 1, 2M)
+        b = jnp.moveaxis(base, axis - 1, 0)
+        b = jnp.concatenate([b, b[::-1]], -1)  # (N, 2M)
+        db = jnp.concatenate([jnp.zeros_like(b[:1]), b[1:] - b[:-1]], 0)
         diag = jnp.arange(-(K - 1), K)[:, None]  # i − j
         pick = np.subtract.outer(np.arange(K), np.arange(K)) + K - 1  # (K, K) → its diagonal
 
@@ -399,27 +404,24 @@ def _sgm_paths(C, base, P1, P2, shifted):
             out = cost + jnp.min(prev[None] + t, 1) - jnp.min(prev, 0)
             return out, out
 
-        _, Ls = lax.scan(step, xs[0], (xs[1:], db))
+        _, Ls = lax.scan(step, jnp.zeros(xs.shape[1:], jnp.float32), (xs, db))
     else:
         edge = jnp.full((1, 2 * M), jnp.inf, jnp.float32)
 
-        def step(prev, cost):
+        def step(pad, cost):  # pad: the previous path costs between two rows of inf, (K + 2, 2M)
+            prev = pad[1:-1]
             m = jnp.min(prev, 0)
-            pad = jnp.concatenate([edge, prev, edge], 0)  # neighbours d ± 1 (inf outside)
             out = cost + jnp.minimum(jnp.minimum(prev, jnp.minimum(pad[:-2], pad[2:]) + P1), m + P2) - m
-            return out, out
+            return jnp.concatenate([edge, out, edge], 0), out
 
-        _, Ls = lax.scan(step, xs[0], xs[1:])
-    Ls = jnp.concatenate([xs[:1], Ls], 0)  # (N, K, 2M)
-    S = Ls[:, :, :M] + Ls[::-1, :, M:]  # forward + backward at each column
-    return jnp.moveaxis(S, 0, -1)
+        _, Ls = lax.scan(step, jnp.concatenate([edge, jnp.zeros(xs.shape[1:], jnp.float32), edge], 0), xs)
+    S = Ls[..., :M] + Ls[::-1, :, M:]  # forward + backward at each pixel: (N, K, M)
+    return jnp.moveaxis(S, 0, axis)
 
 
 def _sgm(C, base, P1, P2, shifted):
     """Four-path SGM of ``C (K, H, W)``: the summed path costs ``(K, H, W)``."""
-    horizontal = _sgm_paths(C, base, P1, P2, shifted)
-    vertical = _sgm_paths(C.transpose(0, 2, 1), base.T, P1, P2, shifted).transpose(0, 2, 1)
-    return horizontal + vertical
+    return _sgm_paths(C, base, P1, P2, shifted, 2) + _sgm_paths(C, base, P1, P2, shifted, 1)
 
 
 def _equiangular(sm, s0, sp):
