@@ -182,6 +182,20 @@ def test_gathered_runs_are_the_clipped_pixels_of_each_candidate():
             np.testing.assert_array_equal(inb[..., k], (cx >= 0) & (cx < 11) & (cy >= 0) & (cy < 9))
 
 
+@pytest.mark.parametrize("size", [3, 5])
+def test_median_filter_equals_scipy(size):
+    import scipy.ndimage as ndi
+
+    from jaxcloth.stereo.matcher import _median
+
+    rng = np.random.default_rng(size)
+    for shape in ((40, 53), (6, 5), (1, 9)):
+        for x in (rng.integers(0, 5, shape), rng.normal(0, 3, shape)):  # with ties, without
+            x = x.astype(np.float32)
+            got = np.asarray(_median(jnp.asarray(x), size))
+            np.testing.assert_array_equal(got, ndi.median_filter(x, size, mode="nearest"))
+
+
 def test_compute_once_is_a_barrier_for_integer_only_inputs():
     from jaxcloth._xla import compute_once
 

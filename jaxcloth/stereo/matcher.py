@@ -211,24 +211,30 @@ def _up(field, shape):
     return 2.0 * axis(axis(field, shape[0], 0), shape[1], 1)
 
 
-# Paeth's 19-exchange network: the 5th of 9 values (a sort network; no sort on XLA:CPU)
-_MED9 = ((1, 2), (4, 5), (7, 8), (0, 1), (3, 4), (6, 7), (1, 2), (4, 5), (7, 8), (0, 3), (5, 8), (4, 7),
-         (3, 6), (1, 4), (2, 5), (4, 7), (4, 2), (6, 4), (4, 2))  # fmt: skip
-
-
 def _median(x, size):
-    """``size`` × ``size`` median filter (edge-replicated); 3 × 3 by a sorting network."""
+    """``size`` × ``size`` median filter (edge-replicated). 3 × 3: each column's three values
+    sorted once, then the median of the window is the median of (the largest of its three
+    column minima, the median of its column medians, the smallest of its column maxima), an
+    exact identity (Paeth's; no sort on XLA:CPU)."""
     if size == 1:
         return x
     r = size // 2
     xp = jnp.pad(x, r, mode="edge")
     H, W = x.shape
-    taps = [xp[i : i + H, j : j + W] for i in range(size) for j in range(size)]
     if size != 3:
+        taps = [xp[i : i + H, j : j + W] for i in range(size) for j in range(size)]
         return jnp.median(jnp.stack(taps), axis=0)
-    for a, b in _MED9:
-        taps[a], taps[b] = jnp.minimum(taps[a], taps[b]), jnp.maximum(taps[a], taps[b])
-    return taps[4]
+    a, b, c = xp[:-2], xp[1:-1], xp[2:]  # (H, W + 2): the rows above, at and below
+    lo, hi = jnp.minimum(a, b), jnp.maximum(a, b)
+    lo, mid, hi = jnp.minimum(lo, c), jnp.minimum(hi, jnp.maximum(lo, c)), jnp.maximum(hi, c)
+    cols = [slice(j, j + W) for j in range(3)]
+    big_lo = jnp.maximum(jnp.maximum(lo[:, cols[0]], lo[:, cols[1]]), lo[:, cols[2]])
+    small_hi = jnp.minimum(jnp.minimum(hi[:, cols[0]], hi[:, cols[1]]), hi[:, cols[2]])
+    return _med3(big_lo, _med3(mid[:, cols[0]], mid[:, cols[1]], mid[:, cols[2]]), small_hi)
+
+
+def _med3(a, b, c):
+    return jnp.maximum(jnp.minimum(a, b), jnp.minimum(jnp.maximum(a, b), c))
 
 
 def _census(img, window):
