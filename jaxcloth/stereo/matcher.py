@@ -35,12 +35,12 @@ Convention (the CLI's and the data's): left pixel ``(x, y)`` matches right pixel
 ``(x − d, y − d_y)``; ``d`` is channel 0, ``d_y`` channel 1 of :attr:`Disparity.field`.
 
 Census with SGM is the default because it measured best on the benchmark's 8 primary pairs
-(``experiments/bench_stereo.py``, mean bad-2.0): 5.6 % with these defaults (9.7 Mpix/s on two
-cores), 6.3 % with ``lr_check=False, occlusion_check=True, stripes=2`` (15.9 Mpix/s), 5.4 %
+(``experiments/bench_stereo.py``, mean bad-2.0): 5.6 % with these defaults (11.4 Mpix/s on two
+cores), 6.3 % with ``lr_check=False, occlusion_check=True, stripes=2`` (18.5 Mpix/s), 5.4 %
 with ``radius=2`` (0.75× the speed, measured before the last speed-ups), 4.8 % with
 ``radius=2, sgm_from=0`` (a third of the speed, likewise), 8.1 % and 10.3 % for ZNCC (windows 5
 and 7) with the same smoothing, and 11.2 % for the ZNCC search without SGM that this module had
-before; OpenCV's StereoSGBM gave 7.5 % (HH, 5.6 Mpix/s) and 7.6 % (3WAY, 23.6 Mpix/s in the
+before; OpenCV's StereoSGBM gave 7.5 % (HH, 5.6 Mpix/s) and 7.6 % (3WAY, 24.4 Mpix/s in the
 same run as the two speeds above).
 
 Every size is static (``MatchParams`` is hashable): ``match`` jits once per image size and
