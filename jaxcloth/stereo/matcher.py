@@ -215,7 +215,7 @@ def _median(x, size):
     """``size`` × ``size`` median filter (edge-replicated). 3 × 3: each column's three values
     sorted once, then the median of the window is the median of (the largest of its three
     column minima, the median of its column medians, the smallest of its column maxima), an
-    exact identity (Paeth's; no sort on XLA:CPU)."""
+    exact identity for 3 × 3 windows (no sort, which is slow on XLA:CPU)."""
     if size == 1:
         return x
     r = size // 2
