@@ -58,7 +58,11 @@ def test_worker_processes_give_the_same_records_and_resume(tmp_path, planner):
         # the same workers again (compiled), with the starts they kept from the first call
         again = run_episodes(ridge, [4, 3], values=[2.0], batch=2, progress=False, pool=pool)
         assert _strip(again) == _strip(local(ridge, [2.0]))
-        assert pool.starts_kept == [1, 1]  # one seed each, kept
+        # Every seed's start is kept by the worker that ran it. Jobs go to whichever worker asks
+        # first, so one worker may have run both seeds in the first call, and the other may then
+        # take one of them in the second and simulate its start again: 2 to 4 kept in all.
+        kept = pool.starts_kept
+        assert len(kept) == 2 and 2 <= sum(kept) <= 4 and max(kept) <= 2, kept
         with pytest.raises(ValueError, match="give pool alone"):
             run_episodes(CFG, [5], threads=2, pool=pool, progress=False)
     with pytest.raises(RuntimeError, match="EpisodePool is closed"):
