@@ -41,6 +41,8 @@ def failing_start(sim, seeds, ids):
     raise ValueError("this start fails on purpose")
 
 
+# ~3 min on 2 cores (two worker processes start and compile); in-process resume stays in the default run
+@pytest.mark.slow
 def test_worker_processes_give_the_same_records_and_resume(tmp_path, planner):
     out = tmp_path / "run"
     halt = dataclasses.replace(CFG, sweep="halt_distance")
@@ -116,6 +118,7 @@ def wrinkle_odd_seeds(sim, seeds, ids):
         single_wrinkle(sim, 0.3, 0.024 * size, 0.064 * size, ids=np.asarray(ids)[odd])
 
 
+@pytest.mark.slow  # ~2 min; the 1- vs 2-thread identity stays in the default run
 def test_records_do_not_depend_on_batch_size_order_or_slot(planner):
     # with 2 slots for 3 episodes the third runs in whichever slot frees first; with 3, the two
     # wrinkles (of different sizes) are pulled together, and at 0.1 m/s their pulls take

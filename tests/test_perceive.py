@@ -302,6 +302,7 @@ def _small_frames():
     return out
 
 
+@pytest.mark.slow  # ~2 min: the eager hierarchy runs op by op
 def test_jit_equals_eager():
     frame = _small_frames()[0]
     a = perceive(frame, SMALL)
@@ -375,6 +376,7 @@ def test_vmapped_parameter_sweep_equals_separate_calls():
         PerceptionParams.sweep(SMALL, max_wrinkles=[1, 2])
 
 
+@pytest.mark.slow  # ~1.5 min; the curvature gradients' check stays in the default run
 def test_gradients_of_volume_and_pull_match_finite_differences():
     frame = _small_frames()[0]
     d0 = jnp.asarray(frame.depth)
@@ -400,7 +402,7 @@ def test_gradients_of_volume_and_pull_match_finite_differences():
         assert float(jnp.sum(g * v)) == pytest.approx(float(fd), rel=0.02)
 
 
-@pytest.mark.parametrize("angle_deg", [0.0, 35.0])
+@pytest.mark.parametrize("angle_deg", [0.0, pytest.param(35.0, marks=pytest.mark.slow)])  # 35 deg: ~1.5 min
 def test_wrinkle_with_its_far_flank_occluded_is_measured(angle_deg):
     """A band of missing depth along one flank, over its contour (an occlusion shadow, as an
     oblique camera sees behind a steep wrinkle): the triplet searches cross the gap on the filled

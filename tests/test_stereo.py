@@ -98,15 +98,15 @@ def _sgm_reference(C, base, P1, P2):
 
 
 @pytest.mark.parametrize("K", [1, 3, 5])
-def test_sgm_on_residual_candidates_equals_loops_over_absolute_disparities(K):
+@pytest.mark.parametrize("shape", [(9, 11), (12, 7)])  # wide and tall: the scan pads the shorter paths
+def test_sgm_on_residual_candidates_equals_loops_over_absolute_disparities(K, shape):
     from jaxcloth.stereo.matcher import _sgm
 
     rng = np.random.default_rng(K)
-    C = rng.uniform(0, 20, (K, 9, 11)).astype(np.float32)
+    C = rng.uniform(0, 20, (K, *shape)).astype(np.float32)
     # a smooth base with steps of every size, up to far beyond the candidate window
-    base = (np.cumsum(rng.integers(-1, 2, (9, 11)), 1) + np.where(rng.random((9, 11)) < 0.15, 9, 0)).astype(
-        np.int32
-    )
+    steps = np.where(rng.random(shape) < 0.15, 9, 0)
+    base = (np.cumsum(rng.integers(-1, 2, shape), 1) + steps).astype(np.int32)
     got = np.asarray(_sgm(jnp.asarray(C), jnp.asarray(base), 1.5, 9.0, shifted=True))
     np.testing.assert_allclose(got, _sgm_reference(C, base, 1.5, 9.0), rtol=1e-5, atol=1e-4)
     const = np.full_like(base, 4)
