@@ -114,6 +114,39 @@ def test_sgm_on_residual_candidates_equals_loops_over_absolute_disparities(K, sh
     np.testing.assert_allclose(got, _sgm_reference(C, const, 1.5, 9.0), rtol=1e-5, atol=1e-4)
 
 
+@pytest.mark.parametrize("shifted", [True, False])
+def test_int16_sgm_of_census_costs_equals_loops_over_absolute_disparities(shifted):
+    """Census costs are box means of bit counts: int16 paths at scale 90 are exact."""
+    from jaxcloth.stereo.matcher import _int16_scale, _sgm
+
+    p = MatchParams()  # window 7 (48 bits), aggregate 3, P1 1.1, P2 13
+    assert _int16_scale(p) == 90
+    rng = np.random.default_rng(7)
+    K, shape = (3, (10, 13)) if shifted else (9, (13, 10))
+    # the costs of a 3 x 3 box over 48-bit Hamming distances, including the 'outside' cost 48
+    C = (rng.integers(0, 48 * 9 + 1, (K, *shape)) / 9.0).astype(np.float32)
+    steps = np.where(rng.random(shape) < 0.15, 9, 0)
+    base = (np.cumsum(rng.integers(-1, 2, shape), 1) + steps).astype(np.int32)
+    base = base if shifted else np.full(shape, 4, np.int32)
+    got = np.asarray(_sgm(jnp.asarray(C), jnp.asarray(base), 1.1, 13.0, shifted=shifted, scale=90))
+    np.testing.assert_allclose(got, _sgm_reference(C.astype(np.float64), base, 1.1, 13.0), rtol=0, atol=1e-3)
+    # the largest costs with every step a discontinuity stay inside int16
+    worst = np.full((K, *shape), 48.0, np.float32)
+    far = np.cumsum(np.full(shape, 9), 1).astype(np.int32) if shifted else base
+    got = np.asarray(_sgm(jnp.asarray(worst), jnp.asarray(far), 1.1, 13.0, shifted=shifted, scale=90))
+    np.testing.assert_allclose(got, _sgm_reference(worst.astype(np.float64), far, 1.1, 13.0), atol=1e-3)
+
+
+def test_int16_scale_is_used_only_where_exact_and_in_range():
+    from jaxcloth.stereo.matcher import _int16_scale
+
+    assert _int16_scale(MatchParams(P1=1.0, P2=12.0)) == 9
+    assert _int16_scale(MatchParams(aggregate=1, P1=1.5, P2=10.0)) == 2
+    assert _int16_scale(MatchParams(window=9)) is None  # 80 bits: the sum could reach 2^15
+    assert _int16_scale(MatchParams(P1=1.0 / 7.0)) is None  # no scale makes P1 an integer
+    assert _int16_scale(MatchParams(cost="zncc")) is None  # real-valued costs
+
+
 @pytest.mark.parametrize("shape", [(12, 14), (13, 11)])
 def test_pyramid_level_is_the_binomial_blur_at_the_even_pixels(shape):
     from scipy import ndimage

@@ -35,13 +35,18 @@ Convention (the CLI's and the data's): left pixel ``(x, y)`` matches right pixel
 ``(x − d, y − d_y)``; ``d`` is channel 0, ``d_y`` channel 1 of :attr:`Disparity.field`.
 
 Census with SGM is the default because it measured best on the benchmark's 8 primary pairs
-(``experiments/bench_stereo.py``, mean bad-2.0): 5.6 % with these defaults (11.4 Mpix/s on two
-cores), 6.3 % with ``lr_check=False, occlusion_check=True, stripes=2`` (18.5 Mpix/s), 5.4 %
+(``experiments/bench_stereo.py``, mean bad-2.0): 5.6 % with these defaults (8.3 Mpix/s on two
+cores), 6.3 % with ``lr_check=False, occlusion_check=True, stripes=2`` (12.3 Mpix/s), 5.4 %
 with ``radius=2`` (0.75× the speed, measured before the last speed-ups), 4.8 % with
 ``radius=2, sgm_from=0`` (a third of the speed, likewise), 8.1 % and 10.3 % for ZNCC (windows 5
 and 7) with the same smoothing, and 11.2 % for the ZNCC search without SGM that this module had
-before; OpenCV's StereoSGBM gave 7.5 % (HH, 5.6 Mpix/s) and 7.6 % (3WAY, 24.4 Mpix/s in the
-same run as the two speeds above).
+before; OpenCV's StereoSGBM gave 7.5 % (HH, 2.9 Mpix/s) and 7.6 % (3WAY, 11.4 Mpix/s in the
+same run as the two speeds above, on a day this VM ran about half as fast as on others: the
+ratios, 0.73× and 1.08× of 3WAY, are what carries over).
+
+Census SGM runs in exact int16 arithmetic where the costs and penalties allow it (the
+defaults do: :func:`_int16_scale`), which made the default setting 1.26× and the fast one
+1.09× faster (geometric means over the 8 pairs, the float32 paths in the same run).
 
 Every size is static (``MatchParams`` is hashable): ``match`` jits once per image size and
 ``jax.vmap`` runs it over a batch of pairs.
@@ -390,7 +395,10 @@ def _sgm_paths(C, base, P1, P2, shifted, axis):
     xs = jnp.moveaxis(C, axis, 0)  # (N, K, M)
     M = xs.shape[-1]
     xs = jnp.concatenate([xs, xs[::-1]], -1)  # (N, K, 2M): forward lanes, then backward
-    P1, P2 = np.float32(P1), np.float32(P2)
+    dt = C.dtype
+    P1, P2 = np.asarray(P1, dt), np.asarray(P2, dt)
+    # the edge rows of the unshifted carry: never a minimum (integers: far above any path cost)
+    big = np.inf if jnp.issubdtype(dt, jnp.floating) else jnp.iinfo(dt).max // 2
     if shifted:
         # This pixel's candidate i and the previous pixel's candidate j differ by db + i − j
         # in absolute disparity (db: the step of the base), so a step is a (K, K) min-plus
@@ -406,13 +414,13 @@ def _sgm_paths(C, base, P1, P2, shifted, axis):
         def step(prev, inp):
             cost, d = inp  # (K, 2M), (2M,)
             delta = jnp.abs(d[None] + diag)  # (2K − 1, 2M)
-            t = jnp.where(delta == 0, 0.0, jnp.where(delta == 1, P1, P2)).astype(jnp.float32)[pick]
+            t = jnp.where(delta == 0, np.asarray(0, dt), jnp.where(delta == 1, P1, P2))[pick]
             out = cost + jnp.min(prev[None] + t, 1) - jnp.min(prev, 0)
             return out, out
 
-        _, Ls = lax.scan(step, jnp.zeros(xs.shape[1:], jnp.float32), (xs, db))
+        _, Ls = lax.scan(step, jnp.zeros(xs.shape[1:], dt), (xs, db))
     else:
-        edge = jnp.full((1, 2 * M), jnp.inf, jnp.float32)
+        edge = jnp.full((1, 2 * M), big, dt)
 
         def step(pad, cost):  # pad: the previous path costs between two rows of inf, (K + 2, 2M)
             prev = pad[1:-1]
@@ -420,14 +428,41 @@ def _sgm_paths(C, base, P1, P2, shifted, axis):
             out = cost + jnp.minimum(jnp.minimum(prev, jnp.minimum(pad[:-2], pad[2:]) + P1), m + P2) - m
             return jnp.concatenate([edge, out, edge], 0), out
 
-        _, Ls = lax.scan(step, jnp.concatenate([edge, jnp.zeros(xs.shape[1:], jnp.float32), edge], 0), xs)
+        _, Ls = lax.scan(step, jnp.concatenate([edge, jnp.zeros(xs.shape[1:], dt), edge], 0), xs)
     S = Ls[..., :M] + Ls[::-1, :, M:]  # forward + backward at each pixel: (N, K, M)
     return jnp.moveaxis(S, 0, axis)
 
 
-def _sgm(C, base, P1, P2, shifted):
-    """Four-path SGM of ``C (K, H, W)``: the summed path costs ``(K, H, W)``."""
-    return _sgm_paths(C, base, P1, P2, shifted, 2) + _sgm_paths(C, base, P1, P2, shifted, 1)
+def _sgm(C, base, P1, P2, shifted, scale=None):
+    """Four-path SGM of ``C (K, H, W)``: the summed path costs ``(K, H, W)`` float32.
+
+    With an integer ``scale`` (:func:`_int16_scale`), the costs and penalties times ``scale``
+    are integers, and the paths run in exact int16 arithmetic (twice the lanes of float32 in
+    a vector register: 1.8-2.6x faster on the benchmark's larger volumes); the sums are
+    returned divided by ``scale``."""
+    if scale is None:
+        return _sgm_paths(C, base, P1, P2, shifted, 2) + _sgm_paths(C, base, P1, P2, shifted, 1)
+    Ci = jnp.round(C * np.float32(scale)).astype(jnp.int16)
+    P1i, P2i = round(P1 * scale), round(P2 * scale)
+    S = _sgm_paths(Ci, base, P1i, P2i, shifted, 2) + _sgm_paths(Ci, base, P1i, P2i, shifted, 1)
+    return S.astype(jnp.float32) / np.float32(scale)
+
+
+def _int16_scale(p: MatchParams) -> int | None:
+    """The smallest ``scale`` that makes census SGM exact in int16, or None (float32 SGM).
+
+    A census cost is a mean of Hamming distances over the ``aggregate`` box, so ``aggregate²``
+    times it is an integer; ``scale`` is ``aggregate²`` times the least of 1, 2, 5, 10, ..., 100
+    that also makes ``P1`` and ``P2`` integers. A path's cost is at most the largest cost plus
+    ``P2`` (each step subtracts the previous pixel's minimum), so the four paths' sum is at most
+    ``4 (window² − 1 + P2) scale``, which must stay below 2^15."""
+    if p.cost != "census":
+        return None
+    for q in (1, 2, 5, 10, 20, 50, 100):
+        scale = p.aggregate**2 * q
+        if all(abs(v * scale - round(v * scale)) < 1e-6 for v in (p.P1, p.P2)):
+            return scale if 4 * (p.window**2 - 1 + p.P2) * scale < 2**15 else None
+    return None
 
 
 def _equiangular(sm, s0, sp):
@@ -482,7 +517,8 @@ def _one_way(left, right, p: MatchParams):
         K = C.shape[0]
         if level >= p.sgm_from:
             base = jnp.zeros(L.shape, jnp.int32) if dx is None else bx  # the coarsest: unshifted
-            S = compute_once(functools.partial(_sgm, P1=p.P1, P2=p.P2, shifted=dx is not None))(C, base)
+            sgm = functools.partial(_sgm, P1=p.P1, P2=p.P2, shifted=dx is not None, scale=_int16_scale(p))
+            S = compute_once(sgm)(C, base)
         else:
             S = C
         k = jnp.argmin(S, 0)
