@@ -78,6 +78,8 @@ def test_perceive_png_end_to_end(scene, tmp_path):
     assert [c["flatness"] for c in cands] == sorted((c["flatness"] for c in cands), reverse=True)
 
 
+# ~50 s (a CLI process compiles perception); the PNG end-to-end test stays in the default run
+@pytest.mark.slow
 def test_perceive_json_path_and_ply(scene, tmp_path):
     _, _, _, wr, z = scene
     # a point cloud of the garment surface (world frame, z up), binary PLY

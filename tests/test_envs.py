@@ -293,6 +293,8 @@ def test_mjx_parity_on_a_small_towel_without_plasticity():
     assert dist <= max(spread, 0.005), (dist, spread)
 
 
+# ~40 s; a regression test of the facet-spanning template
+@pytest.mark.slow
 def test_a_wrinkle_along_the_mesh_rows_is_seen_and_measured():
     # crests nearly along the mesh rows (6.4°): with a contour template narrower than the 2 cm
     # facets, the creases between facets put Laplacian zero crossings next to the crest and 3 of

@@ -246,6 +246,8 @@ def test_a_second_writer_on_the_same_folder_is_refused(tmp_path):
     _Writer(tmp_path).close()  # free again
 
 
+# ~1 min; resume and thread identity stay in the default run
+@pytest.mark.slow
 def test_a_sweep_restores_each_seeds_start_exactly(planner, monkeypatch):
     # every seed runs once per value; its crumpled start is made once and restored for the
     # other values: the records must equal runs that make every start afresh

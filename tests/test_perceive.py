@@ -361,6 +361,8 @@ def test_per_frame_parameters_in_one_batch_equal_separate_calls():
         perceive_batch(batch, PerceptionParams.sweep(SMALL, coeff_spring=values + [1.0]), per_frame=True)
 
 
+# ~50 s; the per-frame parameter batch (the sweeps' path) stays in the default run
+@pytest.mark.slow
 def test_vmapped_parameter_sweep_equals_separate_calls():
     frame = _small_frames()[0]
     values = [0.9, 1.1, 1.5]

@@ -277,6 +277,8 @@ def test_left_right_check_rejects_an_occluded_band():
     assert v_occ[far].mean() > 0.8
 
 
+# ~45 s; the traced (vmapped) bands stay checked in the stripes test
+@pytest.mark.slow
 def test_vmap_over_pairs_equals_separate_calls():
     pairs = [_pair(FIELDS["constant"][0], seed=s)[:2] for s in (3, 4)]
     p = MatchParams(max_disparity=32, levels=3)
