@@ -97,16 +97,21 @@ def _sgm_reference(C, base, P1, P2):
     return total
 
 
+def _stepped_base(rng, shape):
+    """A smooth base of candidate disparities with steps of every size, up to far beyond the
+    candidate window."""
+    steps = np.where(rng.random(shape) < 0.15, 9, 0)
+    return (np.cumsum(rng.integers(-1, 2, shape), 1) + steps).astype(np.int32)
+
+
 @pytest.mark.parametrize("K", [1, 3, 5])
-@pytest.mark.parametrize("shape", [(9, 11), (12, 7)])  # wide and tall: the scan pads the shorter paths
+@pytest.mark.parametrize("shape", [(9, 11), (12, 7)])  # wide and tall: row and column paths differ in length
 def test_sgm_on_residual_candidates_equals_loops_over_absolute_disparities(K, shape):
     from jaxcloth.stereo.matcher import _sgm
 
     rng = np.random.default_rng(K)
     C = rng.uniform(0, 20, (K, *shape)).astype(np.float32)
-    # a smooth base with steps of every size, up to far beyond the candidate window
-    steps = np.where(rng.random(shape) < 0.15, 9, 0)
-    base = (np.cumsum(rng.integers(-1, 2, shape), 1) + steps).astype(np.int32)
+    base = _stepped_base(rng, shape)
     got = np.asarray(_sgm(jnp.asarray(C), jnp.asarray(base), 1.5, 9.0, shifted=True))
     np.testing.assert_allclose(got, _sgm_reference(C, base, 1.5, 9.0), rtol=1e-5, atol=1e-4)
     const = np.full_like(base, 4)
@@ -125,9 +130,7 @@ def test_int16_sgm_of_census_costs_equals_loops_over_absolute_disparities(shifte
     K, shape = (3, (10, 13)) if shifted else (9, (13, 10))
     # the costs of a 3 x 3 box over 48-bit Hamming distances, including the 'outside' cost 48
     C = (rng.integers(0, 48 * 9 + 1, (K, *shape)) / 9.0).astype(np.float32)
-    steps = np.where(rng.random(shape) < 0.15, 9, 0)
-    base = (np.cumsum(rng.integers(-1, 2, shape), 1) + steps).astype(np.int32)
-    base = base if shifted else np.full(shape, 4, np.int32)
+    base = _stepped_base(rng, shape) if shifted else np.full(shape, 4, np.int32)
     got = np.asarray(_sgm(jnp.asarray(C), jnp.asarray(base), 1.1, 13.0, shifted=shifted, scale=90))
     np.testing.assert_allclose(got, _sgm_reference(C.astype(np.float64), base, 1.1, 13.0), rtol=0, atol=1e-3)
     # the largest costs with every step a discontinuity stay inside int16

@@ -422,7 +422,7 @@ def _sgm_paths(C, base, P1, P2, shifted, axis):
     else:
         edge = jnp.full((1, 2 * M), big, dt)
 
-        def step(pad, cost):  # pad: the previous path costs between two rows of inf, (K + 2, 2M)
+        def step(pad, cost):  # pad: the previous path costs between two edge rows, (K + 2, 2M)
             prev = pad[1:-1]
             m = jnp.min(prev, 0)
             out = cost + jnp.minimum(jnp.minimum(prev, jnp.minimum(pad[:-2], pad[2:]) + P1), m + P2) - m
@@ -440,12 +440,11 @@ def _sgm(C, base, P1, P2, shifted, scale=None):
     are integers, and the paths run in exact int16 arithmetic (twice the lanes of float32 in
     a vector register: 1.8-2.6x faster on the benchmark's larger volumes); the sums are
     returned divided by ``scale``."""
-    if scale is None:
-        return _sgm_paths(C, base, P1, P2, shifted, 2) + _sgm_paths(C, base, P1, P2, shifted, 1)
-    Ci = jnp.round(C * np.float32(scale)).astype(jnp.int16)
-    P1i, P2i = round(P1 * scale), round(P2 * scale)
-    S = _sgm_paths(Ci, base, P1i, P2i, shifted, 2) + _sgm_paths(Ci, base, P1i, P2i, shifted, 1)
-    return S.astype(jnp.float32) / np.float32(scale)
+    if scale is not None:
+        C = jnp.round(C * np.float32(scale)).astype(jnp.int16)
+        P1, P2 = round(P1 * scale), round(P2 * scale)
+    S = _sgm_paths(C, base, P1, P2, shifted, 2) + _sgm_paths(C, base, P1, P2, shifted, 1)
+    return S if scale is None else S.astype(jnp.float32) / np.float32(scale)
 
 
 def _int16_scale(p: MatchParams) -> int | None:
