@@ -14,6 +14,14 @@ fraction before filling), mean |vertical disparity| (jaxcloth_2d; the others are
 Mpix/s (best of 3 runs, after a warm-up that compiles). Invalid pixels are filled per row with
 the smaller nearest valid neighbour before the error metrics, as the README's reference does.
 
+Inputs. Each method gets the pair as stored (colour PNGs), as a user would pass it: jaxcloth
+converts it to grey inside ``match`` (timed), StereoSGBM matches all three channels
+(``sgbm_hh_colour``, ``sgbm_3way_colour``; the data README's reference numbers are these: this
+script reproduces them within 0.2 points, against 1.3-1.5 points more bad-2.0 on grey), and
+StereoBM, which takes one channel, the grey images. ``sgbm_hh`` and ``sgbm_3way`` are StereoSGBM
+on the grey images (8-bit, ``cv2.IMREAD_GRAYSCALE``): faster (about 1.6x for 3WAY) and less
+accurate; the summary compares jaxcloth with both.
+
 JSON (appended to FILE): per method the means over pairs, e.g.
 ``{"jaxcloth": {"bad1": ..., "bad2": ..., "mae": ..., "density": ..., "mpix_s": ...}, ...}``.
 The data is read from its folder and never copied.
@@ -50,13 +58,19 @@ def read_pfm(path: Path) -> np.ndarray:
     return np.flipud(data.reshape(h, w, ch)[..., 0] if ch == 3 else data.reshape(h, w)).astype(np.float32)
 
 
-def load_pair(folder: Path):
-    """Left, right (grey uint8) and the GT disparity (NaN unknown)."""
+def load_pair(folder: Path, colour: bool = False):
+    """Left, right (grey uint8 ``(H, W)``, or with ``colour`` RGB uint8 ``(H, W, 3)``) and the GT
+    disparity ``(H, W)`` float32, px (NaN unknown)."""
     for f in ("left.png", "right.png"):
         if not (folder / f).exists():
             raise FileNotFoundError(f"{folder / f} is missing")
-    left = cv2.imread(str(folder / "left.png"), cv2.IMREAD_GRAYSCALE)
-    right = cv2.imread(str(folder / "right.png"), cv2.IMREAD_GRAYSCALE)
+    if colour:  # OpenCV reads BGR
+        left, right = (
+            cv2.cvtColor(cv2.imread(str(folder / f)), cv2.COLOR_BGR2RGB) for f in ("left.png", "right.png")
+        )
+    else:
+        left = cv2.imread(str(folder / "left.png"), cv2.IMREAD_GRAYSCALE)
+        right = cv2.imread(str(folder / "right.png"), cv2.IMREAD_GRAYSCALE)
     name = folder.name
     if (folder / "gt_left.pfm").exists():
         gt = read_pfm(folder / "gt_left.pfm")
@@ -128,7 +142,19 @@ def _timed(fn, repeats=3):
     return out, best
 
 
+#: the OpenCV methods: (matcher, input)
+OPENCV = {
+    "sgbm_hh_colour": ("sgbm_hh", "colour"),
+    "sgbm_3way_colour": ("sgbm_3way", "colour"),
+    "sgbm_hh": ("sgbm_hh", "grey"),
+    "sgbm_3way": ("sgbm_3way", "grey"),
+    "bm": ("bm", "grey"),
+}
+
+
 def run_opencv(kind, left, right, ndisp):
+    """``kind``'s matcher (an :data:`OPENCV` matcher name) on the pair as given: disparity,
+    valid mask and the best time, s."""
     if kind == "bm":
         m = cv2.StereoBM_create(numDisparities=ndisp, blockSize=11)
     else:
@@ -157,10 +183,9 @@ def run_jaxcloth(left, right, ndisp, **overrides):
     from jaxcloth.stereo import MatchParams, match
 
     p = dataclasses.replace(MatchParams(), max_disparity=ndisp, **overrides)
-    lf, rf = left.astype(np.float32), right.astype(np.float32)
 
-    def fn():
-        r = match(lf, rf, p)
+    def fn():  # the images as given (colour: converted to grey inside match, in the time)
+        r = match(left, right, p)
         r.dx.block_until_ready()
         return r
 
@@ -173,54 +198,58 @@ def main(argv=None) -> int:
     ap.add_argument("--data", type=Path, default=Path("../shared/data/stereo"))
     ap.add_argument("--json", type=Path, default=Path("results/bench_stereo.jsonl"))
     ap.add_argument("--pairs", default=",".join(PRIMARY))
-    ap.add_argument("--methods", default="jaxcloth,jaxcloth_2d,jaxcloth_fast,sgbm_hh,sgbm_3way,bm")
+    ap.add_argument("--methods", default=",".join([*JAXCLOTH, *OPENCV]))
     args = ap.parse_args(argv)
     if not args.data.is_dir():
         print(f"bench_stereo: error: data folder not found: {args.data}", file=sys.stderr)
         return 2
     methods = args.methods.split(",")
-    unknown = [m for m in methods if m not in (*JAXCLOTH, "sgbm_hh", "sgbm_3way", "bm")]
+    unknown = [m for m in methods if m not in (*JAXCLOTH, *OPENCV)]
     if unknown:
         print(f"bench_stereo: error: unknown method(s): {', '.join(unknown)}", file=sys.stderr)
         return 2
     cv2.setNumThreads(os.cpu_count() or 1)
     per = {m: [] for m in methods}
     print(
-        f"{'pair':24} {'method':10} {'bad1%':>7} {'bad2%':>7} {'MAE':>6} {'dens':>5} {'|dy|':>5} "
+        f"{'pair':24} {'method':16} {'bad1%':>7} {'bad2%':>7} {'MAE':>6} {'dens':>5} {'|dy|':>5} "
         f"{'Mpix/s':>7}"
     )
     for name in args.pairs.split(","):
-        left, right, gt = load_pair(args.data / name)
+        grey = load_pair(args.data / name)
+        colour = load_pair(args.data / name, colour=True)[:2]
+        left, gt = grey[0], grey[2]
         occ = occlusion_mask(gt)
         ndisp = int(16 * np.ceil((np.nanmax(gt) + 1) / 16))
         mpix = left.size / 1e6
         for m in methods:
             if m in JAXCLOTH:
-                d, v, dy, dt = run_jaxcloth(left, right, ndisp, **JAXCLOTH[m])
+                d, v, dy, dt = run_jaxcloth(*colour, ndisp, **JAXCLOTH[m])
                 r = metrics(d, v, gt, occ, dy)
             else:
-                d, v, dt = run_opencv(m, left, right, ndisp)
+                kind, inputs = OPENCV[m]
+                d, v, dt = run_opencv(kind, *(colour if inputs == "colour" else grey[:2]), ndisp)
                 r = metrics(d, v, gt, occ)
             r["mpix_s"] = mpix / dt
             per[m].append(r)
             print(
-                f"{name:24} {m:10} {r['bad1']:7.2f} {r['bad2']:7.2f} {r['mae']:6.3f} {r['density']:5.3f} "
+                f"{name:24} {m:16} {r['bad1']:7.2f} {r['bad2']:7.2f} {r['mae']:6.3f} {r['density']:5.3f} "
                 f"{r.get('mean_abs_vertical', float('nan')):5.2f} {r['mpix_s']:7.2f}"
             )
     means = {m: {k: float(np.mean([r[k] for r in rs])) for k in rs[0]} for m, rs in per.items() if rs}
     print("\nmean over pairs")
     for m, r in means.items():
         print(
-            f"  {m:10} bad1 {r['bad1']:6.2f} %  bad2 {r['bad2']:6.2f} %  MAE {r['mae']:.3f}  "
+            f"  {m:16} bad1 {r['bad1']:6.2f} %  bad2 {r['bad2']:6.2f} %  MAE {r['mae']:.3f}  "
             f"density {r['density']:.3f}  {r['mpix_s']:.2f} Mpix/s"
         )
     for name in ("jaxcloth", "jaxcloth_fast"):
-        if name in means and "sgbm_3way" in means:
-            j, s = means[name], means["sgbm_3way"]
-            print(
-                f"  {name} / SGBM 3WAY throughput: {j['mpix_s'] / s['mpix_s']:.2f}x; "
-                f"bad-2.0 {j['bad2']:.2f} vs {s['bad2']:.2f}"
-            )
+        for ref, what in (("sgbm_3way_colour", "colour"), ("sgbm_3way", "grey")):
+            if name in means and ref in means:
+                j, s = means[name], means[ref]
+                print(
+                    f"  {name} / SGBM 3WAY ({what}) throughput: {j['mpix_s'] / s['mpix_s']:.2f}x; "
+                    f"bad-2.0 {j['bad2']:.2f} vs {s['bad2']:.2f}"
+                )
     row = dict(
         means, benchmark="stereo", time=time.strftime("%Y-%m-%dT%H:%M:%S"), pairs=args.pairs.split(",")
     )

@@ -35,14 +35,16 @@ Convention (the CLI's and the data's): left pixel ``(x, y)`` matches right pixel
 ``(x − d, y − d_y)``; ``d`` is channel 0, ``d_y`` channel 1 of :attr:`Disparity.field`.
 
 Census with SGM is the default because it measured best on the benchmark's 8 primary pairs
-(``experiments/bench_stereo.py``, mean bad-2.0): 5.6 % with these defaults (8.3 Mpix/s on two
-cores), 6.3 % with ``lr_check=False, occlusion_check=True, stripes=2`` (12.3 Mpix/s), 5.4 %
-with ``radius=2`` (0.75× the speed, measured before the last speed-ups), 4.8 % with
-``radius=2, sgm_from=0`` (a third of the speed, likewise), 8.1 % and 10.3 % for ZNCC (windows 5
-and 7) with the same smoothing, and 11.2 % for the ZNCC search without SGM that this module had
-before; OpenCV's StereoSGBM gave 7.5 % (HH, 2.9 Mpix/s) and 7.6 % (3WAY, 11.4 Mpix/s in the
-same run as the two speeds above, on a day this VM ran about half as fast as on others: the
-ratios, 0.73× and 1.08× of 3WAY, are what carries over).
+(``experiments/bench_stereo.py``, mean bad-2.0, each method given the pairs as stored, in
+colour): 5.5 % with these defaults (9.3 Mpix/s on two cores) and 6.25 % with
+``lr_check=False, occlusion_check=True, stripes=2`` (13.2 Mpix/s), against OpenCV's StereoSGBM
+on the same colour pairs 6.4 % (HH, 2.9 Mpix/s) and 6.3 % (3WAY, 8.0 Mpix/s): 1.15× and 1.64×
+the throughput of 3WAY, in one run. StereoSGBM on the grey images is faster and less accurate
+(3WAY: 7.6 %, 12.2 Mpix/s; the two settings above are 0.76× and 1.08× of it). Measured earlier
+on the grey images: 5.4 % with ``radius=2`` (0.75× the speed, before the last speed-ups), 4.8 %
+with ``radius=2, sgm_from=0`` (a third of the speed, likewise), 8.1 % and 10.3 % for ZNCC
+(windows 5 and 7) with the same smoothing, and 11.2 % for the ZNCC search without SGM that this
+module had before. The VM's speed drifts from day to day; the ratios are what carries over.
 
 Census SGM runs in exact int16 arithmetic where the costs and penalties allow it (the
 defaults do: :func:`_int16_scale`), which made the default setting 1.26× and the fast one
