@@ -654,8 +654,10 @@ def match(left, right, params: MatchParams | None = None) -> Disparity:
       :class:`Disparity` of the left image.
 
     Called on concrete arrays, the searches (the left-right check's two, times the
-    ``stripes`` bands) run on two threads (XLA:CPU runs one computation's loops on one core);
-    traced, they are one computation (the bands under ``vmap``). Both give the same numbers.
+    ``stripes`` bands) run on two threads, each its own computation (one search keeps about
+    1.5 of this machine's two cores busy: measured 1.5x faster than on one core; the two
+    searches together run 1.1-1.2x faster than one after the other); traced, they are one
+    computation (the bands under ``vmap``). Both give the same numbers.
     """
     params = MatchParams() if params is None else params
     if isinstance(left, jax.core.Tracer) or isinstance(right, jax.core.Tracer):
