@@ -153,6 +153,41 @@ def test_ik_reaches_reachable_targets_and_rejects_unreachable(planner):
         assert not ik.solve(far)[1].any()
 
 
+#: two world TCP poses of the right arm (top 3 rows) from a 96-episode benchmark run (crumpled
+#: towels, seeds 10000-10095, batch 16), solved together, at which pytorch-kinematics 0.10's
+#: damped least-squares step met an exactly singular matrix (bit-exact: rounded, they do not)
+_SINGULAR_STEP_POSES = (
+    (0.5929287991028657, -0.5694011938846079, -0.569401193884608, 0.18360392139053663),
+    (-0.8052548908230447, -0.4192639746064324, -0.41926397460643244, -1.0211415854306038),
+    (0.0, 0.7071067811865477, -0.7071067811865475, 0.705),
+    (-0.9004624689184514, 0.3075445838161412, 0.3075445838161412, -0.21269108236388048),
+    (0.43493372146717596, 0.6367231179762177, 0.6367231179762178, -1.1319738308543335),
+    (0.0, 0.7071067811865476, -0.7071067811865475, 0.705),
+)
+
+
+def test_ik_survives_an_exactly_singular_step(planner):
+    import pytorch_kinematics as pk
+    import torch
+
+    ik = planner.ik["r1"]
+    P = np.tile(np.eye(4), (2, 1, 1))
+    P[:, :3] = np.array(_SINGULAR_STEP_POSES).reshape(2, 3, 4)
+    try:  # the premise: the library's own solver raises on this batch
+        ik.ik.solve(pk.Transform3d(matrix=torch.tensor(ik.T_mount_inv @ P, dtype=torch.float32)))
+        raises = False
+    except torch.linalg.LinAlgError:
+        raises = True
+    before = ik.fallback_solves
+    q, ok, pe, re = ik.solve(P)  # the planner's solve does not raise
+    assert ik.fallback_solves - before == int(raises)
+    assert ok[0]  # the first pose is reachable (the second is not, within tolerance)
+    np.testing.assert_allclose(ik.fk(q[ok])[:, :3, 3], P[ok, :3, 3], atol=1.01e-3)
+    assert np.all(pe[ok] <= 1e-3) and np.all(re[ok] <= 0.01)
+    lim = np.array([[j.lower, j.upper] for j in MA1400_JOINTS])
+    assert np.all((q[ok] >= lim[:, 0] - 1e-6) & (q[ok] <= lim[:, 1] + 1e-6))
+
+
 def test_the_reach_test_keeps_every_reachable_pose_and_is_tight(planner):
     # the reach test lets IK skip poses no configuration reaches: it must never reject a pose
     # that forward kinematics produced, and should reject poses just beyond the shell

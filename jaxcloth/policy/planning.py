@@ -116,6 +116,10 @@ def _reach_shell(cell: CellSpec):
     return circle_r, circle_z, max_dist, tool
 
 
+#: λ² of the IK's damped least squares where the default's step is exactly singular (m², rad²)
+_FALLBACK_DAMPING = 1e-6
+
+
 class ArmIK:
     """Batched numerical IK of one arm (see the module docstring).
 
@@ -156,8 +160,7 @@ class ArmIK:
         cfg = self.limits[:, 0] + (self.limits[:, 1] - self.limits[:, 0]) * rng.random((restarts, 6))
         cfg[0] = HOME
         self.retry = torch.tensor(cfg, dtype=torch.float32)
-        self.ik = pk.PseudoInverseIK(
-            self.chain,
+        settings = dict(
             retry_configs=self.retry,
             joint_limits=torch.tensor(self.limits, dtype=torch.float32),
             max_iterations=iterations,
@@ -166,6 +169,14 @@ class ArmIK:
             rot_tolerance=rot_tol,
             enforce_joint_limits=True,
         )
+        self.ik = pk.PseudoInverseIK(self.chain, **settings)
+        # pytorch-kinematics' damped least-squares step solves (J Jᵀ + λ² + μ) x = e with LU,
+        # which raises on an exactly singular matrix: a restart that has converged (μ ∝ |e|²
+        # vanishes) at a singular configuration, where the default λ² = 1e-9 is below float32's
+        # resolution. Such a batch is solved again with λ² = 1e-6 (0.1 % of the step length at
+        # the reach's scale); every other solve is unchanged.
+        self.ik_damped = pk.PseudoInverseIK(self.chain, regularlization=_FALLBACK_DAMPING, **settings)
+        self.fallback_solves = 0
         self.pos_tol, self.rot_tol = pos_tol, rot_tol
         self._reach = _reach_shell(cell)
 
@@ -209,7 +220,12 @@ class ArmIK:
         torch, pk = self._torch, self._pk
         n = len(poses)
         local = self.T_mount_inv @ poses
-        sol = self.ik.solve(pk.Transform3d(matrix=torch.tensor(local, dtype=torch.float32)))
+        target = pk.Transform3d(matrix=torch.tensor(local, dtype=torch.float32))
+        try:
+            sol = self.ik.solve(target)
+        except torch.linalg.LinAlgError:  # an exactly singular step (see __init__)
+            self.fallback_solves += 1
+            sol = self.ik_damped.solve(target)
         cand = sol.solutions.detach().numpy().astype(float)  # (N, R, 6)
         conv = sol.converged.detach().numpy()
         r = cand.shape[1]
