@@ -58,19 +58,22 @@ def read_pfm(path: Path) -> np.ndarray:
     return np.flipud(data.reshape(h, w, ch)[..., 0] if ch == 3 else data.reshape(h, w)).astype(np.float32)
 
 
-def load_pair(folder: Path, colour: bool = False):
-    """Left, right (grey uint8 ``(H, W)``, or with ``colour`` RGB uint8 ``(H, W, 3)``) and the GT
-    disparity ``(H, W)`` float32, px (NaN unknown)."""
+def load_images(folder: Path, colour: bool = False):
+    """Left and right: grey uint8 ``(H, W)`` (``cv2.IMREAD_GRAYSCALE``), or with ``colour`` RGB
+    uint8 ``(H, W, 3)``."""
     for f in ("left.png", "right.png"):
         if not (folder / f).exists():
             raise FileNotFoundError(f"{folder / f} is missing")
     if colour:  # OpenCV reads BGR
-        left, right = (
+        return tuple(
             cv2.cvtColor(cv2.imread(str(folder / f)), cv2.COLOR_BGR2RGB) for f in ("left.png", "right.png")
         )
-    else:
-        left = cv2.imread(str(folder / "left.png"), cv2.IMREAD_GRAYSCALE)
-        right = cv2.imread(str(folder / "right.png"), cv2.IMREAD_GRAYSCALE)
+    return tuple(cv2.imread(str(folder / f), cv2.IMREAD_GRAYSCALE) for f in ("left.png", "right.png"))
+
+
+def load_pair(folder: Path, colour: bool = False):
+    """Left, right (:func:`load_images`) and the GT disparity ``(H, W)`` float32, px (NaN unknown)."""
+    left, right = load_images(folder, colour)
     name = folder.name
     if (folder / "gt_left.pfm").exists():
         gt = read_pfm(folder / "gt_left.pfm")
@@ -215,9 +218,8 @@ def main(argv=None) -> int:
         f"{'Mpix/s':>7}"
     )
     for name in args.pairs.split(","):
-        grey = load_pair(args.data / name)
-        colour = load_pair(args.data / name, colour=True)[:2]
-        left, gt = grey[0], grey[2]
+        left, right, gt = load_pair(args.data / name)
+        grey, colour = (left, right), load_images(args.data / name, colour=True)
         occ = occlusion_mask(gt)
         ndisp = int(16 * np.ceil((np.nanmax(gt) + 1) / 16))
         mpix = left.size / 1e6
@@ -227,7 +229,7 @@ def main(argv=None) -> int:
                 r = metrics(d, v, gt, occ, dy)
             else:
                 kind, inputs = OPENCV[m]
-                d, v, dt = run_opencv(kind, *(colour if inputs == "colour" else grey[:2]), ndisp)
+                d, v, dt = run_opencv(kind, *(colour if inputs == "colour" else grey), ndisp)
                 r = metrics(d, v, gt, occ)
             r["mpix_s"] = mpix / dt
             per[m].append(r)

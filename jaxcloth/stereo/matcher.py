@@ -41,11 +41,11 @@ colour): 5.5 % with these defaults (9.3 Mpix/s on two cores) and 6.25 % with
 on the same colour pairs 6.4 % (HH, 2.9 Mpix/s) and 6.3 % (3WAY, 8.0 Mpix/s): 1.15× and 1.64×
 the throughput of 3WAY, in one run (1.20× and 1.73× in a second). StereoSGBM on the grey images
 is faster and less accurate (3WAY: 7.6 %, 12.2 Mpix/s; the two settings above are 0.76× and
-1.08× of it, 0.70× and 1.01× in the second run). Measured earlier
-on the grey images: 5.4 % with ``radius=2`` (0.75× the speed, before the last speed-ups), 4.8 %
-with ``radius=2, sgm_from=0`` (a third of the speed, likewise), 8.1 % and 10.3 % for ZNCC
-(windows 5 and 7) with the same smoothing, and 11.2 % for the ZNCC search without SGM that this
-module had before. The VM's speed drifts from day to day; the ratios are what carries over.
+1.08× of it, 0.70× and 1.01× in the second run). Measured earlier on the grey images: 5.4 % with
+``radius=2`` (0.75× the speed, before the last speed-ups), 4.8 % with ``radius=2, sgm_from=0``
+(a third of the speed, likewise), 8.1 % and 10.3 % for ZNCC (windows 5 and 7) with the same
+smoothing, and 11.2 % for the ZNCC search without SGM that this module had before. The VM's
+speed drifts from day to day; the ratios are what carries over.
 
 Census SGM runs in exact int16 arithmetic where the costs and penalties allow it (the
 defaults do: :func:`_int16_scale`), which made the default setting 1.26× and the fast one
