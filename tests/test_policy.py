@@ -166,11 +166,13 @@ _SINGULAR_STEP_POSES = (
 )
 
 
-def test_ik_survives_an_exactly_singular_step(planner):
+def test_ik_survives_an_exactly_singular_step():
     import pytorch_kinematics as pk
     import torch
 
-    ik = planner.ik["r1"]
+    from jaxcloth.policy import ArmIK
+
+    ik = ArmIK("r1", restarts=20, limit_refinement=10)  # the settings of the run that met it
     P = np.tile(np.eye(4), (2, 1, 1))
     P[:, :3] = np.array(_SINGULAR_STEP_POSES).reshape(2, 3, 4)
     try:  # the premise: the library's own solver raises on this batch
@@ -178,9 +180,10 @@ def test_ik_survives_an_exactly_singular_step(planner):
         raises = False
     except torch.linalg.LinAlgError:
         raises = True
+    assert raises  # else these poses no longer test the fallback
     before = ik.fallback_solves
     q, ok, pe, re = ik.solve(P)  # the planner's solve does not raise
-    assert ik.fallback_solves - before == int(raises)
+    assert ik.fallback_solves - before == 1
     assert ok[0]  # the first pose is reachable (the second is not, within tolerance)
     np.testing.assert_allclose(ik.fk(q[ok])[:, :3, 3], P[ok, :3, 3], atol=1.01e-3)
     assert np.all(pe[ok] <= 1e-3) and np.all(re[ok] <= 0.01)
@@ -216,6 +219,32 @@ def test_the_reach_test_keeps_every_reachable_pose_and_is_tight(planner):
         q, ok, pe, _ = ik.solve(far[:50])
         assert not ok.any() and np.isnan(q).all() and np.isinf(pe).all()
     assert max_dist == pytest.approx(0.614 + math.hypot(0.2, 0.64) + 0.03)  # |L→U| + |U→B| + |B→T|
+
+
+def test_one_batched_solve_serves_both_arms(planner):
+    # the planner solves both arms' poses in one call of the right arm's solver; each arm's
+    # solutions must reach its own poses, inside its limits, and solve what that arm's own
+    # solver solves
+    assert planner._shared_ik
+    rng = np.random.default_rng(4)
+    lim = np.array([[j.lower, j.upper] for j in MA1400_JOINTS])
+    requests = []
+    for arm in ("r1", "r2"):
+        T = planner.ik[arm].fk(rng.uniform(lim[:, 0], lim[:, 1], (24, 6)))
+        T[-4:, :3, 3] += np.array([0.0, 0.0, 2.5])  # beyond reach
+        P = np.broadcast_to(T[:, None, None], (24, 1, 7, 4, 4)).copy()  # the grasping pose is index 2
+        requests.append((arm, P))
+    solved = planner._ik_grasping_arms(requests)
+    for (arm, P), (q, ok) in zip(requests, solved):
+        assert q.shape == (24, 1, 6) and ok.shape == (24, 1)
+        _, ok_own, _, _ = planner.ik[arm].solve(P[:, 0, 2])
+        np.testing.assert_array_equal(ok[:, 0], ok_own)
+        assert ok[:20].mean() >= 0.9 and not ok[20:].any()
+        Tq = planner.ik[arm].fk(q[ok])
+        np.testing.assert_allclose(Tq[:, :3, 3], P[ok][:, 2, :3, 3], atol=1.01e-3)
+        rot = np.einsum("nji,njk->nik", Tq[:, :3, :3], P[ok][:, 2, :3, :3])
+        assert np.all(np.arccos(np.clip((np.trace(rot, axis1=1, axis2=2) - 1) / 2, -1, 1)) <= 0.0101)
+        assert np.all((q[ok] >= lim[:, 0] - 1e-6) & (q[ok] <= lim[:, 1] + 1e-6))
 
 
 def test_crossed_arms_are_not_planable(planner):

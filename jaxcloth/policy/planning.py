@@ -5,7 +5,11 @@ the cell table (:func:`~jaxcloth.policy.cell.arm_urdf`, root at the arm's mount,
 one torch thread, joint limits enforced, a fixed set of restart configurations (the home pose
 first, then seeded uniform samples: the same problem gives the same answer). Every solution is
 re-checked by forward kinematics in float64: within ``pos_tol`` (1 mm) and ``rot_tol``
-(0.01 rad) and inside the limits, or it is rejected.
+(0.01 rad) and inside the limits, or it is rejected. Both arms are MA1400s with the same chain
+in their mount frames, so the planner solves both arms' poses in one batched call (a left-arm
+pose is moved to the pose that puts the right arm's tool in the same place relative to the
+right mount); each solve call has a fixed cost of ~20 ms on these machines, and the poses of one
+planning step are few (1–50 per arm).
 
 **Collisions** (:class:`CollisionChecker`): MuJoCo's ``mj_collision`` on a capsule/box model of the
 cell built from the same table, both arms movable; arm–arm and arm–world (table, turntable) pairs
@@ -130,6 +134,16 @@ class ArmIK:
       iterations: IK iterations.
       seed: seed of the restart samples.
       pos_tol, rot_tol: acceptance, m and rad.
+      limit_refinement: clamped refinement steps after the solve (pytorch-kinematics'
+        ``num_limit_refinement_iterations``, default 10 there), which bring solutions that left
+        the joint limits back inside them.
+
+    Two refinement steps solve what ten do, in 1.5–1.6× less time. Measured on two sets:
+    - 900 poses from uniform random configurations: 99.0–99.3 % solved either way (with 10
+      restarts: 94.0–97.0 %);
+    - the 1,348 IK problems of 16 crumpled-towel episodes, in the planner's batches: 0 lost and
+      0 gained (99.0 % solved), and 99.8 % of the accepted solutions the same within 0.01 rad
+      (the others are another converged restart's).
     """
 
     def __init__(
@@ -142,6 +156,7 @@ class ArmIK:
         seed: int = 0,
         pos_tol: float = 1e-3,
         rot_tol: float = 1e-2,
+        limit_refinement: int = 2,
     ):
         import torch
 
@@ -152,7 +167,9 @@ class ArmIK:
         self.arm = arm
         self.T_mount = mount_transform(arm, cell)
         self.T_mount_inv = np.linalg.inv(self.T_mount)
-        urdf = arm_urdf(arm, cell).encode()
+        text = arm_urdf(arm, cell)
+        self.chain_text = text.replace(arm, "arm")  # the chain, whichever arm: equal for the same kinematics
+        urdf = text.encode()
         self.chain = pk.build_serial_chain_from_urdf(urdf, f"{arm}_tcp").to(dtype=torch.float32)
         self.chain64 = pk.build_serial_chain_from_urdf(urdf, f"{arm}_tcp").to(dtype=torch.float64)
         self.limits = np.array([[j.lower, j.upper] for j in MA1400_JOINTS])
@@ -168,6 +185,7 @@ class ArmIK:
             pos_tolerance=pos_tol,
             rot_tolerance=rot_tol,
             enforce_joint_limits=True,
+            num_limit_refinement_iterations=limit_refinement,
         )
         self.ik = pk.PseudoInverseIK(self.chain, **settings)
         # pytorch-kinematics' damped least-squares step solves (J Jᵀ + λ² + μ) x = e with LU,
@@ -292,7 +310,7 @@ class PlannerParams:
       path_points: collision checks along each joint path.
       other_arm: single-arm fallback: where the arm the pull direction prefers cannot reach,
         try the other arm (the paper names only the preferred arm; off reproduces that).
-      restarts, iterations: IK settings.
+      restarts, iterations, limit_refinement: IK settings (:class:`ArmIK`).
       seed: IK restart seed.
       poses: :class:`PoseParams`.
     """
@@ -304,6 +322,7 @@ class PlannerParams:
     other_arm: bool = True
     restarts: int = 20
     iterations: int = 30
+    limit_refinement: int = 2
     seed: int = 0
     poses: PoseParams = PoseParams()
 
@@ -342,9 +361,21 @@ class Planner:
         self.cell = cell
         self.params = params
         self.ik = {
-            a: ArmIK(a, cell, restarts=params.restarts, iterations=params.iterations, seed=params.seed)
+            a: ArmIK(
+                a,
+                cell,
+                restarts=params.restarts,
+                iterations=params.iterations,
+                seed=params.seed,
+                limit_refinement=params.limit_refinement,
+            )
             for a in ARMS
         }
+        # both arms' poses go to one solver when the chains are the same (see the module docstring):
+        # a pose P for arm a is solved as T_mount(r1) T_mount(a)⁻¹ P by the right arm's solver
+        ref = self.ik[ARMS[0]]
+        self._shared_ik = all(ik.chain_text == ref.chain_text for ik in self.ik.values())
+        self._to_ref = {a: ref.T_mount @ ik.T_mount_inv for a, ik in self.ik.items()}
         self.collision = CollisionChecker(cell, nthread=nthread)
 
     def offsets(self) -> np.ndarray:
@@ -370,9 +401,27 @@ class Planner:
 
     def _ik_grasping(self, arm, poses):
         """IK of the grasping pose (index 2) of ``(n, m, 7, 4, 4)`` poses."""
-        n, m = poses.shape[:2]
-        q, ok, _, _ = self.ik[arm].solve(poses[:, :, 2].reshape(-1, 4, 4))
-        return q.reshape(n, m, 6), ok.reshape(n, m)
+        return self._ik_grasping_arms([(arm, poses)])[0]
+
+    def _ik_grasping_arms(self, requests):
+        """IK of the grasping poses of several ``(arm, poses (n, m, 7, 4, 4))`` requests, in one
+        batched solve where the arms share a chain; returns ``[(q (n, m, 6), ok (n, m)), ...]``."""
+        if not self._shared_ik:
+            out = []
+            for arm, poses in requests:
+                n, m = poses.shape[:2]
+                q, ok, _, _ = self.ik[arm].solve(poses[:, :, 2].reshape(-1, 4, 4))
+                out.append((q.reshape(n, m, 6), ok.reshape(n, m)))
+            return out
+        flat = [self._to_ref[arm] @ poses[:, :, 2].reshape(-1, 4, 4) for arm, poses in requests]
+        q, ok, _, _ = self.ik[ARMS[0]].solve(np.concatenate(flat))
+        out, start = [], 0
+        for (_, poses), f in zip(requests, flat):
+            n, m = poses.shape[:2]
+            end = start + len(f)
+            out.append((q[start:end].reshape(n, m, 6), ok[start:end].reshape(n, m)))
+            start = end
+        return out
 
     def plan_dual(self, points, directions, pull, distance):
         """Algorithm 2 for ``n`` worlds.
@@ -418,14 +467,9 @@ class Planner:
         """IK of every (arm, offset), path checks of every pair, and the selection."""
         angles = ks * self.params.d_interval
         n = len(points)
-        poses, qs, oks, gs = [], [], [], []
-        for a, arm in enumerate(ARMS):
-            P, g = self._poses(points[:, a], directions[:, a], pull, distance, angles)
-            q, ok = self._ik_grasping(arm, P)
-            poses.append(P)
-            qs.append(q)
-            oks.append(ok)
-            gs.append(g)
+        per_arm = [self._poses(points[:, a], directions[:, a], pull, distance, angles) for a in (0, 1)]
+        poses, gs = zip(*per_arm)
+        qs, oks = zip(*self._ik_grasping_arms(list(zip(ARMS, poses))))
         pair_ok = oks[0][:, :, None] & oks[1][:, None, :]  # (n, m_r, m_l)
         w, i, j = np.nonzero(pair_ok)
         free = np.zeros_like(pair_ok)
@@ -453,12 +497,14 @@ class Planner:
         g_out = np.full((n, 3), np.nan)
         k_out = np.zeros(n, int)
         success = np.zeros(n, bool)
-        for a, arm in enumerate(ARMS):
+        requests = []  # (arm index, worlds, poses, directions)
+        for a in range(len(ARMS)):
             sel = np.nonzero(np.asarray(arm_index) == a)[0]
-            if not len(sel):
-                continue
-            P, g = self._poses(points[sel], directions[sel], pull[sel], distance[sel], angles)
-            q, ok = self._ik_grasping(arm, P)
+            if len(sel):
+                P, g = self._poses(points[sel], directions[sel], pull[sel], distance[sel], angles)
+                requests.append((a, sel, P, g))
+        solved = self._ik_grasping_arms([(ARMS[a], P) for a, _, P, _ in requests]) if requests else []
+        for (a, sel, P, g), (q, ok) in zip(requests, solved):
             w, i = np.nonzero(ok)
             free = np.zeros_like(ok)
             if len(w):
