@@ -226,7 +226,7 @@ def main(argv: list[str] | None = None) -> int:
         type=int,
         default=1,
         help="processes, each with its own batch and threads/workers MuJoCo threads (2 keeps both "
-        "cores of a 2-core machine busy: 20-35%% more episodes/hour once started, measured; each "
+        "cores of a 2-core machine busy: 15-35%% more episodes/hour once started, measured; each "
         "pays a 30-60 s start); the same records up to the IK caveat in envs/episode.py",
     )
     p.add_argument("--out", default="results/flatten", help="output folder (episodes.jsonl, .csv)")

@@ -8,8 +8,8 @@ re-checked by forward kinematics in float64: within ``pos_tol`` (1 mm) and ``rot
 (0.01 rad) and inside the limits, or it is rejected. Both arms are MA1400s with the same chain
 in their mount frames, so the planner solves both arms' poses in one batched call (a left-arm
 pose is moved to the pose that puts the right arm's tool in the same place relative to the
-right mount); each solve call has a fixed cost of ~20 ms on these machines, and the poses of one
-planning step are few (1–50 per arm).
+right mount). That costs less than two calls: at the 1–50 poses per arm of one planning step,
+a call's time grows slowly with its size.
 
 **Collisions** (:class:`CollisionChecker`): MuJoCo's ``mj_collision`` on a capsule/box model of the
 cell built from the same table, both arms movable; arm–arm and arm–world (table, turntable) pairs
