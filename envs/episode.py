@@ -43,8 +43,9 @@ same as in one process (up to the IK caveat above); the parent process writes th
 arrive, so resuming works as before. An :class:`EpisodePool` keeps the workers up across calls
 (``run_episodes(pool=...)``): they start and compile once for a sweep of several parameters or
 an experiment of several conditions, and with ``keep_starts`` they keep each seed's start for
-all of them. 1,000 crumpled towels (25 × 25, dual arm, ideal depth) took 3,090 s in two workers
-(1,165 episodes/hour).
+all of them. 1,000 crumpled towels (25 × 25, dual arm, ideal depth, seeds 0–999) took 2,625 s
+in two workers of 8 worlds and one thread each, start and compile included: 1,371 episodes/hour
+(``jaxcloth flatten --episodes 1000 --batch 8 --threads 2 --workers 2``, 2026-12-18).
 """
 
 from __future__ import annotations
