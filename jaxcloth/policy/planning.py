@@ -376,6 +376,7 @@ class Planner:
         ref = self.ik[ARMS[0]]
         self._shared_ik = all(ik.chain_text == ref.chain_text for ik in self.ik.values())
         self._to_ref = {a: ref.T_mount @ ik.T_mount_inv for a, ik in self.ik.items()}
+        self._to_ref[ARMS[0]] = np.eye(4)  # exactly: the right arm's poses go in as given
         self.collision = CollisionChecker(cell, nthread=nthread)
 
     def offsets(self) -> np.ndarray:
