@@ -26,7 +26,8 @@ from jaxcloth.policy import (
     seven_poses,
     strategy_for_attempt,
 )
-from jaxcloth.policy.cell import MA1400_JOINTS, mount_transform
+from jaxcloth.policy.cell import MA1400_JOINTS, arm_urdf, mount_transform
+from jaxcloth.policy.planning import _rot_err
 
 SP = 0.002
 
@@ -224,8 +225,8 @@ def test_the_reach_test_keeps_every_reachable_pose_and_is_tight(planner):
 def test_one_batched_solve_serves_both_arms(planner):
     # the planner solves both arms' poses in one call of the right arm's solver; each arm's
     # solutions must reach its own poses, inside its limits, and solve what that arm's own
-    # solver solves
-    assert planner._shared_ik
+    # solver solves. The premise: the two chains differ only in their names
+    assert arm_urdf("r1").replace("r1", "arm") == arm_urdf("r2").replace("r2", "arm")
     rng = np.random.default_rng(4)
     lim = np.array([[j.lower, j.upper] for j in MA1400_JOINTS])
     requests = []
@@ -242,8 +243,7 @@ def test_one_batched_solve_serves_both_arms(planner):
         assert ok[:20].mean() >= 0.9 and not ok[20:].any()
         Tq = planner.ik[arm].fk(q[ok])
         np.testing.assert_allclose(Tq[:, :3, 3], P[ok][:, 2, :3, 3], atol=1.01e-3)
-        rot = np.einsum("nji,njk->nik", Tq[:, :3, :3], P[ok][:, 2, :3, :3])
-        assert np.all(np.arccos(np.clip((np.trace(rot, axis1=1, axis2=2) - 1) / 2, -1, 1)) <= 0.0101)
+        assert np.all(_rot_err(Tq[:, :3, :3], P[ok][:, 2, :3, :3]) <= 0.0101)
         assert np.all((q[ok] >= lim[:, 0] - 1e-6) & (q[ok] <= lim[:, 1] + 1e-6))
 
 

@@ -167,9 +167,7 @@ class ArmIK:
         self.arm = arm
         self.T_mount = mount_transform(arm, cell)
         self.T_mount_inv = np.linalg.inv(self.T_mount)
-        text = arm_urdf(arm, cell)
-        self.chain_text = text.replace(arm, "arm")  # the chain, whichever arm: equal for the same kinematics
-        urdf = text.encode()
+        urdf = arm_urdf(arm, cell).encode()
         self.chain = pk.build_serial_chain_from_urdf(urdf, f"{arm}_tcp").to(dtype=torch.float32)
         self.chain64 = pk.build_serial_chain_from_urdf(urdf, f"{arm}_tcp").to(dtype=torch.float64)
         self.limits = np.array([[j.lower, j.upper] for j in MA1400_JOINTS])
@@ -371,12 +369,13 @@ class Planner:
             )
             for a in ARMS
         }
-        # both arms' poses go to one solver when the chains are the same (see the module docstring):
-        # a pose P for arm a is solved as T_mount(r1) T_mount(a)⁻¹ P by the right arm's solver
+        # arm_urdf gives both arms the same chain in their mount frames (only the names differ),
+        # so one solver serves both: a pose P of arm a is solved as T_mount(r1) T_mount(a)⁻¹ P by
+        # the right arm's (see the module docstring); the right arm's poses go in exactly as given
         ref = self.ik[ARMS[0]]
-        self._shared_ik = all(ik.chain_text == ref.chain_text for ik in self.ik.values())
-        self._to_ref = {a: ref.T_mount @ ik.T_mount_inv for a, ik in self.ik.items()}
-        self._to_ref[ARMS[0]] = np.eye(4)  # exactly: the right arm's poses go in as given
+        self._to_ref = {
+            a: np.eye(4) if a == ARMS[0] else ref.T_mount @ ik.T_mount_inv for a, ik in self.ik.items()
+        }
         self.collision = CollisionChecker(cell, nthread=nthread)
 
     def offsets(self) -> np.ndarray:
@@ -406,14 +405,7 @@ class Planner:
 
     def _ik_grasping_arms(self, requests):
         """IK of the grasping poses of several ``(arm, poses (n, m, 7, 4, 4))`` requests, in one
-        batched solve where the arms share a chain; returns ``[(q (n, m, 6), ok (n, m)), ...]``."""
-        if not self._shared_ik:
-            out = []
-            for arm, poses in requests:
-                n, m = poses.shape[:2]
-                q, ok, _, _ = self.ik[arm].solve(poses[:, :, 2].reshape(-1, 4, 4))
-                out.append((q.reshape(n, m, 6), ok.reshape(n, m)))
-            return out
+        batched solve; returns ``[(q (n, m, 6), ok (n, m)), ...]``."""
         flat = [self._to_ref[arm] @ poses[:, :, 2].reshape(-1, 4, 4) for arm, poses in requests]
         q, ok, _, _ = self.ik[ARMS[0]].solve(np.concatenate(flat))
         out, start = [], 0
