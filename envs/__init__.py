@@ -1,5 +1,12 @@
-"""MuJoCo cloth scenes of the CloPeMa dual-arm cell: garments, initial states, batched stepping,
-action execution, simulated depth sensors and flattening metrics.
+"""MuJoCo cloth scenes of the CloPeMa dual-arm cell and the runner that evaluates the policy in them.
+
+* scenes: :mod:`envs.scene` (the cell and a garment as a flex), :mod:`envs.garments`,
+  :mod:`envs.registry` (named scenes), :mod:`envs.wrinkles` (initial states);
+* simulation and sensing: :mod:`envs.batch` (batched stepping), :mod:`envs.executor` (running
+  schedules), :mod:`envs.sensors` and :mod:`envs.stereo_sensor`, :mod:`envs.metrics`;
+* the runner: :mod:`envs.config` (what an episode is), :mod:`envs.tasks` (flattening, grasp
+  trials), :mod:`envs.loop`, :mod:`envs.starts` (start cache and bank), :mod:`envs.results`,
+  :mod:`envs.executors` and :mod:`envs.ray_executor`, with :func:`run_episodes` in front.
 
 Off-screen rendering uses EGL unless ``MUJOCO_GL`` says otherwise (set before MuJoCo is imported).
 """
@@ -10,28 +17,48 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 
 
 from envs.batch import MjxBatch, NativeBatch, make_simulator
-from envs.executor import Schedule, execute, pull_and_release
+from envs.config import EpisodeConfig, GraspConfig
+from envs.episode import open_bank, run_episodes, summarize
+from envs.executor import execute, pull_and_release
+from envs.executors import InProcess, LocalPool
 from envs.garments import GARMENTS, GarmentMesh, GarmentSpec, garment, garment_mesh
+from envs.loop import Setup, setup
 from envs.metrics import CoverageGrid, coverage, iou_with_flat, max_wrinkle_height, normalized_improvement
 from envs.registry import SCENES, default_config, make_scene, perception_params, register
+from envs.results import Records, ResultStore, read_records
 from envs.scene import Scene, SceneConfig, build_scene
 from envs.sensors import IDEAL, DepthSensor, XtionConfig
+from envs.starts import BankMismatch, StartBank, StartCache, build_bank
+from envs.tasks import FlattenTask, GraspTask, Task
 from envs.wrinkles import flat, highly_wrinkled, single_wrinkle
 
 __all__ = [
     "GARMENTS",
     "IDEAL",
     "SCENES",
+    "BankMismatch",
     "CoverageGrid",
     "DepthSensor",
+    "EpisodeConfig",
+    "FlattenTask",
     "GarmentMesh",
     "GarmentSpec",
+    "GraspConfig",
+    "GraspTask",
+    "InProcess",
+    "LocalPool",
     "MjxBatch",
     "NativeBatch",
+    "Records",
+    "ResultStore",
     "Scene",
     "SceneConfig",
-    "Schedule",
+    "Setup",
+    "StartBank",
+    "StartCache",
+    "Task",
     "XtionConfig",
+    "build_bank",
     "build_scene",
     "coverage",
     "default_config",
@@ -45,8 +72,13 @@ __all__ = [
     "make_simulator",
     "max_wrinkle_height",
     "normalized_improvement",
+    "open_bank",
     "perception_params",
     "pull_and_release",
+    "read_records",
     "register",
+    "run_episodes",
+    "setup",
     "single_wrinkle",
+    "summarize",
 ]

@@ -3,8 +3,9 @@
 ``make_simulator(scene, nworld, backend="native" | "mjx")`` returns an object with
 
 * ``reset(ids=None)`` / ``get_state(ids=None)`` / ``set_state(states, ids=None)``: worlds back to
-  the flat garment, or to saved states (``(n, state_size)`` float64 rows: ``mjSTATE_INTEGRATION``
-  plus which vertex each gripper holds); ``steps`` ``(nworld,)`` and ``set_steps(counts, ids)``;
+  the flat garment, or to saved states (``(n, state_size)`` float64 rows: the integration state's
+  fields named by ``state_fields`` with ``state_sizes`` numbers each, the last two the vertices
+  the grippers hold); ``steps`` ``(nworld,)`` and ``set_steps(counts, ids)``;
 * ``vertices(ids=None)`` ``(n, V, 3)`` and ``vertex_speeds(ids=None)`` ``(n,)`` (max over vertices);
   ``set_vertices(positions, ids=None)``;
 * ``set_grippers(positions, ids=None)`` ``(n, 2, 3)`` mocap targets; ``grasp(gripper, vertices, ids)``
@@ -142,6 +143,9 @@ class NativeBatch(_Common):
         )
         self._views = {f: b.bind(f) for f in self._fields}
         self._sizes = [int(np.prod(self._views[f].shape[1:])) for f in self._fields]
+        #: the state rows' layout: these MjData fields, then the two held vertex indices
+        self.state_fields = self._fields + ("held",)
+        self.state_sizes = tuple(self._sizes) + (2,)
         self.state_size = sum(self._sizes) + 2
 
     # ------------------------------------------------------------------ state
@@ -290,7 +294,9 @@ class MjxBatch(_Common):
         self.data = jax.vmap(lambda q: d0.replace(qpos=q))(jnp.tile(jnp.asarray(m.qpos0)[None], (nworld, 1)))
         self.obj2id = np.array(m.eq_obj2id)
         self._step = jax.jit(jax.vmap(mjx.step, in_axes=(None, 0)))
-        self.state_size = 2 * m.nq + 3 * m.nmocap + m.neq + 2
+        self.state_fields = ("qpos", "qvel", "mocap_pos", "eq_active", "held")
+        self.state_sizes = (m.nq, m.nq, 3 * m.nmocap, m.neq, 2)
+        self.state_size = sum(self.state_sizes)
 
     def _get(self, name):
         return np.asarray(getattr(self.data, name))

@@ -1,8 +1,9 @@
 """Running gripper waypoint schedules with grasp and release events across a batch of worlds.
 
-A :class:`Schedule` gives, for every world and both grippers, a list of Cartesian waypoints
-(metres, world frame) with a duration per segment and the waypoint at which each gripper grasps
-and releases. Each world keeps its own segment durations: the worlds go through the segments
+A :class:`~jaxcloth.policy.Schedule` (made by the policy) gives, for every world and both
+grippers, a list of Cartesian waypoints (metres, world frame) with a duration per segment and the
+waypoint at which each gripper grasps and releases; :func:`execute` runs it. Each world keeps its
+own segment durations: the worlds go through the segments
 together, and a world whose segment is over waits, unstepped, for the others' (so a world's
 motion does not depend on the other worlds of its batch). Between waypoints the grippers follow
 a minimum-jerk profile, so moves start and stop smoothly. A gripper
@@ -20,51 +21,17 @@ table, lower, release, settle.
 
 from __future__ import annotations
 
-import dataclasses
-
 import numpy as np
 
-__all__ = ["Schedule", "execute", "pull_and_release", "min_jerk", "nearest_vertex"]
+from jaxcloth.policy.schedule import Schedule
+
+__all__ = ["execute", "pull_and_release", "min_jerk", "nearest_vertex"]
 
 
 def min_jerk(tau: np.ndarray) -> np.ndarray:
     """Minimum-jerk position profile ``10τ³ − 15τ⁴ + 6τ⁵`` on ``τ ∈ [0, 1]``."""
     tau = np.clip(tau, 0.0, 1.0)
     return tau**3 * (10 - 15 * tau + 6 * tau * tau)
-
-
-@dataclasses.dataclass
-class Schedule:
-    """Waypoints of both grippers in ``n`` worlds.
-
-    Attributes:
-      waypoints: ``(n, 2, K, 3)`` gripper positions, m; NaN: that gripper does not move.
-      durations: ``(n, K)`` (or ``(K,)``, the same for every world) seconds to reach each
-        waypoint from the previous one (the first from wherever the gripper is; 0 teleports it).
-      grasp_at: ``(n, 2)`` index of the waypoint after which the gripper grasps (−1: never).
-      release_at: ``(n, 2)`` index of the waypoint after which it releases (−1: never).
-    """
-
-    waypoints: np.ndarray
-    durations: np.ndarray
-    grasp_at: np.ndarray
-    release_at: np.ndarray
-
-    def __post_init__(self):
-        self.waypoints = np.asarray(self.waypoints, float)
-        self.durations = np.asarray(self.durations, float)
-        if self.waypoints.ndim != 4 or self.waypoints.shape[1] != 2 or self.waypoints.shape[3] != 3:
-            raise ValueError(f"waypoints must be (n, 2, K, 3), got {self.waypoints.shape}")
-        n, _, k, _ = self.waypoints.shape
-        if self.durations.shape not in ((k,), (n, k)):
-            raise ValueError(
-                f"durations must be (K,) = ({k},) or (n, K) = ({n}, {k}), got {self.durations.shape}"
-            )
-        self.durations = np.broadcast_to(self.durations, (n, k)).copy()
-        if np.any(self.durations < 0):
-            raise ValueError("durations must be >= 0 seconds")
-        self.grasp_at = np.asarray(self.grasp_at, int).reshape(self.waypoints.shape[0], 2)
-        self.release_at = np.asarray(self.release_at, int).reshape(self.waypoints.shape[0], 2)
 
 
 def nearest_vertex(vertices: np.ndarray, points: np.ndarray, radius: float):
@@ -87,7 +54,8 @@ def execute(
     settle_steps: int = 0,
     settle_speed: float = 0.05,
 ) -> dict:
-    """Run ``schedule`` in worlds ``ids`` of ``sim``.
+    """Run ``schedule`` in worlds ``ids`` of ``sim``: its waypoints (with their grasps and
+    releases), its hold, then up to ``settle_steps`` until the cloth is at rest.
 
     Returns:
       ``{"steps": (n,) steps stepped, "grasped": (n, 2) bool, "grasp_vertex": (n, 2) int}``.
@@ -133,6 +101,9 @@ def execute(
                     start[took, g] = verts[ok, v[ok]]
                 grasped[gr[ok], g] = True
                 gvert[gr[ok], g] = v[ok]
+    if schedule.hold_steps:
+        sim.step(schedule.hold_steps, ids)
+        steps += schedule.hold_steps
     if settle_steps:
         steps += sim.settle(settle_steps, ids, speed=settle_speed)[ids]
     return {"steps": steps, "grasped": grasped, "grasp_vertex": gvert}

@@ -6,8 +6,9 @@ thresholds, ...). Worlds with different values share a batch: perception runs on
 iteration for the whole batch with one parameter row per world (one compiled call, no
 recompiling per value). Each seed's start is simulated once and restored for its other values
 (``run_episodes`` keeps the start state of a seed that runs again; a shared
-:class:`~envs.episode.StartCache` carries them from one parameter's sweep to the next). Results go to
-``OUT/episodes.jsonl`` as episodes finish, so a sweep resumes where it stopped.
+:class:`~envs.starts.StartCache`, a pool made with ``keep_starts`` or a bank of starts carries
+them from one parameter's sweep to the next). Results go to ``OUT/episodes.jsonl`` as episodes
+finish, so a sweep resumes where it stopped.
 
 The best value is the one with the highest mean final coverage; ties (within one standard error
 of the best) go to the lower mean RNI.
@@ -22,7 +23,9 @@ from pathlib import Path
 
 import numpy as np
 
-from envs.episode import EpisodeConfig, StartCache, read_records, run_episodes
+from envs.config import EpisodeConfig
+from envs.episode import run_episodes
+from envs.starts import StartCache
 
 __all__ = ["run_sweep", "sweep_table", "plot_sweep", "parse_values"]
 
@@ -77,19 +80,22 @@ def run_sweep(
     threads: int | None = None,
     progress: bool = True,
     planner=None,
-    starts: StartCache | None = None,
+    cache: StartCache | None = None,
+    starts=None,
     workers: int = 1,
-    pool=None,
+    ray: str | None = None,
+    executor=None,
 ) -> dict:
     """Run (or resume) a sweep of ``param`` over ``values`` × ``seeds``; returns :func:`sweep_table`
-    and writes it to ``OUT/sweep_<param>.json``. Pass one :class:`~envs.episode.StartCache` to the
-    sweeps of several parameters over the same seeds to simulate each seed's start once (one
-    process). With ``workers`` > 1 (no ``starts``) each worker simulates its seeds' starts once
-    per call, for all the values; an :class:`~envs.episode.EpisodePool` (``pool``, alone) made
-    with ``keep_starts`` keeps them, and its compiled workers, for the sweeps of every parameter."""
+    and writes it to ``OUT/sweep_<param>.json``.
+
+    The other arguments are :func:`~envs.episode.run_episodes`'. Each seed's start is simulated
+    once per call for all its values; across the sweeps of several parameters it is kept by one
+    ``cache`` (one process), by an executor made with ``keep_starts`` (its workers keep their
+    seeds' starts and stay compiled), or read from a bank (``starts``)."""
     out_dir = Path(out_dir)
     cfg = dataclasses.replace(config, sweep=param)
-    run_episodes(
+    recs = run_episodes(
         cfg,
         seeds,
         values=values,
@@ -98,13 +104,13 @@ def run_sweep(
         out_dir=out_dir,
         progress=progress,
         planner=planner,
+        cache=cache,
         starts=starts,
         workers=workers,
-        pool=pool,
+        ray=ray,
+        executor=executor,
     )
-    wanted = {round(float(v), 9) for v in values}
-    recs = [r for r in read_records(out_dir / "episodes.jsonl") if r.get("sweep_value") in wanted]
-    table = sweep_table(recs, param)
+    table = sweep_table(list(recs), param)
     (out_dir / f"sweep_{param}.json").write_text(json.dumps(table, indent=2))
     return table
 

@@ -7,13 +7,15 @@ import atexit
 import dataclasses
 import math
 import os
+import sys
 from pathlib import Path
 
 os.environ.setdefault("MUJOCO_GL", "egl")  # before MuJoCo is imported
 
 import numpy as np  # noqa: E402
 
-from envs.episode import EpisodeConfig, EpisodePool, read_records, run_episodes, summarize  # noqa: E402
+from envs import EpisodeConfig, summarize  # noqa: E402
+from envs.episode import run_episodes  # noqa: E402
 
 
 def parser(doc: str, episodes: int, out: str) -> argparse.ArgumentParser:
@@ -24,6 +26,14 @@ def parser(doc: str, episodes: int, out: str) -> argparse.ArgumentParser:
     p.add_argument("--batch", type=int, default=16, help="worlds simulated together (per worker)")
     p.add_argument(
         "--workers", type=int, default=1, help="processes sharing the episodes (threads split between them)"
+    )
+    p.add_argument("--ray", default=None, metavar="ADDRESS", help="run on a Ray cluster (host:port or 'local')")
+    p.add_argument(
+        "--starts",
+        default=None,
+        metavar="BANK[,BANK...]",
+        help="banks of starts (jaxcloth starts build): each condition starts from the bank built for its "
+        "scene and start (a condition without one simulates its starts, and says so)",
     )
     p.add_argument("--out", type=Path, default=Path(out), help="output folder (resumes there)")
     p.add_argument("--max-iterations", type=int, default=30, help="iteration cap")
@@ -38,19 +48,54 @@ def parser(doc: str, episodes: int, out: str) -> argparse.ArgumentParser:
     return p
 
 
-_POOL: list[EpisodePool] = []
+_EXECUTOR: list = []
 
 
-def _pool(args) -> EpisodePool | None:
-    """With ``--workers`` > 1, the script's worker processes: started at its first condition and
-    kept for the others (each worker keeps its compiled perception), closed at exit."""
+def executor(args) -> dict:
+    """``run_episodes`` arguments for the script's executor: with ``--workers`` > 1 or ``--ray``,
+    one executor started at the script's first condition and kept for the others (its workers
+    keep their compiled perception), closed at exit; else this process with ``--threads``."""
     workers = getattr(args, "workers", 1)
-    if workers <= 1:
+    ray = getattr(args, "ray", None)
+    if workers <= 1 and ray is None:
+        return {"threads": args.threads}
+    if not _EXECUTOR:
+        if ray is not None:
+            if workers > 1:
+                raise SystemExit("error: give --workers or --ray, not both")
+            from envs.ray_executor import RayExecutor
+
+            _EXECUTOR.append(RayExecutor(ray, threads=args.threads))
+        else:
+            from envs import LocalPool
+
+            _EXECUTOR.append(LocalPool(workers, threads=args.threads))
+        atexit.register(_EXECUTOR[0].close)
+    return {"executor": _EXECUTOR[0]}
+
+
+_BANKS: dict = {}
+
+
+def bank_for(config, paths: str | None):
+    """The bank among the comma-separated ``paths`` that was built for ``config``'s scene and
+    start, or None (with a note on stderr)."""
+    if not paths:
         return None
-    if not _POOL:
-        _POOL.append(EpisodePool(workers, threads=args.threads))
-        atexit.register(_POOL[0].close)
-    return _POOL[0]
+    from envs import BankMismatch, StartBank, open_bank
+
+    for path in paths.split(","):
+        if path not in _BANKS:
+            _BANKS[path] = StartBank(path)
+        try:
+            return open_bank(_BANKS[path], config)
+        except BankMismatch:
+            continue
+    print(
+        f"note: no bank in {paths} was built for {config.garment} / {config.start_name}: its starts are simulated",
+        file=sys.stderr,
+    )
+    return None
 
 
 def run(config: EpisodeConfig, args, planner=None, seeds=None) -> list[dict]:
@@ -60,23 +105,12 @@ def run(config: EpisodeConfig, args, planner=None, seeds=None) -> list[dict]:
         config = dataclasses.replace(
             config, perception=tuple(config.perception) + (("coeff_spring", float(args.coeff_spring)),)
         )
-    pool = _pool(args)
-    run_episodes(
-        config,
-        seeds,
-        batch=args.batch,
-        threads=None if pool else args.threads,
-        out_dir=args.out,
-        planner=planner,
-        pool=pool,
+    starts = bank_for(config, getattr(args, "starts", None))
+    return list(
+        run_episodes(
+            config, seeds, batch=args.batch, out_dir=args.out, planner=planner, starts=starts, **executor(args)
+        )
     )
-    key = config.key()
-    want = set(seeds)
-    return [
-        r
-        for r in read_records(args.out / "episodes.jsonl")
-        if all(r.get(k) == v for k, v in key.items()) and r["seed"] in want and "sweep_value" not in r
-    ]
 
 
 def fmt(x, spec=".2f", pct=False) -> str:

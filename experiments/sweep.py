@@ -10,8 +10,9 @@ flattening heuristic grasps at contour points instead, so its records do not cha
 (the same records at every value: a check that nothing else reads it). Every seed
 runs once per value (the same crumpled starts for every value: paired comparisons). Each seed's
 start is simulated once for the whole sweep and restored bit-exactly for its other values and
-parameters (a crumpled start is about half of an episode's physics); with ``--workers`` the
-worker processes start once and keep the starts of their seeds for every parameter. Worlds
+parameters (a crumpled start is about half of an episode's physics); with ``--workers`` or
+``--ray`` the workers start once and keep the starts of their seeds for every parameter; with
+``--starts`` they come from a bank. Worlds
 with different values share a batch and one compiled perception call (``perceive_batch`` with
 one parameter row per world). Writes DIR/episodes.jsonl as episodes finish (resumes),
 DIR/sweep_<param>.json, DIR/sweep.png and prints the table per parameter with the best value.
@@ -23,9 +24,9 @@ import contextlib
 import json
 import sys
 
-from _common import fmt, parser, print_table
+from _common import bank_for, fmt, parser, print_table
 
-from envs.episode import EpisodeConfig, EpisodePool, StartCache
+from envs import EpisodeConfig, InProcess, LocalPool, StartCache
 from envs.sweep import plot_sweep, run_sweep
 
 # values per parameter (the paper's default first in each comment)
@@ -51,28 +52,23 @@ def main(argv=None) -> int:
     seeds = range(args.seed, args.seed + args.episodes)
     base = EpisodeConfig(sensor=args.sensor, resolution=args.resolution, max_iterations=args.max_iterations)
     tables = []
+    bank = bank_for(base, args.starts)
     with contextlib.ExitStack() as stack:
-        # each seed's start, simulated once for every parameter: a StartCache in one process, or
-        # each worker's own (the pool's workers, compiled once, serve every parameter)
-        pool = None
-        if args.workers > 1:
-            pool = stack.enter_context(EpisodePool(args.workers, threads=args.threads, keep_starts=True))
-        starts = StartCache() if pool is None else None
+        # each seed's start, simulated once for every parameter (or read from the bank): the
+        # executor's start cache in one process, each worker's own in a pool, whose workers,
+        # compiled once, serve every parameter
+        if args.ray is not None:
+            from envs.ray_executor import RayExecutor
+
+            ex = stack.enter_context(RayExecutor(args.ray, threads=args.threads, keep_starts=True))
+        elif args.workers > 1:
+            ex = stack.enter_context(LocalPool(args.workers, threads=args.threads, keep_starts=True))
+        else:
+            ex = stack.enter_context(InProcess(threads=args.threads, planner=planner, starts=StartCache()))
         for name in args.params.split(","):
             if name not in GRID:
                 raise SystemExit(f"error: no value grid for {name!r}; known: {', '.join(GRID)}")
-            t = run_sweep(
-                base,
-                name,
-                GRID[name],
-                seeds,
-                args.out,
-                batch=args.batch,
-                threads=None if pool else args.threads,
-                planner=planner,
-                starts=starts,
-                pool=pool,
-            )
+            t = run_sweep(base, name, GRID[name], seeds, args.out, batch=args.batch, starts=bank, executor=ex)
             tables.append(t)
             _print(name, t)
     (args.out / "sweep.json").write_text(json.dumps(tables, indent=2))

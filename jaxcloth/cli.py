@@ -2,13 +2,16 @@
 
     jaxcloth perceive DEPTH [--intrinsics K.json] [--depth-scale S] [--out DIR] [--json FILE]
     jaxcloth flatten --episodes N --garment G --arms dual|single --sensor ideal|xtion|stereo
-                     --seed S --out DIR
+                     --seed S --out DIR [--starts BANK] [--workers W | --ray ADDRESS]
     jaxcloth sweep --param NAME --values 0.9,1.1,1.3 --episodes N --out DIR
+                   [--starts BANK] [--workers W | --ray ADDRESS]
+    jaxcloth starts build --garment G --start crumpled --count N --seed S --out BANK
     jaxcloth match LEFT RIGHT [--calib FILE] [--out DIR] [--max-disparity D] [--max-vertical V]
 
 A bad input (missing file, unknown extension, 3-channel PNG, no valid depth, an unknown garment
-or parameter) prints a one-line error and exits with status 2. ``flatten`` and ``sweep`` append
-to ``DIR/episodes.jsonl`` as episodes finish; run the same command again to resume.
+or parameter, a bank of starts built for another scene or MuJoCo) prints a one-line error and
+exits with status 2; an output folder another run is writing to, with status 1. ``flatten``,
+``sweep`` and ``starts build`` write as they go; the same command again resumes.
 """
 
 from __future__ import annotations
@@ -121,7 +124,7 @@ def _match(args) -> int:
 
 
 def _episode_config(args, **extra):
-    from envs.episode import EpisodeConfig
+    from envs.config import EpisodeConfig
 
     return EpisodeConfig(
         garment=args.garment,
@@ -135,20 +138,29 @@ def _episode_config(args, **extra):
     )
 
 
+def _executor_args(args) -> dict:
+    """``run_episodes``' executor arguments from ``--workers`` / ``--ray`` (one of them)."""
+    if args.ray is not None and args.workers != 1:
+        raise ValueError("give --workers or --ray, not both")
+    if args.workers < 1:
+        raise ValueError(f"--workers must be >= 1, got {args.workers}")
+    return {"workers": args.workers, "ray": args.ray}
+
+
 def _flatten(args) -> int:
-    from envs.episode import read_records, run_episodes, summarize
+    from envs.episode import run_episodes, summarize
 
     config = _episode_config(args)
     seeds = range(args.seed, args.seed + args.episodes)
-    run_episodes(
-        config, seeds, batch=args.batch, threads=args.threads, out_dir=args.out, workers=args.workers
+    recs = run_episodes(
+        config,
+        seeds,
+        batch=args.batch,
+        threads=args.threads,
+        out_dir=args.out,
+        starts=args.starts,
+        **_executor_args(args),
     )
-    key = config.key()
-    recs = [
-        r
-        for r in read_records(Path(args.out) / "episodes.jsonl")
-        if all(r.get(k) == v for k, v in key.items()) and r["seed"] in set(seeds)
-    ]
     s = summarize(recs)
     print(
         f"{s['episodes']} episodes ({args.garment}, {args.arms} arm, {args.sensor}): "
@@ -168,7 +180,17 @@ def _sweep(args) -> int:
         raise ValueError("--values is empty")
     config = _episode_config(args)
     seeds = range(args.seed, args.seed + args.episodes)
-    t = run_sweep(config, args.param, values, seeds, args.out, batch=args.batch, threads=args.threads)
+    t = run_sweep(
+        config,
+        args.param,
+        values,
+        seeds,
+        args.out,
+        batch=args.batch,
+        threads=args.threads,
+        starts=args.starts,
+        **_executor_args(args),
+    )
     plot_sweep([t], Path(args.out) / f"sweep_{args.param}.png")
     print(f"{'value':>10} {'episodes':>8} {'RNI':>12} {'coverage':>16} {'flat':>6}")
     for r in t["rows"]:
@@ -180,14 +202,61 @@ def _sweep(args) -> int:
     return 0
 
 
+def _starts_build(args) -> int:
+    from envs.config import EpisodeConfig
+    from envs.starts import build_bank
+
+    if args.count < 1:
+        raise ValueError(f"--count must be >= 1, got {args.count}")
+    config = EpisodeConfig(
+        garment=args.garment, start=args.start, resolution=args.resolution, table_contact=args.table_contact
+    )
+    bank = build_bank(
+        config, range(args.seed, args.seed + args.count), args.out, batch=args.batch, threads=args.threads
+    )
+    man = bank.manifest
+    print(
+        f"{len(bank)} {args.start} {args.garment} starts (seeds {min(bank.seeds)}-{max(bank.seeds)}, "
+        f"{len(bank.manifests)} shards, MuJoCo {man['mujoco']}) -> {args.out}"
+    )
+    return 0
+
+
 def _episode_args(p, episodes: int):
     p.add_argument("--episodes", type=int, default=episodes, help="episodes (per value for sweep)")
-    p.add_argument("--garment", default="towel", help="towel, tshirt, shorts, ...")
+    _scene_args(p)
     p.add_argument("--arms", default="dual", choices=("dual", "single"))
     p.add_argument("--sensor", default="ideal", choices=("ideal", "xtion", "stereo"))
-    p.add_argument("--start", default="crumpled", choices=("crumpled", "single_wrinkle", "flat"))
     p.add_argument("--seed", type=int, default=0, help="first episode seed (seeds S, S+1, ...)")
     p.add_argument("--max-iterations", type=int, default=30, help="iteration cap")
+    p.add_argument("--batch", type=int, default=16, help="worlds simulated together (per worker or actor)")
+    p.add_argument("--threads", type=int, default=None, help="MuJoCo threads in all (default: all CPUs)")
+    p.add_argument(
+        "--starts",
+        default=None,
+        metavar="BANK",
+        help="a bank of starts (jaxcloth starts build): its seeds start from it, bit-exactly, instead "
+        "of being simulated (the same records); a bank of another scene or MuJoCo is refused",
+    )
+    p.add_argument(
+        "--workers",
+        type=int,
+        default=1,
+        help="local worker processes, each with its own batch and threads/workers MuJoCo threads (2 keeps "
+        "both cores of a 2-core machine busy; each pays a 30-60 s start); the same records",
+    )
+    p.add_argument(
+        "--ray",
+        default=None,
+        metavar="ADDRESS",
+        help="run on a Ray cluster (host:port of its head, or 'local' to start one here): one actor per "
+        "CPU; needs the ray extra (pip install 'jaxcloth[ray]'); the same records",
+    )
+
+
+def _scene_args(p):
+    p.add_argument("--garment", default="towel", help="towel, tshirt, shorts, ...")
+    p.add_argument("--start", default="crumpled", choices=("crumpled", "single_wrinkle", "flat"))
     p.add_argument("--resolution", type=int, default=25, help="garment vertices per side")
     p.add_argument(
         "--table-contact",
@@ -195,16 +264,34 @@ def _episode_args(p, episodes: int):
         choices=("vertex", "element"),
         help="cloth-table contact: vertex spheres (default) or MuJoCo's flex elements (3.5x slower)",
     )
-    p.add_argument("--batch", type=int, default=16, help="worlds simulated together")
-    p.add_argument("--threads", type=int, default=None, help="MuJoCo threads (default: all CPUs)")
+
+
+def _examples(*lines: str) -> str:
+    return "examples:\n" + "\n".join(f"  {line}" for line in lines)
 
 
 def main(argv: list[str] | None = None) -> int:
+    raw = argparse.RawDescriptionHelpFormatter
     parser = argparse.ArgumentParser(
-        prog="jaxcloth", description="jaxcloth: garment perception and flattening"
+        prog="jaxcloth",
+        description="jaxcloth: garment perception and flattening",
+        formatter_class=raw,
+        epilog=_examples(
+            "jaxcloth perceive depth.png --out results/perceive",
+            "jaxcloth flatten --episodes 64 --garment towel --out results/towel",
+            "jaxcloth starts build --garment towel --count 1000 --out banks/towel",
+        ),
     )
     sub = parser.add_subparsers(dest="command", required=True)
-    p = sub.add_parser("perceive", help="wrinkles, halting and grasp candidates of one depth map")
+    p = sub.add_parser(
+        "perceive",
+        help="wrinkles, halting and grasp candidates of one depth map",
+        formatter_class=raw,
+        epilog=_examples(
+            "jaxcloth perceive ../shared/data/real/clopema_ctu/cloD00023.png --out results/cloD00023",
+            "jaxcloth perceive cloud.ply --sigma 0.012 --json results/cloud.json",
+        ),
+    )
     p.add_argument("depth", help="depth map: 16-bit PNG (mm by default), .npy (metres) or .ply point cloud")
     p.add_argument("--intrinsics", help="JSON with fx, fy, cx, cy (pixels)")
     p.add_argument(
@@ -219,25 +306,69 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--out", default="results/perceive", help="output folder (overlay PNG, JSON)")
     p.add_argument("--json", default=None, help="JSON output file (default OUT/perception.json)")
     p.set_defaults(func=_perceive)
-    p = sub.add_parser("flatten", help="closed-loop flattening episodes in simulation")
-    _episode_args(p, 16)
-    p.add_argument(
-        "--workers",
-        type=int,
-        default=1,
-        help="processes, each with its own batch and threads/workers MuJoCo threads (2 keeps both "
-        "cores of a 2-core machine busy: 15-35%% more episodes/hour once started, measured; each "
-        "pays a 30-60 s start); the same records up to the IK caveat in envs/episode.py",
+    p = sub.add_parser(
+        "flatten",
+        help="closed-loop flattening episodes in simulation",
+        formatter_class=raw,
+        epilog=_examples(
+            "jaxcloth flatten --episodes 64 --garment towel --arms dual --sensor ideal --seed 0 --out results/towel",
+            "jaxcloth flatten --episodes 1000 --starts banks/towel --workers 2 --out results/towel1000",
+            "jaxcloth flatten --episodes 200 --starts banks/towel --ray 127.0.0.1:6379 --out results/ray",
+        ),
     )
+    _episode_args(p, 16)
     p.add_argument("--out", default="results/flatten", help="output folder (episodes.jsonl, .csv)")
     p.set_defaults(func=_flatten)
-    p = sub.add_parser("sweep", help="sweep one perception parameter over flattening episodes")
+    p = sub.add_parser(
+        "sweep",
+        help="sweep one perception parameter over flattening episodes",
+        formatter_class=raw,
+        epilog=_examples(
+            "jaxcloth sweep --param coeff_spring --values 1.1,1.65,2.2,2.75 --episodes 16 --out results/sweep",
+            "jaxcloth sweep --param halt_distance --values 0.003:0.015:5 --starts banks/towel --workers 2 "
+            "--out results/sweep",
+        ),
+    )
     _episode_args(p, 8)
     p.add_argument("--param", required=True, help="PerceptionParams leaf, e.g. coeff_spring")
     p.add_argument("--values", required=True, help="'0.9,1.1,1.3' or start:stop:count")
     p.add_argument("--out", default="results/sweep", help="output folder")
     p.set_defaults(func=_sweep)
-    p = sub.add_parser("match", help="2-D disparity of a stereo pair (coarse-to-fine, JAX)")
+    p = sub.add_parser(
+        "starts",
+        help="banks of episode starts, simulated once and shared",
+        formatter_class=raw,
+        epilog=_examples(
+            "jaxcloth starts build --garment towel --count 1000 --seed 0 --out banks/towel",
+            "jaxcloth starts build --garment shorts --start crumpled --count 64 --out banks/shorts",
+        ),
+    )
+    starts = p.add_subparsers(dest="action", required=True)
+    b = starts.add_parser(
+        "build",
+        help="simulate starts and write them to a bank (resumes)",
+        formatter_class=raw,
+        epilog=_examples(
+            "jaxcloth starts build --garment towel --count 8 --seed 4242 --out banks/towel",
+            "jaxcloth starts build --garment tshirt --count 500 --batch 16 --out banks/tshirt",
+        ),
+    )
+    _scene_args(b)
+    b.add_argument("--count", type=int, required=True, help="starts (seeds S .. S + count - 1)")
+    b.add_argument("--seed", type=int, default=0, help="first seed")
+    b.add_argument("--batch", type=int, default=16, help="worlds simulated together; one shard each")
+    b.add_argument("--threads", type=int, default=None, help="MuJoCo threads (default: all CPUs)")
+    b.add_argument("--out", required=True, metavar="BANK", help="the bank's folder")
+    b.set_defaults(func=_starts_build)
+    p = sub.add_parser(
+        "match",
+        help="2-D disparity of a stereo pair (coarse-to-fine, JAX)",
+        formatter_class=raw,
+        epilog=_examples(
+            "jaxcloth match left.png right.png --max-disparity 128 --out results/match",
+            "jaxcloth match left.png right.png --calib stereo.yaml --rectify --out results/match",
+        ),
+    )
     p.add_argument("left", help="left image (PNG, JPEG, ...)")
     p.add_argument("right", help="right image, same size")
     p.add_argument("--calib", default=None, help="stereo calibration (OpenCV YAML or JSON): writes depth")
@@ -250,13 +381,19 @@ def main(argv: list[str] | None = None) -> int:
     p.set_defaults(func=_match)
     args = parser.parse_args(argv)
 
+    from envs.results import FolderBusy
+    from jaxcloth.compile_cache import enable_compilation_cache
     from jaxcloth.io import InputError
 
+    enable_compilation_cache()
     try:
         return args.func(args)
-    except (InputError, ValueError) as e:
+    except (InputError, ValueError, FileNotFoundError) as e:
         print(f"jaxcloth {args.command}: error: {e}", file=sys.stderr)
         return 2
+    except FolderBusy as e:
+        print(f"jaxcloth {args.command}: error: {e}", file=sys.stderr)
+        return 1
 
 
 if __name__ == "__main__":

@@ -35,20 +35,13 @@ def main(argv: list[str] | None = None) -> int:
     import matplotlib.pyplot as plt
     import numpy as np
 
-    from envs.episode import EpisodeConfig, read_records, run_episodes, summarize
+    from envs import EpisodeConfig, run_episodes, summarize
 
     config = EpisodeConfig(garment="towel", sensor="ideal", arms="dual", max_iterations=args.max_iterations)
     seeds = list(range(args.seed, args.seed + args.episodes))
     t0 = time.perf_counter()
-    run_episodes(config, seeds, batch=16, threads=args.threads, out_dir=args.out)
+    recs = list(run_episodes(config, seeds, batch=16, threads=args.threads, out_dir=args.out))
     wall = time.perf_counter() - t0
-    key = config.key()
-    recs = [
-        r
-        for r in read_records(args.out / "episodes.jsonl")
-        if all(r.get(k) == v for k, v in key.items()) and r["seed"] in set(seeds)
-    ]
-    recs.sort(key=lambda r: r["seed"])
     print(f"\n{'seed':>4} {'RNI':>4} {'halt':>6} {'coverage':>17} {'dual-arm its':>14} {'max wrinkle':>12}")
     for r in recs:
         dual = f"{len(r['dual_arm_iterations'])}/{r['iterations']}"

@@ -1,10 +1,12 @@
 """The flattening and grasping policy and dual-arm planning on the CloPeMa cell."""
 
+from jaxcloth.policy.actions import FlatteningStep, flattening_step
 from jaxcloth.policy.cell import CELL, HOME, CellSpec, add_cell, arm_urdf, mount_transform
 from jaxcloth.policy.flatten import FlattenParams, FlattenPlan, plan_flattening
 from jaxcloth.policy.grasping import GraspPlan, plan_grasp, ranked_candidates, strategy_for_attempt
 from jaxcloth.policy.planning import ActionPlan, ArmIK, CollisionChecker, Planner, PlannerParams, select_pair
 from jaxcloth.policy.poses import GRIPPER_CLOSED, POSE_NAMES, PoseParams, grasp_poses, seven_poses
+from jaxcloth.policy.schedule import Schedule, flattening_schedule, grasp_schedule
 
 __all__ = [
     "CELL",
@@ -17,13 +19,18 @@ __all__ = [
     "CollisionChecker",
     "FlattenParams",
     "FlattenPlan",
+    "FlatteningStep",
     "GraspPlan",
     "Planner",
     "PlannerParams",
     "PoseParams",
+    "Schedule",
     "add_cell",
     "arm_urdf",
+    "flattening_schedule",
+    "flattening_step",
     "grasp_poses",
+    "grasp_schedule",
     "mount_transform",
     "plan_flattening",
     "plan_grasp",

@@ -1,0 +1,237 @@
+"""The results of runs in an output folder: records written as episodes end, read back by key.
+
+:class:`ResultStore` owns a folder (``OUT``) for as long as it is open:
+
+* an exclusive lock (``OUT/.lock``): a second run on the same folder, which would redo the first
+  one's unfinished episodes, is refused;
+* ``OUT/episodes.jsonl``: one JSON line per finished episode of every task, appended and synced
+  the moment it ends (an interrupted run loses only what was under way; a torn last line from a
+  kill is dropped when the folder is opened again);
+* ``OUT/<task>.csv`` (``episodes.csv`` for flattening, ``grasping.csv`` for grasp trials): the
+  same records as CSV rows with every field of the task's schema (lists as JSON); a record field
+  outside the schema is an error, never silently dropped; a CSV whose header is not the schema
+  (written by another version) is rewritten from the JSON lines;
+* resume and filtering: a record belongs to a run when every field of the run's key (its task's
+  config, :meth:`~envs.config.EpisodeConfig.key`) matches; the job it answers is its seed and, in
+  a sweep, its swept value (:func:`job_key`); :meth:`ResultStore.records` streams the matching
+  records from disk (nothing is held in memory), :meth:`ResultStore.done` gives their jobs.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import csv
+import fcntl
+import json
+import os
+from collections.abc import Iterable, Iterator
+from pathlib import Path
+
+__all__ = ["ResultStore", "Records", "FolderBusy", "folder_lock", "job_key", "read_records", "matches"]
+
+JSONL = "episodes.jsonl"
+
+
+class FolderBusy(RuntimeError):
+    """Another process holds the output folder's lock."""
+
+
+@contextlib.contextmanager
+def folder_lock(folder: Path, what: str = "a run"):
+    """Hold the exclusive lock on ``folder`` (``folder/.lock``) or raise :class:`FolderBusy` at
+    once if another process holds it. The lock goes with the process, so a killed run frees it."""
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    f = (folder / ".lock").open("w")
+    try:
+        fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        f.close()
+        raise FolderBusy(f"another run is writing to {folder}; wait for it or use another folder") from None
+    try:
+        yield
+    finally:
+        f.close()
+
+
+def read_records(path: str | os.PathLike) -> list[dict]:
+    """All records of a JSONL results file (empty if it does not exist); a torn line (an
+    interrupted write) is skipped."""
+    return list(_iter_jsonl(Path(path)))
+
+
+def _iter_jsonl(path: Path) -> Iterator[dict]:
+    if not path.exists():
+        return
+    with path.open() as f:
+        for line in f:
+            line = line.strip()
+            if not line:
+                continue
+            try:
+                yield json.loads(line)
+            except json.JSONDecodeError:
+                continue
+
+
+def matches(record: dict, key: dict) -> bool:
+    """Whether every field of ``key`` has its value in ``record``."""
+    return all(record.get(k) == v for k, v in key.items())
+
+
+def job_key(record: dict) -> tuple:
+    """The job a record answers: ``(seed, swept value or None)``."""
+    return (int(record["seed"]), record.get("sweep_value"))
+
+
+class ResultStore:
+    """The records of one output folder (module docstring). Use it as a context manager, or call
+    :meth:`close`; opening it takes the folder's lock.
+
+    Args:
+      out_dir: the folder (made if missing).
+    """
+
+    def __init__(self, out_dir: str | os.PathLike):
+        self.out_dir = Path(out_dir)
+        self._stack = contextlib.ExitStack()
+        self._stack.enter_context(folder_lock(self.out_dir))
+        self.jsonl = self.out_dir / JSONL
+        self._drop_torn_tail()
+        self._csv_checked: set[str] = set()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+    def close(self) -> None:
+        """Release the folder's lock."""
+        self._stack.close()
+
+    def _drop_torn_tail(self) -> None:
+        """Cut a last line that is not valid JSON (a write torn by a kill); end a whole last line
+        that lost only its newline."""
+        if not self.jsonl.exists():
+            return
+        data = self.jsonl.read_bytes()
+        body = data.rstrip(b"\n")
+        if not body:
+            return
+        start = body.rfind(b"\n") + 1
+        try:
+            json.loads(body[start:])
+        except json.JSONDecodeError:
+            self.jsonl.write_bytes(body[:start])
+            return
+        if not data.endswith(b"\n"):
+            with self.jsonl.open("ab") as f:
+                f.write(b"\n")
+
+    # ------------------------------------------------------------------ writing
+    def write(self, record: dict, schema: tuple[str, ...], csv_name: str = "episodes.csv") -> None:
+        """Append ``record`` to the JSON lines (synced) and as a row of ``schema`` to the CSV."""
+        extra = set(record) - set(schema)
+        if extra:
+            raise ValueError(f"record fields {sorted(extra)} are not in the task's schema {csv_name}")
+        with self.jsonl.open("a") as f:
+            f.write(json.dumps(record) + "\n")
+            f.flush()
+            os.fsync(f.fileno())
+        path = self.out_dir / csv_name
+        if csv_name not in self._csv_checked:
+            self._check_csv(path, schema, record)
+            self._csv_checked.add(csv_name)
+        new = not path.exists()
+        with path.open("a", newline="") as f:
+            w = csv.DictWriter(f, fieldnames=list(schema))
+            if new:
+                w.writeheader()
+            w.writerow(_csv_row(record))
+
+    def _check_csv(self, path: Path, schema, record) -> None:
+        """Rewrite the CSV from the JSON lines if its header is not ``schema``."""
+        if not path.exists():
+            return
+        with path.open(newline="") as f:
+            header = next(csv.reader(f), None)
+        if header == list(schema):
+            return
+        task = record.get("task")
+        tmp = path.with_suffix(".csv.tmp")
+        with tmp.open("w", newline="") as f:
+            w = csv.DictWriter(f, fieldnames=list(schema), extrasaction="ignore")
+            w.writeheader()
+            for r in _iter_jsonl(self.jsonl):
+                if r.get("task") == task and set(r) <= set(schema):
+                    w.writerow(_csv_row(r))
+        os.replace(tmp, path)
+
+    # ------------------------------------------------------------------ reading
+    def records(self, key: dict | None = None, jobs: Iterable[tuple] | None = None) -> Iterator[dict]:
+        """Stream the records that match ``key`` (all if None) and, if given, answer one of
+        ``jobs`` (``(seed, value)`` pairs; the first record of a job only)."""
+        want = None if jobs is None else set(jobs)
+        seen = set()
+        for r in _iter_jsonl(self.jsonl):
+            if key is not None and not matches(r, key):
+                continue
+            if want is not None:
+                j = job_key(r)
+                if j not in want or j in seen:
+                    continue
+                seen.add(j)
+            yield r
+
+    def done(self, key: dict) -> set[tuple]:
+        """The jobs (``(seed, value)``) that have a record matching ``key``."""
+        return {job_key(r) for r in self.records(key)}
+
+
+def _csv_row(record: dict) -> dict:
+    return {k: (json.dumps(v) if isinstance(v, (list, dict)) else v) for k, v in record.items()}
+
+
+class Records:
+    """The records of a run's jobs, in job order (a sequence; see :func:`envs.episode.run_episodes`).
+
+    With an output folder they are read from its JSON lines when asked for (so a run of any size
+    keeps none in memory); without one they are the records the run made. ``ran`` is the number
+    of episodes this call ran (the others were already in the folder)."""
+
+    def __init__(self, jobs: list[tuple], *, key: dict | None = None, path: Path | None = None,
+                 made: dict | None = None, ran: int = 0):
+        self._jobs = jobs
+        self._key = key
+        self._path = path
+        self._made = made
+        self.ran = ran
+
+    def _load(self) -> list[dict]:
+        if self._made is not None:
+            by = self._made
+        else:
+            want = set(self._jobs)
+            by = {}
+            for r in _iter_jsonl(self._path / JSONL):
+                if matches(r, self._key):
+                    j = job_key(r)
+                    if j in want and j not in by:
+                        by[j] = r
+        return [by[j] for j in self._jobs if j in by]
+
+    def __iter__(self):
+        return iter(self._load())
+
+    def __len__(self) -> int:
+        return len(self._load())
+
+    def __getitem__(self, i):
+        return self._load()[i]
+
+    def __eq__(self, other):
+        return list(self) == list(other)
+
+    def __repr__(self) -> str:
+        return f"Records({len(self)} records, {self.ran} run now)"

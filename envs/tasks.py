@@ -1,0 +1,422 @@
+"""Tasks: what the runner (:mod:`envs.loop`) runs in its world slots.
+
+A task supplies what differs between experiments; the runner does the rest (slots and batching,
+sensing, the batched perception call, executing schedules, records and resume). Per episode:
+
+* its **start**: :meth:`Task.start_key` (what the start depends on: a cache or bank looks it
+  up by this and the seed) and :meth:`Task.simulate_starts`;
+* :meth:`Task.begin`: its bookkeeping once the start is in place;
+* every iteration, after the runner has sensed and perceived every running world,
+  :meth:`Task.decide`: which episodes end now and the :class:`~jaxcloth.policy.Schedule` of the
+  others (the decisions are the policy's, :mod:`jaxcloth.policy`); the runner executes it;
+* :meth:`Task.observe`: what the executed actions did (metrics, success), which episodes end,
+  and what the executor must still do before the next sensing (:class:`Aftercare`);
+* :meth:`Task.record`: the episode's record, whose fields are the task's ``schema``; and
+  :meth:`Task.summarize` over records.
+
+:class:`FlattenTask` is the paper's flattening loop (its five experiments configure it);
+:class:`GraspTask` its grasp trials. A task's episode depends only on its seed and config, so a
+record does not depend on the batch, the slot, the executor or where its start came from.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+
+from envs.config import EpisodeConfig, GraspConfig
+from envs.metrics import coverage, iou_with_flat, max_wrinkle_height, normalized_improvement
+from envs.starts import simulate_starts
+
+__all__ = ["Task", "FlattenTask", "GraspTask", "Decision", "Aftercare", "Episode", "task_for"]
+
+
+class Episode:
+    """One running episode in a world slot: its job and what its task keeps of it.
+
+    Attributes:
+      index: the job's index in its run; seed, value: the job (value: the swept value or None).
+      start_from: ``"bank"`` (restored from a bank of starts) or ``"simulated"`` (made in this
+        run; a start cache only saves making it twice).
+      it: iterations so far (the sensor's frame index).
+      reason, note: why it ended (``""`` while running) and a detail for failures.
+      wall: its share of the run's wall time, s.
+    """
+
+    def __init__(self, index: int, seed: int, value, start_from: str):
+        self.index, self.seed, self.value = int(index), int(seed), value
+        self.start_from = start_from
+        self.it = 0
+        self.reason = ""
+        self.note = ""
+        self.wall = 0.0
+
+
+@dataclasses.dataclass
+class Decision:
+    """A task's decision for one iteration.
+
+    Attributes:
+      ended: world → ``(reason, note)`` of the episodes that end now, without acting.
+      worlds: ``(k,)`` the worlds that act, ascending; schedule: their :class:`Schedule`.
+      settle_steps, settle_speed: settling after the schedule (see ``sim.settle``).
+      grasp_radius: how far a gripper reaches for the nearest vertex when it closes, m.
+      info: what :meth:`Task.observe` needs of the decision.
+    """
+
+    ended: dict
+    worlds: np.ndarray
+    schedule: object = None
+    settle_steps: int = 0
+    settle_speed: float = 0.05
+    grasp_radius: float = 0.03
+    info: object = None
+
+
+@dataclasses.dataclass
+class Aftercare:
+    """What the executor does after an iteration's actions, before the next sensing: open both
+    grippers in ``release`` and let ``settle`` settle for up to ``settle_steps``."""
+
+    release: np.ndarray
+    settle: np.ndarray
+    settle_steps: int = 0
+
+
+class Task:
+    """The interface the runner drives (module docstring). Subclasses set ``name`` (records
+    carry it as ``task``), ``schema`` (every field a record may have, in CSV order) and
+    ``csv_name``, and implement the methods."""
+
+    name: str = ""
+    schema: tuple[str, ...] = ()
+    csv_name: str = "episodes.csv"
+
+    def __init__(self, config):
+        self.config = config
+
+    def key(self) -> dict:
+        """The fields a record of this task's config matches (resume, filtering)."""
+        return {"task": self.name, **self.config.key()}
+
+    def start_key(self) -> tuple:
+        return self.config.start_key()
+
+    def simulate_starts(self, sim, slots, seeds) -> None:
+        simulate_starts(self.config, sim, slots, seeds)
+
+    def begin(self, eps: list[Episode], sim, worlds, grid) -> None:
+        """Bookkeeping of new episodes whose starts are in the worlds ``worlds``."""
+
+    def decide(self, features, eps: dict, planner) -> Decision:
+        """The iteration's decision for the running episodes ``eps`` (world → episode), from
+        the batched features (row = world)."""
+        raise NotImplementedError
+
+    def observe(self, sim, eps: dict, decision: Decision, result: dict | None, grid):
+        """After the decision's schedule ran (``result`` from :func:`envs.executor.execute`, or
+        None if nothing acted): ``(worlds that end, Aftercare or None)``."""
+        raise NotImplementedError
+
+    def record(self, ep: Episode, sim, w: int, grid) -> dict:
+        raise NotImplementedError
+
+    @staticmethod
+    def summarize(records) -> dict:
+        raise NotImplementedError
+
+    def _head(self, ep: Episode) -> dict:
+        """The fields every record starts with: the task, the seed, the config's key."""
+        return {"task": self.name, "seed": int(ep.seed), **self.config.key()}
+
+
+# ---------------------------------------------------------------------------------- flattening
+class FlattenTask(Task):
+    """Closed-loop flattening (:class:`~envs.config.EpisodeConfig`).
+
+    Every iteration, for every running world: perception halts (``flat``), the iteration cap is
+    reached (``cap``), or :func:`~jaxcloth.policy.flattening_step` plans an action (the largest
+    wrinkle, its other side, then the next ones; none planable: ``failed``, the state would never
+    change again), which is executed with a settle. The episode also ends ``failed`` when its
+    simulation goes unstable. RNI, the paper's "required number of iterations", is the number of
+    flattening actions executed until the halt. Coverage and normalized improvement are taken
+    after every action.
+    """
+
+    name = "flatten"
+    csv_name = "episodes.csv"
+    schema = (
+        "task",
+        "seed",
+        "garment",
+        "sensor",
+        "arms",
+        "start",
+        "table_contact",
+        "wrinkle",
+        "perception",
+        "sweep_param",
+        "sweep_value",
+        "config_id",
+        "resolution",
+        "max_iterations",
+        "start_from",
+        "rni",
+        "halt_reason",
+        "iterations",
+        "dual_arm_iterations",
+        "dual_arm_success_rate",
+        "initial_coverage",
+        "final_coverage",
+        "coverage",
+        "normalized_improvement",
+        "final_iou",
+        "final_max_wrinkle_height",
+        "actions_to_092",
+        "steps",
+        "wall_time_s",
+        "fail_reason",
+    )
+
+    def __init__(self, config: EpisodeConfig):
+        if not isinstance(config, EpisodeConfig):
+            raise TypeError(f"FlattenTask needs an EpisodeConfig, got {type(config).__name__}")
+        super().__init__(config)
+
+    def begin(self, eps, sim, worlds, grid):
+        c0 = coverage(grid, sim.vertices(worlds))
+        for ep, c in zip(eps, c0):
+            ep.c0 = float(c)
+            ep.cov, ep.ni, ep.dual = [], [], []
+
+    def decide(self, features, eps, planner):
+        from jaxcloth.policy import flattening_step
+
+        cfg = self.config
+        halt = np.asarray(features.halt)
+        ended = {}
+        for w, ep in eps.items():
+            if halt[w]:
+                ended[w] = ("flat", "")
+            elif ep.it >= cfg.max_iterations:
+                ended[w] = ("cap", "")
+        pending = np.array([w for w in eps if w not in ended], int)
+        step = flattening_step(
+            features, planner, pending, arms=cfg.arms, alternatives=cfg.alternatives, speed=cfg.pull_speed
+        )
+        for w in step.unplanable:  # nothing planable: the state would never change again
+            ended[int(w)] = ("failed", "no planable flattening action (grasp points out of reach)")
+        return Decision(
+            ended=ended,
+            worlds=step.worlds,
+            schedule=step.schedule,
+            settle_steps=cfg.settle_steps,
+            settle_speed=cfg.settle_speed,
+            info=step,
+        )
+
+    def observe(self, sim, eps, decision, result, grid):
+        rows = decision.worlds
+        ended = []
+        if len(rows):
+            cov = coverage(grid, sim.vertices(rows))
+            for w, d, c in zip(rows, decision.info.dual_success, cov):
+                ep = eps[int(w)]
+                ep.it += 1
+                if d:
+                    ep.dual.append(ep.it)
+                ep.cov.append(round(float(c), 5))
+                ep.ni.append(round(float(normalized_improvement(c, ep.c0)), 5))
+                if sim.failed[w]:
+                    ep.reason = "failed"
+                    ended.append(int(w))
+        return ended, None
+
+    def record(self, ep, sim, w, grid):
+        cfg = self.config
+        v = sim.vertices([w])
+        hist = ep.cov
+        c0 = getattr(ep, "c0", math.nan)
+        to92 = next((k + 1 for k, c in enumerate(hist) if c >= 0.92), 0 if c0 >= 0.92 else None)
+        failed = ep.reason == "failed"
+        rec = self._head(ep)
+        if cfg.sweep:
+            rec["sweep_value"] = ep.value
+        rec |= {
+            "resolution": cfg.resolution,
+            "max_iterations": cfg.max_iterations,
+            "start_from": ep.start_from,
+            "rni": ep.it,
+            "halt_reason": ep.reason or "cap",
+            "iterations": ep.it,
+            "dual_arm_iterations": list(getattr(ep, "dual", [])),
+            "dual_arm_success_rate": (len(ep.dual) / ep.it) if (ep.it and cfg.arms == "dual") else None,
+            "initial_coverage": round(c0, 5),
+            "final_coverage": round(float(coverage(grid, v)[0]), 5),
+            "coverage": hist,
+            "normalized_improvement": ep.ni,
+            "final_iou": round(float(iou_with_flat(grid, v)[0]), 5),
+            "final_max_wrinkle_height": round(float(max_wrinkle_height(sim.scene, v)[0]), 5),
+            "actions_to_092": to92,
+            "steps": int(sim.steps[w]),
+            "wall_time_s": round(ep.wall, 3),
+            "fail_reason": (sim.fail_reason[w] or ep.note) if failed else "",
+        }
+        return rec
+
+    @staticmethod
+    def summarize(records) -> dict:
+        """Means over records: RNI (flat episodes, and all), coverage, dual-arm success, failures."""
+        records = list(records)
+        if not records:
+            return {}
+        rni = np.array([r["rni"] for r in records], float)
+        flat_ = np.array([r["halt_reason"] == "flat" for r in records])
+        dual = [r["dual_arm_success_rate"] for r in records if r["dual_arm_success_rate"] is not None]
+        return {
+            "episodes": len(records),
+            "rni_mean": float(rni.mean()),
+            "rni_std": float(rni.std()),
+            "rni_mean_flat": float(rni[flat_].mean()) if flat_.any() else math.nan,
+            "halted_flat": float(flat_.mean()),
+            "final_coverage": float(np.mean([r["final_coverage"] for r in records])),
+            "initial_coverage": float(np.mean([r["initial_coverage"] for r in records])),
+            "dual_arm_success_rate": float(np.mean(dual)) if dual else math.nan,
+            "failed": int(sum(r["halt_reason"] == "failed" for r in records)),
+            "failed_no_action": int(sum(r.get("fail_reason", "").startswith("no planable") for r in records)),
+        }
+
+
+# ---------------------------------------------------------------------------------- grasping
+class GraspTask(Task):
+    """Grasp trials (:class:`~envs.config.GraspConfig`; the protocol is in its docstring).
+
+    Every iteration is one shot of every running trial: the policy picks a candidate with the
+    shot's strategy (:func:`~jaxcloth.policy.plan_grasp`, skipping those already tried); a trial
+    with none planable spends the shot without acting. The trial ends at its first success, after
+    ``shots`` shots, or when its simulation goes unstable.
+    """
+
+    name = "grasp"
+    csv_name = "grasping.csv"
+    schema = (
+        "task",
+        "seed",
+        "experiment",
+        "garment",
+        "sensor",
+        "start",
+        "table_contact",
+        "max_shots",
+        "perception",
+        "config_id",
+        "resolution",
+        "start_from",
+        "success",
+        "single_shot",
+        "shots",
+        "strategies",
+        "failed",
+        "fail_reason",
+        "steps",
+        "wall_time_s",
+    )
+
+    def __init__(self, config: GraspConfig):
+        if not isinstance(config, GraspConfig):
+            raise TypeError(f"GraspTask needs a GraspConfig, got {type(config).__name__}")
+        super().__init__(config)
+
+    def begin(self, eps, sim, worlds, grid):
+        for ep in eps:
+            ep.success = False
+            ep.tried, ep.strategies = [], []
+
+    def decide(self, features, eps, planner):
+        import jax
+
+        from jaxcloth.policy import grasp_schedule, plan_grasp
+
+        cfg = self.config
+        grasp = jax.tree.map(np.asarray, features.grasp)
+        rows, poses, arm = [], [], []
+        for w, ep in eps.items():
+            g = plan_grasp(planner, jax.tree.map(lambda x, w=w: x[w], grasp), ep.it, exclude=ep.tried)
+            ep.strategies.append(g.strategy)
+            if g.ok:
+                ep.tried.append(g.candidate)
+                rows.append(w)
+                poses.append(g.poses)
+                arm.append(g.arm)
+        rows = np.array(rows, int)
+        sched = grasp_schedule(
+            np.array(poses).reshape(-1, 2, 4, 4), np.array(arm, int), lift=cfg.lift, hold_steps=cfg.hang_steps
+        )
+        return Decision(ended={}, worlds=rows, schedule=sched, grasp_radius=cfg.grip_radius, info=np.array(arm))
+
+    def observe(self, sim, eps, decision, result, grid):
+        cfg = self.config
+        rows, arm = decision.worlds, decision.info
+        back = []
+        if len(rows):
+            v = sim.vertices(rows)
+            for r, w in enumerate(rows):
+                held = result["grasped"][r, arm[r]]
+                lifted = held and v[r, result["grasp_vertex"][r, arm[r]], 2] >= sim.scene.table_z + cfg.lift - 0.05
+                if held and lifted and not sim.failed[w]:
+                    eps[int(w)].success = True
+                else:
+                    back.append(int(w))
+        ended = []
+        for w, ep in eps.items():
+            ep.it += 1  # a shot, taken or not (no planable candidate)
+            if ep.success or sim.failed[w] or ep.it >= cfg.shots:
+                ended.append(w)
+        back = np.array(back, int)
+        care = Aftercare(release=back, settle=back, settle_steps=cfg.settle_steps) if len(back) else None
+        return ended, care
+
+    def record(self, ep, sim, w, grid):
+        rec = self._head(ep)
+        success = bool(getattr(ep, "success", False))
+        rec |= {
+            "resolution": self.config.resolution,
+            "start_from": ep.start_from,
+            "success": success,
+            "single_shot": bool(success and ep.it == 1),
+            "shots": int(ep.it),
+            "strategies": list(getattr(ep, "strategies", [])),
+            "failed": bool(sim.failed[w]),
+            "fail_reason": sim.fail_reason[w],
+            "steps": int(sim.steps[w]),
+            "wall_time_s": round(ep.wall, 3),
+        }
+        return rec
+
+    @staticmethod
+    def summarize(records) -> dict:
+        """Single-shot success, shots per successful grasp, success within the shots."""
+        records = list(records)
+        if not records:
+            return {}
+        succ = [r["shots"] for r in records if r["success"]]
+        return {
+            "trials": len(records),
+            "single_shot_success": float(np.mean([r["single_shot"] for r in records])),
+            "shots_per_success": float(np.mean(succ)) if succ else math.nan,
+            "success_within_shots": float(np.mean([r["success"] for r in records])),
+            "failed": int(sum(r["failed"] for r in records)),
+        }
+
+
+def task_for(config) -> Task:
+    """The task of a config: :class:`FlattenTask` or :class:`GraspTask` (a Task passes through)."""
+    if isinstance(config, Task):
+        return config
+    if isinstance(config, EpisodeConfig):
+        return FlattenTask(config)
+    if isinstance(config, GraspConfig):
+        return GraspTask(config)
+    raise TypeError(f"no task runs a {type(config).__name__}: give an EpisodeConfig or a GraspConfig")

@@ -1,0 +1,111 @@
+"""One flattening decision for a batch of worlds: which wrinkle, which side, which arms, which motion.
+
+:func:`flattening_step` turns a batch of perceived :class:`~jaxcloth.geometry.Features` into
+actions, the paper's greedy rule with the fallbacks a planner needs:
+
+1. the largest wrinkle (volume rank 0), pulled towards its nearer garment contour
+   (:func:`~jaxcloth.policy.plan_flattening`);
+2. where no arm can act on it (Algorithm 2 and the single-arm fallback both fail:
+   :meth:`~jaxcloth.policy.Planner.plan`), the same wrinkle from its other side;
+3. then the next-largest wrinkles, each from both sides, up to ``alternatives`` more;
+4. a world where nothing is planable is reported as such (its state, and so its next
+   perception, would repeat: the episode cannot go on).
+
+The planned seven poses become a :class:`~jaxcloth.policy.Schedule`
+(:func:`~jaxcloth.policy.flattening_schedule`) that any executor runs.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import numpy as np
+
+from jaxcloth.policy.flatten import FlattenParams, plan_flattening
+from jaxcloth.policy.schedule import Schedule, flattening_schedule
+
+__all__ = ["FlatteningStep", "flattening_step"]
+
+
+@dataclasses.dataclass
+class FlatteningStep:
+    """The actions of one flattening iteration.
+
+    Attributes:
+      worlds: ``(k,)`` the batch rows that act, ascending.
+      schedule: their :class:`Schedule` (row ``i`` for ``worlds[i]``).
+      poses: ``(k, 2, 7, 4, 4)`` the planned seven TCP poses per arm (NaN where unused).
+      arms: ``(k, 2)`` bool, the arms used (0 right r1, 1 left r2).
+      dual_success: ``(k,)`` Algorithm 2 planned both arms (the paper's dual-arm success).
+      choice: ``(k, 2)`` the wrinkle's volume rank and whether it was pulled from its far side.
+      unplanable: ``(u,)`` rows asked for where no action is planable.
+    """
+
+    worlds: np.ndarray
+    schedule: Schedule
+    poses: np.ndarray
+    arms: np.ndarray
+    dual_success: np.ndarray
+    choice: np.ndarray
+    unplanable: np.ndarray
+
+
+def flattening_step(
+    features,
+    planner,
+    worlds,
+    *,
+    arms: str = "dual",
+    alternatives: int = 2,
+    speed: float = 0.5,
+    lift_time: float = 0.1,
+    params: FlattenParams | None = None,
+) -> FlatteningStep:
+    """Plan the flattening actions of the batch rows ``worlds`` (module docstring).
+
+    Args:
+      features: batched :class:`~jaxcloth.geometry.Features` (leading axis B).
+      planner: a :class:`~jaxcloth.policy.Planner`.
+      worlds: ``(n,)`` the rows to plan for (those still running and not halted).
+      arms: ``"dual"`` or ``"single"``.
+      alternatives: next-largest wrinkles tried after the largest.
+      speed: pull speed, m/s; lift_time: seconds to put the edge down.
+      params: :class:`~jaxcloth.policy.FlattenParams`.
+    """
+    if alternatives < 0:
+        raise ValueError(f"alternatives must be >= 0, got {alternatives}")
+    pending = np.asarray(worlds, int)
+    rows, poses, used, dual, choice = [], [], [], [], []
+    for rank, flip in ((r, f) for r in range(alternatives + 1) for f in (False, True)):
+        if not len(pending):
+            break
+        plans = jax.tree.map(np.asarray, plan_flattening(features, params, rank=rank, flip=flip))
+        act = planner.plan(jax.tree.map(lambda x, a=pending: x[a], plans), arms=arms)
+        doing = act.mode > 0
+        rows.append(pending[doing])
+        poses.append(act.poses[doing])
+        used.append(act.arms[doing])
+        dual.append(act.dual_success[doing])
+        choice.append(np.tile([rank, int(flip)], (int(doing.sum()), 1)))
+        pending = pending[~doing]
+    if rows:
+        rows = np.concatenate(rows)
+        order = np.argsort(rows, kind="stable")
+        rows = rows[order]
+        poses, used, dual, choice = (np.concatenate(x)[order] for x in (poses, used, dual, choice))
+    else:
+        rows = np.zeros(0, int)
+        poses = np.zeros((0, 2, 7, 4, 4))
+        used = np.zeros((0, 2), bool)
+        dual = np.zeros(0, bool)
+        choice = np.zeros((0, 2), int)
+    return FlatteningStep(
+        worlds=rows,
+        schedule=flattening_schedule(poses, used, speed=speed, lift_time=lift_time),
+        poses=poses,
+        arms=used,
+        dual_success=dual,
+        choice=choice,
+        unplanable=pending,
+    )
