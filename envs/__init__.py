@@ -25,11 +25,11 @@ from envs.garments import GARMENTS, GarmentMesh, GarmentSpec, garment, garment_m
 from envs.loop import Setup, setup
 from envs.metrics import CoverageGrid, coverage, iou_with_flat, max_wrinkle_height, normalized_improvement
 from envs.registry import SCENES, default_config, make_scene, perception_params, register
-from envs.results import Records, ResultStore, read_records
+from envs.results import FolderBusy, Records, ResultStore, read_records
 from envs.scene import Scene, SceneConfig, build_scene
 from envs.sensors import IDEAL, DepthSensor, XtionConfig
 from envs.starts import BankMismatch, StartBank, StartCache, build_bank
-from envs.tasks import FlattenTask, GraspTask, Task
+from envs.tasks import FlattenTask, GraspTask, Task, task_for
 from envs.wrinkles import flat, highly_wrinkled, single_wrinkle
 
 __all__ = [
@@ -49,6 +49,7 @@ __all__ = [
     "LocalPool",
     "MjxBatch",
     "NativeBatch",
+    "FolderBusy",
     "Records",
     "ResultStore",
     "Scene",
@@ -81,4 +82,5 @@ __all__ = [
     "setup",
     "single_wrinkle",
     "summarize",
+    "task_for",
 ]

@@ -36,7 +36,9 @@ def _check_scene(cfg) -> None:
     if cfg.sensor not in SENSORS:
         raise ValueError(f"sensor must be 'ideal', 'xtion' or 'stereo', got {cfg.sensor!r}")
     if not callable(cfg.start) and cfg.start not in STARTS:
-        raise ValueError(f"start must be 'crumpled', 'single_wrinkle', 'flat' or a callable, got {cfg.start!r}")
+        raise ValueError(
+            f"start must be 'crumpled', 'single_wrinkle', 'flat' or a callable, got {cfg.start!r}"
+        )
     if cfg.table_contact not in TABLE_CONTACTS:
         raise ValueError(f"table_contact must be one of {TABLE_CONTACTS}, got {cfg.table_contact!r}")
     if isinstance(cfg.resolution, bool) or not isinstance(cfg.resolution, int) or cfg.resolution < 3:
@@ -47,7 +49,9 @@ def _check_scene(cfg) -> None:
         names = {f.name for f in dataclasses.fields(PerceptionParams)}
         for item in cfg.perception:
             if len(item) != 2 or item[0] not in names:
-                raise ValueError(f"perception overrides are (name, value) pairs of PerceptionParams, got {item!r}")
+                raise ValueError(
+                    f"perception overrides are (name, value) pairs of PerceptionParams, got {item!r}"
+                )
 
 
 def _jsonable(perception) -> dict:
@@ -68,12 +72,14 @@ def config_id(cfg, exclude=("sweep",)) -> str:
         if callable(v):
             v = f"{getattr(v, '__module__', '')}.{getattr(v, '__qualname__', repr(v))}"
         items[f.name] = v
-    text = json.dumps(items, sort_keys=True, default=lambda o: o.tolist() if hasattr(o, "tolist") else repr(o))
+    text = json.dumps(
+        items, sort_keys=True, default=lambda o: o.tolist() if hasattr(o, "tolist") else repr(o)
+    )
     return hashlib.sha256(text.encode()).hexdigest()[:12]
 
 
 class _SceneFields:
-    """What a config's scene is (read by :func:`envs.episode.setup`)."""
+    """What a config's scene is (read by :func:`envs.loop.setup` and the start bank)."""
 
     @property
     def start_name(self) -> str:
@@ -83,6 +89,15 @@ class _SceneFields:
     def scene_name(self) -> str:
         """The registered scene: crumpled starts need the garment's self-colliding variant."""
         return f"{self.garment}_crumpled" if self.start == "crumpled" else self.garment
+
+    def scene_config(self):
+        """The :class:`~envs.scene.SceneConfig` of this config: the registered scene
+        (:attr:`scene_name`) at this resolution and table contact."""
+        from envs.registry import default_config
+
+        return dataclasses.replace(
+            default_config(self.scene_name), resolution=self.resolution, table_contact=self.table_contact
+        )
 
     def setup_key(self) -> tuple:
         """What the setup (simulator, sensor, compiled perception) depends on, but for the number
@@ -243,7 +258,9 @@ class GraspConfig(_SceneFields):
         if self.shots < 1:
             raise ValueError(f"shots must be >= 1, got {self.shots}")
         if not self.grip_radius > 0 or not self.lift > 0:
-            raise ValueError(f"grip_radius and lift must be positive metres, got {self.grip_radius}, {self.lift}")
+            raise ValueError(
+                f"grip_radius and lift must be positive metres, got {self.grip_radius}, {self.lift}"
+            )
 
     def key(self) -> dict:
         k = {

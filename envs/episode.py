@@ -43,14 +43,12 @@ def open_bank(starts, config) -> StartBank:
     ``config``: :class:`~envs.starts.BankMismatch` names the first difference (garment,
     resolution, table contact, start, other physics, MuJoCo, state layout)."""
     from envs.batch import make_simulator
-    from envs.starts import _scene_config
-
     from envs.scene import build_scene
 
     bank = starts if isinstance(starts, StartBank) else StartBank(starts)
     if callable(config.start):
         raise BankMismatch(f"a bank of starts cannot serve a callable start ({config.start_name})")
-    sim = make_simulator(build_scene(_scene_config(config)), 1, nthread=1)
+    sim = make_simulator(build_scene(config.scene_config()), 1, nthread=1)
     bank.check(config, sim)
     return bank
 
@@ -111,7 +109,11 @@ def run_episodes(
     config = task.config
     check_positive_int("workers", workers)
     check_positive_int("batch", batch)
-    given = [n for n, v in (("workers", workers != 1), ("ray", ray is not None), ("executor", executor is not None)) if v]
+    given = [
+        n
+        for n, v in (("workers", workers != 1), ("ray", ray is not None), ("executor", executor is not None))
+        if v
+    ]
     if len(given) > 1:
         raise ValueError(f"give one of workers, ray and executor, got {' and '.join(given)}")
     if executor is not None and (threads is not None or cache is not None):
@@ -144,7 +146,11 @@ def run_episodes(
 
         try:
             if todo:
-                params = planner.params if planner is not None else PlannerParams(error=getattr(config, "planner_error", "offset"))
+                params = (
+                    planner.params
+                    if planner is not None
+                    else PlannerParams(error=getattr(config, "planner_error", "offset"))
+                )
                 run = dict(batch=batch, planner_params=params, emit=emit, starts=bank)
                 if executor is not None:
                     executor.run(task, todo, **run)
@@ -164,8 +170,9 @@ def run_episodes(
     finally:
         if store is not None:
             store.close()
-    return Records(jobs, key=task.key(), path=Path(out_dir) if out_dir is not None else None, made=made,
-                   ran=len(todo))
+    return Records(
+        jobs, key=task.key(), path=Path(out_dir) if out_dir is not None else None, made=made, ran=len(todo)
+    )
 
 
 def _label(config) -> str:

@@ -100,8 +100,14 @@ class InProcess:
       keep_starts: keep the starts this executor makes (a cache of its own) for later calls.
     """
 
-    def __init__(self, *, threads: int | None = None, planner=None, starts: StartCache | None = None,
-                 keep_starts: bool = False):
+    def __init__(
+        self,
+        *,
+        threads: int | None = None,
+        planner=None,
+        starts: StartCache | None = None,
+        keep_starts: bool = False,
+    ):
         if threads is not None:
             check_positive_int("threads", threads, " or None")
         self.threads = threads
@@ -281,7 +287,10 @@ class LocalPool:
                 if got != call:
                     continue
                 if kind == "want":
-                    given = [_with_start(j, starts) for j in hand_out(groups, self._home, rank, index, self.workers)]
+                    given = [
+                        _with_start(j, starts)
+                        for j in hand_out(groups, self._home, rank, index, self.workers)
+                    ]
                     self._tasks[rank].put(("jobs", call, given))
                 elif kind == "record":
                     emit(index, payload)

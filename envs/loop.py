@@ -82,18 +82,14 @@ def setup(config, nworld: int, threads: int | None = None) -> Setup:
 
     from envs.batch import make_simulator
     from envs.metrics import CoverageGrid
-    from envs.registry import default_config, perception_params
+    from envs.registry import perception_params
     from envs.scene import build_scene
     from jaxcloth.compile_cache import enable_compilation_cache
     from jaxcloth.geometry import default_grid_spacing
 
     enable_compilation_cache()  # every worker and actor reuses earlier compiles
 
-    scene = build_scene(
-        dataclasses.replace(
-            default_config(config.scene_name), resolution=config.resolution, table_contact=config.table_contact
-        )
-    )
+    scene = build_scene(config.scene_config())
     sim = make_simulator(scene, nworld, nthread=threads)
     sensor = sensor_for(scene, config.sensor)
     grid = CoverageGrid(scene)
@@ -189,7 +185,7 @@ def run_stream(task, jobs: Jobs, world: Setup, planner, emit, cache=None) -> Non
                 elif uses[s] == 0 and own:
                     cache.drop(config, s)
             eps = []
-            for k, (w, job) in enumerate(zip(take, new)):
+            for w, job in zip(take, new):
                 ep = Episode(job[0], job[1], job[2], "bank" if job[3] is not None else "simulated")
                 slot[w] = ep
                 eps.append(ep)

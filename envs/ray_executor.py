@@ -22,7 +22,7 @@
   torch runs on one thread everywhere (its batches are small, and a thread count changes float
   reductions: the records would depend on the executor).
 
-``address``: ``"local"`` starts a Ray instance in this process (all its CPUs), ``"host:port"``
+``address``: ``"local"`` starts a Ray instance in this process (all its CPUs, on 127.0.0.1), ``"host:port"``
 connects to a running cluster's head (``ray start --head``); if this process is already connected
 that connection is used. The actors import :mod:`envs` and :mod:`jaxcloth` on their nodes: every
 node needs this package installed in the Python its Ray runs.
@@ -104,6 +104,9 @@ class _Board:
     def queued(self):
         return sum(len(g) for g in self.groups.values())
 
+    def holding(self):
+        return {rank: len(held) for rank, held in self.held.items()}
+
 
 class _Worker:
     """A worker actor's state (see the module docstring)."""
@@ -117,6 +120,11 @@ class _Worker:
 
     def pid(self):
         return os.getpid()
+
+    def node(self):
+        import ray
+
+        return ray.get_runtime_context().get_node_id()
 
     def _start(self, ray, spec):
         if spec is None:
@@ -184,7 +192,7 @@ class RayExecutor:
 
             kw = dict(logging_level=logging.WARNING, log_to_driver=False)
             if address == "local":
-                ray.init(address="local", include_dashboard=False, **kw)
+                ray.init(address="local", include_dashboard=False, _node_ip_address="127.0.0.1", **kw)
             else:
                 ray.init(address=address, **kw)
             self._own = True
@@ -193,16 +201,23 @@ class RayExecutor:
         self.n_actors = actors or max(1, cpus // cpus_per_actor)
         self.keep_starts = keep_starts
         self.replacements = self.n_actors if replacements is None else replacements
-        env = {"env_vars": {"MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl"),
-                            "OMP_NUM_THREADS": str(cpus_per_actor), "MKL_NUM_THREADS": str(cpus_per_actor),
-                            "PYTHONUNBUFFERED": "1"}}
+        env = {
+            "env_vars": {
+                "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl"),
+                "OMP_NUM_THREADS": str(cpus_per_actor),
+                "MKL_NUM_THREADS": str(cpus_per_actor),
+                "PYTHONUNBUFFERED": "1",
+            }
+        }
         self._worker_cls = ray.remote(_Worker).options(num_cpus=cpus_per_actor, runtime_env=env)
         self._board = ray.remote(_Board).options(num_cpus=0).remote()
         self.actors = {r: self._new_actor() for r in range(self.n_actors)}
+        self._pids: dict[int, int] = {}
         self._next_rank = self.n_actors
         self._calls = 0
         self._closed = False
         self.restarted = 0  # replacement actors started over this executor's life
+        self.requeued = 0  # jobs of dead actors handed out again
 
     def _new_actor(self):
         return self._worker_cls.remote(self.cpus_per_actor, self.keep_starts)
@@ -213,9 +228,21 @@ class RayExecutor:
     def __exit__(self, *exc):
         self.close()
 
+    def held(self) -> dict[int, int]:
+        """Unfinished jobs each worker actor holds in the current run (rank → count)."""
+        return dict(self._ray.get(self._board.holding.remote()))
+
     def pids(self) -> dict[int, int]:
-        """Process id of each live worker actor (rank → pid)."""
-        return dict(zip(self.actors, self._ray.get([a.pid.remote() for a in self.actors.values()])))
+        """Process id of each live worker actor (rank → pid). Known at once for the actors that
+        were there when the current run began (an actor answers one call at a time, so asking a
+        replacement that is running episodes waits for them)."""
+        self._learn_pids()
+        return {r: self._pids[r] for r in self.actors}
+
+    def _learn_pids(self):
+        new = [r for r in self.actors if r not in self._pids]
+        if new:
+            self._pids.update(zip(new, self._ray.get([self.actors[r].pid.remote() for r in new])))
 
     def close(self) -> None:
         """End the actors (and the Ray instance, if this executor started or connected it)."""
@@ -264,6 +291,7 @@ class RayExecutor:
         def launch(rank):
             return self.actors[rank].run.remote(call, board, rank, task, total, batch, planner_params)
 
+        self._learn_pids()
         running = {launch(r): r for r in self.actors}
         try:
             while True:
@@ -283,7 +311,7 @@ class RayExecutor:
                         ray.get(ref)
                     except ray.exceptions.RayActorError:
                         # the actor died: its jobs go back, and a replacement joins
-                        ray.get(board.requeue.remote(rank))
+                        self.requeued += ray.get(board.requeue.remote(rank))
                         del self.actors[rank]
                         if spare > 0:
                             spare -= 1

@@ -200,8 +200,15 @@ class Records:
     keeps none in memory); without one they are the records the run made. ``ran`` is the number
     of episodes this call ran (the others were already in the folder)."""
 
-    def __init__(self, jobs: list[tuple], *, key: dict | None = None, path: Path | None = None,
-                 made: dict | None = None, ran: int = 0):
+    def __init__(
+        self,
+        jobs: list[tuple],
+        *,
+        key: dict | None = None,
+        path: Path | None = None,
+        made: dict | None = None,
+        ran: int = 0,
+    ):
         self._jobs = jobs
         self._key = key
         self._path = path

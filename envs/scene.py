@@ -13,7 +13,7 @@ simulation its own copy of that field); the equality's anchor offset is zeroed a
 vertex and activates the equality; a release deactivates it. Two equalities (not one per vertex)
 keep the model small, so inactive grasps cost nothing.
 
-**Physics** (DESIGN §3, measured on these machines): 5 ms Euler steps, CG solver, plastic
+**Physics** (DESIGN §3): 5 ms Euler steps, CG solver, plastic
 bending (``yield``) so wrinkles stay, air drag as damping 4 s⁻¹ × vertex mass on each vertex's
 slide joints, no elasticity damping (it destabilises Euler), self-collision optional
 (``selfcollide="auto"`` for crumpled starts).
@@ -22,9 +22,9 @@ slide joints, no elasticity damping (it destabilises Euler), self-collision opti
 of the flex radius that touches the table, and the flex's own collision is kept for cloth–cloth
 contact only (``contype``/``conaffinity`` bit 2, which the table does not carry). MuJoCo's
 element contact (``"element"``) collides every triangle with the table box and makes 2–4 contacts
-per triangle: 3,456 on a flat 25 × 25 towel against 625, and 1,740 against 357 on a crumpled one,
-so the constraint solver does ~4× the rows. Measured on one core (MuJoCo 4.0.1): 4.5 → 1.2 ms per
-step flat, 11.0 → 3.1 ms crumpled. Both rest the cloth at the same height (table top + flex
+per triangle (on a 25 × 25 towel about 5× the vertex spheres' contacts), so the constraint
+solver does several times the rows and a step costs about 3.5× as much
+(``experiments/bench_sim.py``). Both rest the cloth at the same height (table top + flex
 radius) with the same friction; they differ only where the table's edge passes between two
 vertices (2 cm apart on a 25 × 25 towel), which the vertex spheres let through.
 """

@@ -23,7 +23,6 @@ simulating the start again, so a record does not depend on where its start came 
 from __future__ import annotations
 
 import collections
-import dataclasses
 import hashlib
 import json
 import math
@@ -131,21 +130,16 @@ class BankMismatch(ValueError):
     """A bank of starts built for another scene, start or MuJoCo than the run's."""
 
 
-def _scene_config(config):
-    from envs.registry import default_config
-
-    return dataclasses.replace(
-        default_config(config.scene_name), resolution=config.resolution, table_contact=config.table_contact
-    )
-
-
 def bank_manifest(config, sim) -> dict:
     """The manifest fields a start of ``config`` in ``sim`` depends on (without its seeds)."""
-    scene = _scene_config(config)
+    scene = config.scene_config()
     physical = {f: getattr(scene, f) for f in PHYSICAL_FIELDS}
     start = {"start": config.start_name}
     if config.start == "single_wrinkle":
-        start |= {"wrinkle": [float(x) for x in config.wrinkle], "wrinkle_jitter": bool(config.wrinkle_jitter)}
+        start |= {
+            "wrinkle": [float(x) for x in config.wrinkle],
+            "wrinkle_jitter": bool(config.wrinkle_jitter),
+        }
     text = json.dumps({"scene": physical, "start": start}, sort_keys=True, default=repr)
     return {
         "format": BANK_FORMAT,
@@ -174,7 +168,9 @@ def _mismatch(want: dict, have: dict, where: str) -> str | None:
     if have.get("scene_hash") != want["scene_hash"]:
         return f"the bank of starts {where} was built for another scene configuration (its physics differ)"
     if have.get("mujoco") != want["mujoco"]:
-        return f"the bank of starts {where} was built with MuJoCo {have.get('mujoco')}, this is {want['mujoco']}"
+        return (
+            f"the bank of starts {where} was built with MuJoCo {have.get('mujoco')}, this is {want['mujoco']}"
+        )
     if have.get("state_spec") != want["state_spec"] or have.get("state_size") != want["state_size"]:
         return f"the bank of starts {where} holds another state layout ({have.get('state_spec')})"
     return None
@@ -206,7 +202,9 @@ class StartBank:
             for row, seed in enumerate(man["seeds"]):
                 self._where.setdefault(int(seed), (name, row))
         if not self.manifests:
-            raise FileNotFoundError(f"{self.path} holds no finished shard of starts (shard-*.npz with its .json)")
+            raise FileNotFoundError(
+                f"{self.path} holds no finished shard of starts (shard-*.npz with its .json)"
+            )
         self._cache: collections.OrderedDict = collections.OrderedDict()
         self._cache_shards = cache_shards
 
@@ -265,8 +263,13 @@ def _write_shard(path: Path, index: int, manifest: dict, seeds, states, steps) -
     name = f"shard-{index:05d}"
     tmp = path / f".{name}.npz.tmp"
     with tmp.open("wb") as f:
-        np.savez(f, seeds=np.asarray(seeds, np.int64), states=np.asarray(states, np.float64),
-                 steps=np.asarray(steps, np.int64), held=np.asarray(states, np.float64)[:, -2:].astype(np.int64))
+        np.savez(
+            f,
+            seeds=np.asarray(seeds, np.int64),
+            states=np.asarray(states, np.float64),
+            steps=np.asarray(steps, np.int64),
+            held=np.asarray(states, np.float64)[:, -2:].astype(np.int64),
+        )
         f.flush()
         os.fsync(f.fileno())
     os.replace(tmp, path / f"{name}.npz")
@@ -310,7 +313,7 @@ def build_bank(
         have = StartBank(out) if any(out.glob("shard-*.json")) else None
         todo = [s for s in seeds if have is None or s not in have]
         n = max(1, min(batch, len(todo)))
-        sim = make_simulator(build_scene(_scene_config(config)), n, nthread=threads)
+        sim = make_simulator(build_scene(config.scene_config()), n, nthread=threads)
         if have is not None:
             have.check(config, sim)
         manifest = bank_manifest(config, sim)

@@ -354,7 +354,9 @@ class GraspTask(Task):
         sched = grasp_schedule(
             np.array(poses).reshape(-1, 2, 4, 4), np.array(arm, int), lift=cfg.lift, hold_steps=cfg.hang_steps
         )
-        return Decision(ended={}, worlds=rows, schedule=sched, grasp_radius=cfg.grip_radius, info=np.array(arm))
+        return Decision(
+            ended={}, worlds=rows, schedule=sched, grasp_radius=cfg.grip_radius, info=np.array(arm)
+        )
 
     def observe(self, sim, eps, decision, result, grid):
         cfg = self.config
@@ -364,7 +366,9 @@ class GraspTask(Task):
             v = sim.vertices(rows)
             for r, w in enumerate(rows):
                 held = result["grasped"][r, arm[r]]
-                lifted = held and v[r, result["grasp_vertex"][r, arm[r]], 2] >= sim.scene.table_z + cfg.lift - 0.05
+                lifted = (
+                    held and v[r, result["grasp_vertex"][r, arm[r]], 2] >= sim.scene.table_z + cfg.lift - 0.05
+                )
                 if held and lifted and not sim.failed[w]:
                     eps[int(w)].success = True
                 else:

@@ -27,7 +27,9 @@ def parser(doc: str, episodes: int, out: str) -> argparse.ArgumentParser:
     p.add_argument(
         "--workers", type=int, default=1, help="processes sharing the episodes (threads split between them)"
     )
-    p.add_argument("--ray", default=None, metavar="ADDRESS", help="run on a Ray cluster (host:port or 'local')")
+    p.add_argument(
+        "--ray", default=None, metavar="ADDRESS", help="run on a Ray cluster (host:port or 'local')"
+    )
     p.add_argument(
         "--starts",
         default=None,
@@ -92,7 +94,8 @@ def bank_for(config, paths: str | None):
         except BankMismatch:
             continue
     print(
-        f"note: no bank in {paths} was built for {config.garment} / {config.start_name}: its starts are simulated",
+        f"note: no bank in {paths} was built for {config.garment} / {config.start_name}: "
+        "its starts are simulated",
         file=sys.stderr,
     )
     return None
@@ -108,7 +111,13 @@ def run(config: EpisodeConfig, args, planner=None, seeds=None) -> list[dict]:
     starts = bank_for(config, getattr(args, "starts", None))
     return list(
         run_episodes(
-            config, seeds, batch=args.batch, out_dir=args.out, planner=planner, starts=starts, **executor(args)
+            config,
+            seeds,
+            batch=args.batch,
+            out_dir=args.out,
+            planner=planner,
+            starts=starts,
+            **executor(args),
         )
     )
 

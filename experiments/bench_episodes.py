@@ -1,31 +1,37 @@
-"""Benchmark the closed-loop episode runner against raw ``mujoco.batch`` physics of the same steps.
+"""Benchmark the episode runner against raw ``mujoco.batch`` physics of the same steps, with and
+without a bank of starts, on a local pool and on Ray, and the driver's cost per record.
 
-    python experiments/bench_episodes.py [--episodes 32] [--batch 16] [--threads N] [--json FILE]
-        [--out DIR] [--sample-every 10] [--workers W [--worker-batch B]]
+    python experiments/bench_episodes.py [--episodes 32] [--batch 16] [--threads N] [--seed S]
+        [--parts simulated,bank,pool,ray,driver] [--workers 2] [--worker-batch 8]
+        [--driver-records 10000] [--json FILE]
 
-Runs ``--episodes`` crumpled 25 × 25 towel episodes (dual arm, ideal depth, cap 30) after a
-warm-up batch that compiles perception (excluded: it is paid once per process), in the same
-process as its physics reference:
+Crumpled 25 × 25 towel episodes (dual arm, ideal depth, cap 30), after a warm-up that compiles
+perception (excluded: a process pays it once). Parts (``--parts``):
 
-* every simulator step call of the run is counted (world-steps, and the wall time spent inside
-  MuJoCo), and every ``--sample-every``-th call saves the states of the worlds it steps;
-* after the run, the saved states are stepped again in a raw ``mujoco.batch.Batch`` of the same
-  model, ``--batch`` worlds per call with the same step counts (no Python loop, no checks, every
-  world busy): the raw world-steps per second *on the runner's own states* (a cloth being pushed
-  or pulled costs up to 1.5× a resting one, so settled states alone would flatter the runner).
+* ``simulated``: the episodes in this process, starts simulated. Every simulator step call is
+  counted (world-steps, wall time inside MuJoCo) and every ``--sample-every``-th call keeps the
+  states it steps; after the run those states are stepped again in a raw ``mujoco.batch.Batch``
+  of the same model, ``--batch`` worlds per call with the same step counts (no Python loop, no
+  checks, every world busy): the raw rate *on the run's own states* (a cloth being pulled costs
+  up to 1.5× a resting one). ``physics bound`` = episodes / (world-steps / raw rate), and the
+  run's ``fraction of the bound`` = its episodes per hour / the bound.
+* ``bank``: the starts of the same seeds are built into a bank (timed apart), then the episodes
+  run from it in this process: the same measurement, on the steps after the start. The records
+  must equal the ``simulated`` run's.
+* ``pool``: the same seeds from the bank in a warm :class:`~envs.executors.LocalPool` of
+  ``--workers`` processes (``--worker-batch`` worlds, ``threads // workers`` MuJoCo threads each);
+  its start and compile are timed apart.
+* ``ray``: the same in a warm :class:`~envs.ray_executor.RayExecutor` on a local Ray instance
+  bound to 127.0.0.1 (``--workers`` actors × 1 CPU), against the pool: the ratio of their
+  episodes per hour, and the driver's CPU seconds per record.
+* ``driver``: ``--driver-records`` records through :func:`envs.run_episodes`' driver (results
+  store, progress bar, resume set) from a stub executor that hands back copies of a real record
+  at once: the driver's cost per record and its resident memory over the run (sampled every
+  1,000 records), then reading them all back (:class:`~envs.results.Records`, streamed).
 
-``raw_s`` = the run's world-steps / that rate; ``overhead`` = runner wall / ``raw_s`` − 1: sensing,
-perception, planning, metrics, the Python stepping loop and the lockstep waits (worlds at rest
-while others settle, slots waiting for a refill). Appends one JSON row.
-
-With ``--workers W`` (> 1) the same seeds run once more in an :class:`~envs.episode.EpisodePool`
-of ``W`` worker processes (``--worker-batch`` worlds and ``threads // W`` MuJoCo threads each).
-Like the one-process run, the pool is warmed up first on a short batch in every worker (its
-start and compile, ``start_s``, are reported apart: a sweep or an experiment pays them once),
-then timed from the call to the last record. Its overhead is taken against the same raw
-physics, and against the raw rate replayed again right after it (the VM's speed drifts by up
-to ~25 % within a run). The records are compared with the one-process run's (they may differ by the IK
-caveat of ``envs/episode.py``; the differing seeds are listed).
+The raw rate is measured again after each executor run (the VM's speed drifts by up to ~25 %
+within a run); each run's fraction of the bound uses the rate measured nearest it. One JSON row
+is appended to ``--json``.
 """
 
 from __future__ import annotations
@@ -95,141 +101,243 @@ def replay_rate(sim, samples, batch: int) -> tuple[float, int, float]:
     return total_ws / total_t, total_ws, total_cpu / total_t
 
 
+class StubExecutor:
+    """Hands back a copy of one record per job at once (the ``driver`` part): what remains is the
+    driver's own work per record."""
+
+    def __init__(self, record: dict):
+        self.record = record
+
+    def run(self, task, jobs, *, batch, planner_params, emit, starts=None):
+        for index, seed, _ in jobs:
+            emit(index, dict(self.record, seed=int(seed)))
+
+
+def rss_mb() -> float:
+    """This process's resident memory now, MB (Linux ``/proc/self/statm``)."""
+    with open("/proc/self/statm") as f:
+        return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 2**20
+
+
+def strip(records, drop=("wall_time_s", "start_from")):
+    return [{k: v for k, v in r.items() if k not in drop} for r in records]
+
+
+def timed_run(config, seeds, recorder=None, **kw):
+    """``(records, wall s, driver CPU s)`` of one :func:`run_episodes` call (its steps counted by
+    ``recorder`` when it runs in this process)."""
+    import envs.batch
+    from envs import run_episodes
+
+    plain = envs.batch.NativeBatch.step
+    if recorder is not None:
+        envs.batch.NativeBatch.step = recorder.wrap(plain)
+    try:
+        c0, t0 = time.process_time(), time.perf_counter()
+        recs = list(run_episodes(config, seeds, progress=False, **kw))
+        return recs, time.perf_counter() - t0, time.process_time() - c0
+    finally:
+        envs.batch.NativeBatch.step = plain
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--episodes", type=int, default=32)
     p.add_argument("--batch", type=int, default=16)
     p.add_argument("--threads", type=int, default=os.cpu_count())
     p.add_argument("--seed", type=int, default=10_000)
+    p.add_argument("--parts", default="simulated,bank,pool,ray,driver")
     p.add_argument("--sample-every", type=int, default=10, help="save the states of every N-th step call")
-    p.add_argument("--out", type=Path, default=None, help="keep the records here (default: a temp dir)")
+    p.add_argument("--workers", type=int, default=2, help="local worker processes, and Ray actors")
+    p.add_argument("--worker-batch", type=int, default=8, help="worlds per worker process or actor")
+    p.add_argument("--driver-records", type=int, default=10_000)
     p.add_argument("--json", type=Path, default=Path("results/bench_episodes.jsonl"))
-    p.add_argument("--workers", type=int, default=1, help="also run the seeds in this many processes")
-    p.add_argument("--worker-batch", type=int, default=8, help="worlds per worker process")
     args = p.parse_args(argv)
+    parts = set(args.parts.split(","))
+    unknown = parts - {"simulated", "bank", "pool", "ray", "driver"}
+    if unknown:
+        p.error(f"unknown parts {sorted(unknown)}")
 
     import dataclasses
 
-    import envs.batch
-    from envs.episode import EpisodeConfig, EpisodePool, run_episodes, setup
+    from envs import EpisodeConfig, LocalPool, build_bank, run_episodes, setup
     from jaxcloth.policy import Planner
 
     config = EpisodeConfig()
-    seeds = range(args.seed, args.seed + args.episodes)
+    seeds = list(range(args.seed, args.seed + args.episodes))
     planner = Planner()
-    out = args.out or Path(tempfile.mkdtemp(prefix="bench_episodes_"))
-    # warm-up: compile perception and the planner's paths on one short batch
-    t_warm = time.perf_counter()
-    run_episodes(
-        dataclasses.replace(config, max_iterations=1),
-        range(args.batch),
-        batch=args.batch,
-        threads=args.threads,
-        progress=False,
-        planner=planner,
-    )
-    warmup_s = time.perf_counter() - t_warm
-    rec = StepRecorder(args.sample_every)
-    plain_step = envs.batch.NativeBatch.step
-    envs.batch.NativeBatch.step = rec.wrap(plain_step)
-    try:
-        cpu0 = time.process_time()
-        t0 = time.perf_counter()
-        recs = run_episodes(
-            config, seeds, batch=args.batch, threads=args.threads, out_dir=out, planner=planner
-        )
-        wall = time.perf_counter() - t0
-        cpu = time.process_time() - cpu0
-    finally:
-        envs.batch.NativeBatch.step = plain_step
-    steps = int(sum(r["steps"] for r in recs))
-    assert steps == rec.world_steps, (steps, rec.world_steps)
-
-    sim, _, _, _ = setup(config, args.batch, args.threads)
-    raw_rate, replayed, raw_busy = replay_rate(sim, rec.samples, args.batch)
-    raw_s = steps / raw_rate
+    tmp = Path(tempfile.mkdtemp(prefix="bench_episodes_"))
+    n = len(seeds)
     row = {
         "benchmark": "episodes",
         "time": time.strftime("%Y-%m-%dT%H:%M:%S"),
         "machine": {"platform": platform.platform(), "cores": os.cpu_count(), "threads": args.threads},
-        "episodes": len(recs),
+        "episodes": n,
         "batch": args.batch,
-        "wall_s": wall,
-        "episodes_per_hour": len(recs) * 3600.0 / wall,
-        "steps_per_episode": steps / max(len(recs), 1),
-        "rni_mean": float(np.mean([r["rni"] for r in recs])),
-        "failed": int(sum(r["halt_reason"] == "failed" for r in recs)),
-        "in_runner_step_s": rec.step_s,
-        "in_runner_step_busy_cores": rec.step_cpu_s / max(rec.step_s, 1e-9),
-        "cpu_s": cpu,
-        "busy_cores": cpu / wall,
-        "raw_world_steps_per_s": raw_rate,
-        "replayed_world_steps": replayed,
-        "raw_busy_cores": raw_busy,
-        "raw_s": raw_s,
-        "physics_bound_episodes_per_hour": len(recs) * 3600.0 / raw_s,
-        "overhead": wall / raw_s - 1.0,
-        "warmup_s": warmup_s,
     }
-    if args.workers > 1:
-        # a warm pool, like the one-process run: its start and compile (a short batch in every
-        # worker) are timed apart; a sweep or an experiment pays them once
+    sim = setup(config, args.batch, args.threads).sim  # the raw replay's batch
+    local = dict(batch=args.batch, threads=args.threads, planner=planner)
+    lines = []
+
+    t0 = time.perf_counter()
+    run_episodes(dataclasses.replace(config, max_iterations=1), range(args.batch), progress=False, **local)
+    row["warmup_s"] = time.perf_counter() - t0
+
+    def in_process(name, **kw):
+        rec = StepRecorder(args.sample_every)
+        recs, wall, cpu = timed_run(config, seeds, rec, **local, **kw)
+        rate, replayed, busy = replay_rate(sim, rec.samples, args.batch)
+        bound = n * 3600.0 / (rec.world_steps / rate)
+        out = {
+            "wall_s": wall,
+            "episodes_per_hour": n * 3600.0 / wall,
+            "world_steps_per_episode": rec.world_steps / n,
+            "in_runner_step_s": rec.step_s,
+            "busy_cores": cpu / wall,
+            "raw_world_steps_per_s": rate,
+            "raw_busy_cores": busy,
+            "physics_bound_episodes_per_hour": bound,
+            "fraction_of_bound": n * 3600.0 / wall / bound,
+            "rni_mean": float(np.mean([r["rni"] for r in recs])),
+            "failed": int(sum(r["halt_reason"] == "failed" for r in recs)),
+        }
+        row[name] = out
+        lines.append(
+            f"{name:>9}: {n} episodes in {wall:.0f} s -> {out['episodes_per_hour']:.0f} episodes/hour; "
+            f"{out['world_steps_per_episode']:.0f} world-steps/episode; raw {rate:.0f} world-steps/s -> "
+            f"physics bound {bound:.0f}/h; {100 * out['fraction_of_bound']:.0f} % of the bound"
+        )
+        return recs, rate
+
+    base = None
+    if "simulated" in parts:
+        base, _ = in_process("simulated")
+    bank = None
+    if parts & {"bank", "pool", "ray"}:
         t0 = time.perf_counter()
-        with EpisodePool(args.workers, threads=args.threads) as pool:
+        bank = build_bank(config, seeds, tmp / "bank", batch=args.batch, threads=args.threads, progress=False)
+        row["bank_build_s"] = time.perf_counter() - t0
+        row["bank_mb"] = sum(f.stat().st_size for f in bank.path.iterdir()) / 2**20
+        lines.append(f"bank of {n} starts built in {row['bank_build_s']:.0f} s ({row['bank_mb']:.1f} MB)")
+    banked, rate = None, None
+    if "bank" in parts:
+        banked, rate = in_process("bank", starts=bank)
+        if base is not None:
+            row["bank"]["same_records_as_simulated"] = strip(banked) == strip(base)
+    ref = banked or base
+
+    def executor_run(name, make):
+        t0 = time.perf_counter()
+        with make() as ex:
             run_episodes(
                 dataclasses.replace(config, max_iterations=1),
                 range(args.workers * args.worker_batch),
                 batch=args.worker_batch,
-                pool=pool,
+                executor=ex,
                 progress=False,
             )
             start_s = time.perf_counter() - t0
-            t0 = time.perf_counter()
-            wrecs = run_episodes(config, seeds, batch=args.worker_batch, pool=pool, progress=False)
-            wwall = time.perf_counter() - t0
-
-        def strip(records):
-            return [{k: v for k, v in r.items() if k != "wall_time_s"} for r in records]
-
-        same = strip(recs) == strip(wrecs)
-        differ = [a["seed"] for a, b in zip(strip(recs), strip(wrecs)) if a != b]
-        # the VM's speed drifts: the raw rate again, right after the pool's run
-        raw_after, _, _ = replay_rate(sim, rec.samples, args.batch)
-        raw_s_after = steps / raw_after
-        row["workers"] = {
-            "workers": args.workers,
-            "batch_per_worker": args.worker_batch,
+            recs, wall, cpu = timed_run(config, seeds, batch=args.worker_batch, executor=ex, starts=bank)
+        after, _, _ = replay_rate(sim, row_samples[0], args.batch) if row_samples else (None, 0, 0)
+        out = {
             "start_s": start_s,
-            "wall_s": wwall,
-            "episodes_per_hour": len(wrecs) * 3600.0 / wwall,
-            "overhead": wwall / raw_s - 1.0,
-            "raw_world_steps_per_s_after": raw_after,
-            "overhead_against_raw_after": wwall / raw_s_after - 1.0,
-            "same_records": same,
-            "differing_seeds": differ,
+            "wall_s": wall,
+            "episodes_per_hour": n * 3600.0 / wall,
+            "driver_cpu_s_per_record": cpu / n,
+            "raw_world_steps_per_s_after": after,
         }
-    print(
-        f"{row['episodes']} episodes in {wall:.0f} s -> {row['episodes_per_hour']:.0f} episodes/hour; "
-        f"{row['steps_per_episode']:.0f} world-steps/episode (RNI {row['rni_mean']:.2f}); "
-        f"{rec.step_s:.0f} s inside MuJoCo's step calls "
-        f"({rec.step_cpu_s / max(rec.step_s, 1e-9):.2f} cores busy); {cpu / wall:.2f} cores busy on average\n"
-        f"raw mujoco.batch on {replayed} replayed world-steps of the run's own states: "
-        f"{raw_rate:.0f} world-steps/s ({raw_busy:.2f} cores busy) -> {raw_s:.0f} s of physics "
-        f"(physics bound {row['physics_bound_episodes_per_hour']:.0f} episodes/hour); "
-        f"runner overhead {100 * row['overhead']:.0f} %"
-    )
-    if args.workers > 1:
-        w = row["workers"]
-        print(
-            f"{args.workers} worker processes ({args.worker_batch} worlds each, started and compiled in "
-            f"{w['start_s']:.0f} s; the one-process warm-up took {warmup_s:.0f} s): {w['wall_s']:.0f} s "
-            f"-> {w['episodes_per_hour']:.0f} episodes/hour; overhead {100 * w['overhead']:.0f} % over the "
-            f"same raw physics ({100 * w['overhead_against_raw_after']:.0f} % against the raw rate measured "
-            f"again after it, {w['raw_world_steps_per_s_after']:.0f} world-steps/s); records "
-            f"{'identical' if w['same_records'] else 'DIFFERENT'}"
+        if ref is not None:
+            out["same_records"] = strip(recs) == strip(ref)
+            out["differing_seeds"] = [a["seed"] for a, b in zip(strip(recs), strip(ref)) if a != b]
+        if after and "bank" in row:
+            steps = row["bank"]["world_steps_per_episode"] * n
+            out["fraction_of_bound"] = out["episodes_per_hour"] / (n * 3600.0 / (steps / after))
+        row[name] = out
+        lines.append(
+            f"{name:>9}: {args.workers} x {args.worker_batch} worlds (started in {start_s:.0f} s): "
+            f"{n} episodes "
+            f"in {wall:.0f} s -> {out['episodes_per_hour']:.0f} episodes/hour"
+            + (
+                f", {100 * out['fraction_of_bound']:.0f} % of the bound (raw {after:.0f}/s after)"
+                if "fraction_of_bound" in out
+                else ""
+            )
+            + f"; driver {1e3 * cpu / n:.1f} ms CPU per record; records "
+            + ("identical" if out.get("same_records") else f"DIFFERENT {out.get('differing_seeds')}")
         )
-        if w["differing_seeds"]:
-            print(f"differing seeds {w['differing_seeds']}: the IK caveat of envs/episode.py")
+
+    row_samples = []
+    if "bank" in parts:  # the replay after each executor run uses the bank run's states
+        rec = StepRecorder(args.sample_every)
+        timed_run(
+            dataclasses.replace(config, max_iterations=2), seeds[: args.batch], rec, **local, starts=bank
+        )
+        row_samples.append(rec.samples)
+    if "pool" in parts:
+        executor_run("pool", lambda: LocalPool(args.workers, threads=args.threads))
+    if "ray" in parts:
+        import logging
+
+        import ray
+
+        from envs.ray_executor import RayExecutor
+
+        ray.init(
+            num_cpus=args.workers,
+            include_dashboard=False,
+            logging_level=logging.WARNING,
+            log_to_driver=False,
+            _node_ip_address="127.0.0.1",
+        )
+        try:
+            executor_run("ray", lambda: RayExecutor(actors=args.workers, cpus_per_actor=1))
+        finally:
+            ray.shutdown()
+        if "pool" in row:
+            row["ray"]["against_pool"] = row["ray"]["episodes_per_hour"] / row["pool"]["episodes_per_hour"]
+            lines.append(f"      ray / pool episodes per hour: {row['ray']['against_pool']:.2f}")
+    if "driver" in parts:
+        one = (ref or base or [None])[0]
+        if one is None:
+            one, _, _ = timed_run(dataclasses.replace(config, max_iterations=1), seeds[:1], **local)
+            one = one[0]
+        m = args.driver_records
+        mem = []
+
+        class Sampled(StubExecutor):
+            def run(self, task, jobs, **kw):
+                emit = kw.pop("emit")
+
+                def sample(index, rec):
+                    emit(index, rec)
+                    if index % 1000 == 0:
+                        mem.append(rss_mb())
+
+                super().run(task, jobs, emit=sample, **kw)
+
+        rss0 = rss_mb()
+        c0, t0 = time.process_time(), time.perf_counter()
+        got = run_episodes(config, range(m), out_dir=tmp / "driver", executor=Sampled(one), progress=True)
+        wall, cpu = time.perf_counter() - t0, time.process_time() - c0
+        t1 = time.perf_counter()
+        count = sum(1 for _ in got)
+        read_s = time.perf_counter() - t1
+        row["driver"] = {
+            "records": m,
+            "wall_s_per_record": wall / m,
+            "cpu_s_per_record": cpu / m,
+            "rss_mb_start": rss0,
+            "rss_mb_samples": mem,
+            "read_back_s": read_s,
+            "read_back": count,
+            "jsonl_mb": (tmp / "driver" / "episodes.jsonl").stat().st_size / 2**20,
+        }
+        lines.append(
+            f"   driver: {m} records: {1e3 * wall / m:.2f} ms per record ({1e3 * cpu / m:.2f} ms CPU); "
+            f"resident memory {rss0:.0f} MB at the start, {min(mem):.0f}-{max(mem):.0f} MB over the run; "
+            f"read back in {read_s:.1f} s"
+        )
+    print("\n".join(lines))
     append_row(args.json, row)
     return 0
 

@@ -60,7 +60,7 @@ def main(argv=None) -> int:
     rates = []
     for a, arm in enumerate(("r1", "r2")):
         Pa, _ = planner._poses(pts[:, a], dirs[:, a], pull, dist, ks * planner.params.d_interval)
-        rates.append(planner._ik_grasping(arm, Pa)[1].mean())
+        rates.append(planner.reach([(arm, Pa[:, :, 2])])[0][1].mean())
     ik_rate = float(np.mean(rates))
     print(
         f"Algorithm 2, {len(ks)}x{len(ks)} direction pairs, {args.restarts} IK restarts, {args.worlds} worlds"

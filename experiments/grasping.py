@@ -46,17 +46,19 @@ def main(argv=None) -> int:
     seeds = list(range(args.seed, args.seed + args.episodes))
     groups = {}
     for g in args.garments.split(","):
-        cfg = GraspConfig(garment=g, resolution=args.resolution, shots=args.shots, grip_radius=args.grip_radius)
+        cfg = GraspConfig(
+            garment=g, resolution=args.resolution, shots=args.shots, grip_radius=args.grip_radius
+        )
         groups[g] = list(
-            run_episodes(
-                cfg, seeds, batch=args.batch, out_dir=args.out, planner=planner, **executor(args)
-            )
+            run_episodes(cfg, seeds, batch=args.batch, out_dir=args.out, planner=planner, **executor(args))
         )
     rows, summary = [], {}
     for g, recs in list(groups.items()) + [("all", [r for v in groups.values() for r in v])]:
         s = GraspTask.summarize(recs)
-        single, shots, ever = (s.get(k, float("nan")) for k in ("single_shot_success", "shots_per_success",
-                                                                 "success_within_shots"))
+        single, shots, ever = (
+            s.get(k, float("nan"))
+            for k in ("single_shot_success", "shots_per_success", "success_within_shots")
+        )
         ps, pn = PAPER.get(g, (None, None))
         summary[g] = {
             "trials": len(recs),

@@ -311,7 +311,7 @@ def main(argv: list[str] | None = None) -> int:
         help="closed-loop flattening episodes in simulation",
         formatter_class=raw,
         epilog=_examples(
-            "jaxcloth flatten --episodes 64 --garment towel --arms dual --sensor ideal --seed 0 --out results/towel",
+            "jaxcloth flatten --episodes 64 --garment towel --arms dual --seed 0 --out results/towel",
             "jaxcloth flatten --episodes 1000 --starts banks/towel --workers 2 --out results/towel1000",
             "jaxcloth flatten --episodes 200 --starts banks/towel --ray 127.0.0.1:6379 --out results/ray",
         ),
@@ -324,7 +324,7 @@ def main(argv: list[str] | None = None) -> int:
         help="sweep one perception parameter over flattening episodes",
         formatter_class=raw,
         epilog=_examples(
-            "jaxcloth sweep --param coeff_spring --values 1.1,1.65,2.2,2.75 --episodes 16 --out results/sweep",
+            "jaxcloth sweep --param coeff_spring --values 1.1,2.2,2.75 --episodes 16 --out results/sweep",
             "jaxcloth sweep --param halt_distance --values 0.003:0.015:5 --starts banks/towel --workers 2 "
             "--out results/sweep",
         ),

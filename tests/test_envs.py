@@ -264,8 +264,14 @@ def test_xtion_model_is_noisy_quantised_and_seeded(towel):
     both = np.asarray(a.valid[0]) & np.asarray(ideal.valid[0])
     diff = np.asarray(a.depth[0])[both] - np.asarray(ideal.depth[0])[both]
     assert 0.001 < diff.std() < 0.01  # millimetres of noise at 1 m
-    steps = np.unique(np.round(np.asarray(a.depth[0])[both] * 1e4))
-    assert len(steps) < 0.2 * both.sum()  # quantised
+    # quantised to the model's disparity steps: z² / (f b) / 8 at the true depth (2.9 mm at 1 m);
+    # without quantisation the residuals would spread over ±half a step
+    cfg = XtionConfig()
+    z = np.asarray(ideal.depth[0], np.float64)[both]
+    step = z**2 / (cfg.quant_focal_px * cfg.quant_baseline) * cfg.quant_subpixel
+    r = np.asarray(a.depth[0], np.float64)[both] / step
+    assert np.abs(r - np.round(r)).max() < 1e-3
+    assert np.median(np.abs(np.diff(np.unique(np.round(r))))) == 1  # neighbouring levels are used
     assert np.asarray(a.valid).mean() < np.asarray(ideal.valid).mean()  # dropouts
 
 
@@ -299,12 +305,13 @@ def test_a_wrinkle_along_the_mesh_rows_is_seen_and_measured():
     # crests nearly along the mesh rows (6.4°): with a contour template narrower than the 2 cm
     # facets, the creases between facets put Laplacian zero crossings next to the crest and 3 of
     # these 5 placements were missed altogether (perception halted at once)
-    from envs.episode import EpisodeConfig, _wrinkle_draws, setup
+    from envs import EpisodeConfig, setup
+    from envs.starts import wrinkle_draws
     from jaxcloth.geometry import perceive_batch
 
     cfg = EpisodeConfig(start="single_wrinkle", wrinkle=(math.radians(6.43), 0.03, 0.08))
     sim, sensor, _, params = setup(cfg, 5, 2)
-    a, h, w, c = _wrinkle_draws(cfg, range(5), sim.scene)
+    a, h, w, c = wrinkle_draws(cfg, range(5), sim.scene)
     single_wrinkle(sim, a, h, w, center=c)
     crest = max_wrinkle_height(sim.scene, sim.vertices())
     f = perceive_batch(sensor.frames(sim, keys=np.arange(5), frame_index=0), params)

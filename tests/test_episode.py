@@ -8,7 +8,7 @@ import json
 import numpy as np
 import pytest
 
-from envs.episode import EpisodeConfig, EpisodePool, StartCache, read_records, run_episodes, summarize
+from envs import EpisodeConfig, LocalPool, StartCache, read_records, run_episodes, summarize
 from envs.wrinkles import flat, single_wrinkle
 
 # a small towel and a short cap keep these fast; the loop is the same as the full-size one
@@ -52,23 +52,24 @@ def test_worker_processes_give_the_same_records_and_resume(tmp_path, planner):
         return run_episodes(cfg, [4, 3], values=values, batch=2, threads=2, progress=False, planner=planner)
 
     vals = [0.005, 0.02]
-    with EpisodePool(2, threads=2, keep_starts=True) as pool:
-        two = run_episodes(halt, [4, 3], values=vals, batch=2, out_dir=out, pool=pool, progress=False)
+    with LocalPool(2, threads=2, keep_starts=True) as pool:
+        two = run_episodes(halt, [4, 3], values=vals, batch=2, out_dir=out, executor=pool, progress=False)
         assert _strip(two) == _strip(local(halt, vals))  # in job order, from either worker
         assert sorted(r["seed"] for r in read_records(out / "episodes.jsonl")) == [3, 3, 4, 4]
-        assert run_episodes(halt, [3, 4], values=[0.02, 0.005], out_dir=out, progress=False, pool=pool) == []
+        redo = run_episodes(halt, [3, 4], values=[0.02, 0.005], out_dir=out, progress=False, executor=pool)
+        assert redo.ran == 0 and _strip(redo) == _strip(local(halt, [0.02, 0.005]))
         # the same workers again (compiled), with the starts they kept from the first call
-        again = run_episodes(ridge, [4, 3], values=[2.0], batch=2, progress=False, pool=pool)
+        again = run_episodes(ridge, [4, 3], values=[2.0], batch=2, progress=False, executor=pool)
         assert _strip(again) == _strip(local(ridge, [2.0]))
         # Every seed's start is kept by the worker that ran it. Jobs go to whichever worker asks
         # first, so one worker may have run both seeds in the first call, and the other may then
         # take one of them in the second and simulate its start again: 2 to 4 kept in all.
         kept = pool.starts_kept
         assert len(kept) == 2 and 2 <= sum(kept) <= 4 and max(kept) <= 2, kept
-        with pytest.raises(ValueError, match="give pool alone"):
-            run_episodes(CFG, [5], threads=2, pool=pool, progress=False)
-    with pytest.raises(RuntimeError, match="EpisodePool is closed"):
-        run_episodes(CFG, [5], pool=pool, progress=False)
+        with pytest.raises(ValueError, match="give executor alone"):
+            run_episodes(CFG, [5], threads=2, executor=pool, progress=False)
+    with pytest.raises(RuntimeError, match="LocalPool is closed"):
+        run_episodes(CFG, [5], executor=pool, progress=False)
     # workers=N (a pool for the call): a worker's error stops the run with the worker's traceback
     bad = dataclasses.replace(CFG, start=failing_start)
     with pytest.raises(RuntimeError, match="(?s)worker process failed.*fails on purpose"):
@@ -76,13 +77,13 @@ def test_worker_processes_give_the_same_records_and_resume(tmp_path, planner):
     with pytest.raises(ValueError, match="workers must be a positive int"):
         run_episodes(CFG, [0], workers=0, progress=False)
     with pytest.raises(ValueError, match="workers must be a positive int"):
-        EpisodePool(0)
+        LocalPool(0)
     with pytest.raises(ValueError, match="StartCache lives in one process"):
-        run_episodes(CFG, [0], workers=2, starts=StartCache(), progress=False)
+        run_episodes(CFG, [0], workers=2, cache=StartCache(), progress=False)
 
 
 def test_jobs_are_handed_out_as_whole_seeds_own_seeds_first_at_most_an_even_share():
-    from envs.episode import _hand_out
+    from envs.executors import hand_out
 
     def groups(seeds, values=1):  # as run_episodes orders them: values × seeds
         out = {}
@@ -92,18 +93,18 @@ def test_jobs_are_handed_out_as_whole_seeds_own_seeds_first_at_most_an_even_shar
 
     home: dict = {}
     g = groups([5, 6, 7, 8], values=2)  # 8 jobs, 2 per seed
-    a = _hand_out(g, home, 0, 8, 2)  # an even share: 4 of the 8
+    a = hand_out(g, home, 0, 8, 2)  # an even share: 4 of the 8
     assert sorted({job[0] for _, job in a}) == [5, 6] and len(a) == 4
-    b = _hand_out(g, home, 1, 1, 2)  # one free slot, but a seed is never split
+    b = hand_out(g, home, 1, 1, 2)  # one free slot, but a seed is never split
     assert [job[0] for _, job in b] == [7, 7]
-    assert [job[0] for _, job in _hand_out(g, home, 1, 5, 2)] == [8, 8]
-    assert _hand_out(g, home, 0, 3, 2) == [] and not g  # none left
+    assert [job[0] for _, job in hand_out(g, home, 1, 5, 2)] == [8, 8]
+    assert hand_out(g, home, 0, 3, 2) == [] and not g  # none left
     assert home == {5: 0, 6: 0, 7: 1, 8: 1}
     # the next call: each worker first gets the seeds it ran, then new ones, then the others'
     g = groups([5, 6, 7, 8, 9])
-    assert [job[0] for _, job in _hand_out(g, home, 1, 2, 2)] == [7, 8]
-    assert [job[0] for _, job in _hand_out(g, home, 1, 1, 2)] == [9]
-    assert [job[0] for _, job in _hand_out(g, home, 1, 1, 2)] == [5]  # taken from worker 0
+    assert [job[0] for _, job in hand_out(g, home, 1, 2, 2)] == [7, 8]
+    assert [job[0] for _, job in hand_out(g, home, 1, 1, 2)] == [9]
+    assert [job[0] for _, job in hand_out(g, home, 1, 1, 2)] == [5]  # taken from worker 0
     assert home[5] == 1 and list(g) == [6]
 
 
@@ -146,19 +147,21 @@ def test_an_interrupted_run_resumes_without_loss_or_duplicates(tmp_path, planner
     with (out / "episodes.jsonl").open("a") as f:
         f.write('{"seed": 1, "garment": "tow')  # a write torn by a kill
     second = run_episodes(CFG, [0, 1], batch=2, threads=2, out_dir=out, progress=False, planner=planner)
-    assert [r["seed"] for r in second] == [1]  # seed 0 was finished, seed 1 is run again
+    assert second.ran == 1  # seed 0 was finished, seed 1 is run again
+    assert [r["seed"] for r in second] == [0, 1] and _strip(second[:1]) == _strip(first)
     recs = read_records(out / "episodes.jsonl")
     assert sorted(r["seed"] for r in recs) == [0, 1]
     lines = (out / "episodes.jsonl").read_text().splitlines()
     assert all(json.loads(line) for line in lines)  # no torn line left behind
     assert len((out / "episodes.csv").read_text().splitlines()) == 1 + 2
     # the same seeds again: nothing to do
-    assert run_episodes(CFG, [0, 1], out_dir=out, progress=False, planner=planner) == []
+    third = run_episodes(CFG, [0, 1], out_dir=out, progress=False, planner=planner)
+    assert third.ran == 0 and list(third) == list(second)
     # another table contact is another physics: its run does not take these records as its own
     other = dataclasses.replace(CFG, table_contact="element")
     again = run_episodes(other, [0], batch=2, threads=2, out_dir=out, progress=False, planner=planner)
     assert [r["table_contact"] for r in again] == ["element"]
-    assert {r["table_contact"] for r in first + second} == {"vertex"}
+    assert {r["table_contact"] for r in second} == {"vertex"}
     # the resumed record equals a fresh run of that seed
     fresh = run_episodes(CFG, [1], batch=2, threads=2, progress=False, planner=planner)
     assert _strip(fresh) == _strip([r for r in recs if r["seed"] == 1])
@@ -237,13 +240,15 @@ def test_sweep_values_and_table():
 
 
 def test_a_second_writer_on_the_same_folder_is_refused(tmp_path):
-    from envs.episode import _Writer
+    from envs import FolderBusy, ResultStore
 
-    first = _Writer(tmp_path)
-    with pytest.raises(RuntimeError, match="another run"):
-        _Writer(tmp_path)
+    first = ResultStore(tmp_path)
+    with pytest.raises(FolderBusy, match="another run"):
+        ResultStore(tmp_path)
+    with pytest.raises(FolderBusy, match="another run"):  # and so is a run into it
+        run_episodes(CFG, [0], out_dir=tmp_path, progress=False)
     first.close()
-    _Writer(tmp_path).close()  # free again
+    ResultStore(tmp_path).close()  # free again
 
 
 # ~1 min; resume and thread identity stay in the default run
@@ -251,14 +256,16 @@ def test_a_second_writer_on_the_same_folder_is_refused(tmp_path):
 def test_a_sweep_restores_each_seeds_start_exactly(planner, monkeypatch):
     # every seed runs once per value; its crumpled start is made once and restored for the
     # other values: the records must equal runs that make every start afresh
-    import envs.episode as episode
+    import envs.tasks as tasks
 
     cfg = EpisodeConfig(resolution=13, max_iterations=2, sweep="coeff_spring")
     values = [1.1, 2.2]
     started = []
-    make = episode._start
+    make = tasks.simulate_starts
     monkeypatch.setattr(
-        episode, "_start", lambda c, sim, slots, seeds: (started.extend(seeds), make(c, sim, slots, seeds))
+        tasks,
+        "simulate_starts",
+        lambda c, sim, slots, seeds: (started.extend(seeds), make(c, sim, slots, seeds)),
     )
     swept = run_episodes(cfg, [5, 6], values=values, batch=2, threads=2, progress=False, planner=planner)
     assert sorted(started) == [5, 6]  # the second value's starts were restored
@@ -275,25 +282,27 @@ def test_a_sweep_restores_each_seeds_start_exactly(planner, monkeypatch):
 def test_a_shared_start_cache_carries_starts_across_parameters(planner, monkeypatch):
     # a sweep of several parameters passes one StartCache: the second parameter's episodes
     # restore the first's starts, and their records equal runs that make every start afresh
-    import envs.episode as episode
+    import envs.tasks as tasks
 
     started = []
-    make = episode._start
+    make = tasks.simulate_starts
     monkeypatch.setattr(
-        episode, "_start", lambda c, sim, slots, seeds: (started.extend(seeds), make(c, sim, slots, seeds))
+        tasks,
+        "simulate_starts",
+        lambda c, sim, slots, seeds: (started.extend(seeds), make(c, sim, slots, seeds)),
     )
     cache = StartCache()
     first = EpisodeConfig(resolution=13, max_iterations=2, sweep="coeff_spring")
     second = EpisodeConfig(resolution=13, max_iterations=2, sweep="halt_distance")
     kw = dict(batch=2, threads=2, progress=False, planner=planner)
-    run_episodes(first, [5, 6], values=[2.2], starts=cache, **kw)
+    run_episodes(first, [5, 6], values=[2.2], cache=cache, **kw)
     assert sorted(started) == [5, 6] and len(cache) == 2
-    cached = run_episodes(second, [5, 6], values=[0.005], starts=cache, **kw)
+    cached = run_episodes(second, [5, 6], values=[0.005], cache=cache, **kw)
     assert sorted(started) == [5, 6]  # nothing simulated again
     fresh = run_episodes(second, [5, 6], values=[0.005], **kw)
     assert sorted(started) == [5, 5, 6, 6]
     key = lambda r: r["seed"]  # noqa: E731
     assert _strip(sorted(cached, key=key)) == _strip(sorted(fresh, key=key))
     # another start is another key: a flat start of the same seeds is simulated
-    run_episodes(EpisodeConfig(resolution=13, max_iterations=1, start="flat"), [5], starts=cache, **kw)
+    run_episodes(EpisodeConfig(resolution=13, max_iterations=1, start="flat"), [5], cache=cache, **kw)
     assert started[-1:] == [5] and len(cache) == 3

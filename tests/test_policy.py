@@ -108,8 +108,12 @@ def test_diagonal_wrinkle_gives_45_degree_pulls():
     wr = synthetic.Wrinkle(angle=math.radians(45), height=0.01, width=0.04, length=0.2)
     p = plan_flattening(_features([wr]))
     pull = np.asarray(p.pull_direction)
+    # perpendicular to the crest: the crest runs at 45° in the image, whose rows run along world
+    # −y (synthetic.top_down_frame), so at −45° in the world, and the pull at 45° or 225°
+    crest = np.array([math.cos(math.radians(45)), -math.sin(math.radians(45))])
+    assert abs(float(pull[:2] @ crest)) < math.sin(math.radians(3)) * np.linalg.norm(pull[:2])
     ang = math.degrees(math.atan2(pull[1], pull[0])) % 180
-    assert ang == pytest.approx(135.0, abs=3.0) or ang == pytest.approx(45.0, abs=3.0)
+    assert ang == pytest.approx(45.0, abs=3.0)
 
 
 def test_halted_perception_means_done_and_no_action(planner):
@@ -233,17 +237,16 @@ def test_one_batched_solve_serves_both_arms(planner):
     for arm in ("r1", "r2"):
         T = planner.ik[arm].fk(rng.uniform(lim[:, 0], lim[:, 1], (24, 6)))
         T[-4:, :3, 3] += np.array([0.0, 0.0, 2.5])  # beyond reach
-        P = np.broadcast_to(T[:, None, None], (24, 1, 7, 4, 4)).copy()  # the grasping pose is index 2
-        requests.append((arm, P))
-    solved = planner._ik_grasping_arms(requests)
+        requests.append((arm, T.reshape(24, 1, 4, 4)))
+    solved = planner.reach(requests)
     for (arm, P), (q, ok) in zip(requests, solved):
         assert q.shape == (24, 1, 6) and ok.shape == (24, 1)
-        _, ok_own, _, _ = planner.ik[arm].solve(P[:, 0, 2])
+        _, ok_own, _, _ = planner.ik[arm].solve(P[:, 0])
         np.testing.assert_array_equal(ok[:, 0], ok_own)
         assert ok[:20].mean() >= 0.9 and not ok[20:].any()
         Tq = planner.ik[arm].fk(q[ok])
-        np.testing.assert_allclose(Tq[:, :3, 3], P[ok][:, 2, :3, 3], atol=1.01e-3)
-        assert np.all(_rot_err(Tq[:, :3, :3], P[ok][:, 2, :3, :3]) <= 0.0101)
+        np.testing.assert_allclose(Tq[:, :3, 3], P[ok][:, :3, 3], atol=1.01e-3)
+        assert np.all(_rot_err(Tq[:, :3, :3], P[ok][:, :3, :3]) <= 0.0101)
         assert np.all((q[ok] >= lim[:, 0] - 1e-6) & (q[ok] <= lim[:, 1] + 1e-6))
 
 
@@ -255,9 +258,9 @@ def test_crossed_arms_are_not_planable(planner):
     dirs[..., 1] = -1.0
     pull = np.array([[0.0, 1.0, 0.0]])
     P, _ = planner._poses(pts[:, 0], dirs[:, 0], pull, np.array([0.05]), np.zeros(1))
-    qr, okr = planner._ik_grasping("r1", P)
+    qr, okr = planner.reach([("r1", P[:, :, 2])])[0]
     P2, _ = planner._poses(pts[:, 1], dirs[:, 1], pull, np.array([0.05]), np.zeros(1))
-    ql, okl = planner._ik_grasping("r2", P2)
+    ql, okl = planner.reach([("r2", P2[:, :, 2])])[0]
     assert okr.all() and okl.all()  # each alone is reachable
     assert not planner.collision.path_free(qr[:, 0], ql[:, 0])[0]
     # uncrossed, the same points are fine
@@ -279,8 +282,8 @@ def test_algorithm2_takes_the_least_offset_planable_pair_when_the_ideal_collides
     ang = ks * planner.params.d_interval
     Pr, _ = planner._poses(pts[:, 0], dirs[:, 0], pull, dist, ang)
     Pl, _ = planner._poses(pts[:, 1], dirs[:, 1], pull, dist, ang)
-    qr, okr = planner._ik_grasping("r1", Pr)
-    ql, okl = planner._ik_grasping("r2", Pl)
+    qr, okr = planner.reach([("r1", Pr[:, :, 2])])[0]
+    ql, okl = planner.reach([("r2", Pl[:, :, 2])])[0]
     m = len(ks)
     plan = np.zeros((m, m), bool)
     for i in range(m):
@@ -354,8 +357,16 @@ def test_grasp_strategies_alternate_and_try_candidates_in_order(planner):
     g0 = plan_grasp(planner, f.grasp, attempt=0)
     g1 = plan_grasp(planner, f.grasp, attempt=1)
     assert g0.ok and g1.ok and g0.strategy == "flatness" and g1.strategy == "height"
-    assert g0.candidate == int(np.asarray(f.grasp.by_flatness)[g0.tried - 1])
-    assert g1.candidate == int(np.asarray(f.grasp.by_height)[g1.tried - 1])
+    # each strategy's pick, against the candidates' own heights and h/w: the candidates ranked
+    # better than it are exactly the ones it tried before (and found unplanable)
+    valid = np.asarray(f.grasp.valid)
+    flatness, height = np.asarray(f.grasp.flatness), np.asarray(f.grasp.height)
+    assert valid[g0.candidate] and valid[g1.candidate]
+    assert (valid & (flatness > flatness[g0.candidate])).sum() == g0.tried - 1
+    assert (valid & (height > height[g1.candidate])).sum() == g1.tried - 1
+    assert height[g1.candidate] > np.median(height[valid]) and flatness[g0.candidate] > np.median(
+        flatness[valid]
+    )
     # before-grasp pose above the point along the normal, grasping pose at it
     pt = np.asarray(f.grasp.point)[g1.candidate]
     np.testing.assert_allclose(g1.poses[1, :3, 3], pt, atol=1e-9)

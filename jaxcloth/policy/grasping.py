@@ -15,7 +15,6 @@ import dataclasses
 
 import numpy as np
 
-from jaxcloth.policy.cell import HOME
 from jaxcloth.policy.poses import grasp_poses
 
 __all__ = ["STRATEGIES", "strategy_for_attempt", "ranked_candidates", "GraspPlan", "plan_grasp"]
@@ -78,17 +77,13 @@ def plan_grasp(
     P = grasp_poses(pts, nrm, axis, approach=approach)  # (m, 2, 4, 4)
     m = len(order)
     side = (pts[:, 0] > 0).astype(int)
+    # both arms' before-grasp and grasping poses in one solve of the planner's core; the path
+    # from home to the grasping pose, the other arm at home, must be free
     results = {}
-    for arm_index, arm in enumerate(("r1", "r2")):
-        q, ok, _, _ = planner.ik[arm].solve(P.reshape(-1, 4, 4))
-        q, ok = q.reshape(m, 2, 6), ok.reshape(m, 2).all(1)
+    for arm_index, (q, ok) in enumerate(planner.reach([(0, P), (1, P)])):
+        ok = ok.all(1)
         free = np.zeros(m, bool)
-        if ok.any():
-            home = np.broadcast_to(HOME, (int(ok.sum()), 6))
-            qa = q[ok, 1]
-            free[ok] = planner.collision.path_free(
-                qa if arm_index == 0 else home, home if arm_index == 0 else qa, planner.params.path_points
-            )
+        free[ok] = planner.alone_free(arm_index, q[ok, 1])
         results[arm_index] = (ok & free, q)
     for r in range(m):
         for arm_index in (side[r], 1 - side[r]):

@@ -138,12 +138,9 @@ class ArmIK:
         ``num_limit_refinement_iterations``, default 10 there), which bring solutions that left
         the joint limits back inside them.
 
-    Two refinement steps solve what ten do, in 1.5–1.6× less time. Measured on two sets:
-    - 900 poses from uniform random configurations: 99.0–99.3 % solved either way (with 10
-      restarts: 94.0–97.0 %);
-    - the 1,348 IK problems of 16 crumpled-towel episodes, in the planner's batches: 0 lost and
-      0 gained (99.0 % solved), and 99.8 % of the accepted solutions the same within 0.01 rad
-      (the others are another converged restart's).
+    The defaults (20 restarts, 2 refinement steps) solve what 10 refinement steps solve, on
+    random configurations and on the planner's own problems, in less time
+    (``experiments/bench_planning.py`` measures it).
     """
 
     def __init__(
@@ -399,22 +396,48 @@ class Planner:
             self.params.poses,
         ), g
 
-    def _ik_grasping(self, arm, poses):
-        """IK of the grasping pose (index 2) of ``(n, m, 7, 4, 4)`` poses."""
-        return self._ik_grasping_arms([(arm, poses)])[0]
+    def reach(self, requests):
+        """The arm-planning core: IK of several ``(arm, poses)`` requests in one batched solve.
 
-    def _ik_grasping_arms(self, requests):
-        """IK of the grasping poses of several ``(arm, poses (n, m, 7, 4, 4))`` requests, in one
-        batched solve; returns ``[(q (n, m, 6), ok (n, m)), ...]``."""
-        flat = [self._to_ref[arm] @ poses[:, :, 2].reshape(-1, 4, 4) for arm, poses in requests]
+        Every planner (the dual pull, :meth:`plan_single`, :func:`~jaxcloth.policy.plan_grasp`)
+        goes through here, so every pose is solved the same way.
+
+        Args:
+          requests: ``[(arm, poses (..., 4, 4)), ...]``: ``arm`` an index (0 right ``r1``, 1 left
+            ``r2``) or a name; world TCP poses.
+
+        Returns:
+          ``[(q (..., 6), ok (...)), ...]``, one per request: the accepted IK solution nearest
+          :data:`~jaxcloth.policy.cell.HOME` (NaN where none) and whether there is one.
+        """
+        names = [ARMS[a] if not isinstance(a, str) else a for a, _ in requests]
+        for a in names:
+            if a not in self._to_ref:
+                raise ValueError(f"unknown arm {a!r}: the cell has {list(ARMS)}")
+        shapes = [np.shape(poses)[:-2] for _, poses in requests]
+        flat = [
+            self._to_ref[a] @ np.asarray(poses, float).reshape(-1, 4, 4)
+            for a, (_, poses) in zip(names, requests)
+        ]
+        if not flat:
+            return []
         q, ok, _, _ = self.ik[ARMS[0]].solve(np.concatenate(flat))
         out, start = [], 0
-        for (_, poses), f in zip(requests, flat):
-            n, m = poses.shape[:2]
+        for shape, f in zip(shapes, flat):
             end = start + len(f)
-            out.append((q[start:end].reshape(n, m, 6), ok[start:end].reshape(n, m)))
+            out.append((q[start:end].reshape(*shape, 6), ok[start:end].reshape(shape)))
             start = end
         return out
+
+    def alone_free(self, arm, q) -> np.ndarray:
+        """``(M,)`` whether one arm's straight joint path from home to ``q`` ``(M, 6)`` is
+        collision-free with the other arm resting at home (``arm`` an index or a name)."""
+        a = ARMS.index(arm) if isinstance(arm, str) else int(arm)
+        q = np.asarray(q, float).reshape(-1, 6)
+        if not len(q):
+            return np.zeros(0, bool)
+        home = np.broadcast_to(HOME, q.shape)
+        return self.collision.path_free(q if a == 0 else home, home if a == 0 else q, self.params.path_points)
 
     def plan_dual(self, points, directions, pull, distance):
         """Algorithm 2 for ``n`` worlds.
@@ -462,7 +485,7 @@ class Planner:
         n = len(points)
         per_arm = [self._poses(points[:, a], directions[:, a], pull, distance, angles) for a in (0, 1)]
         poses, gs = zip(*per_arm)
-        qs, oks = zip(*self._ik_grasping_arms(list(zip(ARMS, poses))))
+        qs, oks = zip(*self.reach([(a, P[:, :, 2]) for a, P in enumerate(poses)]))
         pair_ok = oks[0][:, :, None] & oks[1][:, None, :]  # (n, m_r, m_l)
         w, i, j = np.nonzero(pair_ok)
         free = np.zeros_like(pair_ok)
@@ -496,16 +519,10 @@ class Planner:
             if len(sel):
                 P, g = self._poses(points[sel], directions[sel], pull[sel], distance[sel], angles)
                 requests.append((a, sel, P, g))
-        solved = self._ik_grasping_arms([(ARMS[a], P) for a, _, P, _ in requests]) if requests else []
+        solved = self.reach([(a, P[:, :, 2]) for a, _, P, _ in requests])
         for (a, sel, P, g), (q, ok) in zip(requests, solved):
-            w, i = np.nonzero(ok)
             free = np.zeros_like(ok)
-            if len(w):
-                home = np.broadcast_to(HOME, (len(w), 6))
-                qa = q[w, i]
-                free[w, i] = self.collision.path_free(
-                    qa if a == 0 else home, home if a == 0 else qa, self.params.path_points
-                )
+            free[ok] = self.alone_free(a, q[ok])
             planable = ok & free
             for r, world in enumerate(sel):
                 for idx in order:

@@ -123,7 +123,12 @@ def flattening_schedule(poses: np.ndarray, used: np.ndarray, *, speed: float, li
 
 
 def grasp_schedule(
-    poses: np.ndarray, arm: np.ndarray, *, lift: float, approach_time: float = 0.3, lift_time: float = 0.6,
+    poses: np.ndarray,
+    arm: np.ndarray,
+    *,
+    lift: float,
+    approach_time: float = 0.3,
+    lift_time: float = 0.6,
     hold_steps: int = 0,
 ) -> Schedule:
     """The schedule of grasp trials: appear at the before-grasp pose, come down to the grasping
