@@ -373,3 +373,17 @@ def test_grasp_strategies_alternate_and_try_candidates_in_order(planner):
     assert g1.poses[0, 2, 3] > g1.poses[1, 2, 3] + 0.05
     assert jax.numpy.isfinite(g1.q).all()
     assert np.all(np.abs(g1.q - HOME) < 2 * np.pi)
+
+
+def test_home_is_inside_the_joint_limits_collision_free_and_points_the_tool_down(planner):
+    lim = np.array([[j.lower, j.upper] for j in MA1400_JOINTS])
+    assert np.all((HOME >= lim[:, 0]) & (HOME <= lim[:, 1]))
+    assert not planner.collision.in_collision(HOME[None], HOME[None])[0]
+    for arm in ("r1", "r2"):
+        T = planner.ik[arm].fk(HOME[None])[0]
+        local = planner.ik[arm].T_mount_inv @ T  # in the mount frame: straight down
+        np.testing.assert_allclose(local[:3, 2], [0.0, 0.0, -1.0], atol=1e-6)
+        assert T[2, 3] > CELL.table_top + 0.5  # well above the table
+        # the home pose itself solves back to home (the IK's first restart)
+        q, ok, _, _ = planner.ik[arm].solve(T[None])
+        assert ok[0] and np.abs(q[0] - HOME).max() < 1e-3

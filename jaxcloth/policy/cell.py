@@ -131,8 +131,10 @@ class CellSpec:
 
 CELL = CellSpec()
 
-#: home joint angles (rad): upper arm up, forearm level, tool pointing down, clear of the table
-HOME = np.array([0.0, -20 * D, -10 * D, 0.0, -70 * D, 0.0])
+#: home joint angles (rad), inside every joint's limits (B: −45…180°): upper arm up, forearm level,
+#: the tool pointing straight down in the arm's vertical plane (B = −10° cancels L and U's tilt),
+#: its TCP 0.77 m above the table top and clear of the other arm
+HOME = np.array([0.0, -20 * D, -10 * D, 0.0, -10 * D, 0.0])
 
 
 def rpy_matrix(roll: float, pitch: float, yaw: float) -> np.ndarray:
