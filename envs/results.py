@@ -196,9 +196,11 @@ def _csv_row(record: dict) -> dict:
 class Records:
     """The records of a run's jobs, in job order (a sequence; see :func:`envs.episode.run_episodes`).
 
-    With an output folder they are read from its JSON lines when asked for (so a run of any size
-    keeps none in memory); without one they are the records the run made. ``ran`` is the number
-    of episodes this call ran (the others were already in the folder)."""
+    With an output folder they are read from its JSON lines when asked for: one pass indexes the
+    byte offset of each job's first record, and iterating reads them one at a time in job order,
+    so a run of any size keeps none in memory (``list(records)`` does, of course). Without a
+    folder they are the records the run made. ``ran`` is the number of episodes this call ran
+    (the others were already in the folder)."""
 
     def __init__(
         self,
@@ -215,27 +217,50 @@ class Records:
         self._made = made
         self.ran = ran
 
-    def _load(self) -> list[dict]:
-        if self._made is not None:
-            by = self._made
-        else:
-            want = set(self._jobs)
-            by = {}
-            for r in _iter_jsonl(self._path / JSONL):
-                if matches(r, self._key):
-                    j = job_key(r)
-                    if j in want and j not in by:
-                        by[j] = r
-        return [by[j] for j in self._jobs if j in by]
+    def _offsets(self) -> list[int]:
+        """Byte offsets of the jobs' records in the JSON lines, in job order (jobs without one
+        left out)."""
+        want = set(self._jobs)
+        at: dict = {}
+        path = self._path / JSONL
+        if path.exists():
+            with path.open("rb") as f:
+                pos = 0
+                for line in f:
+                    here, pos = pos, pos + len(line)
+                    try:
+                        r = json.loads(line)
+                    except json.JSONDecodeError:
+                        continue
+                    if matches(r, self._key):
+                        j = job_key(r)
+                        if j in want and j not in at:
+                            at[j] = here
+        return [at[j] for j in self._jobs if j in at]
+
+    def _read(self, offsets):
+        with (self._path / JSONL).open("rb") as f:
+            for off in offsets:
+                f.seek(off)
+                yield json.loads(f.readline())
 
     def __iter__(self):
-        return iter(self._load())
+        if self._made is not None:
+            return iter([self._made[j] for j in self._jobs if j in self._made])
+        return self._read(self._offsets())
 
     def __len__(self) -> int:
-        return len(self._load())
+        if self._made is not None:
+            return sum(j in self._made for j in self._jobs)
+        return len(self._offsets())
 
     def __getitem__(self, i):
-        return self._load()[i]
+        if self._made is not None:
+            return [self._made[j] for j in self._jobs if j in self._made][i]
+        offsets = self._offsets()[i]
+        if isinstance(i, slice):
+            return list(self._read(offsets))
+        return next(self._read([offsets]))
 
     def __eq__(self, other):
         return list(self) == list(other)

@@ -402,3 +402,21 @@ def test_a_two_node_ray_cluster_gives_the_in_process_records_even_when_an_actor_
         again = run_episodes(CRUMPLED, seeds, executor=ex, out_dir=out2, **kw)
         assert again.ran == 0 and _strip(again) == _strip(local)
     assert math.isfinite(local[0]["final_coverage"])
+
+
+def test_records_are_read_in_job_order_first_record_per_job_and_torn_lines_skipped(tmp_path):
+    from envs import Records, ResultStore
+
+    schema = ("task", "seed", "sweep_value", "x")
+    with ResultStore(tmp_path) as store:
+        for seed, value, x in [(3, None, 30), (1, None, 10), (2, 0.5, 20), (1, None, 11), (2, None, 21)]:
+            store.write({"task": "t", "seed": seed, "sweep_value": value, "x": x}, schema)
+        store.write({"task": "other", "seed": 4, "sweep_value": None, "x": 40}, schema)
+    with (tmp_path / "episodes.jsonl").open("a") as f:
+        f.write('{"task": "t", "seed": 4, "x"')  # torn by a kill
+    jobs = [(1, None), (2, None), (3, None), (4, None), (2, 0.5)]
+    recs = Records(jobs, key={"task": "t"}, path=tmp_path, ran=2)
+    assert [r["x"] for r in recs] == [10, 21, 30, 20] and len(recs) == 4 and recs.ran == 2
+    assert recs[1]["x"] == 21 and [r["x"] for r in recs[2:]] == [30, 20] and recs[-1]["x"] == 20
+    made = Records(jobs[:2], made={(2, None): {"x": 2}})
+    assert list(made) == [{"x": 2}] and len(made) == 1
