@@ -151,7 +151,9 @@ class EpisodeConfig(_SceneFields):
         carry it, so a resumed run never mixes the two.
       sweep: name of a :class:`~jaxcloth.geometry.PerceptionParams` array leaf swept by
         :func:`~envs.episode.run_episodes`'s ``values`` (worlds with different values share one
-        batch and one compiled perception call).
+        batch and one compiled perception call), or several names joined by commas
+        (``"coeff_spring,halt_distance"``), whose values are then tuples, one number per name
+        (records carry them as a list).
     """
 
     garment: str = "towel"
@@ -179,15 +181,22 @@ class EpisodeConfig(_SceneFields):
         if self.sweep is not None:
             from jaxcloth.geometry import PerceptionParams
 
-            if self.sweep not in PerceptionParams.sweep_names():
+            names = self.sweep_names
+            bad = [n for n in names if n not in PerceptionParams.sweep_names()]
+            if bad or len(set(names)) != len(names) or not names:
                 raise ValueError(
-                    f"cannot sweep {self.sweep!r}: not an array leaf of PerceptionParams "
+                    f"cannot sweep {self.sweep!r}: not distinct array leaves of PerceptionParams "
                     f"({', '.join(PerceptionParams.sweep_names())})"
                 )
         if self.max_iterations < 1:
             raise ValueError(f"max_iterations must be >= 1, got {self.max_iterations}")
         if self.planner_error not in ("offset", "paper"):
             raise ValueError(f"planner_error must be 'offset' or 'paper', got {self.planner_error!r}")
+
+    @property
+    def sweep_names(self) -> tuple[str, ...]:
+        """The swept parameters' names (``()`` without a sweep)."""
+        return tuple(n.strip() for n in self.sweep.split(",")) if self.sweep else ()
 
     def key(self) -> dict:
         """The fields that identify this configuration's records (with the seed and the swept

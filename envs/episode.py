@@ -15,6 +15,7 @@ the folder when asked for, so a run of any size keeps none in memory).
 
 from __future__ import annotations
 
+import copy
 import os
 from pathlib import Path
 
@@ -68,6 +69,8 @@ def run_episodes(
     workers: int = 1,
     ray: str | None = None,
     executor=None,
+    render: int = 0,
+    render_dir: str | os.PathLike | None = None,
 ) -> Records:
     """Run one episode per seed (per seed and swept value), ``batch`` worlds at a time.
 
@@ -96,6 +99,11 @@ def run_episodes(
       executor: an executor kept across calls (an :class:`~envs.executors.InProcess`,
         :class:`~envs.executors.LocalPool` or :class:`~envs.ray_executor.RayExecutor`), given
         alone (no ``workers``, ``ray``, ``threads``, ``cache``).
+      render: render the first ``render`` seeds' episodes (those this call runs) to
+        ``out_dir/renders/<seed>/``: a contact sheet and a video each (:mod:`envs.render`;
+        the records are the same). Needs ``out_dir``.
+      render_dir: the renders' folder instead of ``out_dir/renders`` (several conditions
+        written to one ``out_dir``).
 
     Returns:
       :class:`~envs.results.Records`: every job's record, in job order (``.ran``: how many ran
@@ -124,12 +132,22 @@ def run_episodes(
         raise TypeError(f"cache must be a StartCache, got {type(cache).__name__}")
     if (values is None) != (config.sweep is None):
         raise ValueError("give config.sweep (a PerceptionParams leaf) and values together")
+    if isinstance(render, bool) or not isinstance(render, int) or render < 0:
+        raise ValueError(f"render must be an int >= 0, got {render!r}")
+    if render and out_dir is None:
+        raise ValueError("render needs out_dir (the renders go to out_dir/renders)")
     bank = open_bank(starts, config) if starts is not None else None
     seeds = [int(s) for s in seeds]
+    if render:
+        from envs.render import EpisodeRenders
+
+        task = copy.copy(task)
+        where = Path(render_dir) if render_dir is not None else Path(out_dir) / "renders"
+        task.watch = EpisodeRenders(where, list(dict.fromkeys(seeds))[:render])
     if values is None:
         jobs = [(s, None) for s in seeds]
     else:
-        jobs = [(s, round(float(v), 9)) for v in values for s in seeds]
+        jobs = [(s, _value(v, len(config.sweep_names))) for v in values for s in seeds]
     store = ResultStore(out_dir) if out_dir is not None else None
     try:
         done = store.done(task.key()) if store is not None else set()
@@ -173,6 +191,17 @@ def run_episodes(
     return Records(
         jobs, key=task.key(), path=Path(out_dir) if out_dir is not None else None, made=made, ran=len(todo)
     )
+
+
+def _value(v, n: int):
+    """A swept value as jobs and records key it: a float (one parameter) or a tuple of ``n``."""
+    if n == 1:
+        v = v[0] if isinstance(v, (tuple, list)) and len(v) == 1 else v
+        return round(float(v), 9)
+    v = tuple(round(float(x), 9) for x in v)
+    if len(v) != n:
+        raise ValueError(f"a value of a {n}-parameter sweep must have {n} numbers, got {v}")
+    return v
 
 
 def _label(config) -> str:

@@ -53,9 +53,15 @@ def execute(
     grasp_radius: float = 0.03,
     settle_steps: int = 0,
     settle_speed: float = 0.05,
+    on_waypoint=None,
 ) -> dict:
     """Run ``schedule`` in worlds ``ids`` of ``sim``: its waypoints (with their grasps and
     releases), its hold, then up to ``settle_steps`` until the cloth is at rest.
+
+    ``on_waypoint(worlds)``, if given, is called after every waypoint (its grasps and releases
+    done) with the worlds that moved to it (a segment of zero duration is a jump, not a move),
+    and after the hold and after the settle with all of ``ids``; it must not change the state
+    (the renders' video frames).
 
     Returns:
       ``{"steps": (n,) steps stepped, "grasped": (n, 2) bool, "grasp_vertex": (n, 2) int}``.
@@ -101,11 +107,17 @@ def execute(
                     start[took, g] = verts[ok, v[ok]]
                 grasped[gr[ok], g] = True
                 gvert[gr[ok], g] = v[ok]
+        if on_waypoint is not None and (nstep > 0).any():
+            on_waypoint(ids[nstep > 0])  # the worlds that moved to this waypoint
     if schedule.hold_steps:
         sim.step(schedule.hold_steps, ids)
         steps += schedule.hold_steps
+        if on_waypoint is not None:
+            on_waypoint(ids)
     if settle_steps:
         steps += sim.settle(settle_steps, ids, speed=settle_speed)[ids]
+        if on_waypoint is not None:
+            on_waypoint(ids)
     return {"steps": steps, "grasped": grasped, "grasp_vertex": gvert}
 
 

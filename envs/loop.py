@@ -16,6 +16,10 @@ parameters that :func:`setup` builds from the task's config), refilling slots as
    :class:`~envs.tasks.Aftercare` is done;
 4. the episodes that ended are recorded: ``emit(index, record)`` gets each record at once.
 
+A task's ``watch`` (an :class:`envs.render.EpisodeRenders`) is shown the episodes it wants: their
+starts, every perception with its decision, every waypoint of their actions and their ends. It
+only reads the state, and its time is kept out of the records' ``wall_time_s``.
+
 Each world's trajectory depends on its own episode alone (MuJoCo's batch is bit-identical per
 world, every world follows its own schedule, and every random draw of the starts and sensors
 comes from the episode's seed), so a record does not depend on the batch size, the slot, the
@@ -156,7 +160,17 @@ def run_stream(task, jobs: Jobs, world: Setup, planner, emit, cache=None) -> Non
     cache = StartCache() if own else cache
     uses = jobs.uses
 
+    watch = getattr(task, "watch", None)  # an envs.render.EpisodeRenders, or None
+    rendering = [0.0]  # seconds spent on renders in the current step (kept out of wall time)
+
+    def render(fn, *args):
+        t = time.perf_counter()
+        fn(*args)
+        rendering[0] += time.perf_counter() - t
+
     def finish(w):
+        if watch is not None:
+            render(watch.end, sim, slot[w], w)
         emit(slot[w].index, task.record(slot[w], sim, w, grid))
         slot[w] = None
 
@@ -190,7 +204,12 @@ def run_stream(task, jobs: Jobs, world: Setup, planner, emit, cache=None) -> Non
                 slot[w] = ep
                 eps.append(ep)
             task.begin(eps, sim, take, grid)
-            share = (time.perf_counter() - t0) / len(take)
+            rendering[0] = 0.0
+            if watch is not None:
+                for w, ep in zip(take, eps):
+                    if watch.wants(ep.seed):
+                        render(watch.begin, sim, w)
+            share = (time.perf_counter() - t0 - rendering[0]) / len(take)
             for ep in eps:
                 ep.wall += share
             for w in take:
@@ -218,11 +237,17 @@ def run_stream(task, jobs: Jobs, world: Setup, planner, emit, cache=None) -> Non
         active[run] = True
         p = params
         if config.sweep:
+            names = config.sweep_names
             first = next(iter(eps.values())).value
-            vals = [slot[w].value if slot[w] is not None else first for w in range(nw)]
-            p = type(params).sweep(params, **{config.sweep: vals})
+            vals = np.array([slot[w].value if slot[w] is not None else first for w in range(nw)], float)
+            vals = vals.reshape(nw, len(names))  # one column per swept parameter
+            p = type(params).sweep(params, **{n: vals[:, i] for i, n in enumerate(names)})
         feats = perceive_batch(frames, p, per_frame=bool(config.sweep), active=active)
         decision = task.decide(feats, eps, planner)
+        rendering[0] = 0.0
+        watched = watch is not None and watch.watching(eps)
+        if watched:
+            render(watch.perceived, sim, eps, feats, decision)
         ended = []
         for w, (reason, note) in decision.ended.items():
             eps[w].reason, eps[w].note = reason, note
@@ -236,6 +261,7 @@ def run_stream(task, jobs: Jobs, world: Setup, planner, emit, cache=None) -> Non
                 grasp_radius=decision.grasp_radius,
                 settle_steps=decision.settle_steps,
                 settle_speed=decision.settle_speed,
+                on_waypoint=(lambda ids: render(watch.frames, sim, ids)) if watched else None,
             )
         more, care = task.observe(sim, eps, decision, result, grid)
         ended += more
@@ -245,11 +271,13 @@ def run_stream(task, jobs: Jobs, world: Setup, planner, emit, cache=None) -> Non
                     sim.release(g, care.release)
             if len(care.settle) and care.settle_steps:
                 sim.settle(care.settle_steps, care.settle)
+                if watched:
+                    render(watch.frames, sim, care.settle)
         for w in eps:  # unstable during the settle or the aftercare: nothing more can happen
             if sim.failed[w] and w not in ended:
                 eps[w].reason = "failed"
                 ended.append(w)
-        share = (time.perf_counter() - t0) / len(run)
+        share = (time.perf_counter() - t0 - rendering[0]) / len(run)
         for ep in eps.values():
             ep.wall += share
         for w in sorted(set(ended)):

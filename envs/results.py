@@ -81,7 +81,8 @@ def matches(record: dict, key: dict) -> bool:
 
 def job_key(record: dict) -> tuple:
     """The job a record answers: ``(seed, swept value or None)``."""
-    return (int(record["seed"]), record.get("sweep_value"))
+    v = record.get("sweep_value")
+    return (int(record["seed"]), tuple(v) if isinstance(v, list) else v)
 
 
 class ResultStore:

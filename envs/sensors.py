@@ -35,7 +35,7 @@ import numpy as np
 from envs.scene import Scene, xtion_intrinsics
 from jaxcloth.geometry import DepthFrame
 
-__all__ = ["XtionConfig", "IDEAL", "DepthSensor", "camera_pose_cv"]
+__all__ = ["XtionConfig", "IDEAL", "DepthSensor", "OwnsRenderer", "camera_pose_cv", "pose_state"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -96,7 +96,7 @@ def stack_frames(depths, valids, K: np.ndarray, T_world_cam: np.ndarray) -> Dept
     )
 
 
-class _OwnsRenderer:
+class OwnsRenderer:
     """Releases ``self._renderer`` on :meth:`close` and on garbage collection."""
 
     _renderer = None
@@ -114,7 +114,7 @@ class _OwnsRenderer:
             pass
 
 
-class DepthSensor(_OwnsRenderer):
+class DepthSensor(OwnsRenderer):
     """Renders depth frames of a batch's worlds from the scene's Xtion-like camera.
 
     Args:

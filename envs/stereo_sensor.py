@@ -23,13 +23,13 @@ import mujoco
 import numpy as np
 
 from envs.scene import Scene
-from envs.sensors import _OwnsRenderer, camera_pose_cv, pinhole_intrinsics, pose_state, stack_frames
+from envs.sensors import OwnsRenderer, camera_pose_cv, pinhole_intrinsics, pose_state, stack_frames
 from jaxcloth.geometry import DepthFrame
 
 __all__ = ["StereoPair", "StereoHeadSensor"]
 
 
-class StereoPair(_OwnsRenderer):
+class StereoPair(OwnsRenderer):
     """Renders the head's left and right images of a state and knows their calibration."""
 
     def __init__(self, scene: Scene, *, scale: float | None = None):

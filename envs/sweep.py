@@ -85,6 +85,7 @@ def run_sweep(
     workers: int = 1,
     ray: str | None = None,
     executor=None,
+    render: int = 0,
 ) -> dict:
     """Run (or resume) a sweep of ``param`` over ``values`` × ``seeds``; returns :func:`sweep_table`
     and writes it to ``OUT/sweep_<param>.json``.
@@ -92,7 +93,8 @@ def run_sweep(
     The other arguments are :func:`~envs.episode.run_episodes`'. Each seed's start is simulated
     once per call for all its values; across the sweeps of several parameters it is kept by one
     ``cache`` (one process), by an executor made with ``keep_starts`` (its workers keep their
-    seeds' starts and stay compiled), or read from a bank (``starts``)."""
+    seeds' starts and stay compiled), or read from a bank (``starts``). ``render``: the first
+    seeds' episodes at every value, to ``OUT/renders/<param>/<seed>_<value>/``."""
     out_dir = Path(out_dir)
     cfg = dataclasses.replace(config, sweep=param)
     recs = run_episodes(
@@ -109,6 +111,8 @@ def run_sweep(
         workers=workers,
         ray=ray,
         executor=executor,
+        render=render,
+        render_dir=out_dir / "renders" / param,
     )
     table = sweep_table(list(recs), param)
     (out_dir / f"sweep_{param}.json").write_text(json.dumps(table, indent=2))

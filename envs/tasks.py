@@ -93,6 +93,8 @@ class Task:
     name: str = ""
     schema: tuple[str, ...] = ()
     csv_name: str = "episodes.csv"
+    #: an :class:`envs.render.EpisodeRenders` that the loop shows chosen episodes to, or None
+    watch = None
 
     def __init__(self, config):
         self.config = config
@@ -243,7 +245,7 @@ class FlattenTask(Task):
         failed = ep.reason == "failed"
         rec = self._head(ep)
         if cfg.sweep:
-            rec["sweep_value"] = ep.value
+            rec["sweep_value"] = list(ep.value) if isinstance(ep.value, tuple) else ep.value
         rec |= {
             "resolution": cfg.resolution,
             "max_iterations": cfg.max_iterations,

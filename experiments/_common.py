@@ -38,6 +38,14 @@ def parser(doc: str, episodes: int, out: str) -> argparse.ArgumentParser:
         "scene and start (a condition without one simulates its starts, and says so)",
     )
     p.add_argument("--out", type=Path, default=Path(out), help="output folder (resumes there)")
+    p.add_argument(
+        "--render",
+        type=int,
+        default=0,
+        metavar="N",
+        help="render the first N episodes of each condition: OUT/renders/<condition>/<seed>/ "
+        "(contact sheet, video; the records are the same)",
+    )
     p.add_argument("--max-iterations", type=int, default=30, help="iteration cap")
     p.add_argument("--resolution", type=int, default=25, help="garment vertices per side")
     p.add_argument(
@@ -117,9 +125,17 @@ def run(config: EpisodeConfig, args, planner=None, seeds=None) -> list[dict]:
             out_dir=args.out,
             planner=planner,
             starts=starts,
+            render=getattr(args, "render", 0),
+            render_dir=args.out / "renders" / condition_name(config),
             **executor(args),
         )
     )
+
+
+def condition_name(config) -> str:
+    """A folder name for a condition: garment, arms, sensor, start (and its overrides' id)."""
+    name = f"{config.garment}_{config.arms}_{config.sensor}_{config.start_name}"
+    return name + (f"_{config.key()['config_id']}" if config.perception else "")
 
 
 def fmt(x, spec=".2f", pct=False) -> str:

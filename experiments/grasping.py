@@ -50,7 +50,16 @@ def main(argv=None) -> int:
             garment=g, resolution=args.resolution, shots=args.shots, grip_radius=args.grip_radius
         )
         groups[g] = list(
-            run_episodes(cfg, seeds, batch=args.batch, out_dir=args.out, planner=planner, **executor(args))
+            run_episodes(
+                cfg,
+                seeds,
+                batch=args.batch,
+                out_dir=args.out,
+                planner=planner,
+                render=args.render,
+                render_dir=args.out / "renders" / f"grasp_{g}",
+                **executor(args),
+            )
         )
     rows, summary = [], {}
     for g, recs in list(groups.items()) + [("all", [r for v in groups.values() for r in v])]:

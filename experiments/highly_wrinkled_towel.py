@@ -54,6 +54,12 @@ def main(argv=None) -> int:
                 )
             )
     text = print_table("Highly wrinkled towel (paper: stereo head / Xtion)", SUMMARY_HEADER, rows)
+    if args.render:
+        from envs.render import sensor_sheet
+
+        base = EpisodeConfig(garment="towel", start="crumpled", resolution=args.resolution)
+        sheet = sensor_sheet(base, args.seed, args.out / "renders" / f"sensors_{args.seed}.png")
+        print(f"the three sensors on seed {args.seed}'s start: {sheet}")
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "highly_wrinkled_towel.txt").write_text(text + "\n")
     (args.out / "highly_wrinkled_towel.json").write_text(

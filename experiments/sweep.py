@@ -68,7 +68,17 @@ def main(argv=None) -> int:
         for name in args.params.split(","):
             if name not in GRID:
                 raise SystemExit(f"error: no value grid for {name!r}; known: {', '.join(GRID)}")
-            t = run_sweep(base, name, GRID[name], seeds, args.out, batch=args.batch, starts=bank, executor=ex)
+            t = run_sweep(
+                base,
+                name,
+                GRID[name],
+                seeds,
+                args.out,
+                batch=args.batch,
+                starts=bank,
+                executor=ex,
+                render=args.render,
+            )
             tables.append(t)
             _print(name, t)
     (args.out / "sweep.json").write_text(json.dumps(tables, indent=2))

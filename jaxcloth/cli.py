@@ -3,15 +3,18 @@
     jaxcloth perceive DEPTH [--intrinsics K.json] [--depth-scale S] [--out DIR] [--json FILE]
     jaxcloth flatten --episodes N --garment G --arms dual|single --sensor ideal|xtion|stereo
                      --seed S --out DIR [--starts BANK] [--workers W | --ray ADDRESS]
+                     [--set NAME=VALUE ...] [--render N]
     jaxcloth sweep --param NAME --values 0.9,1.1,1.3 --episodes N --out DIR
                    [--starts BANK] [--workers W | --ray ADDRESS]
+    jaxcloth tune --params A,B --ranges LO:HI,LO:HI --budget EPISODES [--objective rni] [--seed S]
+                  [--starts BANK] [--workers W | --ray ADDRESS] --out DIR
     jaxcloth starts build --garment G --start crumpled --count N --seed S --out BANK
     jaxcloth match LEFT RIGHT [--calib FILE] [--out DIR] [--max-disparity D] [--max-vertical V]
 
 A bad input (missing file, unknown extension, 3-channel PNG, no valid depth, an unknown garment
 or parameter, a bank of starts built for another scene or MuJoCo) prints a one-line error and
 exits with status 2; an output folder another run is writing to, with status 1. ``flatten``,
-``sweep`` and ``starts build`` write as they go; the same command again resumes.
+``sweep``, ``tune`` and ``starts build`` write as they go; the same command again resumes.
 """
 
 from __future__ import annotations
@@ -123,9 +126,35 @@ def _match(args) -> int:
     return 0
 
 
+def parse_settings(items) -> tuple:
+    """``("NAME=VALUE", ...)`` → ``((name, value), ...)`` of
+    :class:`~jaxcloth.geometry.PerceptionParams` array leaves, each checked against its
+    :meth:`~jaxcloth.geometry.PerceptionParams.leaf_range` (``ValueError`` names the problem)."""
+    from jaxcloth.geometry import PerceptionParams
+
+    out = {}
+    for item in items or ():
+        name, eq, text = item.partition("=")
+        name = name.strip()
+        if not eq:
+            raise ValueError(f"--set wants NAME=VALUE, got {item!r}")
+        lo, hi = PerceptionParams.leaf_range(name)
+        try:
+            value = float(text)
+        except ValueError:
+            raise ValueError(f"--set {name}: {text!r} is not a number") from None
+        if not (lo <= value <= hi) or value != value:
+            raise ValueError(f"--set {name}={text} is out of range [{lo:g}, {hi:g}]")
+        out[name] = value
+    return tuple(out.items())
+
+
 def _episode_config(args, **extra):
     from envs.config import EpisodeConfig
 
+    settings = parse_settings(getattr(args, "set", None))
+    if settings:
+        extra["perception"] = settings
     return EpisodeConfig(
         garment=args.garment,
         sensor=args.sensor,
@@ -159,6 +188,7 @@ def _flatten(args) -> int:
         threads=args.threads,
         out_dir=args.out,
         starts=args.starts,
+        render=args.render,
         **_executor_args(args),
     )
     s = summarize(recs)
@@ -169,6 +199,8 @@ def _flatten(args) -> int:
         f"dual-arm success {100 * s['dual_arm_success_rate']:.1f} %, failed {s['failed']}"
         f" -> {Path(args.out) / 'episodes.jsonl'}"
     )
+    if args.render:
+        print(f"renders (contact sheet and video per episode) -> {Path(args.out) / 'renders'}")
     return 0
 
 
@@ -199,6 +231,55 @@ def _sweep(args) -> int:
             f"{r['final_coverage']:8.3f} ± {r['coverage_se']:.3f} {100 * r['halted_flat']:5.0f}%"
         )
     print(f"best {args.param} = {t['best']}")
+    return 0
+
+
+def _tune(args) -> int:
+    from envs.tune import tune_episodes
+
+    names = [n.strip() for n in args.params.split(",") if n.strip()]
+    parts = [r.split(":") for r in args.ranges.split(",")]
+    if any(len(p) != 2 for p in parts) or len(parts) != len(names):
+        raise ValueError(
+            f"--ranges needs LOW:HIGH for each of the {len(names)} parameters, got {args.ranges!r}"
+        )
+    from jaxcloth.geometry import PerceptionParams
+
+    ranges = []
+    for n, (a, b) in zip(names, parts):
+        lo, hi = float(a), float(b)
+        dlo, dhi = PerceptionParams.leaf_range(n)
+        if not (dlo <= lo < hi <= dhi):
+            raise ValueError(f"--ranges {n}: {a}:{b} must have low < high inside [{dlo:g}, {dhi:g}]")
+        ranges.append((lo, hi))
+    if args.budget < 1:
+        raise ValueError(f"--budget must be >= 1, got {args.budget}")
+    config = _episode_config(args)
+    baseline = None
+    if args.baseline == "sim":
+        from envs.loop import setup
+
+        params = setup(config, 1, 1).params
+        baseline = [float(getattr(params, n)) for n in names]
+    result = tune_episodes(
+        config, names, ranges, args.budget, args.out, objective=args.objective, candidates=args.candidates,
+        eta=args.eta, seed=args.seed, first_seed=args.seed, baseline=baseline, method=args.method,
+        batch=args.batch, threads=args.threads, starts=args.starts, **_executor_args(args),
+    )  # fmt: skip
+    best = result["best"]
+    lo, hi = best["paired_difference_ci95"]
+    setting = ", ".join(f"{k}={v:.4g}" for k, v in best["values"].items())
+    print(
+        f"best {setting}: {args.objective} {best['score']:.3f} against the baseline's "
+        f"{best['baseline_score']:.3f} (paired difference {best['paired_difference']:+.3f}, "
+        f"95 % CI [{lo:+.3f}, {hi:+.3f}], {best['seeds']} seeds); "
+        f"final coverage {best['final_coverage']:.3f} vs {best['baseline_coverage']:.3f}; "
+        f"{result['episodes']} episodes -> {Path(args.out) / 'tune.json'}"
+    )
+    print(
+        "check it on fresh seeds: jaxcloth flatten "
+        + " ".join(f"--set {k}={v:.6g}" for k, v in best["values"].items())
+    )
     return 0
 
 
@@ -311,12 +392,29 @@ def main(argv: list[str] | None = None) -> int:
         help="closed-loop flattening episodes in simulation",
         formatter_class=raw,
         epilog=_examples(
-            "jaxcloth flatten --episodes 64 --garment towel --arms dual --seed 0 --out results/towel",
+            "jaxcloth flatten --episodes 64 --garment towel --seed 0 --render 2 --out results/towel",
             "jaxcloth flatten --episodes 1000 --starts banks/towel --workers 2 --out results/towel1000",
             "jaxcloth flatten --episodes 200 --starts banks/towel --ray 127.0.0.1:6379 --out results/ray",
         ),
     )
     _episode_args(p, 16)
+    p.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="NAME=VALUE",
+        help="override a perception parameter (a PerceptionParams array leaf, e.g. coeff_spring=2.5; "
+        "repeatable): check a tuned setting on fresh seeds",
+    )
+    p.add_argument(
+        "--render",
+        type=int,
+        default=0,
+        metavar="N",
+        help="render the first N episodes run: OUT/renders/<seed>/sheet.png (one row per iteration: "
+        "the cell camera, the height map with the chosen wrinkle and grasp points, the planned pull) "
+        "and episode.mp4; the records are the same",
+    )
     p.add_argument("--out", default="results/flatten", help="output folder (episodes.jsonl, .csv)")
     p.set_defaults(func=_flatten)
     p = sub.add_parser(
@@ -334,6 +432,30 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--values", required=True, help="'0.9,1.1,1.3' or start:stop:count")
     p.add_argument("--out", default="results/sweep", help="output folder")
     p.set_defaults(func=_sweep)
+    p = sub.add_parser(
+        "tune",
+        help="tune perception parameters by successive halving over paired seeds",
+        formatter_class=raw,
+        epilog=_examples(
+            "jaxcloth tune --params coeff_spring --ranges 0.9:4.0 --budget 192 --out results/tune",
+            "jaxcloth tune --params coeff_spring,halt_distance,min_k_max --ranges 0.9:4.0,0.003:0.015,0.5:3 "
+            "--budget 1200 --starts banks/towel --workers 2 --out results/tune3",
+        ),
+    )
+    _episode_args(p, 0)
+    p.add_argument("--params", required=True, help="comma-separated PerceptionParams leaves")
+    p.add_argument("--ranges", required=True, help="LOW:HIGH per parameter, comma-separated")
+    p.add_argument("--budget", type=int, required=True, help="episodes in all (the baseline's included)")
+    p.add_argument("--objective", default="rni", help="rni (at the baseline's coverage), rni_any or coverage")
+    p.add_argument("--candidates", type=int, default=8, help="points drawn (scrambled Sobol)")
+    p.add_argument("--eta", type=int, default=2, help="keep 1/eta of the candidates per round")
+    p.add_argument("--method", default="sobol", choices=("sobol", "lhs"))
+    p.add_argument(
+        "--baseline", default="paper", choices=("paper", "sim"),
+        help="the reference: the paper's PerceptionParams defaults or the sim's perception_params",
+    )  # fmt: skip
+    p.add_argument("--out", default="results/tune", help="output folder (records, tune.json, tune.png)")
+    p.set_defaults(func=_tune)
     p = sub.add_parser(
         "starts",
         help="banks of episode starts, simulated once and shared",

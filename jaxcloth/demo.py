@@ -5,8 +5,10 @@
 Crumpled 25 × 25 towels in the CloPeMa cell, dual arm, ideal depth: sense → perceive → plan the
 largest wrinkle's flattening (Algorithm 2, single-arm fallback) → grasp, pull, release, settle,
 until perception halts or the cap. Prints the per-episode results and their summary, writes
-``OUT/episodes.jsonl`` (a rerun resumes) and ``OUT/flattening.png``. The perception-only demo on
-a depth map is ``python -m jaxcloth.demo_perception``.
+``OUT/episodes.jsonl`` (a rerun resumes) and ``OUT/flattening.png``, and renders the first
+episode (:mod:`envs.render`): ``OUT/renders/<seed>/sheet.png`` (one row per iteration),
+``episode.mp4`` and ``before_after.png``. The perception-only demo on a depth map is
+``python -m jaxcloth.demo_perception``.
 """
 
 from __future__ import annotations
@@ -40,7 +42,7 @@ def main(argv: list[str] | None = None) -> int:
     config = EpisodeConfig(garment="towel", sensor="ideal", arms="dual", max_iterations=args.max_iterations)
     seeds = list(range(args.seed, args.seed + args.episodes))
     t0 = time.perf_counter()
-    recs = list(run_episodes(config, seeds, batch=16, threads=args.threads, out_dir=args.out))
+    recs = list(run_episodes(config, seeds, batch=16, threads=args.threads, out_dir=args.out, render=1))
     wall = time.perf_counter() - t0
     print(f"\n{'seed':>4} {'RNI':>4} {'halt':>6} {'coverage':>17} {'dual-arm its':>14} {'max wrinkle':>12}")
     for r in recs:
@@ -71,6 +73,12 @@ def main(argv: list[str] | None = None) -> int:
     fig.tight_layout()
     fig.savefig(args.out / "flattening.png", dpi=120)
     print(f"wrote {args.out / 'episodes.jsonl'} and {args.out / 'flattening.png'}")
+    shown = args.out / "renders" / str(seeds[0])
+    if (shown / "sheet.png").exists():
+        print(
+            f"seed {seeds[0]} rendered: {shown / 'sheet.png'} (one row per iteration), "
+            f"{shown / 'episode.mp4'}, {shown / 'before_after.png'}"
+        )
     return 0
 
 

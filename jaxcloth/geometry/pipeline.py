@@ -172,6 +172,18 @@ class PerceptionParams:
         return tuple(f.name for f in dataclasses.fields(cls) if not f.metadata.get("static"))
 
     @classmethod
+    def leaf_range(cls, name: str) -> tuple[float, float]:
+        """The values an array leaf may take, ``(low, high)`` inclusive (its unit's sensible
+        domain: distances 0–1 m, angles 0–90°, fractions 0–1, curvatures 0–1000 1/m, …).
+
+        Raises ``ValueError`` naming the leaves if ``name`` is not one."""
+        if name not in _LEAF_RANGES:
+            raise ValueError(
+                f"unknown perception parameter {name!r}; the array leaves are {', '.join(cls.sweep_names())}"
+            )
+        return _LEAF_RANGES[name]
+
+    @classmethod
     def sweep(cls, base: PerceptionParams | None = None, **values) -> PerceptionParams:
         """Params whose named leaves are stacked 1-D arrays (same length) and the rest broadcast.
 
@@ -193,6 +205,28 @@ class PerceptionParams:
             else:
                 out[name] = jnp.broadcast_to(getattr(base, name), (n,))
         return dataclasses.replace(base, **out)
+
+
+# the domain of each array leaf (module: PerceptionParams.leaf_range)
+_LEAF_RANGES = {
+    "plane_eps": (0.0, 100.0),  # 1/m
+    "min_k_max": (0.0, 1000.0),  # 1/m
+    "ridge_along_ratio": (0.0, 1.0),
+    "contour_min_slope": (0.0, 1e4),  # 1/m²
+    "link_distance": (0.0, 1.0),  # m
+    "link_angle": (0.0, 90.0),  # degrees
+    "bridge_distance": (0.0, 1.0),  # m
+    "split_rmse": (0.0, 0.1),  # m
+    "hough_min_angle": (0.0, 90.0),  # degrees
+    "coeff_spring": (0.0, 10.0),
+    "halt_distance": (0.0, 0.5),  # m
+    "triplet_tolerance": (0.0, 1.0),
+    "triplet_symmetry": (0.0, 1.0),
+    "mahalanobis_threshold": (0.0, 100.0),
+    "min_wrinkle_height": (0.0, 0.2),  # m
+    "min_wrinkle_aspect": (0.0, 100.0),
+    "garment_height": (0.0, 0.2),  # m
+}
 
 
 @jax.tree_util.register_dataclass

@@ -1,0 +1,154 @@
+"""The tuner (envs.tune): successive halving on a known optimum, --set, and resume after a kill."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from envs.tune import draw_candidates, halving_plan, successive_halving
+
+
+def synthetic(optimum, noise_seed=0, bad_above=None):
+    """An objective with a known optimum: RNI = 4 + 20 |x − optimum|² + a per-seed term shared by
+    every candidate (a hard or an easy start: the paired differences remove it); coverage falls
+    by 0.02 above ``bad_above`` in the first parameter."""
+    calls = []
+
+    def evaluate(values, seeds):
+        calls.append((list(values), list(seeds)))
+        out = []
+        for v in values:
+            x = np.asarray(v, float)
+            per_seed = np.array([np.random.default_rng([noise_seed, s]).normal(0, 3) for s in seeds])
+            rni = 4 + 20 * np.sum((x - optimum) ** 2) + per_seed
+            cov = np.full(len(seeds), 0.99 - (0.02 if bad_above is not None and x[0] > bad_above else 0.0))
+            out.append({"rni": rni, "final_coverage": cov})
+        return out
+
+    return evaluate, calls
+
+
+def test_halving_spends_the_budget_and_finds_a_known_optimum():
+    evaluate, calls = synthetic(np.array([2.5, 0.01]))
+    res = successive_halving(
+        evaluate, ["coeff_spring", "halt_distance"], [(0.9, 4.0), (0.003, 0.015)], 200,
+        baseline=[1.1, 0.005], candidates=16, eta=2, seed=3,
+    )  # fmt: skip
+    assert res["episodes"] <= 200 and res["episodes"] >= 190
+    assert res["episodes"] == sum(len(v) * len(s) for v, s in calls)
+    # the rounds halve the candidates, and every round's seeds are new
+    assert [len(r["candidates"]) for r in res["rounds"]] == [16, 8, 4, 2, 1]
+    seeds = [s for r in res["rounds"] for s in r["seeds"]]
+    assert len(seeds) == len(set(seeds))
+    # the best of the 16 drawn points: the one nearest the optimum (the paired noise cancels)
+    pts = draw_candidates([(0.9, 4.0), (0.003, 0.015)], 16, 3)
+    nearest = pts[np.argmin(((pts - [2.5, 0.01]) ** 2).sum(1))]
+    best = res["best"]["values"]
+    np.testing.assert_allclose([best["coeff_spring"], best["halt_distance"]], nearest)
+    assert res["best"]["paired_difference"] < 0
+    lo, hi = res["best"]["paired_difference_ci95"]
+    assert lo <= res["best"]["paired_difference"] <= hi < 0
+
+
+def test_a_candidate_below_the_baselines_coverage_does_not_win():
+    # the optimum lies where coverage falls: the default objective keeps to the baseline's coverage
+    evaluate, _ = synthetic(np.array([3.5]), bad_above=3.0)
+    res = successive_halving(
+        evaluate, ["coeff_spring"], [(0.9, 4.0)], 120, baseline=[1.1], candidates=8, seed=1
+    )
+    assert res["best"]["values"]["coeff_spring"] <= 3.0
+    free = successive_halving(
+        evaluate,
+        ["coeff_spring"],
+        [(0.9, 4.0)],
+        120,
+        baseline=[1.1],
+        candidates=8,
+        seed=1,
+        objective="rni_any",
+    )
+    assert free["best"]["values"]["coeff_spring"] > 3.0
+
+
+def test_bad_tuner_arguments_are_refused():
+    with pytest.raises(ValueError, match="too small"):
+        halving_plan(16, 2, 50)
+    with pytest.raises(ValueError, match="low < high"):
+        draw_candidates([(1.0, 1.0)], 4, 0)
+    evaluate, _ = synthetic(np.array([1.0]))
+    with pytest.raises(ValueError, match="objective"):
+        successive_halving(evaluate, ["a"], [(0, 1)], 100, baseline=[0.5], objective="speed")
+
+
+def test_set_overrides_a_perception_leaf_and_refuses_unknown_names_and_values(capsys):
+    from jaxcloth.cli import main, parse_settings
+
+    assert parse_settings(["coeff_spring=2.5", "halt_distance=0.004"]) == (
+        ("coeff_spring", 2.5),
+        ("halt_distance", 0.004),
+    )
+    for bad, why in [
+        ("coeff_sprung=2", "unknown perception parameter 'coeff_sprung'"),
+        ("coeff_spring=-1", "out of range"),
+        ("halt_distance=2", "out of range"),
+        ("coeff_spring", "NAME=VALUE"),
+        ("sigma=0.01", "unknown perception parameter 'sigma'"),  # static: not an array leaf
+        ("coeff_spring=abc", "not a number"),
+    ]:
+        assert main(["flatten", "--episodes", "1", "--set", bad, "--out", "/nonexistent/never"]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and why in err[0], (bad, err)
+    assert (
+        main(["tune", "--params", "coeff_spring", "--ranges", "0.5:20", "--budget", "10", "--out", "/x"]) == 2
+    )
+    assert "must have low < high inside" in capsys.readouterr().err
+
+
+def test_a_killed_tune_resumes_without_rerunning_episodes(tmp_path, monkeypatch):
+    import envs.episode as episode
+    from envs import EpisodeConfig
+    from envs.tune import tune_episodes
+
+    cfg = EpisodeConfig(resolution=13, max_iterations=2)
+    kw = dict(names=["coeff_spring", "halt_distance"], ranges=[(0.9, 4.0), (0.003, 0.015)], budget=7,
+              candidates=2, eta=2, seed=0, first_seed=20, batch=3, threads=2, progress=False)  # fmt: skip
+    ran = []
+    real = episode.run_episodes
+
+    def counted(*a, **k):
+        recs = real(*a, **k)
+        ran.append(recs.ran)
+        return recs
+
+    def killed_after_one(*a, **k):
+        if ran:
+            raise KeyboardInterrupt  # the kill, between two rounds
+        return counted(*a, **k)
+
+    out = tmp_path / "tune"
+    monkeypatch.setattr(episode, "run_episodes", killed_after_one)
+    with pytest.raises(KeyboardInterrupt):
+        tune_episodes(cfg, out_dir=out, **kw)
+    first = json.loads((out / "tune.json").read_text())
+    assert len(first["rounds"]) == 1 and not first["done"] and ran == [3]
+    monkeypatch.setattr(episode, "run_episodes", counted)
+    res = tune_episodes(cfg, out_dir=out, **kw)
+    assert ran == [3, 0, 4]  # the first round's 3 episodes were not run again
+    assert res["done"] and res["episodes"] == 7 and (out / "tune.png").exists()
+    lines = [json.loads(x) for x in (out / "episodes.jsonl").read_text().splitlines()]
+    assert len(lines) == 7 and all(
+        isinstance(r["sweep_value"], list) and len(r["sweep_value"]) == 2 for r in lines
+    )
+    assert len({(r["seed"], tuple(r["sweep_value"])) for r in lines}) == 7  # each once
+    # a swept setting gives the records of a run with that setting fixed (--set)
+    r0 = lines[0]
+    fixed = dict(zip(["coeff_spring", "halt_distance"], r0["sweep_value"]))
+    import dataclasses
+
+    again = real(
+        dataclasses.replace(cfg, perception=tuple(fixed.items())), [r0["seed"]], threads=2, progress=False
+    )
+    keys = ("rni", "halt_reason", "final_coverage", "coverage", "steps")
+    assert {k: again[0][k] for k in keys} == {k: r0[k] for k in keys}
