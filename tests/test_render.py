@@ -7,7 +7,7 @@ import pytest
 
 from envs import EpisodeConfig, run_episodes
 
-# a small crumpled towel, capped at 2 actions: 3 perceptions, so 3 sheet rows
+# a small crumpled towel, capped at 2 actions (seed 6 takes 2 and then halts: 3 perceptions, 3 rows)
 CFG = EpisodeConfig(resolution=13, max_iterations=2)
 
 
@@ -22,7 +22,7 @@ def planner():
 def rendered(tmp_path_factory, planner):
     out = tmp_path_factory.mktemp("rendered")
     recs = run_episodes(
-        CFG, [5, 6], batch=2, threads=2, out_dir=out, render=1, progress=False, planner=planner
+        CFG, [6, 8], batch=2, threads=2, out_dir=out, render=1, progress=False, planner=planner
     )
     return out, recs
 
@@ -31,11 +31,11 @@ def test_a_contact_sheet_has_one_row_per_perception_of_three_panels(rendered):
     import cv2
 
     out, recs = rendered
-    assert sorted(p.name for p in (out / "renders").iterdir()) == ["5"]  # the first seed only
+    assert sorted(p.name for p in (out / "renders").iterdir()) == ["6"]  # the first seed only
     r = recs[0]
-    assert r["seed"] == 5 and r["halt_reason"] == "cap" and r["iterations"] == 2
-    sheet = cv2.imread(str(out / "renders" / "5" / "sheet.png"))
-    rows = r["iterations"] + 1  # the last perception meets the cap
+    assert r["seed"] == 6 and r["iterations"] == 2
+    sheet = cv2.imread(str(out / "renders" / "6" / "sheet.png"))
+    rows = r["iterations"] + 1  # the last perception halts or meets the cap
     assert sheet.shape == (rows * (18 + 240), 3 * 320, 3)
 
     # the cloth moved: in the camera panels of the first and the last row the cloth (blue on the
@@ -64,12 +64,12 @@ def test_the_video_opens_and_has_a_frame_per_move_settle_start_and_end(rendered)
     moves = int((flattening_schedule(np.zeros((1, 2, 7, 4, 4)), np.ones((1, 2), bool), speed=0.5,
                                      lift_time=0.1).durations[0] > 0).sum())  # fmt: skip
     expected = 1 + recs[0]["iterations"] * (moves + 1) + 1
-    assert video_frames(out / "renders" / "5" / "episode.mp4") == expected
+    assert video_frames(out / "renders" / "6" / "episode.mp4") == expected
 
 
 def test_rendering_changes_no_record(rendered, planner):
     out, recs = rendered
-    plain = run_episodes(CFG, [5, 6], batch=2, threads=2, progress=False, planner=planner)
+    plain = run_episodes(CFG, [6, 8], batch=2, threads=2, progress=False, planner=planner)
     strip = lambda rs: [{k: v for k, v in r.items() if k != "wall_time_s"} for r in rs]  # noqa: E731
     assert strip(recs) == strip(plain)
 
@@ -87,7 +87,7 @@ def test_the_sensor_sheet_shows_one_state_to_each_sensor(tmp_path):
 
     from envs.render import sensor_sheet
 
-    path = sensor_sheet(CFG, 5, tmp_path / "s.png", sensors=("ideal", "xtion"))
+    path = sensor_sheet(CFG, 6, tmp_path / "s.png", sensors=("ideal", "xtion"))
     img = cv2.imread(str(path))
     assert img.shape == (18 + 240, 3 * 320, 3)
     ideal, xtion = img[18:, 320:640].astype(int), img[18:, 640:].astype(int)

@@ -47,30 +47,41 @@ def planner():
     return Planner()
 
 
+SEEDS = [6, 8, 9]  # crumpled enough at this resolution to need actions (some seeds halt at once)
+
+
 @pytest.fixture(scope="module")
 def bank(tmp_path_factory):
-    return build_bank(CRUMPLED, [5, 6], tmp_path_factory.mktemp("bank"), batch=2, threads=2, progress=False)
+    return build_bank(
+        CRUMPLED, SEEDS[:2], tmp_path_factory.mktemp("bank"), batch=2, threads=2, progress=False
+    )
 
 
-def test_a_bank_restores_bit_identical_states_and_gives_the_same_records(bank, planner, monkeypatch):
+@pytest.fixture(scope="module")
+def local(planner):
+    """The in-process records of SEEDS, starts simulated: the reference of the other executors."""
+    return list(run_episodes(CRUMPLED, SEEDS, batch=2, threads=2, progress=False, planner=planner))
+
+
+def test_a_bank_restores_bit_identical_states_and_gives_the_same_records(bank, local, planner, monkeypatch):
     import envs.tasks as tasks
     from envs.scene import build_scene
     from envs.starts import simulate_starts
 
     # the bank's states are those simulate_starts makes, to the bit, with their step counts
     sim = make_simulator(build_scene(CRUMPLED.scene_config()), 2, nthread=1)
-    simulate_starts(CRUMPLED, sim, np.arange(2), [5, 6])
-    for w, seed in enumerate([5, 6]):
+    simulate_starts(CRUMPLED, sim, np.arange(2), SEEDS[:2])
+    for w, seed in enumerate(SEEDS[:2]):
         state, steps = bank.start(seed)
         assert state.dtype == np.float64 and state.shape == (sim.state_size,)
         np.testing.assert_array_equal(state, sim.get_state([w])[0])
         assert steps == sim.steps[w] > 0
     # restored into a world it is that world's state again
     sim.reset()
-    sim.set_state(np.stack([bank.start(6)[0]]), [1])
-    np.testing.assert_array_equal(sim.get_state([1])[0], bank.start(6)[0])
+    sim.set_state(np.stack([bank.start(SEEDS[1])[0]]), [1])
+    np.testing.assert_array_equal(sim.get_state([1])[0], bank.start(SEEDS[1])[0])
     man = bank.manifest
-    assert man["mujoco"] and man["state_size"] == sim.state_size and sorted(bank.seeds) == [5, 6]
+    assert man["mujoco"] and man["state_size"] == sim.state_size and bank.seeds == SEEDS[:2]
 
     made = []
     real = tasks.simulate_starts
@@ -78,14 +89,12 @@ def test_a_bank_restores_bit_identical_states_and_gives_the_same_records(bank, p
         tasks, "simulate_starts", lambda c, s, slots, seeds: (made.extend(seeds), real(c, s, slots, seeds))
     )
     kw = dict(batch=2, threads=2, progress=False, planner=planner)
-    banked = run_episodes(CRUMPLED, [5, 6, 7], starts=bank.path, **kw)
-    assert made == [7]  # only the seed the bank lacks was simulated
+    banked = run_episodes(CRUMPLED, SEEDS, starts=bank.path, **kw)
+    assert made == SEEDS[2:]  # only the seed the bank lacks was simulated
     assert [r["start_from"] for r in banked] == ["bank", "bank", "simulated"]
-    plain = run_episodes(CRUMPLED, [5, 6, 7], **kw)
-    assert sorted(made) == [5, 6, 7, 7]
     drop = ("wall_time_s", "start_from")
-    assert _strip(banked, drop) == _strip(plain, drop)
-    assert all(r["steps"] > 0 and r["initial_coverage"] < 0.9 for r in plain)
+    assert _strip(banked, drop) == _strip(local, drop)
+    assert all(r["iterations"] >= 1 and r["initial_coverage"] < 0.9 for r in local)
 
 
 def test_building_a_bank_resumes(bank, tmp_path, monkeypatch):
@@ -100,11 +109,11 @@ def test_building_a_bank_resumes(bank, tmp_path, monkeypatch):
     monkeypatch.setattr(
         starts, "simulate_starts", lambda c, s, slots, seeds: (made.extend(seeds), real(c, s, slots, seeds))
     )
-    more = build_bank(CRUMPLED, [5, 6, 7], out, batch=2, threads=2, progress=False)
-    assert made == [7] and more.seeds == [5, 6, 7] and len(more.manifests) == len(bank.manifests) + 1
-    np.testing.assert_array_equal(more.start(5)[0], bank.start(5)[0])
-    build_bank(CRUMPLED, [6, 7], out, batch=2, threads=2, progress=False)
-    assert made == [7]  # nothing left to make
+    more = build_bank(CRUMPLED, SEEDS, out, batch=2, threads=2, progress=False)
+    assert made == SEEDS[2:] and more.seeds == SEEDS and len(more.manifests) == len(bank.manifests) + 1
+    np.testing.assert_array_equal(more.start(SEEDS[0])[0], bank.start(SEEDS[0])[0])
+    build_bank(CRUMPLED, SEEDS[1:], out, batch=2, threads=2, progress=False)
+    assert made == SEEDS[2:]  # nothing left to make
 
 
 def test_a_mismatched_bank_is_refused_before_any_work(bank, tmp_path, capsys):
@@ -119,7 +128,7 @@ def test_a_mismatched_bank_is_refused_before_any_work(bank, tmp_path, capsys):
         with pytest.raises(BankMismatch, match=name):
             open_bank(bank.path, other)
         with pytest.raises(BankMismatch, match=name):
-            run_episodes(other, [5], starts=bank.path, progress=False, out_dir=tmp_path / "never")
+            run_episodes(other, SEEDS[:1], starts=bank.path, progress=False, out_dir=tmp_path / "never")
         assert not (tmp_path / "never" / "episodes.jsonl").exists()
     # another MuJoCo: the manifest says which
     copy = tmp_path / "old"
@@ -237,21 +246,24 @@ def test_the_grasp_task_gives_the_old_trial_loops_records(planner, tmp_path):
         rows = list(csv.DictReader(f))
     assert len(rows) == 3 and set(recs[0]) <= set(rows[0]) and {"success", "shots"} <= set(rows[0])
     assert all(row[k] == "" for row in rows for k in set(rows[0]) - set(recs[0]))  # fields a record may lack
-    assert [(int(r["shots"]), r["success"]) for r in rows] == [(r["shots"], str(r["success"])) for r in recs]
+    by_seed = {int(r["seed"]): (int(r["shots"]), r["success"]) for r in rows}  # CSV rows: as trials end
+    assert by_seed == {r["seed"]: (r["shots"], str(r["success"])) for r in recs}
 
 
-def test_flattening_raises_coverage_and_removes_a_placed_wrinkle_in_one_action(planner):
+def test_flattening_removes_a_placed_wrinkle_in_one_action(planner):
     kw = dict(batch=2, threads=2, progress=False, planner=planner)
     # a single placed wrinkle (3 cm high): one action removes it, and perception then halts
     one = run_episodes(dataclasses.replace(SINGLE, max_iterations=3), [3, 4], **kw)
     for r in one:
         assert r["halt_reason"] == "flat" and r["rni"] == 1, r
         assert r["final_max_wrinkle_height"] < 0.01 < 0.025
-    # crumpled towels: coverage rises over the actions
-    crumpled = run_episodes(dataclasses.replace(CRUMPLED, max_iterations=3), [5, 6], **kw)
-    for r in crumpled:
+
+
+def test_flattening_raises_the_coverage_of_crumpled_towels(local):
+    for r in local:
         assert r["iterations"] >= 1 and r["halt_reason"] != "failed"
-        assert r["final_coverage"] > r["initial_coverage"] + 0.05, r
+        assert r["final_coverage"] > r["initial_coverage"] + 0.1, r
+        assert max(r["coverage"]) > r["initial_coverage"]
 
 
 # --------------------------------------------------------------------------------------------- Ray
@@ -342,16 +354,16 @@ def ray_cluster():
 
 
 def test_a_two_node_ray_cluster_gives_the_in_process_records_even_when_an_actor_dies(
-    ray_cluster, bank, planner, tmp_path
+    ray_cluster, bank, local, tmp_path
 ):
     import ray
 
     from envs.ray_executor import RayExecutor
 
-    seeds = [5, 6, 7, 8]
+    seeds = SEEDS
     kw = dict(batch=2, progress=False)
-    local = run_episodes(CRUMPLED, seeds, threads=2, planner=planner, **kw)
-    with RayExecutor(ray_cluster) as ex:
+    # no replacement actor: the survivor, on the other node, takes the dead one's episodes
+    with RayExecutor(ray_cluster, replacements=0) as ex:
         assert ex.n_actors == 2
         nodes = {ray.get(a.node.remote()) for a in ex.actors.values()}
         assert len(nodes) == 2  # one actor on each node
@@ -360,7 +372,7 @@ def test_a_two_node_ray_cluster_gives_the_in_process_records_even_when_an_actor_
         on_ray = run_episodes(CRUMPLED, seeds, executor=ex, starts=bank.path, out_dir=out, **kw)
         drop = ("wall_time_s", "start_from")
         assert _strip(on_ray, drop) == _strip(local, drop)
-        assert [r["start_from"] for r in on_ray] == ["bank", "bank", "simulated", "simulated"]
+        assert [r["start_from"] for r in on_ray] == ["bank", "bank", "simulated"]
         # a rerun resumes: nothing to do
         assert run_episodes(CRUMPLED, seeds, executor=ex, out_dir=out, **kw).ran == 0
 
@@ -397,8 +409,8 @@ def test_a_two_node_ray_cluster_gives_the_in_process_records_even_when_an_actor_
             killer.start()
             ex.run(task, jobs, batch=2, planner_params=PlannerParams(), emit=emit)
         killer.join()
-        assert killed and ex.restarted == 1 and ex.requeued >= 1
-        assert sorted(seen) == [0, 1, 2, 3]  # each once
+        assert killed and ex.requeued >= 1 and len(ex.actors) == 1
+        assert sorted(seen) == [0, 1, 2]  # each once
         again = run_episodes(CRUMPLED, seeds, executor=ex, out_dir=out2, **kw)
         assert again.ran == 0 and _strip(again) == _strip(local)
     assert math.isfinite(local[0]["final_coverage"])
