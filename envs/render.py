@@ -20,7 +20,8 @@ sweep):
 * ``episode.mp4``: the cell camera through the whole episode, one frame at the start, after
   every waypoint a gripper moves to and after every settle (a few frames per action), and one
   of the final state, at ``fps``;
-* ``before_after.png``: the cell camera's first and last frames side by side.
+* ``before_after.png``: the cell camera's first and last frames side by side;
+* ``render.json``: the rows, the frames and the seconds spent rendering the episode.
 
 The renders read the simulator's state and change nothing in it, so the records are the same
 with and without them (their time is kept out of ``wall_time_s``). Rendering uses MuJoCo's
@@ -222,6 +223,26 @@ def write_video(frames, path, fps: float = 4.0) -> None:
 class _Watched:
     def __init__(self):
         self.rows, self.labels, self.frames = [], [], []
+        self.seconds = 0.0  # spent rendering this episode
+
+
+def _timed(method):
+    """Charge a render method's time to the watched worlds it served (split evenly)."""
+    import functools
+    import time
+
+    @functools.wraps(method)
+    def wrapper(self, sim, worlds, *args):
+        t = time.perf_counter()
+        served = self.watching(worlds)
+        out = method(self, sim, worlds, *args)
+        dt = (time.perf_counter() - t) / max(len(served), 1)
+        for w in served:
+            self._on[w].seconds += dt
+        self.seconds += dt * max(len(served), 1)
+        return out
+
+    return wrapper
 
 
 class EpisodeRenders:
@@ -263,6 +284,7 @@ class EpisodeRenders:
         self._on[int(w)] = _Watched()
         self.frames(sim, [w])
 
+    @_timed
     def frames(self, sim, worlds) -> None:
         """A video frame of each watched world among ``worlds``."""
         worlds = self.watching(worlds)
@@ -270,6 +292,7 @@ class EpisodeRenders:
             for w, img in zip(worlds, self._cam(sim).worlds(sim, worlds)):
                 self._on[w].frames.append(img)
 
+    @_timed
     def perceived(self, sim, eps: dict, features, decision) -> None:
         """A sheet row for every watched running world: its view, perception and decision."""
         import jax
@@ -310,9 +333,14 @@ class EpisodeRenders:
             self._on[w].labels.append(label)
 
     def end(self, sim, ep, w) -> Path | None:
-        """Write the sheet and the video of the episode in world ``w``; returns their folder."""
+        """Write the sheet and the video of the episode in world ``w`` (and ``render.json``: the
+        seconds spent rendering it, the rows and frames); returns their folder."""
+        import json
+        import time
+
         import cv2
 
+        t0 = time.perf_counter()
         got = self._on.pop(int(w), None)
         if got is None:
             return None
@@ -339,6 +367,15 @@ class EpisodeRenders:
                 [[first, final]], [f"seed {ep.seed}: the start | after {ep.it} actions ({ep.reason})"]
             ),
         )
+        seconds = got.seconds + time.perf_counter() - t0
+        self.seconds += time.perf_counter() - t0
+        stats = {
+            "seed": int(ep.seed),
+            "rows": len(rows),
+            "frames": len(got.frames),
+            "render_seconds": round(seconds, 3),
+        }
+        (folder / "render.json").write_text(json.dumps(stats) + "\n")
         return folder
 
 

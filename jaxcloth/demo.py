@@ -74,6 +74,14 @@ def main(argv: list[str] | None = None) -> int:
     fig.savefig(args.out / "flattening.png", dpi=120)
     print(f"wrote {args.out / 'episodes.jsonl'} and {args.out / 'flattening.png'}")
     shown = args.out / "renders" / str(seeds[0])
+    if (shown / "render.json").exists():
+        import json
+
+        st = json.loads((shown / "render.json").read_text())
+        print(
+            f"rendering seed {seeds[0]} ({st['rows']} sheet rows, {st['frames']} video frames) took "
+            f"{st['render_seconds']:.1f} s, not counted in its wall_time_s"
+        )
     if (shown / "sheet.png").exists():
         print(
             f"seed {seeds[0]} rendered: {shown / 'sheet.png'} (one row per iteration), "

@@ -11,6 +11,13 @@ import pytest
 os.environ.setdefault("MUJOCO_GL", "egl")
 os.environ.setdefault("MPLBACKEND", "Agg")
 
+# JAX's persistent compilation cache (jaxcloth.compile_cache), on before any test compiles: the
+# test processes (pytest -n 2) then share their compiles instead of each compiling the same
+# perception programs
+from jaxcloth.compile_cache import enable_compilation_cache  # noqa: E402
+
+enable_compilation_cache()
+
 SHARED = Path(__file__).resolve().parents[1].parent / "shared"
 REAL_DATA = SHARED / "data" / "real"
 STEREO_DATA = SHARED / "data" / "stereo"

@@ -275,6 +275,7 @@ def test_xtion_model_is_noisy_quantised_and_seeded(towel):
     assert np.asarray(a.valid).mean() < np.asarray(ideal.valid).mean()  # dropouts
 
 
+@pytest.mark.slow  # ~145 s on a cold machine: MuJoCo Warp compiles its kernels for the CPU
 def test_mjx_parity_on_a_small_towel_without_plasticity():
     pytest.importorskip("mujoco_warp")
     scene = make_scene("towel_parity")

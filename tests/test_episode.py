@@ -292,8 +292,8 @@ def test_a_shared_start_cache_carries_starts_across_parameters(planner, monkeypa
         lambda c, sim, slots, seeds: (started.extend(seeds), make(c, sim, slots, seeds)),
     )
     cache = StartCache()
-    first = EpisodeConfig(resolution=13, max_iterations=2, sweep="coeff_spring")
-    second = EpisodeConfig(resolution=13, max_iterations=2, sweep="halt_distance")
+    first = EpisodeConfig(resolution=13, max_iterations=1, sweep="coeff_spring")
+    second = EpisodeConfig(resolution=13, max_iterations=1, sweep="halt_distance")
     kw = dict(batch=2, threads=2, progress=False, planner=planner)
     run_episodes(first, [5, 6], values=[2.2], cache=cache, **kw)
     assert sorted(started) == [5, 6] and len(cache) == 2
@@ -304,5 +304,6 @@ def test_a_shared_start_cache_carries_starts_across_parameters(planner, monkeypa
     key = lambda r: r["seed"]  # noqa: E731
     assert _strip(sorted(cached, key=key)) == _strip(sorted(fresh, key=key))
     # another start is another key: a flat start of the same seeds is simulated
-    run_episodes(EpisodeConfig(resolution=13, max_iterations=1, start="flat"), [5], cache=cache, **kw)
+    flat_start = EpisodeConfig(resolution=13, max_iterations=1, start="flat", sweep="halt_distance")
+    run_episodes(flat_start, [5], values=[0.005], cache=cache, **kw)  # (a sweep: the same compile)
     assert started[-1:] == [5] and len(cache) == 3

@@ -292,6 +292,7 @@ def test_vmap_over_pairs_equals_separate_calls():
         np.testing.assert_allclose(np.asarray(batched[i]), np.asarray(match(a, b, p).dx), atol=1e-5)
 
 
+@pytest.mark.slow  # ~75 s on 2 cores (compiles of every stripe shape); kept out of the default run
 def test_stripes_partition_the_rows_and_match_like_the_whole_image():
     from jaxcloth.stereo.matcher import _bands
 

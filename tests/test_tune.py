@@ -106,12 +106,13 @@ def test_set_overrides_a_perception_leaf_and_refuses_unknown_names_and_values(ca
     assert "must have low < high inside" in capsys.readouterr().err
 
 
+@pytest.mark.slow  # ~85 s (two compiles of the perception); the tuner's logic stays in the default run
 def test_a_killed_tune_resumes_without_rerunning_episodes(tmp_path, monkeypatch):
     import envs.episode as episode
     from envs import EpisodeConfig
     from envs.tune import tune_episodes
 
-    cfg = EpisodeConfig(resolution=13, max_iterations=2)
+    cfg = EpisodeConfig(resolution=13, max_iterations=1)
     kw = dict(names=["coeff_spring", "halt_distance"], ranges=[(0.9, 4.0), (0.003, 0.015)], budget=7,
               candidates=2, eta=2, seed=0, first_seed=20, batch=3, threads=2, progress=False)  # fmt: skip
     ran = []
