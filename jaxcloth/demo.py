@@ -6,8 +6,8 @@ Crumpled 25 × 25 towels in the CloPeMa cell, dual arm, ideal depth: sense → p
 largest wrinkle's flattening (Algorithm 2, single-arm fallback) → grasp, pull, release, settle,
 until perception halts or the cap. Prints the per-episode results and their summary, writes
 ``OUT/episodes.jsonl`` (a rerun resumes) and ``OUT/flattening.png``, and renders the first
-episode (:mod:`envs.render`): ``OUT/renders/<seed>/sheet.png`` (one row per iteration),
-``episode.mp4`` and ``before_after.png``. The perception-only demo on a depth map is
+``--render`` episodes (:mod:`envs.render`): ``OUT/renders/<seed>/sheet.png`` (one row per
+iteration), ``episode.mp4`` and ``before_after.png``. The perception-only demo on a depth map is
 ``python -m jaxcloth.demo_perception``.
 """
 
@@ -29,6 +29,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--out", type=Path, default=Path("results/demo"))
     parser.add_argument("--max-iterations", type=int, default=12, help="iteration cap (the paper's: 30)")
     parser.add_argument("--threads", type=int, default=None)
+    parser.add_argument("--render", type=int, default=2, help="episodes rendered (the first seeds)")
     args = parser.parse_args(argv)
 
     import matplotlib
@@ -42,7 +43,9 @@ def main(argv: list[str] | None = None) -> int:
     config = EpisodeConfig(garment="towel", sensor="ideal", arms="dual", max_iterations=args.max_iterations)
     seeds = list(range(args.seed, args.seed + args.episodes))
     t0 = time.perf_counter()
-    recs = list(run_episodes(config, seeds, batch=16, threads=args.threads, out_dir=args.out, render=1))
+    recs = list(
+        run_episodes(config, seeds, batch=16, threads=args.threads, out_dir=args.out, render=args.render)
+    )
     wall = time.perf_counter() - t0
     print(f"\n{'seed':>4} {'RNI':>4} {'halt':>6} {'coverage':>17} {'dual-arm its':>14} {'max wrinkle':>12}")
     for r in recs:
@@ -73,18 +76,16 @@ def main(argv: list[str] | None = None) -> int:
     fig.tight_layout()
     fig.savefig(args.out / "flattening.png", dpi=120)
     print(f"wrote {args.out / 'episodes.jsonl'} and {args.out / 'flattening.png'}")
-    shown = args.out / "renders" / str(seeds[0])
-    if (shown / "render.json").exists():
+    for seed in seeds[: args.render]:
+        shown = args.out / "renders" / str(seed)
+        if not (shown / "render.json").exists():
+            continue  # its record came from an earlier run
         import json
 
         st = json.loads((shown / "render.json").read_text())
         print(
-            f"rendering seed {seeds[0]} ({st['rows']} sheet rows, {st['frames']} video frames) took "
-            f"{st['render_seconds']:.1f} s, not counted in its wall_time_s"
-        )
-    if (shown / "sheet.png").exists():
-        print(
-            f"seed {seeds[0]} rendered: {shown / 'sheet.png'} (one row per iteration), "
+            f"seed {seed} rendered ({st['rows']} sheet rows, {st['frames']} video frames, "
+            f"{st['render_seconds']:.1f} s not counted in its wall time): {shown / 'sheet.png'}, "
             f"{shown / 'episode.mp4'}, {shown / 'before_after.png'}"
         )
     return 0
