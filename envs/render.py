@@ -38,6 +38,7 @@ import mujoco
 import numpy as np
 
 from envs.sensors import OwnsRenderer, pose_state
+from jaxcloth.io import SHAPE_TYPE_COLOURS, wrinkle_curve
 
 __all__ = [
     "CellCamera",
@@ -50,24 +51,9 @@ __all__ = [
     "video_frames",
 ]
 
-# shape-type colours (cup … cap, plane), as jaxcloth.io's overlay, in BGR for OpenCV
+# the overlay's shape-type colours (cup … cap, plane) in BGR for OpenCV
 _TYPE_BGR = np.array(
-    [
-        [int(c[5:7], 16), int(c[3:5], 16), int(c[1:3], 16)]
-        for c in (
-            "#08306b",
-            "#2171b5",
-            "#d62728",
-            "#ff9896",
-            "#bbbbbb",
-            "#ffdd71",
-            "#ffbf00",
-            "#8c564b",
-            "#e377c2",
-            "#f7f7f7",
-        )  # fmt: skip
-    ],
-    np.uint8,
+    [[int(c[5:7], 16), int(c[3:5], 16), int(c[1:3], 16)] for c in SHAPE_TYPE_COLOURS], np.uint8
 )
 
 
@@ -126,18 +112,6 @@ def _fit(img, size):
     )
 
 
-def _wrinkle_curve(wr, i, spacing, n=40):
-    """``(n, 2)`` grid ``(col, row)`` of wrinkle ``i``'s fitted polynomial."""
-    dy, dx = spacing
-    u = np.linspace(-1, 1, n)
-    c = np.asarray(wr.polynomial[i])
-    v = sum(c[k] * u**k for k in range(c.size))
-    a = np.asarray(wr.axis[i])
-    perp = np.array([-a[1], a[0]])
-    pts = np.asarray(wr.centroid[i]) + (u * float(wr.u_scale[i]))[:, None] * a + v[:, None] * perp
-    return np.stack([pts[:, 0] / dx, pts[:, 1] / dy], -1)
-
-
 def height_panel(features, size, *, chosen: int | None = None, grasp=None, top_cm: float = 4.0) -> np.ndarray:
     """The height map of one frame's :class:`~jaxcloth.geometry.Features` (numpy leaves) as an
     ``size = (H, W)`` BGR image: 0–``top_cm`` cm colour-mapped, the wrinkles' polynomials (the
@@ -153,7 +127,7 @@ def height_panel(features, size, *, chosen: int | None = None, grasp=None, top_c
     img = _fit(img, size)
     wr = features.wrinkles
     for i in np.nonzero(np.asarray(wr.valid))[0]:
-        pts = (_wrinkle_curve(wr, i, hm.spacing) * scale).astype(np.int32)
+        pts = (wrinkle_curve(wr, i, hm.spacing) * scale).astype(np.int32)
         mine = chosen is not None and i == chosen
         colour, width = ((40, 40, 230), 3) if mine else ((255, 255, 255), 1)
         cv2.polylines(img, [pts], False, colour, width, cv2.LINE_AA)

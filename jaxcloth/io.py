@@ -32,6 +32,8 @@ __all__ = [
     "suggest_sigma",
     "features_to_json",
     "overlay_png",
+    "wrinkle_curve",
+    "SHAPE_TYPE_COLOURS",
     "NOMINAL_KINECT",
 ]
 
@@ -392,6 +394,19 @@ SHAPE_TYPE_COLOURS = (
 )
 
 
+def wrinkle_curve(wrinkles, i: int, spacing, n: int = 40) -> np.ndarray:
+    """``(n, 2)`` grid ``(col, row)`` (fractional cells) of wrinkle ``i``'s fitted polynomial,
+    from one frame's :class:`~jaxcloth.geometry.Wrinkles` and the height map's ``(dy, dx)``."""
+    dy, dx = spacing
+    u = np.linspace(-1, 1, n)
+    c = np.asarray(wrinkles.polynomial[i])
+    v = sum(c[k] * u**k for k in range(c.size))
+    a = np.asarray(wrinkles.axis[i])
+    perp = np.array([-a[1], a[0]])
+    pts = np.asarray(wrinkles.centroid[i]) + (u * float(wrinkles.u_scale[i]))[:, None] * a + v[:, None] * perp
+    return np.stack([pts[:, 0] / dx, pts[:, 1] / dy], -1)
+
+
 def overlay_png(features, path: str | os.PathLike, *, top_candidates: int = 10) -> None:
     """Write a PNG of the shape types with ridges, contours, numbered wrinkles and grasp picks."""
     os.environ.setdefault("MPLBACKEND", "Agg")
@@ -411,19 +426,13 @@ def overlay_png(features, path: str | os.PathLike, *, top_candidates: int = 10) 
     ys, xs = np.nonzero(np.asarray(f.ridges))
     ax.scatter(xs, ys, s=0.4, c="k")
     wr = f.wrinkles
-    dy, dx = f.height_map.spacing
     for i in np.nonzero(np.asarray(wr.valid))[0]:
-        u = np.linspace(-1, 1, 40)
-        c = np.asarray(wr.polynomial[i])
-        v = sum(c[k] * u**k for k in range(c.size))
-        a = np.asarray(wr.axis[i])
-        perp = np.array([-a[1], a[0]])
-        pts = np.asarray(wr.centroid[i]) + (u * float(wr.u_scale[i]))[:, None] * a + v[:, None] * perp
-        ax.plot(pts[:, 0] / dx, pts[:, 1] / dy, "-", color="#2ca02c" if i else "#e41a1c", lw=2)
-        mid = pts[len(pts) // 2]
+        cells = wrinkle_curve(wr, i, f.height_map.spacing)
+        ax.plot(cells[:, 0], cells[:, 1], "-", color="#2ca02c" if i else "#e41a1c", lw=2)
+        mid = cells[len(cells) // 2]
         ax.text(
-            mid[0] / dx,
-            mid[1] / dy,
+            mid[0],
+            mid[1],
             str(i + 1),
             color="white",
             fontsize=9,
