@@ -63,7 +63,7 @@ def perception_params(scene: Scene, sensor: str = "ideal", **overrides):
 
     * ``sigma``: the rendered cloth is a triangle mesh whose curvature lives on the edges, so the
       smoothing scale spans the facets (0.6 × the mesh spacing, m); a noisy sensor (Xtion, stereo
-      head) needs at least 15 mm (the noise-based rule of :func:`jaxcloth.io.suggest_sigma`).
+      head) needs at least 15 mm (the noise-based rule of :func:`jaxcloth.geometry.suggest_sigma`).
     * ``resample_tolerance`` (stereo head): 1 cm. The head's depth moves by millimetres between
       neighbouring pixels (sub-pixel disparity noise), so with the 2 mm default the orthographic
       resampling leaves whole bands of cells unmeasured.

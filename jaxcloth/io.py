@@ -20,6 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from jaxcloth.geometry.frame import DepthFrame, intrinsics_matrix
+from jaxcloth.geometry.noise import estimate_noise, suggest_sigma  # re-exported: the CLI's names
 
 __all__ = [
     "InputError",
@@ -264,40 +265,6 @@ def load_frame(
     except (TypeError, ValueError) as e:
         raise InputError(f"{path}: {e}") from None
     return frame, notes
-
-
-def estimate_noise(frame: DepthFrame, *, plane=None) -> tuple[float, tuple[float, float]]:
-    """Height noise (m) of a concrete frame and its grid spacing.
-
-    The white-noise standard deviation from the 5-point Laplacian residual of the height map,
-    ``sqrt(mean(r²) / 20)``, over measured cells whose neighbours are measured, after dropping
-    the largest 1 % (edges and folds). Quantised depth (Kinect: 1–4 mm steps) counts as noise.
-    """
-    from jaxcloth.geometry import height_map
-
-    hm = height_map(frame, plane=plane)
-    h = np.asarray(hm.height, np.float64)
-    v = np.asarray(hm.valid)
-    r = h[:-2, 1:-1] + h[2:, 1:-1] + h[1:-1, :-2] + h[1:-1, 2:] - 4 * h[1:-1, 1:-1]
-    ok = v[1:-1, 1:-1] & v[:-2, 1:-1] & v[2:, 1:-1] & v[1:-1, :-2] & v[1:-1, 2:]
-    r = r[ok]
-    if r.size < 100:
-        return 0.0, hm.spacing
-    r = r[np.abs(r) <= np.percentile(np.abs(r), 99)]
-    return float(np.sqrt(np.mean(r**2) / 20.0)), hm.spacing
-
-
-def suggest_sigma(frame: DepthFrame, *, target: float = 0.15, minimum: float = 0.002) -> float:
-    """A curvature smoothing scale (m) for a frame's noise level.
-
-    Gaussian second derivatives of white noise ``σ_n`` have a standard deviation of about
-    ``0.244 σ_n / (σ_px³ dx²)``; the scale is chosen so that this is ``target`` (1/m, well below
-    the default plane threshold of 0.5 m⁻¹), and never below ``minimum``.
-    """
-    noise, (dy, dx) = estimate_noise(frame)
-    d = min(dx, dy)
-    sigma_px = (0.244 * noise / (target * d * d)) ** (1.0 / 3.0) if noise > 0 else 0.0
-    return float(max(minimum, sigma_px * d))
 
 
 def _f(x, nd=6):

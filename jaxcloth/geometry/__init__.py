@@ -51,12 +51,17 @@ __all__ = [
 ]
 
 from jaxcloth.geometry.grasp import GraspCandidates, grasp_candidates  # noqa: E402
+from jaxcloth.geometry.noise import estimate_noise, noise_kernel, sigma_for_noise, suggest_sigma  # noqa: E402
 from jaxcloth.geometry.pipeline import (  # noqa: E402
     Features,
     PerceptionParams,
     Wrinkles,
+    grid_spacing,
     perceive,
     perceive_batch,
+    sigma_ladder,
+    spacing_ladder,
+    table_plane,
 )
 from jaxcloth.geometry.triplets import Triplets, cross_section_length, match_triplets  # noqa: E402
 
@@ -71,4 +76,12 @@ __all__ += [
     "match_triplets",
     "perceive",
     "perceive_batch",
+    "grid_spacing",
+    "sigma_ladder",
+    "spacing_ladder",
+    "table_plane",
+    "estimate_noise",
+    "noise_kernel",
+    "sigma_for_noise",
+    "suggest_sigma",
 ]

@@ -25,7 +25,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxcloth._xla import compute_once
-from jaxcloth.geometry.filters import fill_invalid, gaussian_derivatives
+from jaxcloth.geometry.filters import fill_invalid, gaussian_derivatives, kernel_radius
 from jaxcloth.geometry.smoothing import bspline_surface
 
 __all__ = ["SurfaceCurvatures", "surface_curvatures", "curvatures_from_derivatives", "as_spacing"]
@@ -148,6 +148,7 @@ def surface_curvatures(
     mode: str = "reflect",
     truncate: float = 3.5,
     filled: bool = False,
+    sigma_max: float | None = None,
 ) -> SurfaceCurvatures:
     """Principal, mean and Gaussian curvature and the max-curvature direction of a height map.
 
@@ -155,9 +156,11 @@ def surface_curvatures(
       height: ``(H, W)`` float heights in metres, positive towards the camera. Non-finite values
         are treated as missing.
       spacing: metres per pixel, a float or ``(dy, dx)`` (static).
-      sigma: smoothing scale in metres (static). ``method="gaussian"``: the standard deviation of
-        the derivative-of-Gaussian kernels. ``method="bspline"``: sets the default knot spacing,
-        ``2 * sigma``. The default 2 mm resolves wrinkles 1–10 cm wide on 1–3 mm pixels.
+      sigma: smoothing scale in metres. ``method="gaussian"``: the standard deviation of the
+        derivative-of-Gaussian kernels; with ``sigma_max`` it may be traced (a JAX scalar: no
+        recompile when it changes, and differentiable). ``method="bspline"``: sets the default
+        knot spacing, ``2 * sigma`` (static). The default 2 mm resolves wrinkles 1–10 cm wide on
+        1–3 mm pixels.
       method: ``"gaussian"`` (corrected Gaussian derivative kernels, REFERENCE §2.3) or
         ``"bspline"`` (exact derivatives of a least-squares cubic B-spline, paper §IV-A).
       knot_spacing: B-spline interior knot spacing in pixels (static); default
@@ -170,6 +173,9 @@ def surface_curvatures(
         kernel's mass; the corrected kernels stay exact on quadratics).
       filled: the caller promises ``height`` is already finite and filled where ``valid`` is
         False (as :attr:`HeightMap.height` is), so the fill is skipped.
+      sigma_max: static bound on ``sigma`` (m) that sizes the Gaussian kernels (radius
+        ``ceil(truncate * sigma_max / spacing)``); ``sigma`` is clipped to it. None: the
+        kernels fit ``sigma`` itself, which must then be a concrete number.
 
     Returns:
       A :class:`SurfaceCurvatures` with ``(H, W)`` fields in SI units.
@@ -183,8 +189,20 @@ def surface_curvatures(
             "use DepthFrame.from_depth(..., depth_scale=0.001) for millimetres)"
         )
     dy, dx = as_spacing(spacing)
-    if not (np.isscalar(sigma) and sigma > 0):
-        raise ValueError(f"sigma must be a positive static float in metres, got {sigma!r}")
+    traced = isinstance(sigma, jax.core.Tracer)
+    if sigma_max is not None and not (np.isscalar(sigma_max) and np.isfinite(sigma_max) and sigma_max > 0):
+        raise ValueError(f"sigma_max must be a positive static float in metres, got {sigma_max!r}")
+    if traced and method == "gaussian" and sigma_max is None:
+        raise ValueError("a traced sigma needs a static sigma_max (metres) that sizes the Gaussian kernels")
+    if traced and method == "bspline" and knot_spacing is None:
+        raise ValueError("method='bspline' with a traced sigma needs a static knot_spacing (pixels)")
+    if not traced:
+        if np.ndim(sigma) != 0 or not (float(sigma) > 0):
+            raise ValueError(f"sigma must be a positive scalar in metres, got {sigma!r}")
+        if sigma_max is not None and float(sigma) > sigma_max * (1 + 1e-6):
+            raise ValueError(f"sigma {float(sigma)!r} m exceeds sigma_max {sigma_max!r} m")
+        if sigma_max is None:
+            sigma = float(sigma)
     finite = jnp.isfinite(height)
     valid = finite if valid is None else (jnp.asarray(valid, bool) & finite)
     if valid.shape != height.shape:
@@ -195,14 +213,22 @@ def surface_curvatures(
     offset = jax.lax.stop_gradient(jnp.sum(jnp.where(valid, z, 0.0)) / n_valid)
     z = z - offset
 
-    if method == "gaussian":
+    if method == "gaussian" and sigma_max is None:
         f, fx, fy, fxx, fxy, fyy = gaussian_derivatives(
             z, (sigma / dy, sigma / dx), truncate=truncate, mode=mode
         )
         hx, hy = fx / dx, fy / dy
         hxx, hxy, hyy = fxx / dx**2, fxy / (dx * dy), fyy / dy**2
+    elif method == "gaussian":
+        s = jnp.clip(jnp.asarray(sigma, z.dtype), 1e-9, sigma_max)
+        radius = (kernel_radius(sigma_max / dy, truncate), kernel_radius(sigma_max / dx, truncate))
+        f, fx, fy, fxx, fxy, fyy = gaussian_derivatives(
+            z, jnp.stack([s / dy, s / dx]), mode=mode, radius=radius
+        )
+        hx, hy = fx / dx, fy / dy
+        hxx, hxy, hyy = fxx / dx**2, fxy / (dx * dy), fyy / dy**2
     elif method == "bspline":
-        ks = knot_spacing if knot_spacing is not None else max(2.0, 2.0 * sigma / min(dx, dy))
+        ks = knot_spacing if knot_spacing is not None else max(2.0, 2.0 * float(sigma) / min(dx, dy))
         f, hx, hy, hxx, hxy, hyy = bspline_surface(
             z, (dy, dx), knot_spacing=float(ks), penalty=penalty, valid=valid
         )

@@ -6,6 +6,7 @@ Conventions (for the whole ``jaxcloth.geometry`` package):
   rightwards);
 * filters are *correlations*: ``out[i] = sum_k w[k] * f[i + k]`` for offsets ``k = -r..r``;
 * sizes (kernel radii, window widths) are static Python ints, so every function jits and vmaps;
+  a Gaussian's scale may be traced when its radius is given (:func:`gaussian_derivatives`);
 * border ``mode`` follows ``scipy.ndimage``: ``"reflect"`` (d c b a | a b c d), ``"nearest"``,
   ``"mirror"`` (d c b | a b c d) and ``"wrap"``.
 
@@ -20,6 +21,7 @@ from __future__ import annotations
 
 import functools
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -29,6 +31,8 @@ _PAD_MODES = {"reflect": "symmetric", "nearest": "edge", "mirror": "reflect", "w
 
 __all__ = [
     "gaussian_kernels",
+    "gaussian_kernels_traced",
+    "kernel_radius",
     "correlate1d",
     "gaussian_derivatives",
     "box_sum",
@@ -60,6 +64,39 @@ def gaussian_kernels(sigma: float, truncate: float = 4.0) -> tuple[np.ndarray, n
     g2 = (x**2 / sigma**4 - 1.0 / sigma**2) * g
     g2 -= g * g2.sum()
     g2 /= np.sum(g2 * x**2 / 2.0)
+    return g, g1, g2
+
+
+def kernel_radius(sigma_max: float, truncate: float = 4.0) -> int:
+    """The static radius (pixels) that holds a Gaussian of up to ``sigma_max`` pixels: the one
+    :func:`gaussian_kernels` gives that Gaussian, ``max(1, ceil(truncate * sigma_max))``."""
+    if not (np.isfinite(sigma_max) and sigma_max > 0):
+        raise ValueError(f"sigma_max must be a positive number of pixels, got {sigma_max!r}")
+    return max(1, int(np.ceil(truncate * sigma_max)))
+
+
+def gaussian_kernels_traced(sigma, radius: int) -> tuple[jnp.ndarray, jnp.ndarray, jnp.ndarray]:
+    """:func:`gaussian_kernels` for a traced ``sigma`` (pixels) on a static ``radius``.
+
+    The same corrected kernels (exact on quadratics), computed in the graph, so that ``sigma``
+    can change, be vmapped or differentiated without recompiling. On ``radius =
+    kernel_radius(sigma, truncate)`` they equal :func:`gaussian_kernels` (to float32 rounding);
+    a larger radius only adds taps that the Gaussian has all but zeroed.
+
+    Returns:
+      ``(g, g1, g2)``, each ``(2 radius + 1,)`` in ``sigma``'s float dtype.
+    """
+    sigma = jnp.asarray(sigma)
+    dt = sigma.dtype if jnp.issubdtype(sigma.dtype, jnp.floating) else jnp.float32
+    s = sigma.astype(dt)
+    x = jnp.arange(-radius, radius + 1, dtype=dt)
+    g = jnp.exp(-0.5 * (x / s) ** 2)
+    g = g / jnp.sum(g)
+    g1 = x / s**2 * g
+    g1 = g1 / jnp.sum(g1 * x)
+    g2 = (x**2 / s**4 - 1.0 / s**2) * g
+    g2 = g2 - g * jnp.sum(g2)
+    g2 = g2 / jnp.sum(g2 * x**2 / 2.0)
     return g, g1, g2
 
 
@@ -112,6 +149,22 @@ def _valid_correlate(xp: jnp.ndarray, weights: np.ndarray, axis: int) -> jnp.nda
     return out
 
 
+def _traced_correlate(xp: jnp.ndarray, weights: jnp.ndarray, axis: int, parity: int) -> jnp.ndarray:
+    """:func:`_valid_correlate` with traced weights of known parity (0: even, 1: odd)."""
+    r = weights.shape[0] // 2
+    n = xp.shape[axis] - 2 * r
+
+    def tap(k):
+        return _axis_slice(xp, axis, r + k, n)
+
+    out = tap(0) * weights[r] if parity == 0 else None
+    for k in range(1, r + 1):
+        pair = tap(k) + tap(-k) if parity == 0 else tap(k) - tap(-k)
+        term = pair * weights[r + k]
+        out = term if out is None else out + term
+    return out
+
+
 def _check_weights(weights) -> np.ndarray:
     weights = np.asarray(weights, np.float64)
     if weights.ndim != 1 or weights.size % 2 != 1:
@@ -151,6 +204,7 @@ def gaussian_derivatives(
     truncate: float = 4.0,
     mode: str = "reflect",
     orders: tuple[tuple[int, int], ...] = ((0, 0), (1, 0), (0, 1), (2, 0), (1, 1), (0, 2)),
+    radius: int | tuple[int, int] | None = None,
 ) -> tuple[jnp.ndarray, ...]:
     """Gaussian-smoothed derivatives per pixel, from corrected separable kernels.
 
@@ -161,29 +215,52 @@ def gaussian_derivatives(
     Args:
       z: ``(..., H, W)`` float array (subtract any large offset first: the kernels are exact on
         quadratics, but float32 rounding is not).
-      sigma: standard deviation in pixels, a float or ``(sigma_y, sigma_x)``.
-      truncate: kernel radius in standard deviations.
+      sigma: standard deviation in pixels, a float or ``(sigma_y, sigma_x)``; with ``radius``
+        given it may be traced (a JAX scalar or pair): no recompile when it changes.
+      truncate: kernel radius in standard deviations (without ``radius``).
       mode: border mode.
       orders: static ``(order_x, order_y)`` pairs to return, each order 0–2. The default gives
         ``(f, f_x, f_y, f_xx, f_xy, f_yy)``.
+      radius: static kernel radius in pixels, an int or ``(radius_y, radius_x)``; None: from
+        ``sigma`` and ``truncate`` (then ``sigma`` must be a concrete number). Use
+        :func:`kernel_radius` of the largest ``sigma`` to be passed.
 
     Returns:
       One ``(..., H, W)`` array per entry of ``orders``, derivatives per pixel (divide by the
       spacing in metres for metric derivatives).
     """
     pad_mode = _check_mode(mode)
-    sy, sx = (sigma, sigma) if np.isscalar(sigma) else sigma
-    ky = gaussian_kernels(float(sy), truncate)
-    kx = gaussian_kernels(float(sx), truncate)
-    ry, rx = ky[0].size // 2, kx[0].size // 2
     orders = tuple(tuple(o) for o in orders)
+    if np.ndim(sigma) == 0:
+        sy = sx = sigma
+    else:
+        sy, sx = sigma[0], sigma[1]
+    if radius is None:
+        if any(isinstance(s, jax.core.Tracer) for s in (sy, sx)):
+            raise ValueError("a traced sigma needs a static kernel radius (radius=kernel_radius(...))")
+        ky = gaussian_kernels(float(sy), truncate)
+        kx = gaussian_kernels(float(sx), truncate)
+        ry, rx = ky[0].size // 2, kx[0].size // 2
 
-    def passes(z):
+        def passes(z):
+            zp = jnp.pad(z, [(0, 0)] * (z.ndim - 2) + [(ry, ry), (rx, rx)], mode=pad_mode)
+            rows = {oy: _valid_correlate(zp, ky[oy], -2) for oy in sorted({o[1] for o in orders})}
+            return tuple(_valid_correlate(rows[oy], kx[ox], -1) for ox, oy in orders)
+
+        return compute_once(passes)(z)
+
+    ry, rx = (int(radius), int(radius)) if np.ndim(radius) == 0 else (int(radius[0]), int(radius[1]))
+    if ry < 1 or rx < 1:
+        raise ValueError(f"radius must be >= 1 pixel, got {radius!r}")
+
+    def traced_passes(z, sy, sx):
+        ky = gaussian_kernels_traced(sy.astype(z.dtype), ry)
+        kx = gaussian_kernels_traced(sx.astype(z.dtype), rx)
         zp = jnp.pad(z, [(0, 0)] * (z.ndim - 2) + [(ry, ry), (rx, rx)], mode=pad_mode)
-        rows = {oy: _valid_correlate(zp, ky[oy], -2) for oy in sorted({o[1] for o in orders})}
-        return tuple(_valid_correlate(rows[oy], kx[ox], -1) for ox, oy in orders)
+        rows = {oy: _traced_correlate(zp, ky[oy], -2, oy % 2) for oy in sorted({o[1] for o in orders})}
+        return tuple(_traced_correlate(rows[oy], kx[ox], -1, ox % 2) for ox, oy in orders)
 
-    return compute_once(passes)(z)
+    return compute_once(traced_passes)(z, jnp.asarray(sy), jnp.asarray(sx))
 
 
 def box_sum(x: jnp.ndarray, size: int | tuple[int, int]) -> jnp.ndarray:

@@ -304,7 +304,7 @@ def fit_table_plane(
     # shrink the band while refining (down to a quarter, >= 1 mm) and make it one-sided above
     # the plane: cloth lying close to the table would bias a symmetric band upwards
     for i in range(refine_iterations):
-        thr = max(inlier_threshold / 2 ** min(i, 2), min(inlier_threshold, 0.001))
+        thr = jnp.maximum(inlier_threshold / 2 ** min(i, 2), jnp.minimum(inlier_threshold, 0.001))
         r = p @ n_best + d_best
         inl = ok & (r > -thr) & (r < (thr if i == 0 else thr / 2))
         wi = inl.astype(jnp.float32)

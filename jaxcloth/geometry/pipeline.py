@@ -38,7 +38,17 @@ from jaxcloth.geometry.wrinkles import (
     select_ridge_points,
 )
 
-__all__ = ["PerceptionParams", "Features", "Wrinkles", "perceive", "perceive_batch"]
+__all__ = [
+    "PerceptionParams",
+    "Features",
+    "Wrinkles",
+    "perceive",
+    "perceive_batch",
+    "sigma_ladder",
+    "spacing_ladder",
+    "table_plane",
+    "grid_spacing",
+]
 
 
 def _static(default, doc=""):
@@ -89,9 +99,19 @@ class PerceptionParams:
       min_wrinkle_aspect: wrinkles shorter than this times their width are dropped (ours: 1; a
         wrinkle is elongated, and the fragments where two crests meet are not).
       garment_height: cells higher than this above the table are garment, m (ours).
+      sigma: curvature smoothing scale, m (the Gaussian derivatives' standard deviation; ours:
+        2 mm, more for noisy depth, see :func:`jaxcloth.geometry.suggest_sigma`). Clipped to
+        ``sigma_max``.
 
     Static fields (recompile when changed):
-      sigma: curvature smoothing scale, m; method: ``"gaussian"`` or ``"bspline"``;
+      sigma_max: the largest ``sigma`` (m) the compiled kernels hold: it sizes the Gaussian
+        windows (``3.5 sigma_max`` per side), so any ``sigma`` up to it runs in the same
+        compiled function. None (the default): the step of a ladder of √2 steps from 1 mm
+        (1, 1.41, 2, 2.83, 4, … mm) that holds ``sigma``, set at construction; a larger
+        ``sigma`` given to :meth:`replace` or :meth:`sweep` moves it up the ladder, and
+        :func:`perceive` refuses a concrete ``sigma`` above it;
+      method: ``"gaussian"`` or ``"bspline"`` (the B-spline's knots are static: with
+      ``knot_spacing`` None they come from the concrete ``sigma``, which then recompiles);
       knot_spacing: B-spline knots, px (None: from sigma); penalty: P-spline λ;
       majority_window: shape-type majority filter, px (ours: 5);
       contour_window: Laplace template, px (paper: 16);
@@ -133,8 +153,9 @@ class PerceptionParams:
     min_wrinkle_height: jnp.ndarray = _leaf(0.001)
     min_wrinkle_aspect: jnp.ndarray = _leaf(1.0)
     garment_height: jnp.ndarray = _leaf(0.001)
+    sigma: jnp.ndarray = _leaf(0.002)
 
-    sigma: float = _static(0.002)
+    sigma_max: float | None = _static(None)
     method: str = _static("gaussian")
     knot_spacing: float | None = _static(None)
     penalty: float = _static(0.0)
@@ -160,10 +181,27 @@ class PerceptionParams:
     edge_margin: float = _static(0.006)
     corner_radius: float = _static(0.0075)
 
+    def __post_init__(self):
+        # numbers given for array leaves become float32 arrays (a Python float is weakly typed
+        # for jit: mixing the two would compile twice)
+        for f in dataclasses.fields(self):
+            x = getattr(self, f.name)
+            if not f.metadata.get("static") and isinstance(x, (int, float, np.number, np.ndarray)):
+                object.__setattr__(self, f.name, jnp.asarray(x, jnp.float32))
+        # resolve the kernel bound from a concrete sigma (pytree unflattening passes tracers or
+        # placeholders: then the bound is already set, or stays None and perceive says so)
+        if self.sigma_max is None:
+            bound = _sigma_bound(self.sigma)
+            if bound is not None:
+                object.__setattr__(self, "sigma_max", bound)
+
     def replace(self, **changes) -> PerceptionParams:
-        """A copy with some fields changed (numbers become float32 array leaves)."""
+        """A copy with some fields changed (numbers become float32 array leaves). A new ``sigma``
+        above ``sigma_max`` moves ``sigma_max`` up the ladder (unless it is given too)."""
         leaves = {f.name for f in dataclasses.fields(self) if not f.metadata.get("static")}
         changes = {k: (jnp.asarray(v, jnp.float32) if k in leaves else v) for k, v in changes.items()}
+        if "sigma" in changes and "sigma_max" not in changes:
+            changes["sigma_max"] = _grow_bound(self.sigma_max, changes["sigma"])
         return dataclasses.replace(self, **changes)
 
     @classmethod
@@ -204,7 +242,47 @@ class PerceptionParams:
                 out[name] = jnp.asarray(values[name], jnp.float32).reshape(n)
             else:
                 out[name] = jnp.broadcast_to(getattr(base, name), (n,))
+        if "sigma" in values:
+            out["sigma_max"] = _grow_bound(base.sigma_max, out["sigma"])
         return dataclasses.replace(base, **out)
+
+
+#: the ladder of sigma_max values: 1 mm × √2^k
+_SIGMA_LADDER_BASE = 0.001
+
+
+def sigma_ladder(sigma: float) -> float:
+    """The smallest step of the ladder ``1 mm × √2^k`` (k ≥ 0) that holds ``sigma`` (m): the
+    default :attr:`PerceptionParams.sigma_max`."""
+    sigma = float(sigma)
+    if not (np.isfinite(sigma) and sigma > 0):
+        raise ValueError(f"sigma must be a positive number of metres, got {sigma!r}")
+    k = max(0, math.ceil(2 * math.log2(sigma / _SIGMA_LADDER_BASE) - 1e-9))
+    return round(_SIGMA_LADDER_BASE * 2 ** (k / 2), 9)
+
+
+def _concrete_max(x):
+    if isinstance(x, jax.core.Tracer):
+        return None
+    try:
+        a = np.asarray(x, np.float64)
+    except (TypeError, ValueError):
+        return None
+    if a.size == 0 or not np.all(np.isfinite(a)):
+        return None
+    return float(a.max())
+
+
+def _sigma_bound(sigma):
+    m = _concrete_max(sigma)
+    return None if m is None or m <= 0 else sigma_ladder(m)
+
+
+def _grow_bound(current, sigma):
+    new = _sigma_bound(sigma)
+    if current is None or (new is not None and new > current):
+        return new
+    return current
 
 
 # the domain of each array leaf (module: PerceptionParams.leaf_range)
@@ -226,6 +304,7 @@ _LEAF_RANGES = {
     "min_wrinkle_height": (0.0, 0.2),  # m
     "min_wrinkle_aspect": (0.0, 100.0),
     "garment_height": (0.0, 0.2),  # m
+    "sigma": (1e-4, 0.1),  # m
 }
 
 
@@ -330,6 +409,7 @@ def _perceive_heights(hm: HeightMap, params: PerceptionParams) -> Features:
         h,
         spacing,
         sigma=params.sigma,
+        sigma_max=None if params.method == "bspline" else params.sigma_max,
         method=params.method,
         knot_spacing=params.knot_spacing,
         penalty=params.penalty,
@@ -592,8 +672,9 @@ def _zero_crossings(lap, valid, min_slope, spacing):
     return out & valid & _interior(out.shape)
 
 
-def _height_map(frame: DepthFrame, params: PerceptionParams, spacing) -> HeightMap:
-    plane = None if params.plane is None else jnp.asarray(params.plane, jnp.float32)
+def _height_map(frame: DepthFrame, params: PerceptionParams, spacing, plane=None) -> HeightMap:
+    if plane is None and params.plane is not None:
+        plane = jnp.asarray(params.plane, jnp.float32)
     return height_map(
         frame,
         plane=plane,
@@ -605,23 +686,72 @@ def _height_map(frame: DepthFrame, params: PerceptionParams, spacing) -> HeightM
 
 
 @functools.partial(jax.jit, static_argnames=("spacing",))
-def _perceive_jit(frame: DepthFrame, params: PerceptionParams, spacing) -> Features:
-    return _perceive_heights(_height_map(frame, params, spacing), params)
+def _perceive_jit(frame: DepthFrame, params: PerceptionParams, spacing, plane) -> Features:
+    return _perceive_heights(_height_map(frame, params, spacing, plane), params)
 
 
-def _static_spacing(frame: DepthFrame, params: PerceptionParams):
-    if params.spacing is not None:
-        return params.spacing if np.isscalar(params.spacing) else tuple(float(s) for s in params.spacing)
-    if frame.depth.ndim != 2:
-        raise ValueError("a batch of frames needs params.spacing (the grid spacing, metres)")
-    plane = (
-        jnp.asarray(params.plane, jnp.float32)
-        if params.plane is not None
-        else fit_table_plane(frame, inlier_threshold=params.plane_threshold)
-    )
-    dy, dx = default_grid_spacing(frame, plane)
-    # round to 1 µm so frames from one camera share one compiled function
-    return (round(dy, 6), round(dx, 6))
+_fit_plane = jax.jit(
+    fit_table_plane, static_argnames=("n_hypotheses", "n_samples", "seed", "refine_iterations")
+)
+
+
+def table_plane(frame: DepthFrame, params: PerceptionParams | None = None) -> jnp.ndarray:
+    """The ``(4,)`` world table plane :func:`perceive` uses for a single concrete frame:
+    ``params.plane`` if given, else :func:`fit_table_plane` (jit-compiled once per frame shape)."""
+    params = PerceptionParams() if params is None else params
+    if params.plane is not None:
+        return jnp.asarray(params.plane, jnp.float32)
+    return _fit_plane(frame, inlier_threshold=jnp.float32(params.plane_threshold))
+
+
+def grid_spacing(frame: DepthFrame, plane) -> tuple[float, float]:
+    """The static grid spacing ``(dy, dx)`` (m) :func:`perceive` uses for a concrete frame and
+    its table plane: :func:`~jaxcloth.geometry.default_grid_spacing` moved up to
+    :func:`spacing_ladder`."""
+    return tuple(spacing_ladder(s) for s in default_grid_spacing(frame, plane))
+
+
+#: steps per octave of the grid-spacing ladder (2^(1/8): 9 % apart)
+SPACING_STEPS = 8
+
+
+def spacing_ladder(spacing: float) -> float:
+    """The grid spacing (m) :func:`perceive` uses for a frame whose pixels cover ``spacing`` m
+    at the table: the next step up of the ladder ``1 mm × 2^(k/8)``, so that frames from one camera
+    at table distances within a step (9 %) share one compiled function (the grid is then up to
+    9 % coarser than the pixels). Up, never down: the grid has the image's shape, so a finer
+    grid would crop the image's border."""
+    spacing = float(spacing)
+    if not (np.isfinite(spacing) and spacing > 0):
+        raise ValueError(f"grid spacing must be a positive number of metres, got {spacing!r}")
+    k = math.ceil(SPACING_STEPS * math.log2(spacing / 1e-3) - 0.01)  # within 0.1 % counts as on it
+    return float(1e-3 * 2.0 ** (k / SPACING_STEPS))
+
+
+def _prepare(params: PerceptionParams, spacing) -> PerceptionParams:
+    """Check the static bounds against concrete leaves (before any work) and fix the B-spline's
+    knots from a concrete sigma."""
+    if params.sigma_max is None:
+        raise ValueError(
+            "params.sigma_max is unset and sigma is traced: give PerceptionParams(sigma_max=...) "
+            "(metres, the largest sigma to be used)"
+        )
+    sigma = _concrete_max(params.sigma)
+    if sigma is not None:
+        lo, hi = _LEAF_RANGES["sigma"]
+        if not (lo <= sigma <= hi):
+            raise ValueError(f"sigma {sigma!r} m is outside [{lo}, {hi}] m (metres, not millimetres?)")
+        if sigma > params.sigma_max * (1 + 1e-6):
+            raise ValueError(
+                f"sigma {sigma!r} m exceeds sigma_max {params.sigma_max!r} m: the compiled kernels "
+                "hold at most sigma_max (use params.replace(sigma=...), which raises the bound)"
+            )
+    if params.method == "bspline" and params.knot_spacing is None:
+        if sigma is None:
+            raise ValueError("method='bspline' with a traced sigma needs a static knot_spacing (pixels)")
+        d = float(np.min(np.atleast_1d(spacing)))
+        params = dataclasses.replace(params, knot_spacing=max(2.0, 2.0 * sigma / d))
+    return params
 
 
 def perceive(frame: DepthFrame, params: PerceptionParams | None = None) -> Features:
@@ -637,12 +767,20 @@ def perceive(frame: DepthFrame, params: PerceptionParams | None = None) -> Featu
       :class:`Features`.
     """
     params = PerceptionParams() if params is None else params
-    if isinstance(frame.depth, jax.core.Tracer) and params.spacing is None:
+    traced = isinstance(frame.depth, jax.core.Tracer)
+    if traced and params.spacing is None:
         raise ValueError("perceive under jit/vmap needs params.spacing (the grid spacing, metres)")
-    spacing = _static_spacing(frame, params) if params.spacing is None else params.spacing
-    if not np.isscalar(spacing):
-        spacing = tuple(float(s) for s in spacing)
-    return _perceive_jit(frame, params, spacing)
+    if frame.depth.ndim != 2:
+        raise ValueError(
+            f"perceive takes one frame (H, W), got depth {frame.depth.shape}: use perceive_batch "
+            "(or jax.vmap with params.spacing) for a batch"
+        )
+    plane = None if traced else table_plane(frame, params)
+    if params.spacing is None:
+        spacing = grid_spacing(frame, plane)
+    else:
+        spacing = params.spacing if np.isscalar(params.spacing) else tuple(float(s) for s in params.spacing)
+    return _perceive_jit(frame, _prepare(params, spacing), spacing, plane)
 
 
 @functools.partial(jax.jit, static_argnames=("spacing", "per_frame"))
@@ -709,7 +847,7 @@ def perceive_batch(
         if not jnp.issubdtype(jnp.result_type(active), jnp.bool_):
             raise ValueError(f"active must be bool, got dtype {jnp.result_type(active)}")
     spacing = params.spacing if np.isscalar(params.spacing) else tuple(float(s) for s in params.spacing)
-    return _perceive_map(frames, params, spacing, per_frame, jnp.asarray(active))
+    return _perceive_map(frames, _prepare(params, spacing), spacing, per_frame, jnp.asarray(active))
 
 
 def _array_leaves(params: PerceptionParams) -> dict:
