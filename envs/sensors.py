@@ -100,12 +100,15 @@ class OwnsRenderer:
     """Releases ``self._renderer`` on :meth:`close` and on garbage collection."""
 
     _renderer = None
+    _seg = None
 
     def close(self):
-        """Release the renderer (also done when the sensor is garbage collected)."""
-        if self._renderer is not None:
-            self._renderer.close()
-            self._renderer = None
+        """Release the renderers (also done when the sensor is garbage collected)."""
+        for name in ("_renderer", "_seg"):
+            r = getattr(self, name, None)
+            if r is not None:
+                r.close()
+                setattr(self, name, None)
 
     def __del__(self):
         try:
@@ -156,6 +159,18 @@ class DepthSensor(OwnsRenderer):
         depth = self._renderer.render().astype(np.float64)
         far = m.stat.extent * m.vis.map.zfar
         return np.where(depth < 0.99 * far, depth, np.inf)
+
+    def render_silhouette(self, qpos: np.ndarray) -> np.ndarray:
+        """``(H, W)`` bool: the pixels where the garment (the scene's flex) is the nearest surface
+        in one state, from MuJoCo's segmentation render (ground truth for garment masks)."""
+        m, d = self.scene.model, self._data
+        if self._seg is None:
+            self._seg = mujoco.Renderer(m, self.size[0], self.size[1])
+            self._seg.enable_segmentation_rendering()
+        pose_state(m, d, qpos)
+        self._seg.update_scene(d, camera=self.camera, scene_option=self._opt)
+        seg = self._seg.render()
+        return seg[..., 1] == int(mujoco.mjtObj.mjOBJ_FLEX)
 
     def frames(self, sim, ids=None, *, keys=None, frame_index=None) -> DepthFrame:
         """A batched :class:`DepthFrame` (leading axis = worlds) of worlds ``ids``.

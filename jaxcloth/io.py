@@ -271,15 +271,21 @@ def _f(x, nd=6):
     return round(float(x), nd)
 
 
-def features_to_json(features, *, source: str = "", notes: list[str] | None = None) -> dict:
+def features_to_json(
+    features, *, source: str = "", notes: list[str] | None = None, mask_method: str = "depth"
+) -> dict:
     """The JSON-ready report of one frame's :class:`~jaxcloth.geometry.Features`.
 
     ``wrinkles`` are sorted by volume (largest first); directions are the principal axis in the
     image (x = column right, y = row down) in degrees in [−90, 90); pixel coordinates are
     ``[x, y]`` on the height-map grid; ``grasp_candidates`` are ranked by flatness priority and
-    ``grasp_by_height`` lists the same candidates' indices by height priority.
+    ``grasp_by_height`` lists the same candidates' indices by height priority; ``garment`` gives
+    the garment mask's method (``mask_method``), area (m²), bounding box (grid rows and columns,
+    inclusive, −1 if empty), height threshold and noise (m).
     """
-    f = features
+    import jax
+
+    f = jax.tree.map(np.asarray, features)  # one transfer per array, not one per element
     hm = f.height_map
     dy, dx = hm.spacing
     px = 0.5 * (dx + dy)
@@ -336,6 +342,13 @@ def features_to_json(features, *, source: str = "", notes: list[str] | None = No
             "table_plane": [_f(v) for v in np.asarray(hm.plane)],
             "valid_fraction": _f(np.mean(np.asarray(hm.valid)), 4),
         },
+        "garment": {
+            "method": mask_method,
+            "area_m2": _f(f.segmentation.area),
+            "bbox_rows_cols": [int(v) for v in f.segmentation.bbox],
+            "threshold_m": _f(f.segmentation.threshold),
+            "noise_m": _f(f.segmentation.noise),
+        },
         "halt": bool(f.halt),
         "max_pull_distance_m": _f(f.max_pull),
         "wrinkles": wrinkles,
@@ -388,6 +401,11 @@ def overlay_png(features, path: str | os.PathLike, *, top_candidates: int = 10) 
     h, w = types.shape
     fig, ax = plt.subplots(figsize=(min(14, 4 + w / 60), min(10, 1 + h / 60)), constrained_layout=True)
     ax.imshow(types, cmap=ListedColormap(colours), vmin=-0.5, vmax=9.5, interpolation="nearest")
+    # the table (outside the garment mask) greyed out: nothing there is perceived
+    table = ~np.asarray(f.garment)
+    ax.imshow(
+        np.where(table, 1.0, np.nan), cmap=ListedColormap(["#9a9a9a"]), alpha=0.85, interpolation="nearest"
+    )
     ys, xs = np.nonzero(np.asarray(f.contours))
     ax.scatter(xs, ys, s=0.2, c="#1f77b4")
     ys, xs = np.nonzero(np.asarray(f.ridges))

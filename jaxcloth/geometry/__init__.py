@@ -50,6 +50,7 @@ __all__ = [
     "wrinkle_contours",
 ]
 
+from jaxcloth.geometry.garment import GarmentMask, garment_mask, height_noise, label_components  # noqa: E402
 from jaxcloth.geometry.grasp import GraspCandidates, grasp_candidates  # noqa: E402
 from jaxcloth.geometry.noise import estimate_noise, noise_kernel, sigma_for_noise, suggest_sigma  # noqa: E402
 from jaxcloth.geometry.pipeline import (  # noqa: E402
@@ -67,6 +68,10 @@ from jaxcloth.geometry.triplets import Triplets, cross_section_length, match_tri
 
 __all__ += [
     "Features",
+    "GarmentMask",
+    "garment_mask",
+    "height_noise",
+    "label_components",
     "GraspCandidates",
     "PerceptionParams",
     "Triplets",

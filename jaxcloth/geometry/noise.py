@@ -16,38 +16,20 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxcloth.geometry.frame import DepthFrame, height_map
+from jaxcloth.geometry.garment import height_noise
 
 __all__ = ["estimate_noise", "suggest_sigma", "noise_kernel", "sigma_for_noise"]
-
-#: log-spaced bins of |residual| for the trimming quantile: 1e-7 m … 1 m, 2.2 % apart
-_BINS = 736
-_LO, _HI = -7.0, 0.0
 
 
 def noise_kernel(frame: DepthFrame, plane: jnp.ndarray, spacing: tuple[float, float]) -> jnp.ndarray:
     """The height noise (m, a scalar) of one frame, traceable (``spacing`` static).
 
-    The 5-point Laplacian residual ``r`` of the height map on cells whose four neighbours are
-    measured, without its largest 1 % (edges and folds, found from a log-spaced histogram of
-    ``|r|``, 2.2 % wide bins), gives ``sqrt(mean(r²) / 20)``: the standard deviation of white
-    noise (the residual's variance is 20 σ²). Quantised depth (Kinect: 1–4 mm steps) counts as
-    noise. 0 where fewer than 100 cells qualify.
+    :func:`~jaxcloth.geometry.garment.height_noise` of the frame's height map (the 5-point
+    Laplacian residual without its largest 1 %). Quantised depth (Kinect: 1–4 mm steps) counts
+    as noise. 0 where fewer than 100 cells qualify.
     """
     hm = height_map(frame, plane=plane, spacing=spacing)
-    h, v = hm.height, hm.valid
-    r = h[:-2, 1:-1] + h[2:, 1:-1] + h[1:-1, :-2] + h[1:-1, 2:] - 4 * h[1:-1, 1:-1]
-    ok = v[1:-1, 1:-1] & v[:-2, 1:-1] & v[2:, 1:-1] & v[1:-1, :-2] & v[1:-1, 2:]
-    a = jnp.abs(r)
-    n = jnp.sum(ok)
-    logs = jnp.log10(jnp.maximum(a, 10.0**_LO))
-    bins = jnp.clip(((logs - _LO) / (_HI - _LO) * _BINS).astype(jnp.int32), 0, _BINS - 1)
-    hist = jax.ops.segment_sum(ok.reshape(-1).astype(jnp.int32), bins.reshape(-1), num_segments=_BINS)
-    # the bin holding the 99th percentile: every cell in lower bins is kept, that bin too
-    cum = jnp.cumsum(hist)
-    top = jnp.argmax(cum >= jnp.ceil(0.99 * n))
-    keep = ok & (bins <= top)
-    m = jnp.sum(jnp.where(keep, r * r, 0.0)) / jnp.maximum(jnp.sum(keep), 1)
-    return jnp.where(n >= 100, jnp.sqrt(m / 20.0), 0.0)
+    return height_noise(hm.height, hm.valid)
 
 
 @functools.partial(jax.jit, static_argnames=("spacing",))

@@ -27,6 +27,7 @@ from jaxcloth._xla import compute_once
 from jaxcloth.geometry.curvature import surface_curvatures
 from jaxcloth.geometry.filters import box_sum
 from jaxcloth.geometry.frame import DepthFrame, HeightMap, default_grid_spacing, fit_table_plane, height_map
+from jaxcloth.geometry.garment import GarmentMask, garment_mask
 from jaxcloth.geometry.grasp import GraspCandidates, grasp_candidates
 from jaxcloth.geometry.shape_index import shape_types
 from jaxcloth.geometry.topology import laplacian, ridges, shift
@@ -98,7 +99,12 @@ class PerceptionParams:
         1 mm, below what the halting rule can ever act on).
       min_wrinkle_aspect: wrinkles shorter than this times their width are dropped (ours: 1; a
         wrinkle is elongated, and the fragments where two crests meet are not).
-      garment_height: cells higher than this above the table are garment, m (ours).
+      garment_height: the garment mask's lowest height threshold, m (ours: 1 mm, the cloth's
+        thickness on ideal depth).
+      garment_noise_factor: ... and its threshold is at least this many times the table's
+        measured height spread above the table's level (ours: 3; Kinect-class frames: 1–2 mm).
+      garment_min_area: garment components smaller than this are table, m² (ours: 20 cm²).
+      garment_min_fraction: ... and so are those under this fraction of the largest (ours: 0.05).
       sigma: curvature smoothing scale, m (the Gaussian derivatives' standard deviation; ours:
         2 mm, more for noisy depth, see :func:`jaxcloth.geometry.suggest_sigma`). Clipped to
         ``sigma_max``.
@@ -133,7 +139,8 @@ class PerceptionParams:
       close to the garment's outline are dropped (the outline of a flat garment is a step, not a
       wrinkle), m (ours: 6 mm); corner_radius: ridge points where the ridge tangents within
       this radius spread over more than ``link_angle`` end their segment, m (ours: 7.5 mm; see
-      :func:`group_wrinkles`; 0 turns it off).
+      :func:`group_wrinkles`; 0 turns it off); garment_radius: the garment mask's opening and
+      closing half-size, m (ours: 4 mm).
     """
 
     plane_eps: jnp.ndarray = _leaf(0.5)
@@ -153,6 +160,9 @@ class PerceptionParams:
     min_wrinkle_height: jnp.ndarray = _leaf(0.001)
     min_wrinkle_aspect: jnp.ndarray = _leaf(1.0)
     garment_height: jnp.ndarray = _leaf(0.001)
+    garment_noise_factor: jnp.ndarray = _leaf(3.0)
+    garment_min_area: jnp.ndarray = _leaf(0.002)
+    garment_min_fraction: jnp.ndarray = _leaf(0.05)
     sigma: jnp.ndarray = _leaf(0.002)
 
     sigma_max: float | None = _static(None)
@@ -180,6 +190,7 @@ class PerceptionParams:
     plane_threshold: float = _static(0.01)
     edge_margin: float = _static(0.006)
     corner_radius: float = _static(0.0075)
+    garment_radius: float = _static(0.004)
 
     def __post_init__(self):
         # numbers given for array leaves become float32 arrays (a Python float is weakly typed
@@ -304,6 +315,9 @@ _LEAF_RANGES = {
     "min_wrinkle_height": (0.0, 0.2),  # m
     "min_wrinkle_aspect": (0.0, 100.0),
     "garment_height": (0.0, 0.2),  # m
+    "garment_noise_factor": (0.0, 100.0),
+    "garment_min_area": (0.0, 10.0),  # m²
+    "garment_min_fraction": (0.0, 1.0),
     "sigma": (1e-4, 0.1),  # m
 }
 
@@ -357,8 +371,10 @@ class Features:
       k_max, k_min: ``(H, W)`` principal curvatures, 1/m.
       types: ``(H, W)`` int8 shape types (0 cup … 8 cap, 9 plane).
       ridges, contours: ``(H, W)`` bool masks.
-      garment: ``(H, W)`` bool garment mask (cells above ``garment_height`` on the filled
-        height: occlusion shadows and dropouts inside the garment are garment).
+      garment: ``(H, W)`` bool garment mask (:func:`~jaxcloth.geometry.garment_mask`: above
+        the noise-set threshold, opened, its large components, holes filled).
+      segmentation: the :class:`~jaxcloth.geometry.GarmentMask` (mask, threshold, noise, area,
+        bounding box).
       triplets: :class:`Triplets`, ``N = max_triplets``; ``wrinkle`` gives each one's slot.
       triplet_wrinkle: ``(N,)`` int32 wrinkle index (into ``wrinkles``, −1 none).
       wrinkles: :class:`Wrinkles`, ``K = max_wrinkles``, largest volume first.
@@ -374,6 +390,7 @@ class Features:
     ridges: jnp.ndarray
     contours: jnp.ndarray
     garment: jnp.ndarray
+    segmentation: GarmentMask
     triplets: Triplets
     triplet_wrinkle: jnp.ndarray
     wrinkles: Wrinkles
@@ -427,10 +444,23 @@ def _perceive_heights(hm: HeightMap, params: PerceptionParams) -> Features:
     lap = laplacian(h, spacing, window=params.contour_window)
     contours = _zero_crossings(lap, valid, params.contour_min_slope, spacing)
 
-    # garment mask and its outline; ridges on the outline are the garment's edge, not wrinkles.
-    # Unmeasured cells take the filled height: an occlusion shadow behind a wrinkle is not a
-    # hole in the garment (else its rim would be an outline where grasp rays stop, on the wrinkle)
-    garment = h > params.garment_height
+    # garment mask and its outline (geometry/garment.py); ridges and contours live on the
+    # garment, and ridges on its outline are the garment's edge, not wrinkles. Holes inside it
+    # (occlusion shadows behind a wrinkle, dropouts) are garment: else their rims would be an
+    # outline where grasp rays stop, on the wrinkle
+    gmask = garment_mask(
+        h,
+        valid,
+        spacing,
+        min_height=params.garment_height,
+        noise_factor=params.garment_noise_factor,
+        min_area=params.garment_min_area,
+        min_fraction=params.garment_min_fraction,
+        radius=params.garment_radius,
+    )
+    garment = gmask.mask
+    ridge = ridge & garment
+    contours = contours & garment
     margin_px = int(round(params.edge_margin / min(dx, dy)))
     if margin_px > 0:
         near_edge = box_sum(~garment, 2 * margin_px + 1) > 0
@@ -612,6 +642,7 @@ def _perceive_heights(hm: HeightMap, params: PerceptionParams) -> Features:
         ridges=ridge,
         contours=contours,
         garment=garment,
+        segmentation=gmask,
         triplets=trip,
         triplet_wrinkle=trip_w,
         wrinkles=wrinkles,

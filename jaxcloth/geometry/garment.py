@@ -1,0 +1,238 @@
+"""The garment mask from depth: height above the table, a noise-set threshold, morphology and
+connected components (jit/vmap kernels on the height-map grid).
+
+    garment = fill_holes(components(open(smoothed height > threshold)))
+
+* **threshold**: the table's level plus ``max(min_height, noise_factor × spread)``, the spread
+  the table's measured one (:func:`table_level`: below its level, where no garment is), so a
+  Kinect-class frame's quantisation steps, speckle and warped table stay table; the test runs
+  on the height under a light (1.5-cell) Gaussian, which quiets the noise and keeps the
+  outline within a cell. (:func:`height_noise`, the white noise of a raw height map, serves
+  :func:`~jaxcloth.geometry.suggest_sigma`.)
+* **morphology**: an opening (erosion then dilation by a square of ``radius`` cells a side)
+  removes specks and thin slivers along table edges; a closing fills cracks.
+* **components**: 4-connected components of the opened mask, labelled on a 4 × 4-cell coarse grid
+  by min-label propagation with pointer jumping (a few dozen cheap iterations); components of at
+  least ``min_area`` m² and ``min_fraction`` of the largest one are kept, and background
+  components that do not touch the grid's border (holes in the garment: occlusion shadows,
+  dropouts) are filled.
+
+Everything is traceable: thresholds are arrays, sizes static. The mask is what the perception
+calls garment: ridges, contours, triplets, wrinkles and grasp candidates live on it.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+
+from jaxcloth.geometry.filters import box_sum, gaussian_derivatives
+
+__all__ = ["GarmentMask", "height_noise", "table_level", "garment_mask", "label_components"]
+
+_BINS = 736  # log-spaced |residual| bins, 1e-7 … 1 m
+_LO, _HI = -7.0, 0.0
+_COARSE = 4  # cells per coarse block (each axis) for the components
+_SMOOTH_PX = 1.5  # the light smoothing of the thresholded height, cells
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class GarmentMask:
+    """A garment mask on the height-map grid.
+
+    Attributes:
+      mask: ``(H, W)`` bool, True on the garment.
+      threshold: scalar, the height (m) above which a cell was garment.
+      noise: scalar, the table's spread (m) the threshold came from (:func:`table_level`).
+      area: scalar, the mask's area, m².
+      bbox: ``(4,)`` int32 ``(row0, col0, row1, col1)``, inclusive, of the mask (all −1 if empty).
+    """
+
+    mask: jnp.ndarray
+    threshold: jnp.ndarray
+    noise: jnp.ndarray
+    area: jnp.ndarray
+    bbox: jnp.ndarray
+
+
+def height_noise(height: jnp.ndarray, valid: jnp.ndarray) -> jnp.ndarray:
+    """White-noise standard deviation (m, scalar) of a height map ``(H, W)``.
+
+    The 5-point Laplacian residual ``r`` on cells whose four neighbours are ``valid``, without
+    its largest 1 % (edges and folds; a log-spaced histogram of ``|r|`` with 2.2 % bins finds
+    the cut), gives ``sqrt(mean(r²) / 20)`` (white noise of variance σ² gives ``E r² = 20 σ²``).
+    0 when fewer than 100 cells qualify.
+    """
+    h, v = height, valid
+    r = h[:-2, 1:-1] + h[2:, 1:-1] + h[1:-1, :-2] + h[1:-1, 2:] - 4 * h[1:-1, 1:-1]
+    ok = v[1:-1, 1:-1] & v[:-2, 1:-1] & v[2:, 1:-1] & v[1:-1, :-2] & v[1:-1, 2:]
+    n = jnp.sum(ok)
+    logs = jnp.log10(jnp.maximum(jnp.abs(r), 10.0**_LO))
+    bins = jnp.clip(((logs - _LO) / (_HI - _LO) * _BINS).astype(jnp.int32), 0, _BINS - 1)
+    hist = jax.ops.segment_sum(ok.reshape(-1).astype(jnp.int32), bins.reshape(-1), num_segments=_BINS)
+    top = jnp.argmax(jnp.cumsum(hist) >= jnp.ceil(0.99 * n))
+    keep = ok & (bins <= top)
+    m = jnp.sum(jnp.where(keep, r * r, 0.0)) / jnp.maximum(jnp.sum(keep), 1)
+    return jnp.where(n >= 100, jnp.sqrt(m / 20.0), 0.0)
+
+
+def table_level(height: jnp.ndarray, valid: jnp.ndarray) -> tuple[jnp.ndarray, jnp.ndarray]:
+    """The table's height and its spread (m, scalars) in a table-relative height map.
+
+    A histogram of the heights within ±3 cm (0.25 mm bins, lightly smoothed); the table is the
+    lowest peak holding at least 30 % of the highest (cloth lying flat forms a second layer a
+    few millimetres up, and may cover more of the view than the table does), and its spread is
+    the RMS distance of the cells below that level (no garment lies under the table). On a
+    real table the spread takes in its warp and the sensor's low-frequency noise, which the
+    Laplacian residual of :func:`height_noise` does not see.
+    """
+    nb, lo, hi = 240, -0.03, 0.03
+    bw = (hi - lo) / nb
+    inside = valid & (height > lo) & (height < hi)
+    bins = jnp.clip(((height - lo) / bw).astype(jnp.int32), 0, nb - 1)
+    hist = jax.ops.segment_sum(inside.reshape(-1).astype(jnp.float32), bins.reshape(-1), num_segments=nb)
+    hs = jnp.convolve(jnp.pad(hist, 2), jnp.array([1.0, 2.0, 3.0, 2.0, 1.0]) / 9.0, mode="valid")
+    peak = (hs >= jnp.roll(hs, 1).at[0].set(-1.0)) & (hs >= jnp.roll(hs, -1).at[-1].set(-1.0))
+    peak = peak & (hs >= 0.3 * jnp.max(hs)) & (hs > 0)
+    level = jnp.where(jnp.any(peak), lo + (jnp.argmax(peak) + 0.5) * bw, 0.0)
+    below = inside & (height < level)
+    spread = jnp.sqrt(jnp.sum(jnp.where(below, (height - level) ** 2, 0.0)) / jnp.maximum(jnp.sum(below), 1))
+    return level, spread
+
+
+def _erode(m, size):
+    return box_sum(~m, size) == 0
+
+
+def _dilate(m, size):
+    return box_sum(m, size) > 0
+
+
+def label_components(cls: jnp.ndarray) -> jnp.ndarray:
+    """4-connected components of equal values of the integer grid ``cls`` ``(H, W)``.
+
+    Returns ``(H, W)`` int32 labels: each component's smallest flat index (row-major). Min-label
+    propagation to the four neighbours alternated with pointer jumping (``l = l[l]``), until no
+    label changes.
+    """
+    h, w = cls.shape
+    idx = jnp.arange(h * w, dtype=jnp.int32).reshape(h, w)
+    big = jnp.int32(h * w)
+
+    def neighbour_min(lab):
+        out = lab
+        for axis, step in ((0, 1), (0, -1), (1, 1), (1, -1)):
+            nb_l = jnp.roll(lab, step, axis)
+            nb_c = jnp.roll(cls, step, axis)
+            edge = jnp.zeros((h, w), bool)
+            edge = edge.at[0 if step == 1 else -1, :].set(True) if axis == 0 else edge
+            edge = edge.at[:, 0 if step == 1 else -1].set(True) if axis == 1 else edge
+            same = (nb_c == cls) & ~edge
+            out = jnp.minimum(out, jnp.where(same, nb_l, big))
+        return out
+
+    def body(state):
+        lab, _ = state
+        new = neighbour_min(lab)
+        flat = new.reshape(-1)
+        for _ in range(2):
+            flat = flat[flat]
+        new = flat.reshape(h, w)
+        return new, jnp.any(new != lab)
+
+    lab, _ = jax.lax.while_loop(lambda s: s[1], body, (idx, jnp.bool_(True)))
+    return lab
+
+
+def _coarse_any(m, b):
+    h, w = m.shape
+    ph, pw = (-h) % b, (-w) % b
+    mp = jnp.pad(m, ((0, ph), (0, pw)))
+    return mp.reshape((h + ph) // b, b, (w + pw) // b, b).any(axis=(1, 3))
+
+
+def garment_mask(
+    height: jnp.ndarray,
+    valid: jnp.ndarray,
+    spacing: tuple[float, float],
+    *,
+    smoothed: jnp.ndarray | None = None,
+    min_height=0.001,
+    noise_factor=3.0,
+    min_area=0.002,
+    min_fraction=0.05,
+    radius: float = 0.004,
+) -> GarmentMask:
+    """The garment mask of a table-relative height map (module docstring).
+
+    Args:
+      height: ``(H, W)`` raw height above the table, m (filled where not ``valid``).
+      valid: ``(H, W)`` bool, measured cells.
+      spacing: static ``(dy, dx)`` m per cell.
+      smoothed: ``(H, W)`` height to threshold (default ``height`` under a Gaussian of 1.5
+        cells: enough to quiet sensor noise, little enough to keep the outline within a cell).
+      min_height: the lowest threshold, m (the garment's thickness on ideal depth).
+      noise_factor: the threshold is at least this many noise standard deviations.
+      min_area: m², smaller components are dropped.
+      min_fraction: components smaller than this fraction of the largest are dropped.
+      radius: static opening/closing half-size, m (a square of ``2 round(radius / d) + 1`` cells).
+
+    Returns:
+      :class:`GarmentMask`.
+    """
+    dy, dx = spacing
+    if smoothed is None:
+        (smoothed,) = gaussian_derivatives(height, _SMOOTH_PX, orders=((0, 0),))
+    level, spread = table_level(smoothed, valid)
+    thr = level + jnp.maximum(min_height, noise_factor * spread)
+    raw = valid & (smoothed > thr)
+    r = max(0, int(round(radius / min(dy, dx))))
+    m = raw
+    if r > 0:
+        size = 2 * r + 1
+        m = _dilate(_erode(m, size), size)  # opening
+        m = _erode(_dilate(m, size), size)  # closing
+    # components on the coarse grid; a block is garment if any of its cells is
+    h, w = m.shape
+    b = _COARSE
+    cm = _coarse_any(m, b)
+    lab = label_components(cm.astype(jnp.int32))
+    n = cm.size
+    flat_lab = lab.reshape(-1)
+    cell_area = dy * dx
+    # fine-cell area of each coarse component
+    fine_block = jnp.pad(m, ((0, (-h) % b), (0, (-w) % b)))
+    fine_count = fine_block.reshape(cm.shape[0], b, cm.shape[1], b).sum(axis=(1, 3))
+    area = jax.ops.segment_sum(jnp.where(cm, fine_count, 0).reshape(-1), flat_lab, num_segments=n)
+    area = area * cell_area
+    kept = cm & ((area >= min_area) & (area >= min_fraction * jnp.max(area)))[lab]
+    # holes: components of the rest that do not touch the border
+    lab2 = label_components(kept.astype(jnp.int32)).reshape(-1)
+    border = jnp.zeros(cm.shape, bool).at[0, :].set(True).at[-1, :].set(True)
+    border = border.at[:, 0].set(True).at[:, -1].set(True)
+    touches = jax.ops.segment_max((border & ~kept).reshape(-1).astype(jnp.int32), lab2, num_segments=n)
+    hole = ~kept & (touches[lab2] <= 0).reshape(cm.shape)
+    up = jnp.repeat(jnp.repeat(kept, b, 0), b, 1)[:h, :w]
+    up_hole = jnp.repeat(jnp.repeat(hole, b, 0), b, 1)[:h, :w]
+    mask = (m & up) | up_hole
+    rows = jnp.any(mask, axis=1)
+    cols = jnp.any(mask, axis=0)
+    ri = jnp.arange(h)
+    ci = jnp.arange(w)
+    any_ = jnp.any(rows)
+    bbox = jnp.where(
+        any_,
+        jnp.stack(
+            [
+                jnp.min(jnp.where(rows, ri, h)),
+                jnp.min(jnp.where(cols, ci, w)),
+                jnp.max(jnp.where(rows, ri, -1)),
+                jnp.max(jnp.where(cols, ci, -1)),
+            ]
+        ),
+        -1,
+    ).astype(jnp.int32)
+    return GarmentMask(mask=mask, threshold=thr, noise=spread, area=jnp.sum(mask) * cell_area, bbox=bbox)
