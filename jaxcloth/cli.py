@@ -1,6 +1,6 @@
 """The ``jaxcloth`` command.
 
-    jaxcloth perceive DEPTH [--intrinsics K.json] [--depth-scale S] [--out DIR] [--json FILE]
+    jaxcloth perceive DEPTH... [--intrinsics K.json] [--depth-scale S] [--sigma M] [--out DIR] [--json FILE]
     jaxcloth flatten --episodes N --garment G --arms dual|single --sensor ideal|xtion|stereo
                      --seed S --out DIR [--starts BANK] [--workers W | --ray ADDRESS]
                      [--set NAME=VALUE ...] [--render N]
@@ -13,7 +13,9 @@
 
 A bad input (missing file, unknown extension, 3-channel PNG, no valid depth, an unknown garment
 or parameter, a bank of starts built for another scene or MuJoCo) prints a one-line error and
-exits with status 2; an output folder another run is writing to, with status 1. ``flatten``,
+exits with status 2; an output folder another run is writing to, with status 1. ``perceive`` on
+several frames reports each bad file and goes on: status 3 when some frames failed, 2 when all
+did. ``flatten``,
 ``sweep``, ``tune`` and ``starts build`` write as they go; the same command again resumes.
 """
 
@@ -26,20 +28,32 @@ from pathlib import Path
 
 
 def _perceive(args) -> int:
-    from jaxcloth.geometry import PerceptionParams, perceive
-    from jaxcloth.io import features_to_json, load_frame, overlay_png, suggest_sigma
+    from jaxcloth.frames import expand_inputs, perceive_file, perceive_files
+    from jaxcloth.io import InputError, overlay_png
 
-    frame, notes = load_frame(args.depth, intrinsics=args.intrinsics, depth_scale=args.depth_scale)
-    sigma = args.sigma
-    if sigma is None:
-        sigma = round(suggest_sigma(frame), 4)
-        notes.append(
-            f"curvature smoothing sigma = {sigma * 1e3:.1f} mm, chosen for the depth noise (--sigma)"
+    paths = expand_inputs(args.depth)
+    if not paths:
+        raise InputError(
+            f"no depth files in {' '.join(args.depth)} ({', '.join(('.png', '.npy', '.ply', '.pcd'))})"
         )
-    params = PerceptionParams(sigma=sigma)
-    features = perceive(frame, params)
-    report = features_to_json(features, source=str(args.depth), notes=notes)
     out = Path(args.out)
+    if len(paths) > 1:
+        if args.json:
+            raise InputError("--json names one file: with several inputs the reports go to OUT/<stem>/")
+        rows = perceive_files(
+            paths, out, sigma=args.sigma, intrinsics=args.intrinsics, depth_scale=args.depth_scale
+        )
+        bad = [r for r in rows if r["status"] != "ok"]
+        for r in bad:
+            print(f"jaxcloth perceive: error: {r['source']}: {r['error']}", file=sys.stderr)
+        ok = [r for r in rows if r["status"] == "ok"]
+        ms = sorted(float(r["ms"]) for r in ok)
+        tail = f", median {ms[len(ms) // 2]:.0f} ms per frame" if ms else ""
+        print(f"{len(ok)} of {len(rows)} frames perceived{tail} -> {out}/<stem>/, {out / 'summary.csv'}")
+        return 0 if not bad else (3 if ok else 2)
+    features, report, notes, _, _ = perceive_file(
+        paths[0], sigma=args.sigma, intrinsics=args.intrinsics, depth_scale=args.depth_scale
+    )
     out.mkdir(parents=True, exist_ok=True)
     json_path = Path(args.json) if args.json else out / "perception.json"
     json_path.parent.mkdir(parents=True, exist_ok=True)
@@ -371,9 +385,15 @@ def main(argv: list[str] | None = None) -> int:
         epilog=_examples(
             "jaxcloth perceive ../shared/data/real/clopema_ctu/cloD00023.png --out results/cloD00023",
             "jaxcloth perceive cloud.ply --sigma 0.012 --json results/cloud.json",
+            "jaxcloth perceive ../shared/data/real/clopema_ctu/cloD*.png --out results/clopema",
         ),
     )
-    p.add_argument("depth", help="depth map: 16-bit PNG (mm by default), .npy (metres) or .ply point cloud")
+    p.add_argument(
+        "depth",
+        nargs="+",
+        help="depth maps: 16-bit PNG (mm by default), .npy (metres), .ply or .pcd point clouds; "
+        "files, folders or globs (several: OUT/<stem>/ each and OUT/summary.csv)",
+    )
     p.add_argument("--intrinsics", help="JSON with fx, fy, cx, cy (pixels)")
     p.add_argument(
         "--depth-scale", type=float, default=None, help="metres per depth unit (PNG default 0.001)"

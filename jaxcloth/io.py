@@ -1,7 +1,8 @@
 """Reading real depth data and writing perception results.
 
 * depth images: 16-bit PNG (sensor units, millimetres by default), ``.npy`` (metres), ``.ply``
-  point clouds (ASCII or binary, ``x y z`` vertex properties, metres);
+  point clouds (ASCII or binary, ``x y z`` vertex properties, metres) and PCL ``.pcd`` clouds
+  (ASCII or binary, organised or not: :mod:`jaxcloth.pcd`);
 * intrinsics: JSON with ``fx``, ``fy``, ``cx``, ``cy`` in pixels (optionally ``width``, ``height``);
 * :func:`features_to_json`: the JSON report of :func:`jaxcloth.geometry.perceive`;
 * :func:`overlay_png`: a picture of shape types, ridges, contours, wrinkles and grasp candidates.
@@ -91,7 +92,7 @@ def read_depth_image(path: str | os.PathLike) -> np.ndarray:
         if arr.ndim != 2:
             raise InputError(f"{path} holds shape {arr.shape}: a depth map must be 2-D (H, W)")
         return arr
-    raise InputError(f"unknown depth file type {path.suffix!r} (use .png, .npy or .ply)")
+    raise InputError(f"unknown depth file type {path.suffix!r} (use .png, .npy, .ply or .pcd)")
 
 
 _PLY_TYPES = {
@@ -239,9 +240,25 @@ def load_frame(
     path = Path(path)
     notes = []
     k_dict = read_intrinsics(intrinsics) if intrinsics is not None else None
-    if path.suffix.lower() == ".ply":
-        pts = read_ply(path) * (1.0 if depth_scale is None else depth_scale)
+    if path.suffix.lower() in (".ply", ".pcd"):
+        shape = None
+        if path.suffix.lower() == ".pcd":
+            from jaxcloth.pcd import organised_to_frame, read_pcd
+
+            pts, shape = read_pcd(path)
+        else:
+            pts = read_ply(path)
+        pts = pts * (1.0 if depth_scale is None else depth_scale)
         K = intrinsics_matrix(**k_dict) if k_dict else None
+        if shape is not None and K is None:
+            frame, rms = organised_to_frame(pts, shape)
+            if frame is not None:
+                notes.append(
+                    f"organised cloud: its camera's intrinsics fitted to the points ({rms:.2f} px RMS)"
+                )
+                return frame, notes
+            notes.append(f"organised cloud that no pinhole camera explains ({rms:.1f} px RMS): rasterised")
+        pts = pts[np.all(np.isfinite(pts), axis=1)]
         if K is None:
             notes.append("point cloud rasterised by a virtual camera looking down at its best-fit plane")
         return points_to_frame(pts, K=K), notes

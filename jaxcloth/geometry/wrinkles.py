@@ -167,6 +167,8 @@ def _corners(points: RidgePoints, tx, ty, radius_px: int, max_spread) -> jnp.nda
         ],
         np.int32,
     ).reshape(-1, 2)
+    if off.shape[0] == 0:  # a radius under one cell (a coarse grid): no neighbour to compare
+        return jnp.zeros(points.valid.shape, bool)
     r = points.rc[:, 0:1] + off[None, :, 0]  # (N, M)
     c = points.rc[:, 1:2] + off[None, :, 1]
     inside = (r >= 0) & (r < h) & (c >= 0) & (c < w)

@@ -1,0 +1,144 @@
+"""Perceiving depth files: one, or many in one call (``jaxcloth perceive``).
+
+:func:`expand_inputs` turns files, folders and globs into the depth files they name;
+:func:`perceive_files` perceives them one by one with one compiled perception per frame shape
+and grid spacing (sigma is chosen per frame from its noise by a jitted kernel and is a traced
+leaf, so a new value does not recompile), writes each frame's JSON report and overlay, and
+``summary.csv`` with one row per frame. A file that cannot be read or perceived is reported and
+skipped; the others go on.
+"""
+
+from __future__ import annotations
+
+import csv
+import glob
+import json
+import os
+import time
+from pathlib import Path
+
+__all__ = ["DEPTH_SUFFIXES", "expand_inputs", "perceive_file", "perceive_files", "SUMMARY_FIELDS"]
+
+#: the depth files :func:`jaxcloth.io.load_frame` reads
+DEPTH_SUFFIXES = (".png", ".npy", ".ply", ".pcd")
+#: the columns of ``summary.csv``
+SUMMARY_FIELDS = (
+    "stem",
+    "source",
+    "status",
+    "wrinkles",
+    "halt",
+    "max_pull_m",
+    "garment_area_m2",
+    "sigma_m",
+    "ms",
+    "error",
+)
+
+
+def expand_inputs(items) -> list[Path]:
+    """The depth files named by ``items`` (files, folders, glob patterns), in order, each once.
+
+    A folder stands for its files with a depth suffix (:data:`DEPTH_SUFFIXES`), sorted; a glob
+    for its sorted matches. A name that is none of these is kept, so that reading it reports it
+    (a missing file is an error of that frame, not of the call).
+    """
+    out: list[Path] = []
+    for item in items:
+        p = Path(item)
+        if p.is_dir():
+            out += sorted(q for q in p.iterdir() if q.suffix.lower() in DEPTH_SUFFIXES and q.is_file())
+        elif not p.exists() and glob.has_magic(str(item)):
+            out += [Path(q) for q in sorted(glob.glob(str(item))) if Path(q).is_file()]
+        else:
+            out.append(p)
+    return list(dict.fromkeys(out))
+
+
+def perceive_file(path, *, params=None, sigma=None, intrinsics=None, depth_scale=None):
+    """Perceive one depth file. Returns ``(features, report, notes, sigma, ms)``.
+
+    ``params`` (a :class:`~jaxcloth.geometry.PerceptionParams`) gives every other setting and
+    the kernels' bound ``sigma_max`` (a larger sigma raises it: see
+    :meth:`~jaxcloth.geometry.PerceptionParams.replace`); ``sigma`` (m) None: from the frame's
+    noise (:func:`~jaxcloth.geometry.suggest_sigma`). ``ms`` is the wall time from the file on
+    disk to the JSON report, milliseconds.
+    """
+    from jaxcloth.geometry import PerceptionParams, perceive, suggest_sigma
+    from jaxcloth.io import features_to_json, load_frame
+
+    t0 = time.perf_counter()
+    frame, notes = load_frame(path, intrinsics=intrinsics, depth_scale=depth_scale)
+    if sigma is None:
+        sigma = round(suggest_sigma(frame), 5)
+        notes.append(
+            f"curvature smoothing sigma = {sigma * 1e3:.1f} mm, chosen for the depth noise (--sigma)"
+        )
+    params = (params or PerceptionParams()).replace(sigma=sigma)
+    features = perceive(frame, params)
+    report = features_to_json(features, source=str(path), notes=notes)
+    ms = (time.perf_counter() - t0) * 1e3
+    return features, report, notes, float(sigma), ms
+
+
+def _row(path, status, report=None, sigma=None, ms=None, error=""):
+    row = dict.fromkeys(SUMMARY_FIELDS, "")
+    row.update(stem=Path(path).stem, source=str(path), status=status, error=error)
+    if report is not None:
+        row.update(
+            wrinkles=len(report["wrinkles"]),
+            halt=report["halt"],
+            max_pull_m=report["max_pull_distance_m"],
+            garment_area_m2=report["garment"]["area_m2"],
+            sigma_m=sigma,
+            ms=round(ms, 1),
+        )
+    return row
+
+
+def perceive_files(
+    paths, out, *, sigma=None, intrinsics=None, depth_scale=None, overlays=True, progress=True, params=None
+) -> list[dict]:
+    """Perceive several depth files; write ``OUT/<stem>/perception.json``, ``overlay.png`` and
+    ``OUT/summary.csv`` (:data:`SUMMARY_FIELDS`, written as the frames go).
+
+    Two inputs with one stem get ``<stem>``, ``<stem>-2``, … folders. Returns the summary rows;
+    a failed frame's row has ``status`` ``"error"`` and the one-line ``error``.
+    """
+    from tqdm.auto import tqdm
+
+    from jaxcloth.geometry import PerceptionParams
+    from jaxcloth.io import InputError, overlay_png
+
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    params = params or PerceptionParams()
+    rows, used = [], set()
+    with open(out / "summary.csv", "w", newline="") as fh:
+        writer = csv.DictWriter(fh, fieldnames=SUMMARY_FIELDS)
+        writer.writeheader()
+        for path in tqdm(paths, desc="frames", unit="frame", disable=not progress):
+            stem, k = Path(path).stem, 2
+            name = stem
+            while name in used:
+                name, k = f"{stem}-{k}", k + 1
+            used.add(name)
+            try:
+                features, report, _, s, ms = perceive_file(
+                    path, params=params, sigma=sigma, intrinsics=intrinsics, depth_scale=depth_scale
+                )
+            except (InputError, ValueError, OSError) as e:
+                row = _row(path, "error", error=str(e).splitlines()[0] if str(e) else type(e).__name__)
+            else:
+                params = params.replace(sigma=s)  # carries the grown sigma_max to the next frame
+                d = out / name
+                d.mkdir(exist_ok=True)
+                (d / "perception.json").write_text(json.dumps(report, indent=2))
+                if overlays:
+                    overlay_png(features, d / "overlay.png")
+                row = _row(path, "ok", report, s, ms)
+            rows.append(row)
+            writer.writerow(row)
+            fh.flush()
+            os.fsync(fh.fileno())
+    return rows
