@@ -7,8 +7,8 @@ connected components (jit/vmap kernels on the height-map grid).
   the table's measured one (:func:`table_level`: below its level, where no garment is), so a
   Kinect-class frame's quantisation steps, speckle and warped table stay table; the test runs
   on the height under a light (1.5-cell) Gaussian, which quiets the noise and keeps the
-  outline within a cell. (:func:`height_noise`, the white noise of a raw height map, serves
-  :func:`~jaxcloth.geometry.suggest_sigma`.)
+  outline within a cell, or on the raw height when its white noise (:func:`height_noise`)
+  times ``noise_factor`` is within that margin (ideal depth: the outline exact).
 * **morphology**: an opening (erosion then dilation by a square of ``radius`` cells a side)
   removes specks and thin slivers along table edges; a closing fills cracks.
 * **components**: 4-connected components of the opened mask, labelled on a 4 × 4-cell coarse grid
@@ -187,8 +187,12 @@ def garment_mask(
     if smoothed is None:
         (smoothed,) = gaussian_derivatives(height, _SMOOTH_PX, orders=((0, 0),))
     level, spread = table_level(smoothed, valid)
-    thr = level + jnp.maximum(min_height, noise_factor * spread)
-    raw = valid & (smoothed > thr)
+    margin = jnp.maximum(min_height, noise_factor * spread)
+    thr = level + margin
+    # where the raw height is quiet enough for the same threshold, test it instead: smoothing
+    # moves a garment's outline out by about a cell
+    quiet = noise_factor * height_noise(height, valid) <= margin
+    raw = valid & (jnp.where(quiet, height, smoothed) > thr)
     r = max(0, int(round(radius / min(dy, dx))))
     m = raw
     if r > 0:
