@@ -1,0 +1,183 @@
+"""Benchmark the perception as a real camera's control loop: PNG on disk → features JSON.
+
+    python experiments/bench_camera.py [FOLDER_OR_PNG ...] [--passes 5] [--no-first]
+        [--json results/bench_camera.jsonl]
+
+Inputs: 16-bit depth PNGs (default: the shared real Kinect-class frames,
+``../shared/data/real/clopema_ctu``). Batch 1, frame by frame, after a warm-up pass (one compile
+per frame shape and grid-spacing step). Each timed pass perceives every frame with its own
+noise-chosen sigma and with every threshold jittered by up to ±20 % (a camera loop that tunes
+them live); the compile counts before and after show whether anything recompiled. Breakdown per
+frame: load, plane (the jitted table-plane fit), sigma (the jitted noise kernel), perceive (the
+whole jitted perception, garment mask included; the mask alone is timed apart), JSON; end to
+end is load → JSON. The NumPy reference (``reference_numpy.py``) runs the same frames once for
+the ratio. ``--no-first`` skips the first-result test: a new process to its first result, with
+an empty (cold) and then a filled (warm) compilation cache. Targets (issue 24): ≤ 60 ms per
+frame end to end, no recompiles, ≤ 5 s to the first result with a warm cache.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+from _bench import append_row
+
+ROOT = Path(__file__).resolve().parents[1]
+DEFAULT = ROOT / ".." / "shared" / "data" / "real" / "clopema_ctu"
+
+FIRST = """
+import time; t0 = time.perf_counter()
+from jaxcloth.compile_cache import enable_compilation_cache; enable_compilation_cache()
+from jaxcloth.frames import perceive_file
+perceive_file({path!r})
+print(time.perf_counter() - t0)
+"""
+
+
+def first_result(path: Path, cache: str) -> float:
+    """Seconds from a new Python process's start to its first features JSON."""
+    env = dict(os.environ, JAXCLOTH_CACHE_DIR=cache)
+    t0 = time.perf_counter()
+    out = subprocess.run(
+        [sys.executable, "-c", FIRST.format(path=str(path))],
+        env=env,
+        capture_output=True,
+        text=True,
+        cwd=ROOT,
+    )
+    if out.returncode != 0:
+        raise RuntimeError(out.stderr.strip().splitlines()[-1])
+    return time.perf_counter() - t0
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("inputs", nargs="*", default=[str(DEFAULT)])
+    p.add_argument("--passes", type=int, default=5)
+    p.add_argument("--no-first", action="store_true")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--json", type=Path, default=Path("results/bench_camera.jsonl"))
+    args = p.parse_args(argv)
+
+    import jax
+
+    from jaxcloth.compile_cache import enable_compilation_cache
+
+    enable_compilation_cache()
+    from jaxcloth.frames import expand_inputs
+    from jaxcloth.geometry import (
+        PerceptionParams,
+        garment_mask,
+        grid_spacing,
+        perceive,
+        suggest_sigma,
+        table_plane,
+    )
+    from jaxcloth.geometry import pipeline as pl
+    from jaxcloth.geometry.frame import height_map
+    from jaxcloth.io import features_to_json, load_frame
+
+    paths = [q for q in expand_inputs(args.inputs) if q.suffix.lower() == ".png"]
+    if not paths:
+        print("no 16-bit PNG inputs", file=sys.stderr)
+        return 2
+    rng = np.random.default_rng(args.seed)
+    leaves = [n for n in PerceptionParams.sweep_names() if n != "sigma"]
+    base = PerceptionParams(sigma_max=0.016)
+    mask_jit = jax.jit(lambda h, v, spacing: garment_mask(h, v, spacing), static_argnums=2)
+    hm_jit = jax.jit(lambda f, pl_, spacing: height_map(f, plane=pl_, spacing=spacing), static_argnums=2)
+
+    def one(path, jitter):
+        t = [time.perf_counter()]
+        frame, notes = load_frame(path)
+        jax.block_until_ready(frame.depth)
+        t.append(time.perf_counter())
+        plane = table_plane(frame).block_until_ready()
+        t.append(time.perf_counter())
+        sigma = suggest_sigma(frame)
+        t.append(time.perf_counter())
+        params = base.replace(sigma=sigma, **jitter)
+        features = perceive(frame, params)
+        jax.block_until_ready(features)
+        t.append(time.perf_counter())
+        features_to_json(features, source=str(path), notes=notes)
+        t.append(time.perf_counter())
+        spacing = grid_spacing(frame, plane)
+        hm = hm_jit(frame, plane, spacing)
+        jax.block_until_ready(hm)
+        t0 = time.perf_counter()
+        jax.block_until_ready(mask_jit(hm.height, hm.valid, spacing))
+        mask_ms = (time.perf_counter() - t0) * 1e3
+        d = np.diff(t) * 1e3
+        return dict(
+            load=d[0], plane=d[1], sigma=d[2], perceive=d[3], json=d[4], total=t[-1] - t[0], mask=mask_ms
+        )
+
+    def jitter():
+        return {n: float(getattr(base, n)) * float(rng.uniform(0.8, 1.2)) for n in leaves}
+
+    t0 = time.perf_counter()
+    for q in paths:  # warm-up: compiles
+        one(q, {})
+    warm_s = time.perf_counter() - t0
+    n_compiled = pl._perceive_jit._cache_size()
+    rows = [one(q, jitter()) for _ in range(args.passes) for q in paths]
+    recompiles = pl._perceive_jit._cache_size() - n_compiled
+    med = {k: float(np.median([r[k] for r in rows])) for k in rows[0]}
+    med["total"] *= 1e3
+    p90 = float(np.percentile([r["total"] * 1e3 for r in rows], 90))
+
+    # the NumPy reference on the same frames (plane from jaxcloth, as in bench_perception)
+    sys.path.insert(0, str(ROOT / "experiments"))
+    import reference_numpy as ref
+
+    ref_ms = []
+    for q in paths:
+        frame, _ = load_frame(q)
+        plane = np.asarray(table_plane(frame))
+        spacing = grid_spacing(frame, plane)
+        sigma = suggest_sigma(frame)
+        ta = time.perf_counter()
+        arrays = [np.asarray(a) for a in (frame.depth, frame.valid, frame.K, frame.T_world_cam)]
+        ref.perceive(*arrays, plane, spacing, sigma=sigma)
+        ref_ms.append((time.perf_counter() - ta) * 1e3)
+    ref_med = float(np.median(ref_ms))
+
+    row = {
+        "benchmark": "camera", "time": time.strftime("%Y-%m-%dT%H:%M:%S"), "cores": os.cpu_count(),
+        "frames": len(paths), "passes": args.passes, "median_ms": med, "p90_total_ms": p90,
+        "recompiles": recompiles, "compiled_functions": n_compiled, "warmup_s": warm_s,
+        "reference_ms": ref_med, "ratio": ref_med / med["perceive"],
+    }  # fmt: skip
+    print(
+        f"camera loop, {len(paths)} frames x {args.passes} passes, batch 1, sigma and thresholds varying:\n"
+        f"  end to end (PNG -> JSON) median {med['total']:.1f} ms, p90 {p90:.1f} ms (target <= 60 ms)\n"
+        f"  load {med['load']:.1f}, plane {med['plane']:.1f}, sigma {med['sigma']:.1f}, perceive "
+        f"{med['perceive']:.1f} (of which the garment mask alone {med['mask']:.1f}), "
+        f"JSON {med['json']:.1f} ms\n"
+        f"  recompiles while timing: {recompiles} (compiled perceptions: {n_compiled}, one per shape and "
+        f"spacing step; warm-up {warm_s:.1f} s)\n"
+        f"  NumPy reference perceive: {ref_med:.0f} ms/frame; jaxcloth perceive {row['ratio']:.1f}x faster"
+    )
+    if not args.no_first:
+        with tempfile.TemporaryDirectory() as d:
+            cold = first_result(paths[0], d)
+            warm = first_result(paths[0], d)
+        row["first_result_cold_s"], row["first_result_warm_s"] = cold, warm
+        print(
+            f"  first result in a new process: cold cache {cold:.1f} s, warm cache {warm:.1f} s "
+            "(target <= 5 s)"
+        )
+    append_row(args.json, row)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
