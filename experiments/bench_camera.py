@@ -74,13 +74,13 @@ def main(argv=None) -> int:
     from jaxcloth.frames import expand_inputs
     from jaxcloth.geometry import (
         PerceptionParams,
+        compiled_count,
         garment_mask,
         grid_spacing,
         perceive,
         suggest_sigma,
         table_plane,
     )
-    from jaxcloth.geometry import pipeline as pl
     from jaxcloth.geometry.frame import height_map
     from jaxcloth.io import features_to_json, load_frame
 
@@ -127,9 +127,9 @@ def main(argv=None) -> int:
     for q in paths:  # warm-up: compiles
         one(q, {})
     warm_s = time.perf_counter() - t0
-    n_compiled = pl._perceive_jit._cache_size()
+    n_compiled = compiled_count()
     rows = [one(q, jitter()) for _ in range(args.passes) for q in paths]
-    recompiles = pl._perceive_jit._cache_size() - n_compiled
+    recompiles = compiled_count() - n_compiled
     med = {k: float(np.median([r[k] for r in rows])) for k in rows[0]}
     med["total"] *= 1e3
     p90 = float(np.percentile([r["total"] * 1e3 for r in rows], 90))

@@ -17,6 +17,7 @@ from scipy import ndimage
 from jaxcloth import synthetic
 from jaxcloth.geometry import (
     PerceptionParams,
+    compiled_count,
     estimate_noise,
     garment_mask,
     label_components,
@@ -24,7 +25,6 @@ from jaxcloth.geometry import (
     sigma_ladder,
     spacing_ladder,
 )
-from jaxcloth.geometry import pipeline as _pipeline
 
 SP = 0.004
 SHAPE = (48, 64)
@@ -41,10 +41,10 @@ def test_sigma_and_thresholds_change_without_recompiling_and_jit_equals_eager():
     frame, _ = _tiny()
     p = PerceptionParams(sigma=0.006, sigma_max=0.008)
     f0 = perceive(frame, p)
-    n = _pipeline._perceive_jit._cache_size()
+    n = compiled_count()
     f1 = perceive(frame, p.replace(sigma=0.0075, min_k_max=1.5, coeff_spring=2.0, garment_noise_factor=4.0))
     perceive(frame, p.replace(sigma=0.0065, halt_distance=0.01))
-    assert _pipeline._perceive_jit._cache_size() == n  # no new compile
+    assert compiled_count() == n  # no new compile
     assert float(f1.wrinkles.pull_distance[0]) != float(f0.wrinkles.pull_distance[0])
     # the same call eagerly (no jit anywhere) gives the same features
     with jax.disable_jit():

@@ -22,7 +22,7 @@ from jaxcloth.geometry.curvature import SurfaceCurvatures, as_spacing
 from jaxcloth.geometry.filters import fill_invalid, gaussian_derivatives
 from jaxcloth.geometry.shape_index import RIDGE, shape_types
 
-__all__ = ["ridges", "wrinkle_contours", "laplacian", "shift"]
+__all__ = ["ridges", "wrinkle_contours", "zero_crossings", "laplacian", "shift"]
 
 RIDGE_TYPES = (RIDGE,)
 _PLATEAU = 1e-5  # relative drop of k_max across a ridge pixel below which it is a plateau
@@ -187,6 +187,17 @@ def wrinkle_contours(
     finite = jnp.isfinite(height)
     valid = finite if valid is None else (jnp.asarray(valid, bool) & finite)
     lap = laplacian(height, (dy, dx), window=window, valid=None if filled else valid, mode=mode)
+    return zero_crossings(lap, valid, min_slope, (dy, dx))
+
+
+def zero_crossings(lap: jnp.ndarray, valid: jnp.ndarray, min_slope, spacing) -> jnp.ndarray:
+    """``(H, W)`` bool: the zero crossings of ``lap`` (1/m), one pixel thick.
+
+    Of the two valid pixels on either side of a sign change the one nearer to zero is marked
+    (ties: the upper/left one), if the change across them is at least ``min_slope`` per metre
+    (1/m², may be traced). False on invalid pixels and the image's border.
+    """
+    dy, dx = as_spacing(spacing)
     out = jnp.zeros(lap.shape, bool)
     a = jnp.abs(lap)
     for (oy, ox), d, nearer in (

@@ -1,0 +1,96 @@
+"""Fuzzing ``load_frame`` and ``perceive``: 1,000 generated depth inputs, each must give a clear
+error or a valid (possibly empty) result."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from jaxcloth.geometry import PerceptionParams, perceive
+from jaxcloth.io import InputError, load_frame
+
+pytestmark = pytest.mark.slow
+
+SHAPES = [(8, 8), (40, 52), (96, 128)]
+
+
+def _depth(rng, shape):
+    """A depth map of one of several kinds, in metres (float) or millimetres (uint16)."""
+    kind = rng.integers(0, 9)
+    z = rng.choice([0.5, 1.0, 2.0]) + np.zeros(shape)
+    if kind == 0:
+        pass  # constant
+    elif kind == 1:
+        z[:] = rng.choice([0.0, np.nan, np.inf])  # all invalid
+    elif kind == 2:
+        z = z - 0.02 * np.exp(-((np.arange(shape[1]) - shape[1] / 2) ** 2) / 50.0)  # a crest
+    elif kind == 3:
+        z = z + rng.normal(0, rng.choice([1e-4, 3e-3, 0.05]), shape)
+    elif kind == 4:
+        z = np.full(shape, rng.choice([1e6, 1e-6, -1.0]))  # huge, tiny, negative
+    elif kind == 5:
+        z = rng.uniform(0.3, 3.0, shape)  # garbage
+    else:
+        z = z - 0.01 * np.sin(np.arange(shape[1]) / 3.0)[None, :]
+    holes = rng.random(shape) < rng.choice([0.0, 0.05, 0.5, 0.99])
+    z = np.where(holes, rng.choice([0.0, np.nan, np.inf]), z)
+    if rng.random() < 0.3:
+        with np.errstate(invalid="ignore"):
+            mm = np.where(np.isfinite(z) & (z > 0) & (z < 60.0), np.round(z * 1000), 0)
+        return mm.astype(np.uint16), "png"
+    return z.astype(rng.choice([np.float32, np.float64])), "npy"
+
+
+def _check(features):
+    w = features.wrinkles
+    valid = np.asarray(w.valid)
+    for name in ("length", "width", "height", "volume", "pull_distance", "direction"):
+        a = np.asarray(getattr(w, name))[valid]
+        assert np.all(np.isfinite(a)), name
+    assert np.isfinite(float(features.max_pull)) and bool(features.halt) in (True, False)
+    g = np.asarray(features.grasp.valid) if hasattr(features.grasp, "valid") else None
+    if g is not None:
+        assert g.dtype == bool
+
+
+def test_1000_generated_frames_give_a_clear_error_or_a_valid_result(tmp_path):
+    import cv2
+
+    rng = np.random.default_rng(2026)
+    outcomes = {"result": 0, "error": 0}
+    params = PerceptionParams(sigma=0.004, sigma_max=0.008)
+    for i in range(1000):
+        shape = SHAPES[rng.integers(0, len(SHAPES))]
+        z, kind = _depth(rng, shape)
+        path = tmp_path / f"f{i % 7}.{kind}"
+        if kind == "png":
+            cv2.imwrite(str(path), z)
+        else:
+            np.save(path, z)
+        try:
+            frame, _ = load_frame(path)
+            f = perceive(frame, params)
+        except (InputError, ValueError) as e:
+            msg = str(e)
+            assert msg and "\n" not in msg.strip() and len(msg) < 400, msg
+            outcomes["error"] += 1
+            continue
+        _check(f)
+        outcomes["result"] += 1
+    print(outcomes)
+    assert outcomes["result"] > 100 and outcomes["error"] > 100
+
+
+def test_a_4000_by_3000_frame(tmp_path):
+    x = np.arange(4000)[None, :]
+    z = (1.0 - 0.01 * np.exp(-((x - 2000) ** 2) / 2e4)) * np.ones((3000, 1))
+    path = tmp_path / "big.npy"
+    np.save(path, z.astype(np.float32))
+    frame, _ = load_frame(path)
+    assert frame.shape == (3000, 4000)
+    try:
+        f = perceive(frame, PerceptionParams(sigma=0.002))
+    except ValueError as e:
+        assert str(e)
+    else:
+        _check(f)
