@@ -2,6 +2,9 @@
 
 All on a padded list of ``N`` ridge points (static), with static maxima for segments and wrinkles:
 
+The ridge-point graph is ``geometry/ridge_graph.py``, the polynomial ``geometry/polyfit.py``,
+the Hough split ``geometry/hough.py``; this module links and groups.
+
 1. **segments**: ridge points are 8-connected through an index image; junctions (crossing number
    ≥ 3 around the pixel) are removed, and the rest is split into connected components by label
    propagation with pointer jumping (JAX, no Python loop over points). Ridge pixels exist only in
@@ -15,8 +18,9 @@ All on a padded list of ``N`` ridge points (static), with static maxima for segm
 4. **Hough splitting** (paper Algorithm 1): a wrinkle whose fit RMSE exceeds ``split_rmse`` is
    transformed to Hough space; the two largest peaks at least ``hough_min_angle`` apart give two
    lines and each point joins the nearer line; the second peak must hold more points than a
-   line across a wrinkle can (ours; see ``_hough_split``). Repeated ``split_depth`` times (a
-   split needs a free wrinkle slot); then parts that continue each other straight are linked again, which
+   line across a wrinkle can (ours; see :func:`~jaxcloth.geometry.hough.hough_split`).
+   Repeated ``split_depth`` times (a split needs a free wrinkle slot); then parts that continue
+   each other straight are linked again, which
    reunites the two halves of each wrinkle at a crossing where two crests had bent into each
    other. Ridge points carry sub-pixel positions, so a straight wrinkle's RMSE is far below a
    pixel and the metric threshold separates one wrinkle from two joined ones.
@@ -30,6 +34,19 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jaxcloth.geometry.hough import hough_split
+from jaxcloth.geometry.polyfit import poly_eval, poly_fit, poly_slope
+from jaxcloth.geometry.ridge_graph import (
+    RidgePoints,
+    compact_labels,
+    components,
+    corner_points,
+    crossing_number,
+    neighbours,
+    select_ridge_points,
+)
+
+# RidgePoints, select_ridge_points and the polynomial helpers are re-exported: the pipeline's names
 __all__ = [
     "RidgePoints",
     "WrinkleGroups",
@@ -39,19 +56,6 @@ __all__ = [
     "poly_eval",
     "poly_slope",
 ]
-
-_NBR = ((-1, -1), (-1, 0), (-1, 1), (0, 1), (1, 1), (1, 0), (1, -1), (0, -1))  # clockwise ring
-
-
-@jax.tree_util.register_dataclass
-@dataclasses.dataclass(frozen=True)
-class RidgePoints:
-    """``N`` ridge points (padded). ``rc`` ``(N, 2)`` int32 row/col; ``valid`` ``(N,)``;
-    ``index`` ``(H, W)`` int32 image of point indices (−1 elsewhere)."""
-
-    rc: jnp.ndarray
-    valid: jnp.ndarray
-    index: jnp.ndarray
 
 
 @jax.tree_util.register_dataclass
@@ -76,255 +80,6 @@ class WrinkleGroups:
     coeffs: jnp.ndarray
     rmse_px: jnp.ndarray
     n_points: jnp.ndarray
-
-
-def select_ridge_points(ridge_mask: jnp.ndarray, strength: jnp.ndarray, n: int) -> RidgePoints:
-    """The ``n`` strongest ridge pixels (by ``strength``, e.g. ``k_max``), padded (all of them,
-    in raster order, when there are at most ``n``).
-
-    Args:
-      ridge_mask: ``(H, W)`` bool.
-      strength: ``(H, W)`` ranking score.
-      n: static number of points.
-    """
-    h, w = ridge_mask.shape
-    n = min(n, h * w)
-    flat_mask = ridge_mask.reshape(-1)
-
-    def strongest(_):
-        score = jnp.where(flat_mask, strength.reshape(-1), -jnp.inf)
-        top, flat = jax.lax.top_k(score, n)
-        return flat.astype(jnp.int32), jnp.isfinite(top)
-
-    def all_of_them(_):  # fewer ridge pixels than slots: no ranking needed
-        (flat,) = jnp.nonzero(flat_mask, size=n, fill_value=0)
-        return flat.astype(jnp.int32), jnp.arange(n) < jnp.sum(flat_mask)
-
-    flat, valid = jax.lax.cond(jnp.sum(flat_mask) > n, strongest, all_of_them, None)
-    rc = jnp.stack([flat // w, flat % w], -1).astype(jnp.int32)
-    index = jnp.full((h * w,), -1, jnp.int32)
-    index = index.at[jnp.where(valid, flat, h * w)].set(jnp.arange(n, dtype=jnp.int32), mode="drop")
-    return RidgePoints(rc=rc, valid=valid, index=index.reshape(h, w))
-
-
-def _neighbours(points: RidgePoints) -> jnp.ndarray:
-    """``(N, 8)`` indices of each point's 8 neighbours in ring order (−1: none)."""
-    h, w = points.index.shape
-    out = []
-    for dr, dc in _NBR:
-        r = points.rc[:, 0] + dr
-        c = points.rc[:, 1] + dc
-        inside = (r >= 0) & (r < h) & (c >= 0) & (c < w)
-        j = points.index[jnp.clip(r, 0, h - 1), jnp.clip(c, 0, w - 1)]
-        out.append(jnp.where(inside & points.valid, j, -1))
-    return jnp.stack(out, -1)
-
-
-def _components(nbr: jnp.ndarray, active: jnp.ndarray, max_rounds: int = 64, edge_ok=None) -> jnp.ndarray:
-    """Connected components of the graph ``nbr`` (N, M) on ``active`` nodes: min-index labels.
-
-    ``edge_ok`` (N, M) optionally removes edges."""
-    n = nbr.shape[0]
-    idx = jnp.arange(n, dtype=jnp.int32)
-    ok = (nbr >= 0) & active[:, None] & active[jnp.clip(nbr, 0, n - 1)]
-    if edge_ok is not None:
-        ok = ok & edge_ok
-    big = jnp.int32(n)
-
-    def step(lab):
-        nb = jnp.min(jnp.where(ok, lab[jnp.clip(nbr, 0, n - 1)], big), axis=1)
-        m = jnp.minimum(lab, nb)
-        lab = lab.at[lab].min(m)  # hook each root under the smallest label it sees
-        lab = jnp.minimum(lab, m)
-        for _ in range(3):  # pointer jumping
-            lab = lab[lab]
-        return lab
-
-    def cond(state):
-        lab, prev, k = state
-        return jnp.any(lab != prev) & (k < max_rounds)
-
-    def body(state):
-        lab, _, k = state
-        return step(lab), lab, k + 1
-
-    lab0 = jnp.where(active, idx, idx)
-    lab, _, _ = jax.lax.while_loop(cond, body, (step(lab0), lab0, jnp.int32(1)))
-    return jnp.where(active, lab, -1)
-
-
-def _corners(points: RidgePoints, tx, ty, radius_px: int, max_spread) -> jnp.ndarray:
-    """``(N,)`` bool: the ridge tangents within ``radius_px`` (disc) of a point, its own
-    included, spread over more than ``max_spread`` radians (sign-free directions)."""
-    h, w = points.index.shape
-    n = points.rc.shape[0]
-    off = np.array(
-        [
-            (dr, dc)
-            for dr in range(-radius_px, radius_px + 1)
-            for dc in range(-radius_px, radius_px + 1)
-            if 0 < dr * dr + dc * dc <= radius_px * radius_px
-        ],
-        np.int32,
-    ).reshape(-1, 2)
-    if off.shape[0] == 0:  # a radius under one cell (a coarse grid): no neighbour to compare
-        return jnp.zeros(points.valid.shape, bool)
-    r = points.rc[:, 0:1] + off[None, :, 0]  # (N, M)
-    c = points.rc[:, 1:2] + off[None, :, 1]
-    inside = (r >= 0) & (r < h) & (c >= 0) & (c < w)
-    j = points.index[jnp.clip(r, 0, h - 1), jnp.clip(c, 0, w - 1)]
-    jj = jnp.clip(j, 0, n - 1)
-    cos = tx[jj] * tx[:, None] + ty[jj] * ty[:, None]
-    sin = tx[:, None] * ty[jj] - ty[:, None] * tx[jj]
-    rel = 0.5 * jnp.arctan2(2 * cos * sin, cos * cos - sin * sin)  # signed, in (-π/2, π/2]
-    there = inside & (j >= 0)
-    spread = jnp.maximum(jnp.max(jnp.where(there, rel, 0.0), 1), 0.0) - jnp.minimum(
-        jnp.min(jnp.where(there, rel, 0.0), 1), 0.0
-    )
-    return points.valid & (spread > max_spread)
-
-
-def _crossing_number(points: RidgePoints, nbr: jnp.ndarray) -> jnp.ndarray:
-    """0→1 transitions around each point's 8-neighbourhood (1 end, 2 line, ≥3 junction)."""
-    occ = nbr >= 0
-    return jnp.sum(~occ & jnp.roll(occ, -1, axis=1), axis=1)
-
-
-def _compact(labels: jnp.ndarray, weight: jnp.ndarray, k: int):
-    """Map labels in [0, N) (−1 none) to ``k`` slots, largest ``weight`` sums first."""
-    n = labels.shape[0]
-    size = jax.ops.segment_sum(weight, jnp.where(labels >= 0, labels, n), num_segments=n + 1)[:n]
-    top, roots = jax.lax.top_k(size, min(k, n))
-    slot_of_root = (
-        jnp.full((n,), -1, jnp.int32)
-        .at[roots]
-        .set(jnp.where(top > 0, jnp.arange(top.size, dtype=jnp.int32), -1))
-    )
-    return jnp.where(labels >= 0, slot_of_root[jnp.clip(labels, 0, n - 1)], -1)
-
-
-# --------------------------------------------------------------------------- polynomials
-
-
-def poly_eval(coeffs, u):
-    """``Σ c_k u^k`` for coefficients ``(..., 6)`` (lowest first) and ``u`` broadcastable."""
-    out = jnp.zeros_like(u)
-    for k in range(coeffs.shape[-1] - 1, -1, -1):
-        out = out * u + coeffs[..., k]
-    return out
-
-
-def poly_slope(coeffs, u):
-    """``d/du Σ c_k u^k``."""
-    out = jnp.zeros_like(u)
-    for k in range(coeffs.shape[-1] - 1, 0, -1):
-        out = out * u + k * coeffs[..., k]
-    return out
-
-
-def poly_fit(xy: jnp.ndarray, w: jnp.ndarray, degree: int = 5):
-    """PCA frames and weighted polynomial fits of points ``xy`` (N, 2), metres, for every row of
-    weights ``w`` (K, N) at once.
-
-    Each row's points get a PCA frame (centroid, principal axis with ``x >= 0``); ``u`` along the
-    axis is normalised to [−1, 1], ``v`` across it, and ``v(u) = Σ c_k u^k`` is fitted by
-    weighted least squares (normal equations from power moments, a tiny ridge for rows with
-    fewer points than coefficients). All arrays are ``(K, N)`` planes (no trailing small axes).
-
-    Returns ``(centroid (K, 2), axis (K, 2), u_scale (K,), coeffs (K, degree+1), u (K, N),
-    v (K, N), resid (K, N))``.
-    """
-    x, y = xy[:, 0][None, :], xy[:, 1][None, :]
-    sw = jnp.maximum(jnp.sum(w, 1), 1e-12)
-    cx = jnp.sum(w * x, 1) / sw
-    cy = jnp.sum(w * y, 1) / sw
-    dx_, dy_ = x - cx[:, None], y - cy[:, None]
-    a = jnp.sum(w * dx_ * dx_, 1) / sw
-    b = jnp.sum(w * dx_ * dy_, 1) / sw
-    cc = jnp.sum(w * dy_ * dy_, 1) / sw
-    # principal axis of a symmetric 2x2 matrix, closed form (no eigh)
-    theta = 0.5 * jnp.arctan2(2 * b, a - cc + 1e-18)
-    ax, ay = jnp.cos(theta), jnp.sin(theta)
-    flip = ax < 0
-    ax, ay = jnp.where(flip, -ax, ax), jnp.where(flip, -ay, ay)
-    u = dx_ * ax[:, None] + dy_ * ay[:, None]
-    v = -dx_ * ay[:, None] + dy_ * ax[:, None]
-    u_max = jnp.max(jnp.where(w > 0, jnp.abs(u), 0.0), 1)
-    u_scale = jnp.where(u_max > 1e-9, u_max, 1.0)
-    un = jnp.where(w > 0, u / u_scale[:, None], 0.0)  # points of other rows must not overflow u⁵
-    m = degree + 1
-    powers = [jnp.ones_like(un)]
-    for _ in range(2 * degree):
-        powers.append(powers[-1] * un)
-    mom = jnp.stack([jnp.sum(w * pk, 1) for pk in powers], -1)  # (K, 2·degree+1)
-    rhs = jnp.stack([jnp.sum(w * v * powers[kk], 1) for kk in range(m)], -1)  # (K, m)
-    idx = np.arange(m)[:, None] + np.arange(m)[None, :]
-    lhs = mom[:, idx] + (1e-9 * sw)[:, None, None] * jnp.eye(m)
-    coeffs = jnp.linalg.solve(lhs, rhs[..., None])[..., 0]
-    fit = sum(coeffs[:, kk : kk + 1] * powers[kk] for kk in range(m))
-    centroid = jnp.stack([cx, cy], -1)
-    axis = jnp.stack([ax, ay], -1)
-    return centroid, axis, u_scale, coeffs, un, v, v - fit
-
-
-# --------------------------------------------------------------------------- Hough splitting
-
-
-def _hough_split(xy, label, k, spacing_px, n_angles, min_angle, rho_bin, n_rho=160):
-    """Two-line Hough split of every wrinkle at once (paper Algorithm 1).
-
-    Each point votes once per angle into its own wrinkle's ``(angle, rho)`` accumulator (rho
-    measured from the wrinkle's centroid, pixels); the two largest peaks at least ``min_angle``
-    degrees apart give two lines, and each point joins the nearer one. A line that crosses a
-    wrinkle at ``min_angle`` or more collects the points of at most ``rho_bin / sin(min_angle)``
-    pixels of it (≈ 9 px at 20°, whatever the wrinkle's length), so the second peak must hold
-    more than twice that many points: it is then a second direction the points run along
-    (paper: "the two main directions of the joined wrinkles"), not a line across one long,
-    slightly wavy wrinkle (a 45 cm crest faceted by a 2 cm mesh fits with an RMSE just above
-    ``split_rmse`` and has a 12-point peak across it, against 203 along it).
-
-    Args:
-      xy: ``(N, 2)`` points, metres; label: ``(N,)`` slot in [0, k) or −1.
-
-    Returns:
-      ``(second (N,) bool: the point is on the second line, ok (k,) bool: two peaks found)``.
-    """
-    w = (label >= 0).astype(jnp.float32)
-    slot = jnp.clip(label, 0, k - 1)
-    cnt = jax.ops.segment_sum(w, slot, num_segments=k)
-    cen = jax.ops.segment_sum(xy * w[:, None], slot, num_segments=k) / jnp.maximum(cnt, 1.0)[:, None]
-    p = (xy - cen[slot]) / spacing_px
-    angles = jnp.arange(n_angles) * (np.pi / n_angles)
-    rho = p[:, 0:1] * jnp.cos(angles) + p[:, 1:2] * jnp.sin(angles)  # (N, A)
-    rbin = jnp.clip(jnp.round(rho / rho_bin) + n_rho // 2, 0, n_rho - 1).astype(jnp.int32)
-    flat = (slot[:, None] * n_angles + jnp.arange(n_angles)[None, :]) * n_rho + rbin
-    acc = jax.ops.segment_sum(
-        jnp.broadcast_to(w[:, None], flat.shape).reshape(-1),
-        flat.reshape(-1),
-        num_segments=k * n_angles * n_rho,
-    ).reshape(k, n_angles, n_rho)
-
-    min_votes = 2.0 * rho_bin / jnp.sin(jnp.radians(jnp.maximum(min_angle, 1.0)))
-
-    def peaks(a):
-        best = jnp.argmax(a)
-        a1, r1 = best // n_rho, best % n_rho
-        da = jnp.abs(jnp.arange(n_angles) - a1)
-        da = jnp.minimum(da, n_angles - da) * (180.0 / n_angles)
-        a2m = jnp.where((da >= min_angle)[:, None], a, -1.0)
-        second = jnp.argmax(a2m)
-        return a1, r1, second // n_rho, second % n_rho, a2m.reshape(-1)[second] > min_votes
-
-    a1, r1, a2, r2, ok = jax.vmap(peaks)(acc)
-
-    def dist(a, r):
-        th = angles[a[slot]]
-        return jnp.abs(p[:, 0] * jnp.cos(th) + p[:, 1] * jnp.sin(th) - (r[slot] - n_rho // 2) * rho_bin)
-
-    return dist(a2, r2) < dist(a1, r1), ok
-
-
-# --------------------------------------------------------------------------- grouping
 
 
 def _link_ends(
@@ -465,7 +220,7 @@ def _link_ends(
         .at[end_slot, side]
         .set(jnp.where(mutual, end_slot[best], -1).astype(jnp.int32))
     )
-    comp = _components(slot_nbr, cnt > 0, max_rounds=s)
+    comp = components(slot_nbr, cnt > 0, max_rounds=s)
     return jnp.where(label >= 0, comp[jnp.clip(label, 0, s - 1)], -1)
 
 
@@ -522,22 +277,22 @@ def group_wrinkles(
     spacing_px = 0.5 * (dx + dy)
     n = points.rc.shape[0]
     k = max_wrinkles
-    nbr = _neighbours(points)
-    junction = _crossing_number(points, nbr) >= 3
+    nbr = neighbours(points)
+    junction = crossing_number(points, nbr) >= 3
     cos_lim = jnp.cos(jnp.deg2rad(link_angle))
     tx, ty = tangent_xy[:, 0], tangent_xy[:, 1]
     if corner_radius > 0:
-        junction = junction | _corners(
+        junction = junction | corner_points(
             points, tx, ty, int(round(corner_radius / spacing_px)), jnp.deg2rad(link_angle)
         )
     active = points.valid & ~junction
     # neighbours join one segment only if their ridge tangents agree: cuts sharp bends
     nb = jnp.clip(nbr, 0, n - 1)
     agree = jnp.abs(tx[nb] * tx[:, None] + ty[nb] * ty[:, None]) > cos_lim
-    seg = _components(nbr, active, edge_ok=agree)
-    seg_slot = _compact(seg, active.astype(jnp.float32), max_segments)
+    seg = components(nbr, active, edge_ok=agree)
+    seg_slot = compact_labels(seg, active.astype(jnp.float32), max_segments)
     label = _link_ends(seg_slot, xy, tangent_xy, max_segments, spacing_px, link_distance, link_angle)
-    label = _compact(label, (label >= 0).astype(jnp.float32), k)
+    label = compact_labels(label, (label >= 0).astype(jnp.float32), k)
 
     def fit_all(label):
         w = (label[None, :] == jnp.arange(k)[:, None]).astype(jnp.float32)  # (K, N)
@@ -549,7 +304,7 @@ def group_wrinkles(
     before_split = label
 
     def split_round(label, rmse, npts):
-        second, ok = _hough_split(xy, label, k, spacing_px, hough_angles, hough_min_angle, 3.0)
+        second, ok = hough_split(xy, label, k, spacing_px, hough_angles, hough_min_angle, 3.0)
         pt_slot = jnp.clip(label, 0, k - 1)
         n2 = jax.ops.segment_sum(((label >= 0) & second).astype(jnp.float32), pt_slot, num_segments=k)
         want = (
@@ -599,7 +354,7 @@ def group_wrinkles(
             whole=True,
             bridge=bridge,
         )
-        label = _compact(label, (label >= 0).astype(jnp.float32), k)
+        label = compact_labels(label, (label >= 0).astype(jnp.float32), k)
 
     w, c, axis, u_scale, coeffs, rmse, npts = fit_all(label)
     keep = npts >= min_points
