@@ -242,3 +242,24 @@ def test_cli_many_frames_summary_and_a_bad_file(tmp_path):
         assert r["status"] == "ok" and int(r["wrinkles"]) >= 1 and float(r["garment_area_m2"]) > 0.02
         assert (out / r["stem"] / "perception.json").exists() and (out / r["stem"] / "overlay.png").exists()
     assert main(["perceive", str(d / "broken.npy"), str(tmp_path / "none.npy"), "--out", str(out)]) == 2
+
+
+def test_garment_mask_and_noise_kernel_under_vmap_equal_a_loop():
+    from jaxcloth.geometry import height_noise
+
+    rng = np.random.default_rng(5)
+    sp = 0.003
+    x, y = synthetic.grid_coordinates((60, 80), sp)
+    zs = []
+    for i in range(3):
+        inside = (np.abs(x - 0.01 * i) <= 0.07 + 0.01 * i) & (np.abs(y) <= 0.05)
+        zs.append(np.where(inside, 0.006, 0.0) + rng.normal(0, 0.0005 * i, x.shape))
+    z = jnp.asarray(np.stack(zs), jnp.float32)
+    v = jnp.ones(z.shape, bool)
+    batched = jax.jit(jax.vmap(lambda a, b: garment_mask(a, b, (sp, sp))))(z, v)
+    noise = jax.vmap(height_noise)(z, v)
+    for i in range(3):
+        one = garment_mask(z[i], v[i], (sp, sp))
+        assert np.array_equal(np.asarray(batched.mask[i]), np.asarray(one.mask))
+        assert float(batched.threshold[i]) == pytest.approx(float(one.threshold), rel=1e-6)
+        assert float(noise[i]) == pytest.approx(float(height_noise(z[i], v[i])), rel=1e-6)

@@ -94,7 +94,7 @@ def test_set_overrides_a_perception_leaf_and_refuses_unknown_names_and_values(ca
         ("coeff_spring=-1", "out of range"),
         ("halt_distance=2", "out of range"),
         ("coeff_spring", "NAME=VALUE"),
-        ("sigma=0.01", "unknown perception parameter 'sigma'"),  # static: not an array leaf
+        ("max_wrinkles=8", "unknown perception parameter 'max_wrinkles'"),  # static: not an array leaf
         ("coeff_spring=abc", "not a number"),
     ]:
         assert main(["flatten", "--episodes", "1", "--set", bad, "--out", "/nonexistent/never"]) == 2

@@ -10,7 +10,8 @@ connected components (jit/vmap kernels on the height-map grid).
   outline within a cell, or on the raw height when its white noise (:func:`height_noise`)
   times ``noise_factor`` is within that margin (ideal depth: the outline exact).
 * **morphology**: an opening (erosion then dilation by a square of ``radius`` cells a side)
-  removes specks and thin slivers along table edges; a closing fills cracks.
+  removes specks and thin slivers along table edges; a closing fills cracks; unmeasured bands up
+  to ``gap`` wide between garment cells (occlusion shadows behind a crest) become garment.
 * **components**: 4-connected components of the opened mask, labelled on a 4 × 4-cell coarse grid
   by min-label propagation with pointer jumping (a few dozen cheap iterations); components of at
   least ``min_area`` m² and ``min_fraction`` of the largest one are kept, and background
@@ -165,6 +166,7 @@ def garment_mask(
     min_area=0.002,
     min_fraction=0.05,
     radius: float = 0.004,
+    gap: float = 0.015,
 ) -> GarmentMask:
     """The garment mask of a table-relative height map (module docstring).
 
@@ -179,6 +181,8 @@ def garment_mask(
       min_area: m², smaller components are dropped.
       min_fraction: components smaller than this fraction of the largest are dropped.
       radius: static opening/closing half-size, m (a square of ``2 round(radius / d) + 1`` cells).
+      gap: static width, m, of the unmeasured gaps between garment cells that are garment
+        (occlusion shadows, dropout bands; the closing acts on unmeasured cells only).
 
     Returns:
       :class:`GarmentMask`.
@@ -199,6 +203,13 @@ def garment_mask(
         size = 2 * r + 1
         m = _dilate(_erode(m, size), size)  # opening
         m = _erode(_dilate(m, size), size)  # closing
+    # unmeasured gaps inside the garment (an occlusion shadow behind a crest, a dropout band)
+    # are garment: a closing over ``gap`` restricted to unmeasured cells, which bridges them
+    # without moving a measured outline
+    g = int(round(gap / min(dy, dx)))
+    if g > 0:
+        size = 2 * g + 1
+        m = m | (~valid & _erode(_dilate(m, size), size))
     # components on the coarse grid; a block is garment if any of its cells is
     h, w = m.shape
     b = _COARSE

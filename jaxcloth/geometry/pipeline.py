@@ -135,6 +135,7 @@ def _perceive_heights(hm: HeightMap, params: PerceptionParams) -> Features:
         min_area=params.garment_min_area,
         min_fraction=params.garment_min_fraction,
         radius=params.garment_radius,
+        gap=params.occlusion_gap,
     )
     garment = gmask.mask
     ridge = ridge & garment
