@@ -329,8 +329,10 @@ def plot_tune(result: dict, path) -> None:
         for c in rnd["candidates"]:
             kept = c["index"] in rnd["survivors"]
             face = "tab:blue" if kept else "none"
-            marker = "o" if c["feasible"] else "x"
-            a.scatter(r, c["score"], s=30, marker=marker, facecolors=face, edgecolors="tab:blue")
+            if c["feasible"]:
+                a.scatter(r, c["score"], s=30, marker="o", facecolors=face, edgecolors="tab:blue")
+            else:  # an unfilled marker takes one colour
+                a.scatter(r, c["score"], s=30, marker="x", color="tab:blue")
             last[c["index"]] = (r, c["values"])
         a.plot([r - 0.3, r + 0.3], [rnd["baseline_score"]] * 2, color="tab:red")
     a.set_xlabel("round (more seeds each)")

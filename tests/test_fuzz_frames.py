@@ -58,10 +58,15 @@ def test_1000_generated_frames_give_a_clear_error_or_a_valid_result(tmp_path):
 
     rng = np.random.default_rng(2026)
     outcomes = {"result": 0, "error": 0}
-    params = PerceptionParams(sigma=0.004, sigma_max=0.008)
+    # a fixed grid spacing: one compile per shape (the frame's own spacing would compile once
+    # per ladder step, and random depth gives random steps); the first 40 frames, of the kinds
+    # whose table lies at 0.5, 1 or 2 m, take the spacing from the frame
+    fixed = PerceptionParams(sigma=0.004, sigma_max=0.008, spacing=0.002)
+    own = PerceptionParams(sigma=0.004, sigma_max=0.008)
     for i in range(1000):
         shape = SHAPES[rng.integers(0, len(SHAPES))]
         z, kind = _depth(rng, shape)
+        params = own if i < 40 and np.nanmax(np.where(np.isfinite(z), z, 0)) < 2.5 else fixed
         path = tmp_path / f"f{i % 7}.{kind}"
         if kind == "png":
             cv2.imwrite(str(path), z)
