@@ -3,9 +3,9 @@
     python experiments/bench_camera.py [FOLDER_OR_PNG ...] [--passes 5] [--no-first]
         [--json results/bench_camera.jsonl]
 
-Inputs: 16-bit depth PNGs (default: the shared real Kinect-class frames,
-``../shared/data/real/clopema_ctu``). Batch 1, frame by frame, after a warm-up pass (one compile
-per frame shape and grid-spacing step). Each timed pass perceives every frame with its own
+Inputs: 16-bit depth PNGs (default: the shared real Kinect-class depth frames,
+``../shared/data/real/clopema_ctu/cloD*.png``). Batch 1, frame by frame, after a warm-up pass
+(one compile per frame shape and grid-spacing step). Each timed pass perceives every frame with its own
 noise-chosen sigma and with every threshold jittered by up to ±20 % (a camera loop that tunes
 them live); the compile counts before and after show whether anything recompiled. Breakdown per
 frame: load, plane (the jitted table-plane fit), sigma (the jitted noise kernel), perceive (the
@@ -59,7 +59,7 @@ def first_result(path: Path, cache: str) -> float:
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("inputs", nargs="*", default=[str(DEFAULT)])
+    p.add_argument("inputs", nargs="*", default=[str(DEFAULT / "cloD*.png")])
     p.add_argument("--passes", type=int, default=5)
     p.add_argument("--no-first", action="store_true")
     p.add_argument("--seed", type=int, default=0)
@@ -146,7 +146,7 @@ def main(argv=None) -> int:
         sigma = suggest_sigma(frame)
         ta = time.perf_counter()
         arrays = [np.asarray(a) for a in (frame.depth, frame.valid, frame.K, frame.T_world_cam)]
-        ref.perceive(*arrays, plane, spacing, sigma=sigma)
+        ref.perceive(*arrays, plane, float(spacing[0]), sigma=sigma)  # square cells
         ref_ms.append((time.perf_counter() - ta) * 1e3)
     ref_med = float(np.median(ref_ms))
 

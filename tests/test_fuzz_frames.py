@@ -37,8 +37,8 @@ def _depth(rng, shape):
     if rng.random() < 0.3:
         with np.errstate(invalid="ignore"):
             mm = np.where(np.isfinite(z) & (z > 0) & (z < 60.0), np.round(z * 1000), 0)
-        return mm.astype(np.uint16), "png"
-    return z.astype(rng.choice([np.float32, np.float64])), "npy"
+        return mm.astype(np.uint16), "png", kind
+    return z.astype(rng.choice([np.float32, np.float64])), "npy", kind
 
 
 def _check(features):
@@ -59,14 +59,14 @@ def test_1000_generated_frames_give_a_clear_error_or_a_valid_result(tmp_path):
     rng = np.random.default_rng(2026)
     outcomes = {"result": 0, "error": 0}
     # a fixed grid spacing: one compile per shape (the frame's own spacing would compile once
-    # per ladder step, and random depth gives random steps); the first 40 frames, of the kinds
-    # whose table lies at 0.5, 1 or 2 m, take the spacing from the frame
+    # per ladder step, and random depth gives random steps); among the first 40 frames, those
+    # of the clean kinds (a table at 0.5, 1 or 2 m) take the spacing from the frame
     fixed = PerceptionParams(sigma=0.004, sigma_max=0.008, spacing=0.002)
     own = PerceptionParams(sigma=0.004, sigma_max=0.008)
     for i in range(1000):
         shape = SHAPES[rng.integers(0, len(SHAPES))]
-        z, kind = _depth(rng, shape)
-        params = own if i < 40 and np.nanmax(np.where(np.isfinite(z), z, 0)) < 2.5 else fixed
+        z, kind, what = _depth(rng, shape)
+        params = own if i < 40 and what in (0, 2, 6) else fixed
         path = tmp_path / f"f{i % 7}.{kind}"
         if kind == "png":
             cv2.imwrite(str(path), z)
@@ -82,6 +82,8 @@ def test_1000_generated_frames_give_a_clear_error_or_a_valid_result(tmp_path):
             continue
         _check(f)
         outcomes["result"] += 1
+        if i % 100 == 99:
+            print(i + 1, outcomes, flush=True)
     print(outcomes)
     assert outcomes["result"] > 100 and outcomes["error"] > 100
 

@@ -13,7 +13,7 @@ connected components (jit/vmap kernels on the height-map grid).
   removes specks and thin slivers along table edges; a closing fills cracks; unmeasured bands up
   to ``gap`` wide between garment cells (occlusion shadows behind a crest) become garment.
 * **components**: 4-connected components of the opened mask, labelled on a 4 × 4-cell coarse grid
-  by min-label propagation with pointer jumping (a few dozen cheap iterations); components of at
+  by min-label propagation along whole runs with pointer jumping (a few rounds); components of at
   least ``min_area`` m² and ``min_fraction`` of the largest one are kept, and background
   components that do not touch the grid's border (holes in the garment: occlusion shadows,
   dropouts) are filled.
@@ -112,32 +112,42 @@ def _dilate(m, size):
     return box_sum(m, size) > 0
 
 
+def _run_min(lab, cls, axis, reverse):
+    """Each cell's smallest label from the start of its run of equal ``cls`` along ``axis`` (in
+    the scan's direction): a segmented cumulative minimum as one ``cummax`` of run-offset keys."""
+    n = lab.size
+    if reverse:
+        lab, cls = jnp.flip(lab, axis), jnp.flip(cls, axis)
+    first = jnp.ones_like(cls, bool)
+    prev = jnp.roll(cls, 1, axis)
+    inner = jnp.arange(cls.shape[axis]) > 0
+    inner = inner[:, None] if axis == 0 else inner[None, :]
+    first = ~(inner & (prev == cls))
+    run = jnp.cumsum(first.astype(jnp.int32), axis=axis)
+    key = run * n + (n - 1 - lab)
+    out = n - 1 - (jax.lax.cummax(key, axis=axis) - run * n)
+    return jnp.flip(out, axis) if reverse else out
+
+
 def label_components(cls: jnp.ndarray) -> jnp.ndarray:
     """4-connected components of equal values of the integer grid ``cls`` ``(H, W)``.
 
-    Returns ``(H, W)`` int32 labels: each component's smallest flat index (row-major). Min-label
-    propagation to the four neighbours alternated with pointer jumping (``l = l[l]``), until no
-    label changes.
+    Returns ``(H, W)`` int32 labels: each component's smallest flat index (row-major). Each round
+    carries the smallest label along whole runs of equal ``cls`` in the four axis directions
+    (segmented cumulative minima) and then jumps pointers (``l = l[l]``); rounds repeat until no
+    label changes (about as many as the components have turns, not their length).
     """
     h, w = cls.shape
+    if h * w * (max(h, w) + 1) >= 2**31:
+        raise ValueError(f"label_components: a {h} x {w} grid is too large for int32 run keys")
     idx = jnp.arange(h * w, dtype=jnp.int32).reshape(h, w)
-    big = jnp.int32(h * w)
-
-    def neighbour_min(lab):
-        out = lab
-        for axis, step in ((0, 1), (0, -1), (1, 1), (1, -1)):
-            nb_l = jnp.roll(lab, step, axis)
-            nb_c = jnp.roll(cls, step, axis)
-            edge = jnp.zeros((h, w), bool)
-            edge = edge.at[0 if step == 1 else -1, :].set(True) if axis == 0 else edge
-            edge = edge.at[:, 0 if step == 1 else -1].set(True) if axis == 1 else edge
-            same = (nb_c == cls) & ~edge
-            out = jnp.minimum(out, jnp.where(same, nb_l, big))
-        return out
 
     def body(state):
         lab, _ = state
-        new = neighbour_min(lab)
+        new = lab
+        for axis in (1, 0):
+            for reverse in (False, True):
+                new = jnp.minimum(new, _run_min(new, cls, axis, reverse))
         flat = new.reshape(-1)
         for _ in range(2):
             flat = flat[flat]
