@@ -10,7 +10,8 @@ connected components (jit/vmap kernels on the height-map grid).
   outline within a cell, or on the raw height when its white noise (:func:`height_noise`)
   times ``noise_factor`` is within that margin (ideal depth: the outline exact).
 * **morphology**: an opening (erosion then dilation by a square of ``radius`` cells a side)
-  removes specks and thin slivers along table edges; a closing fills cracks; unmeasured bands up
+  removes specks and thin slivers along table edges; a closing three times as wide fills cracks
+  and the pin holes where flat cloth dips into the noise; unmeasured bands up
   to ``gap`` wide between garment cells (occlusion shadows behind a crest) become garment.
 * **components**: 4-connected components of the opened mask, labelled on a 4 × 4-cell coarse grid
   by min-label propagation along whole runs with pointer jumping (a few rounds); components of at
@@ -212,7 +213,8 @@ def garment_mask(
     if r > 0:
         size = 2 * r + 1
         m = _dilate(_erode(m, size), size)  # opening
-        m = _erode(_dilate(m, size), size)  # closing
+        big = 2 * 3 * r + 1  # closing three times wider: fills pin holes where flat cloth is noisy
+        m = _erode(_dilate(m, big), big)
     # unmeasured gaps inside the garment (an occlusion shadow behind a crest, a dropout band)
     # are garment: a closing over ``gap`` restricted to unmeasured cells, which bridges them
     # without moving a measured outline
