@@ -279,6 +279,8 @@ def test_a_sweep_restores_each_seeds_start_exactly(planner, monkeypatch):
     assert len(swept) == 4 and all(r["steps"] > 0 for r in swept)
 
 
+# ~2 min; the bank tests of test_runner.py keep starts shared across runs checked by default
+@pytest.mark.slow
 def test_a_shared_start_cache_carries_starts_across_parameters(planner, monkeypatch):
     # a sweep of several parameters passes one StartCache: the second parameter's episodes
     # restore the first's starts, and their records equal runs that make every start afresh
