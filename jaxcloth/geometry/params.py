@@ -69,7 +69,7 @@ class PerceptionParams:
       garment_height: the garment mask's lowest height threshold, m (ours: 1 mm, the cloth's
         thickness on ideal depth).
       garment_noise_factor: ... and its threshold is at least this many times the table's
-        measured height spread above the table's level (ours: 3; Kinect-class frames: 1–2 mm).
+        measured height spread above the table's level (ours: 3).
       garment_min_area: garment components smaller than this are table, m² (ours: 20 cm²).
       garment_min_fraction: ... and so are those under this fraction of the largest (ours: 0.05).
       sigma: curvature smoothing scale, m (the Gaussian derivatives' standard deviation; ours:
