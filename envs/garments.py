@@ -165,9 +165,16 @@ class GarmentMesh:
     boundary: np.ndarray
 
 
-def garment_mesh(spec: GarmentSpec | str, resolution: int = 25) -> GarmentMesh:
-    """Triangulated flat mesh of a garment with about ``resolution²`` vertices."""
+def garment_mesh(spec: GarmentSpec | str, resolution: int = 25, diagonal: str = "alternate") -> GarmentMesh:
+    """Triangulated flat mesh of a garment with about ``resolution²`` vertices.
+
+    ``diagonal`` splits each grid square: ``"alternate"`` (a chequerboard of both diagonals,
+    the default: the mesh is symmetric under reflections), ``"rising"`` (every square from its
+    (−x, −y) corner to its (+x, +y) corner) or ``"falling"`` (the other diagonal everywhere).
+    """
     spec = garment(spec) if isinstance(spec, str) else spec
+    if diagonal not in ("alternate", "rising", "falling"):
+        raise ValueError(f"diagonal must be 'alternate', 'rising' or 'falling', got {diagonal!r}")
     if resolution < 3:
         raise ValueError(f"resolution must be >= 3 vertices per side, got {resolution}")
     poly = outline(spec.outline, spec.scale)
@@ -197,7 +204,7 @@ def garment_mesh(spec: GarmentSpec | str, resolution: int = 25) -> GarmentMesh:
                 # diagonals alternate like a chequerboard: the mesh is symmetric under
                 # reflections, so a crest bends the same way at +a and -a (one diagonal
                 # everywhere facets crests along one diagonal and not the other)
-                if (i + j) % 2 == 0:
+                if diagonal == "rising" or (diagonal == "alternate" and (i + j) % 2 == 0):
                     tris += [(c[0], c[1], c[2]), (c[0], c[2], c[3])]
                 else:
                     tris += [(c[0], c[1], c[3]), (c[1], c[2], c[3])]

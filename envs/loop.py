@@ -72,9 +72,10 @@ def sensor_for(scene, kind: str):
     raise ValueError(f"sensor must be 'ideal', 'xtion' or 'stereo', got {kind!r}")
 
 
-def setup(config, nworld: int, threads: int | None = None) -> Setup:
+def setup(config, nworld: int, threads: int | None = None, *, scene_config=None) -> Setup:
     """The simulator (``nworld`` worlds, ``threads`` MuJoCo threads), sensor, coverage grid and
-    perception parameters of a task config.
+    perception parameters of a task config (its scene: ``scene_config``, default
+    ``config.scene_config()``).
 
     Perception gets the sim's facet-spanning smoothing and sensor noise, the known table plane,
     a fixed metric grid (the ideal frame's spacing) and, with ``config.crop``, a square crop of
@@ -93,7 +94,7 @@ def setup(config, nworld: int, threads: int | None = None) -> Setup:
 
     enable_compilation_cache()  # every worker and actor reuses earlier compiles
 
-    scene = build_scene(config.scene_config())
+    scene = build_scene(config.scene_config() if scene_config is None else scene_config)
     sim = make_simulator(scene, nworld, nthread=threads)
     sensor = sensor_for(scene, config.sensor)
     grid = CoverageGrid(scene)

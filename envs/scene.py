@@ -61,6 +61,8 @@ class SceneConfig:
     Attributes:
       garment: registered garment name (``envs.garments.GARMENTS``).
       resolution: the garment has about ``resolution²`` vertices (25: a 25 × 25 towel).
+      mesh_diagonal: how the mesh's squares are split into triangles
+        (:func:`envs.garments.garment_mesh`: "alternate", "rising" or "falling").
       selfcollide: cloth–cloth contact ("none" or "auto"; DESIGN §3: "auto" for crumpled starts).
       table_contact: how the cloth touches the table: "vertex" (a sphere of the flex radius at
         each vertex, the default) or "element" (MuJoCo's flex-element contact, ~3.5× the cost
@@ -82,6 +84,7 @@ class SceneConfig:
 
     garment: str = "towel"
     resolution: int = 25
+    mesh_diagonal: str = "alternate"
     selfcollide: str = "none"
     table_contact: str = "vertex"
     plasticity: bool = True
@@ -236,7 +239,7 @@ def build_scene(config: SceneConfig | None = None) -> Scene:
     """Compile the cloth scene described by ``config``."""
     config = config or SceneConfig()
     gspec = garment(config.garment)
-    mesh = garment_mesh(gspec, config.resolution)
+    mesh = garment_mesh(gspec, config.resolution, config.mesh_diagonal)
     cell = config.cell
     top = cell.table_top
     rest_z = top + FLEX_RADIUS

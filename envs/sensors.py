@@ -35,7 +35,15 @@ import numpy as np
 from envs.scene import Scene, xtion_intrinsics
 from jaxcloth.geometry import DepthFrame
 
-__all__ = ["XtionConfig", "IDEAL", "DepthSensor", "OwnsRenderer", "camera_pose_cv", "pose_state"]
+__all__ = [
+    "XtionConfig",
+    "IDEAL",
+    "DepthSensor",
+    "sensor_model",
+    "OwnsRenderer",
+    "camera_pose_cv",
+    "pose_state",
+]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -195,31 +203,47 @@ class DepthSensor(OwnsRenderer):
         return stack_frames(depths, valids, self.K, self.T_world_cam)
 
     def _sensor_model(self, z: np.ndarray, key: int, frame: int):
-        cfg = self.config
-        ok = np.isfinite(z) & (z < cfg.max_range)
-        if not cfg.noise:
-            return np.where(ok, z, 0.0), ok
-        rng = np.random.default_rng([self.seed, key, frame])
-        zc = np.where(ok, z, 0.0)
-        sigma = cfg.sigma_1m * zc**2
-        white = rng.normal(size=z.shape) * math.sqrt(1 - cfg.correlated_fraction)
-        corr = rng.normal(size=z.shape)
-        if cfg.corr_px > 0:
-            import cv2
+        return sensor_model(z, self.config, np.random.default_rng([self.seed, key, frame]))
 
-            k = int(2 * math.ceil(2 * cfg.corr_px) + 1)
-            corr = cv2.GaussianBlur(corr, (k, k), cfg.corr_px)
-            corr /= max(corr.std(), 1e-12)
-        noisy = zc + sigma * (white + math.sqrt(cfg.correlated_fraction) * corr)
-        step = zc**2 / (cfg.quant_focal_px * cfg.quant_baseline) * cfg.quant_subpixel
-        step = np.where(step > 0, step, 1.0)
-        noisy = np.round(noisy / step) * step
-        # dropouts at depth discontinuities and at random
-        pad = np.pad(np.where(ok, z, 1e6), 1, mode="edge")
-        jump = np.zeros(z.shape, bool)
-        for dy, dx in ((0, 1), (0, -1), (1, 0), (-1, 0)):
-            nb = pad[1 + dy : 1 + dy + z.shape[0], 1 + dx : 1 + dx + z.shape[1]]
-            jump |= np.abs(nb - np.where(ok, z, 1e6)) > cfg.edge_jump
-        drop = (jump & (rng.random(z.shape) < cfg.edge_dropout)) | (rng.random(z.shape) < cfg.random_dropout)
-        ok = ok & ~drop
-        return np.where(ok, noisy, 0.0), ok
+
+def sensor_model(
+    z: np.ndarray, config: XtionConfig, rng: np.random.Generator
+) -> tuple[np.ndarray, np.ndarray]:
+    """The :class:`XtionConfig` model applied to an ideal depth image.
+
+    Args:
+      z: ``(H, W)`` ideal depth along the optical axis, metres (inf or NaN where nothing).
+      config: the model (``IDEAL``: the depth unchanged, only the range limit).
+      rng: the noise's generator.
+
+    Returns:
+      ``(depth, valid)``: ``(H, W)`` metres (0 where invalid) and bool.
+    """
+    cfg = config
+    z = np.asarray(z, np.float64)
+    ok = np.isfinite(z) & (z > 0) & (z < cfg.max_range)
+    if not cfg.noise:
+        return np.where(ok, z, 0.0), ok
+    zc = np.where(ok, z, 0.0)
+    sigma = cfg.sigma_1m * zc**2
+    white = rng.normal(size=z.shape) * math.sqrt(1 - cfg.correlated_fraction)
+    corr = rng.normal(size=z.shape)
+    if cfg.corr_px > 0:
+        import cv2
+
+        k = int(2 * math.ceil(2 * cfg.corr_px) + 1)
+        corr = cv2.GaussianBlur(corr, (k, k), cfg.corr_px)
+        corr /= max(corr.std(), 1e-12)
+    noisy = zc + sigma * (white + math.sqrt(cfg.correlated_fraction) * corr)
+    step = zc**2 / (cfg.quant_focal_px * cfg.quant_baseline) * cfg.quant_subpixel
+    step = np.where(step > 0, step, 1.0)
+    noisy = np.round(noisy / step) * step
+    # dropouts at depth discontinuities and at random
+    pad = np.pad(np.where(ok, z, 1e6), 1, mode="edge")
+    jump = np.zeros(z.shape, bool)
+    for dy, dx in ((0, 1), (0, -1), (1, 0), (-1, 0)):
+        nb = pad[1 + dy : 1 + dy + z.shape[0], 1 + dx : 1 + dx + z.shape[1]]
+        jump |= np.abs(nb - np.where(ok, z, 1e6)) > cfg.edge_jump
+    drop = (jump & (rng.random(z.shape) < cfg.edge_dropout)) | (rng.random(z.shape) < cfg.random_dropout)
+    ok = ok & ~drop
+    return np.where(ok, noisy, 0.0), ok

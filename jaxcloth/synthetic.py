@@ -26,6 +26,9 @@ __all__ = [
     "wrinkle_height",
     "wrinkled_surface",
     "random_wrinkles",
+    "separated_wrinkles",
+    "faceted",
+    "excess_length",
     "top_down_frame",
     "grid_coordinates",
 ]
@@ -133,6 +136,118 @@ def random_wrinkles(n: int, seed: int, *, extent: float = 0.3) -> list[Wrinkle]:
             )
         )
     return out
+
+
+def separated_wrinkles(
+    n: int,
+    seed: int,
+    *,
+    extent: float = 0.4,
+    height: tuple[float, float] = (0.005, 0.02),
+    width: tuple[float, float] = (0.02, 0.06),
+    length: tuple[float, float] = (0.1, 0.25),
+    gap: float = 0.02,
+    tries: int = 2000,
+) -> list[Wrinkle]:
+    """Up to ``n`` random wrinkles whose footprints stay ``gap`` metres apart (ground truth that
+    matches one to one). Heights, widths and lengths (m) are drawn uniformly from the ranges,
+    lengths at least twice the width; crests lie within ``±extent/2`` m of the centre. Fewer
+    than ``n`` come back when ``tries`` draws cannot place them all."""
+    rng = np.random.default_rng(seed)
+    out: list[Wrinkle] = []
+    for _ in range(tries):
+        if len(out) == n:
+            break
+        w = float(rng.uniform(*width))
+        wr = Wrinkle(
+            center=tuple(rng.uniform(-extent / 2, extent / 2, 2)),
+            angle=float(rng.uniform(-np.pi / 2, np.pi / 2)),
+            height=float(rng.uniform(*height)),
+            width=w,
+            length=float(max(rng.uniform(*length), 2 * w)),
+        )
+        if np.abs(wr.endpoints()).max() > extent / 2 + wr.width:
+            continue
+        if all(_segment_distance(wr.endpoints(), o.endpoints()) > wr.width + o.width + gap for o in out):
+            out.append(wr)
+    return out
+
+
+def _segment_distance(a: np.ndarray, b: np.ndarray) -> float:
+    """Smallest distance (m) between 2-D segments ``a`` and ``b`` (each ``(2, 2)``)."""
+
+    def point_seg(p, s):
+        d = s[1] - s[0]
+        t = np.clip(np.dot(p - s[0], d) / max(np.dot(d, d), 1e-18), 0.0, 1.0)
+        return float(np.hypot(*(p - s[0] - t * d)))
+
+    def cross(o, p, q):
+        return (p[0] - o[0]) * (q[1] - o[1]) - (p[1] - o[1]) * (q[0] - o[0])
+
+    if (
+        cross(a[0], a[1], b[0]) * cross(a[0], a[1], b[1]) < 0
+        and cross(b[0], b[1], a[0]) * cross(b[0], b[1], a[1]) < 0
+    ):
+        return 0.0
+    return min(point_seg(a[0], b), point_seg(a[1], b), point_seg(b[0], a), point_seg(b[1], a))
+
+
+def excess_length(wr: Wrinkle, n: int = 4001) -> float:
+    """The wrinkle's ``G − E`` (m): arc length across the crest between its two contours (the
+    inflection lines at ``s = ±width/2``) minus their distance ``width``; the pull distance of
+    :func:`~jaxcloth.geometry.perceive` is ``coeff_spring`` times this."""
+    s = np.linspace(-wr.width / 2, wr.width / 2, n)
+    dz = -wr.height * np.pi / wr.width * np.sin(np.pi * np.abs(s) / wr.width)
+    f = np.sqrt(1 + dz**2)
+    return float(np.sum(0.5 * (f[1:] + f[:-1]) * np.diff(s)) - wr.width)
+
+
+def faceted(
+    height: np.ndarray, spacing: float, *, facet: float = 0.02, diagonal: str = "rising", sample=None
+) -> np.ndarray:
+    """A height map (m) made of flat triangles, like a rendered cloth mesh.
+
+    The surface ``sample(x, y)`` (metres from the grid centre, x right, y down; default: the
+    bilinear interpolation of ``height``) is sampled on a square vertex grid of pitch ``facet``
+    (m) through the grid centre, and each square is split along one diagonal: ``"rising"`` (from
+    its lower-left to its upper-right corner in the image), ``"falling"`` (the other one) or
+    ``"alternate"`` (a chequerboard of both, like :func:`envs.garments.garment_mesh`). Within a
+    triangle the height is linear, so the curvature lives on the edges between facets.
+
+    Returns:
+      ``(H, W)`` float64 heights on the grid of ``height`` (``spacing`` m per cell).
+    """
+    if diagonal not in ("rising", "falling", "alternate"):
+        raise ValueError(f"diagonal must be 'rising', 'falling' or 'alternate', got {diagonal!r}")
+    if not facet > 2 * spacing:
+        raise ValueError(f"facet ({facet} m) must span more than two cells of {spacing} m")
+    x, y = grid_coordinates(height.shape, spacing)
+    if sample is None:
+
+        def sample(px, py):
+            h, w = height.shape
+            rc = [py / spacing + (h - 1) / 2, px / spacing + (w - 1) / 2]
+            return ndimage.map_coordinates(height, rc, order=1, mode="nearest")
+
+    fi, fj = x / facet, y / facet
+    i, j = np.floor(fi), np.floor(fj)
+    u, v = fi - i, fj - j  # position in the square, v down
+
+    def corner(di, dj):
+        return sample((i + di) * facet, (j + dj) * facet)
+
+    z00, z10, z01, z11 = corner(0, 0), corner(1, 0), corner(0, 1), corner(1, 1)
+    # "falling" joins (0, 0) (top left) and (1, 1); "rising" joins (0, 1) (bottom left) and (1, 0)
+    falling = np.full(x.shape, diagonal == "falling")
+    if diagonal == "alternate":
+        falling = (i + j).astype(int) % 2 == 0
+    upper = u >= v  # above the falling diagonal
+    zf = np.where(upper, z00 + u * (z10 - z00) + v * (z11 - z10), z00 + v * (z01 - z00) + u * (z11 - z01))
+    left = u + v <= 1  # above-left of the rising diagonal
+    zr = np.where(
+        left, z00 + u * (z10 - z00) + v * (z01 - z00), z11 + (1 - u) * (z01 - z11) + (1 - v) * (z10 - z11)
+    )
+    return np.where(falling, zf, zr)
 
 
 def top_down_frame(

@@ -87,7 +87,9 @@ class PerceptionParams:
       ``knot_spacing`` None they come from the concrete ``sigma``, which then recompiles);
       knot_spacing: B-spline knots, px (None: from sigma); penalty: P-spline λ;
       majority_window: shape-type majority filter, px (ours: 5);
-      contour_window: Laplace template, px (paper: 16);
+      contour_window: Laplace template, px (paper: 16); its Gaussian σ is window/8 px or,
+        when larger, half of ``sigma`` (with ``sigma_max``: the contours see the surface at
+        the curvatures' scale);
       max_half_width: longest triplet search per side, m; step_px: search step, px;
       occlusion_gap: the longest run of unmeasured cells (an occlusion shadow behind a steep
       flank, a dropout) a triplet search may cross on the filled height, m (ours: 15 mm; 0:

@@ -119,7 +119,15 @@ def _perceive_heights(hm: HeightMap, params: PerceptionParams) -> Features:
         valid=valid,
     )
     ridge = ridges(curv, min_k_max=params.min_k_max, max_along_ratio=params.ridge_along_ratio, types=types)
-    lap = laplacian(h, spacing, window=params.contour_window)
+    # the contours' template spans half the smoothing scale (mesh facets, sensor noise)
+    half = None if params.sigma_max is None else 0.5 * params.sigma_max
+    lap = laplacian(
+        h,
+        spacing,
+        window=params.contour_window,
+        scale=None if half is None else 0.5 * params.sigma,
+        scale_max=half,
+    )
     contours = zero_crossings(lap, valid, params.contour_min_slope, spacing)
 
     # garment mask and its outline (geometry/garment.py); ridges and contours live on the

@@ -19,7 +19,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxcloth.geometry.curvature import SurfaceCurvatures, as_spacing
-from jaxcloth.geometry.filters import fill_invalid, gaussian_derivatives
+from jaxcloth.geometry.filters import fill_invalid, gaussian_derivatives, kernel_radius
 from jaxcloth.geometry.shape_index import RIDGE, shape_types
 
 __all__ = ["ridges", "wrinkle_contours", "zero_crossings", "laplacian", "shift"]
@@ -133,9 +133,15 @@ def laplacian(
     window: int = 16,
     valid: jnp.ndarray | None = None,
     mode: str = "reflect",
+    scale=None,
+    scale_max: float | None = None,
 ) -> jnp.ndarray:
     """Laplacian ``h_xx + h_yy`` (1/m) from a ``window``-pixel Gaussian template (σ = window/8 px).
 
+    ``scale`` (m) given: the template's σ is at least that many metres (a traced scalar is
+    allowed; ``scale_max``, m, static, bounds it and sets the kernels' radius). The perception
+    passes half its smoothing sigma, so that the contours see the surface at the scale its
+    curvatures do (a finer template puts noise and mesh-facet zero crossings beside a crest).
     ``valid`` given: invalid pixels are filled first; None: ``height`` must be finite.
     """
     dy, dx = as_spacing(spacing)
@@ -145,7 +151,15 @@ def laplacian(
     if valid is not None:
         height = fill_invalid(height, valid)
     height = height - jax.lax.stop_gradient(jnp.mean(height))  # float32: derivatives ignore offsets
-    fxx, fyy = gaussian_derivatives(height, window / 8.0, truncate=4.0, mode=mode, orders=((2, 0), (0, 2)))
+    orders = ((2, 0), (0, 2))
+    if scale is None:
+        fxx, fyy = gaussian_derivatives(height, window / 8.0, truncate=4.0, mode=mode, orders=orders)
+    else:
+        if scale_max is None:
+            scale_max = float(scale)
+        sig = jnp.stack([jnp.maximum(window / 8.0, jnp.asarray(scale, jnp.float32) / d) for d in (dy, dx)])
+        radius = tuple(kernel_radius(max(window / 8.0, scale_max / d)) for d in (dy, dx))
+        fxx, fyy = gaussian_derivatives(height, sig, mode=mode, orders=orders, radius=radius)
     return fxx / dx**2 + fyy / dy**2
 
 

@@ -1,0 +1,303 @@
+"""Perception accuracy against ground truth: wrinkle recall, precision, direction, size, pull.
+
+    python experiments/bench_perception_accuracy.py [--sources synthetic,faceted,towel]
+        [--conditions ideal,xtion,stereo] [--cases 24] [--seed 0] [--sigma M]
+        [--json results/bench_perception_accuracy.jsonl]
+
+Sources and their truth (world frame, metres, radians):
+
+* ``synthetic``: garments of :func:`jaxcloth.synthetic.separated_wrinkles` (1–4 raised-cosine
+  wrinkles, 1–4 cm high crests, 2–6 cm wide, footprints 2 cm apart), seen top-down at 1 m on a
+  480 × 640 grid of 1.7 mm; ``xtion`` passes the ideal depth through the Xtion model
+  (:func:`envs.sensors.sensor_model`). Sigma: the CLI's default (:func:`suggest_sigma`).
+* ``faceted``: one 3 cm high, 10 cm wide cosine wrinkle on a cloth of 2 cm flat facets
+  (:func:`jaxcloth.synthetic.faceted`, rising and falling diagonals) at every 15°, ideal depth,
+  the CLI's defaults (issue 24: direction within 5° at any angle).
+* ``towel``: the MuJoCo towel (25 × 25, 2.1 cm facets, rising and falling triangulations) with a
+  wrinkle placed by :func:`envs.wrinkles.single_wrinkle` (3 cm crest, 10 cm footprint) at every
+  15° and settled, rendered by the episode sensors (``ideal``, ``xtion``, ``stereo``) and perceived
+  with the episodes' parameters (:func:`envs.registry.perception_params`). The truth is the
+  placement: direction and crest line as placed, width (inflection to inflection) half
+  the footprint, height half the crest height the settled vertices keep, and the excess length
+  ``G − E`` of the placed profile between its inflection lines.
+
+A found wrinkle matches a true one when its centroid lies within max(true width, 2 cm) of the
+true crest segment and its direction within 15°; each truth takes its nearest match, other
+found wrinkles count against precision. Per condition: recall, precision, median and 90th
+percentile direction error (matched), median and 90th percentile absolute height and width
+errors (mm) and relative pull error ``|pull / coeff_spring − (G − E)| / (G − E)``. Targets
+(issue 24): recall ≥ 0.95 with median direction error ≤ 3° on ideal depth; recall ≥ 0.85 on
+the Xtion model. One JSON row per run is appended to ``--json``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+from pathlib import Path
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+import numpy as np  # noqa: E402
+from _bench import append_row  # noqa: E402
+
+MATCH_ANGLE = 15.0  # degrees
+MATCH_DISTANCE = 0.02  # m, at least
+
+
+def _angle_error(a, b):
+    """Unsigned difference of two line directions, degrees in [0, 90]."""
+    d = np.abs((np.rad2deg(a) - np.rad2deg(b) + 90.0) % 180.0 - 90.0)
+    return d
+
+
+def _point_segment(p, a, b):
+    d = b - a
+    t = np.clip(np.dot(p - a, d) / max(np.dot(d, d), 1e-18), 0.0, 1.0)
+    return float(np.linalg.norm(p - a - t * d))
+
+
+def found_wrinkles(features, coeff_spring: float) -> list[dict]:
+    """The valid wrinkles of one frame's features in world coordinates: centroid ``(x, y)``,
+    direction (rad), height, width (m) and ``G − E`` (m)."""
+    w = features.wrinkles
+    hm = features.height_map
+    dy, dx = hm.spacing
+    out = []
+    for k in np.flatnonzero(np.asarray(w.valid)):
+        cx, cy = (float(v) for v in np.asarray(w.centroid[k]))
+        p = np.asarray(hm.to_world(cy / dy, cx / dx))
+        ax = np.asarray(w.axis[k])
+        vec = ax[0] * np.asarray(hm.u_axis) + ax[1] * np.asarray(hm.v_axis)
+        out.append(
+            dict(
+                xy=p[:2],
+                direction=float(np.arctan2(vec[1], vec[0])),
+                height=float(w.height[k]),
+                width=float(w.width[k]),
+                excess=float(w.pull_distance[k]) / coeff_spring,
+            )
+        )
+    return out
+
+
+def match(truth: list[dict], found: list[dict]) -> list[tuple[dict, dict | None]]:
+    """Each true wrinkle with its nearest matching found one (or None); see the module docstring."""
+    pairs, used = [], set()
+    for t in truth:
+        best, best_d = None, np.inf
+        for i, f in enumerate(found):
+            if i in used:
+                continue
+            d = _point_segment(f["xy"], *t["ends"])
+            if (
+                d <= max(t["width"], MATCH_DISTANCE)
+                and _angle_error(f["direction"], t["direction"]) <= MATCH_ANGLE
+            ):
+                if d < best_d:
+                    best, best_d = i, d
+        if best is not None:
+            used.add(best)
+        pairs.append((t, None if best is None else found[best]))
+    return pairs
+
+
+def summarise(cases: list[tuple[list[dict], list[dict]]]) -> dict:
+    """Recall, precision and error statistics over ``(truth, found)`` cases."""
+    n_true = sum(len(t) for t, _ in cases)
+    n_found = sum(len(f) for _, f in cases)
+    m = [(t, f) for tr, fo in cases for t, f in match(tr, fo) if f is not None]
+    dir_err = np.array([_angle_error(f["direction"], t["direction"]) for t, f in m])
+    h_err = np.array([abs(f["height"] - t["height"]) * 1e3 for t, f in m])
+    w_err = np.array([abs(f["width"] - t["width"]) * 1e3 for t, f in m])
+    p_err = np.array([abs(f["excess"] - t["excess"]) / t["excess"] for t, f in m])
+
+    def q(a, p):
+        return float(np.percentile(a, p)) if len(a) else None
+
+    return dict(
+        truths=n_true,
+        found=n_found,
+        matched=len(m),
+        recall=len(m) / max(n_true, 1),
+        precision=len(m) / max(n_found, 1),
+        direction_deg_median=q(dir_err, 50),
+        direction_deg_p90=q(dir_err, 90),
+        height_mm_median=q(h_err, 50),
+        height_mm_p90=q(h_err, 90),
+        width_mm_median=q(w_err, 50),
+        width_mm_p90=q(w_err, 90),
+        pull_rel_median=q(p_err, 50),
+        pull_rel_p90=q(p_err, 90),
+    )
+
+
+# --------------------------------------------------------------------------- sources
+
+
+def _synthetic_truth(wr) -> dict:
+    """World truth of a :class:`jaxcloth.synthetic.Wrinkle` seen by ``top_down_frame`` (world
+    x = grid x, world y = −grid y)."""
+    from jaxcloth import synthetic
+
+    ends = wr.endpoints() * np.array([1.0, -1.0])
+    return dict(
+        ends=ends, direction=-wr.angle, height=wr.height, width=wr.width, excess=synthetic.excess_length(wr)
+    )
+
+
+def _perceive_cli(frame, sigma=None):
+    """The CLI's defaults: sigma from the frame's noise (:func:`suggest_sigma`)."""
+    from jaxcloth.geometry import PerceptionParams, perceive, suggest_sigma
+
+    params = PerceptionParams()
+    s = round(suggest_sigma(frame), 5) if sigma is None else sigma
+    params = params.replace(sigma=s)
+    return perceive(frame, params), params, s
+
+
+def synthetic_cases(condition: str, n: int, seed: int, sigma=None):
+    from envs.sensors import IDEAL, XtionConfig, sensor_model
+    from jaxcloth import synthetic
+    from jaxcloth.geometry import DepthFrame
+
+    if condition == "stereo":
+        return None
+    spacing, shape = 0.0017, (480, 640)
+    cases, sigmas = [], []
+    for i in range(n):
+        rng = np.random.default_rng([seed, i])
+        wrs = synthetic.separated_wrinkles(int(rng.integers(1, 5)), seed * 1000 + i, extent=0.45)
+        z = synthetic.wrinkled_surface(shape, spacing, wrs, garment=(0.6, 0.6))
+        frame = synthetic.top_down_frame(z, spacing)
+        cfg = IDEAL if condition == "ideal" else XtionConfig()
+        depth, ok = sensor_model(np.asarray(frame.depth), cfg, np.random.default_rng([seed, i, 1]))
+        frame = DepthFrame.from_depth(depth, np.asarray(frame.K), np.asarray(frame.T_world_cam), valid=ok)
+        feats, params, s = _perceive_cli(frame, sigma)
+        sigmas.append(s)
+        cases.append(([_synthetic_truth(w) for w in wrs], found_wrinkles(feats, float(params.coeff_spring))))
+    return cases, sigmas
+
+
+def faceted_cases(condition: str, n: int, seed: int, sigma=None):
+    from jaxcloth import synthetic
+
+    if condition != "ideal":
+        return None
+    spacing, shape = 0.0015, (400, 400)
+    cases, sigmas = [], []
+    for diagonal in ("rising", "falling"):
+        for k in range(12):
+            a = np.deg2rad(15.0 * k)
+            c = tuple(np.random.default_rng([seed, k]).uniform(-0.01, 0.01, 2))
+            wr = synthetic.Wrinkle(center=c, angle=a, height=0.015, width=0.05, length=0.35)
+            z = synthetic.faceted(
+                np.zeros(shape),
+                spacing,
+                diagonal=diagonal,
+                sample=lambda x, y, wr=wr: synthetic.wrinkle_height(x, y, wr),
+            )
+            frame = synthetic.top_down_frame(z + 0.002, spacing)
+            feats, params, s = _perceive_cli(frame, sigma)
+            sigmas.append(s)
+            cases.append(([_synthetic_truth(wr)], found_wrinkles(feats, float(params.coeff_spring))))
+    return cases, sigmas
+
+
+def towel_cases(condition: str, n: int, seed: int, sigma=None):
+    import dataclasses
+
+    import jax
+
+    from envs import EpisodeConfig
+    from envs.loop import setup
+    from envs.wrinkles import ridge_profile, single_wrinkle
+    from jaxcloth.geometry import perceive_batch
+
+    height, footprint = 0.03, 0.10
+    s_tab, _, arc = ridge_profile(height, footprint)
+    excess = 2 * (np.interp(footprint / 4, s_tab, arc) - footprint / 4)
+    config = EpisodeConfig(sensor=condition, start="flat")
+    cases, sigmas = [], []
+    angles = np.deg2rad(15.0 * np.arange(12))
+    for diagonal in ("rising", "falling"):
+        world = setup(
+            config,
+            len(angles),
+            scene_config=dataclasses.replace(config.scene_config(), mesh_diagonal=diagonal),
+        )
+        sim, scene = world.sim, world.sim.scene
+        params = world.params if sigma is None else world.params.replace(sigma=sigma)
+        centre = scene.flat_positions[:, :2].mean(0)
+        single_wrinkle(sim, angles, height, footprint)
+        crest = sim.vertices()[..., 2].max(-1) - scene.rest_z
+        frames = world.sensor.frames(sim, keys=np.arange(len(angles)) + 100 * seed, frame_index=0)
+        feats = perceive_batch(frames, params)
+        for i, a in enumerate(angles):
+            f = jax.tree.map(lambda x, i=i: x[i], feats)
+            d = np.array([np.cos(a), np.sin(a)])
+            truth = dict(
+                ends=np.stack([centre - 0.2 * d, centre + 0.2 * d]),
+                direction=float(a),
+                height=float(crest[i]) / 2,
+                width=footprint / 4 * 2,
+                excess=float(excess),
+            )
+            cases.append(([truth], found_wrinkles(f, float(params.coeff_spring))))
+            sigmas.append(float(params.sigma))
+        if hasattr(world.sensor, "close"):
+            world.sensor.close()
+    return cases, sigmas
+
+
+SOURCES = {"synthetic": synthetic_cases, "faceted": faceted_cases, "towel": towel_cases}
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--sources", default="synthetic,faceted,towel")
+    p.add_argument("--conditions", default="ideal,xtion,stereo")
+    p.add_argument("--cases", type=int, default=24, help="synthetic garments per condition")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--sigma", type=float, default=None, help="smoothing sigma (m) instead of the defaults")
+    p.add_argument("--json", type=Path, default=Path("results/bench_perception_accuracy.jsonl"))
+    args = p.parse_args(argv)
+
+    row = {"benchmark": "perception_accuracy", "time": time.strftime("%Y-%m-%dT%H:%M:%S"), "seed": args.seed}
+    head = f"{'source':10s} {'condition':9s} {'truth':>5s} {'recall':>6s} {'prec':>5s}"
+    head += f" {'dir50':>6s} {'dir90':>6s}"
+    head += f" {'h50mm':>6s} {'w50mm':>6s} {'pull50':>6s} {'sigma mm':>9s}"
+    lines = [head]
+    for source in args.sources.split(","):
+        for cond in args.conditions.split(","):
+            t0 = time.perf_counter()
+            got = SOURCES[source](cond, args.cases, args.seed, args.sigma)
+            if got is None:
+                continue
+            cases, sigmas = got
+            s = summarise(cases)
+            s["sigma_m"] = [float(np.min(sigmas)), float(np.max(sigmas))]
+            s["seconds"] = round(time.perf_counter() - t0, 1)
+            row[f"{source}/{cond}"] = s
+
+            def fmt(v, scale=1.0, spec="6.2f"):
+                return f"{v * scale:{spec}}" if v is not None else f"{'-':>6s}"
+
+            line = f"{source:10s} {cond:9s} {s['truths']:5d} {s['recall']:6.2f} {s['precision']:5.2f}"
+            line += f" {fmt(s['direction_deg_median'], 1, '6.1f')} {fmt(s['direction_deg_p90'], 1, '6.1f')}"
+            line += f" {fmt(s['height_mm_median'])} {fmt(s['width_mm_median'])} {fmt(s['pull_rel_median'])}"
+            line += f" {s['sigma_m'][0] * 1e3:4.1f}-{s['sigma_m'][1] * 1e3:4.1f}"
+            print(line, flush=True)
+            lines.append(line)
+    print("\n".join(lines))
+    print(
+        "targets: recall >= 0.95 and median direction error <= 3 deg on ideal depth; recall >= 0.85 (Xtion)"
+    )
+    append_row(args.json, row)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
