@@ -1,6 +1,6 @@
 """Perception accuracy against ground truth: wrinkle recall, precision, direction, size, pull.
 
-    python experiments/bench_perception_accuracy.py [--sources synthetic,faceted,towel]
+    python experiments/bench_perception_accuracy.py [--sources synthetic,reference,faceted,towel]
         [--conditions ideal,xtion,stereo] [--cases 24] [--seed 0] [--sigma M]
         [--json results/bench_perception_accuracy.jsonl]
 
@@ -9,7 +9,10 @@ Sources and their truth (world frame, metres, radians):
 * ``synthetic``: garments of :func:`jaxcloth.synthetic.separated_wrinkles` (1–4 raised-cosine
   wrinkles, 1–4 cm high crests, 2–6 cm wide, footprints 2 cm apart), seen top-down at 1 m on a
   480 × 640 grid of 1.7 mm; ``xtion`` passes the ideal depth through the Xtion model
-  (:func:`envs.sensors.sensor_model`). Sigma: the CLI's default (:func:`suggest_sigma`).
+  (:func:`envs.sensors.sensor_model`). Sigma: the CLI's default (:func:`suggest_sigma`: noise and creases).
+* ``reference``: the ``synthetic`` garments with ideal depth perceived by the NumPy reference
+  (``experiments/reference_numpy.py``) at the same sigma: which of the two is right where they
+  disagree.
 * ``faceted``: one 3 cm high, 10 cm wide cosine wrinkle on a cloth of 2 cm flat facets
   (:func:`jaxcloth.synthetic.faceted`, rising and falling diagonals) at every 15°, ideal depth,
   the CLI's defaults (issue 24: direction within 5° at any angle).
@@ -149,7 +152,7 @@ def _synthetic_truth(wr) -> dict:
 
 
 def _perceive_cli(frame, sigma=None):
-    """The CLI's defaults: sigma from the frame's noise (:func:`suggest_sigma`)."""
+    """The CLI's defaults: sigma from the frame's noise and creases (:func:`suggest_sigma`)."""
     from jaxcloth.geometry import PerceptionParams, perceive, suggest_sigma
 
     params = PerceptionParams()
@@ -158,12 +161,38 @@ def _perceive_cli(frame, sigma=None):
     return perceive(frame, params), params, s
 
 
-def synthetic_cases(condition: str, n: int, seed: int, sigma=None):
+def reference_wrinkles(frame, sigma: float, spacing: float) -> list[dict]:
+    """The NumPy reference's wrinkles (``experiments/reference_numpy.py``) of a synthetic frame
+    (table plane z = 0, grid ``spacing`` m), in the form of :func:`found_wrinkles`."""
+    import reference_numpy as ref
+
+    out, _ = ref.perceive(
+        np.asarray(frame.depth, np.float64),
+        np.asarray(frame.valid),
+        np.asarray(frame.K, np.float64),
+        np.asarray(frame.T_world_cam, np.float64),
+        np.array([0.0, 0.0, 1.0, 0.0]),
+        spacing,
+        sigma=sigma,
+    )
+    return [
+        dict(
+            xy=w["world"][:2],
+            direction=float(np.arctan2(w["world_axis"][1], w["world_axis"][0])),
+            height=float(w["height"]),
+            width=float(w["width"]),
+            excess=float(w["pull"]) / 1.1,
+        )
+        for w in out
+    ]
+
+
+def synthetic_cases(condition: str, n: int, seed: int, sigma=None, reference=False):
     from envs.sensors import IDEAL, XtionConfig, sensor_model
     from jaxcloth import synthetic
     from jaxcloth.geometry import DepthFrame
 
-    if condition == "stereo":
+    if condition == "stereo" or (reference and condition != "ideal"):
         return None
     spacing, shape = 0.0017, (480, 640)
     cases, sigmas = [], []
@@ -177,8 +206,14 @@ def synthetic_cases(condition: str, n: int, seed: int, sigma=None):
         frame = DepthFrame.from_depth(depth, np.asarray(frame.K), np.asarray(frame.T_world_cam), valid=ok)
         feats, params, s = _perceive_cli(frame, sigma)
         sigmas.append(s)
-        cases.append(([_synthetic_truth(w) for w in wrs], found_wrinkles(feats, float(params.coeff_spring))))
+        found = reference_wrinkles(frame, s, spacing) if reference else found_wrinkles(feats, float(params.coeff_spring))
+        cases.append(([_synthetic_truth(w) for w in wrs], found))
     return cases, sigmas
+
+
+def reference_cases(condition: str, n: int, seed: int, sigma=None):
+    """The synthetic garments (ideal depth) perceived by the NumPy reference, at the CLI's sigma."""
+    return synthetic_cases(condition, n, seed, sigma, reference=True)
 
 
 def faceted_cases(condition: str, n: int, seed: int, sigma=None):
@@ -252,12 +287,17 @@ def towel_cases(condition: str, n: int, seed: int, sigma=None):
     return cases, sigmas
 
 
-SOURCES = {"synthetic": synthetic_cases, "faceted": faceted_cases, "towel": towel_cases}
+SOURCES = {
+    "synthetic": synthetic_cases,
+    "reference": reference_cases,
+    "faceted": faceted_cases,
+    "towel": towel_cases,
+}
 
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--sources", default="synthetic,faceted,towel")
+    p.add_argument("--sources", default="synthetic,reference,faceted,towel")
     p.add_argument("--conditions", default="ideal,xtion,stereo")
     p.add_argument("--cases", type=int, default=24, help="synthetic garments per condition")
     p.add_argument("--seed", type=int, default=0)

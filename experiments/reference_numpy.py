@@ -118,9 +118,8 @@ def low_mid_level(h, spacing, sigma=0.002):
 # --------------------------------------------------------------------------- the full perceive
 
 
-def height_map(depth, valid, K, T, plane, spacing, iterations=3):
-    """Orthographic table-relative height on the default grid (SciPy map_coordinates)."""
-    h, w = depth.shape
+def grid_axes(K, T, plane, spacing):
+    """World ``origin`` of cell (0, 0) and unit ``ex`` (columns), ``ey`` (rows) of the grid."""
     R, t = T[:3, :3], T[:3, 3]
     n, d = plane[:3], plane[3]
     ez = R[:, 2]
@@ -130,7 +129,15 @@ def height_map(depth, valid, K, T, plane, spacing, iterations=3):
     ex /= np.linalg.norm(ex)
     ey = R[:, 1] - (n @ R[:, 1]) * n - (ex @ R[:, 1]) * ex
     ey /= np.linalg.norm(ey)
-    origin = centre - K[0, 2] * spacing * ex - K[1, 2] * spacing * ey
+    return centre - K[0, 2] * spacing * ex - K[1, 2] * spacing * ey, ex, ey
+
+
+def height_map(depth, valid, K, T, plane, spacing, iterations=3):
+    """Orthographic table-relative height on the default grid (SciPy map_coordinates)."""
+    h, w = depth.shape
+    R, t = T[:3, :3], T[:3, 3]
+    n, d = plane[:3], plane[3]
+    origin, ex, ey = grid_axes(K, T, plane, spacing)
     rows, cols = np.mgrid[0:h, 0:w].astype(np.float64)
     p0 = origin + cols[..., None] * spacing * ex + rows[..., None] * spacing * ey
     dz = np.where(valid, depth, 0.0)
@@ -192,6 +199,7 @@ def perceive(depth, valid, K, T, plane, spacing, sigma=0.002, max_points=2048):
     from skimage.measure import label as cc_label
 
     h, hv = height_map(depth, valid, K, T, plane, spacing)
+    origin, ex, ey = grid_axes(K, T, plane, spacing)
     k_max, k_min, direction = curvatures(h, spacing, sigma)
     types = shape_types(k_max, k_min)
     crest = ridges(k_max, direction, types, spacing)
@@ -252,6 +260,9 @@ def perceive(depth, valid, K, T, plane, spacing, sigma=0.002, max_points=2048):
             uu = np.linspace(u.min(), u.max(), 33)
             curve = c + (uu * us)[:, None] * axis + np.polyval(coeffs, uu)[:, None] * perp
             length = np.sum(np.linalg.norm(np.diff(curve, axis=0), axis=1))
+            # jaxcloth's defaults (PerceptionParams): at least 3 triplets, 1 mm high, as long as wide
+            if len(wid) < 3 or hei.mean() < 0.001 or length < wid.mean():
+                continue
             out.append(
                 dict(
                     length=length,
@@ -260,6 +271,9 @@ def perceive(depth, valid, K, T, plane, spacing, sigma=0.002, max_points=2048):
                     volume=length * np.mean(wid * hei),
                     pull=np.mean(g - e) * 1.1,
                     angle=np.arctan2(axis[1], axis[0]),
+                    centroid=c,
+                    world=origin + c[0] * ex + c[1] * ey,
+                    world_axis=axis[0] * ex + axis[1] * ey,
                 )
             )
     out.sort(key=lambda w: -w["volume"])

@@ -72,7 +72,8 @@ def perceive_file(path, *, params=None, sigma=None, intrinsics=None, depth_scale
     if sigma is None:
         sigma = round(suggest_sigma(frame), 5)
         notes.append(
-            f"curvature smoothing sigma = {sigma * 1e3:.1f} mm, chosen for the depth noise (--sigma)"
+            f"curvature smoothing sigma = {sigma * 1e3:.1f} mm, chosen for the depth noise and the "
+            "surface's creases (--sigma)"
         )
     params = (params or PerceptionParams()).replace(sigma=sigma)
     features = perceive(frame, params)

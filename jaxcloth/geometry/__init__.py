@@ -52,7 +52,14 @@ __all__ = [
 
 from jaxcloth.geometry.garment import GarmentMask, garment_mask, height_noise, label_components  # noqa: E402
 from jaxcloth.geometry.grasp import GraspCandidates, grasp_candidates  # noqa: E402
-from jaxcloth.geometry.noise import estimate_noise, noise_kernel, sigma_for_noise, suggest_sigma  # noqa: E402
+from jaxcloth.geometry.noise import (  # noqa: E402
+    crease_kernel,
+    crease_sigma,
+    estimate_noise,
+    noise_kernel,
+    sigma_for_noise,
+    suggest_sigma,
+)
 from jaxcloth.geometry.pipeline import (  # noqa: E402
     Features,
     PerceptionParams,
@@ -89,6 +96,8 @@ __all__ += [
     "table_plane",
     "estimate_noise",
     "noise_kernel",
+    "crease_kernel",
+    "crease_sigma",
     "sigma_for_noise",
     "suggest_sigma",
 ]

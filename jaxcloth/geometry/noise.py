@@ -15,10 +15,28 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jaxcloth.geometry.filters import gaussian_derivatives
 from jaxcloth.geometry.frame import DepthFrame, height_map
 from jaxcloth.geometry.garment import height_noise
 
-__all__ = ["estimate_noise", "suggest_sigma", "noise_kernel", "sigma_for_noise"]
+__all__ = [
+    "estimate_noise",
+    "suggest_sigma",
+    "noise_kernel",
+    "sigma_for_noise",
+    "crease_kernel",
+    "crease_sigma",
+]
+
+#: the crease rule (:func:`crease_kernel`): the curved region is where the 8 mm Laplacian
+#: exceeds a quarter of its 95th percentile on the garment (cells 3 mm above the table); a cell
+#: of it is planar where the pixel Laplacian is within 5 % of its 95th percentile there; a
+#: surface whose curved region is at least a quarter planar is made of facets (a rendered
+#: mesh) or terraces (quantised depth), and its crease spacing sets sigma (at most 16 mm)
+CREASE_SCALE = 0.008
+CREASE_MIN_HEIGHT = 0.003
+CREASE_PLANAR_FRACTION = 0.25
+CREASE_SIGMA_MAX = 0.016
 
 
 def noise_kernel(frame: DepthFrame, plane: jnp.ndarray, spacing: tuple[float, float]) -> jnp.ndarray:
@@ -32,9 +50,75 @@ def noise_kernel(frame: DepthFrame, plane: jnp.ndarray, spacing: tuple[float, fl
     return height_noise(hm.height, hm.valid)
 
 
+def _quantile(a, mask, q):
+    """``q``-quantile of ``|a|`` over ``mask`` from a log-spaced histogram (1e-3 … 1e7, 2 %
+    bins): sort-free, a few milliseconds on a frame."""
+    lo, hi, nb = -3.0, 7.0, 1152
+    logs = jnp.log10(jnp.maximum(jnp.abs(a), 10.0**lo))
+    bins = jnp.clip(((logs - lo) / (hi - lo) * nb).astype(jnp.int32), 0, nb - 1)
+    hist = jax.ops.segment_sum(mask.reshape(-1).astype(jnp.int32), bins.reshape(-1), num_segments=nb)
+    k = jnp.argmax(jnp.cumsum(hist) >= jnp.ceil(q * jnp.sum(mask)))
+    return 10.0 ** (lo + (k + 1) * (hi - lo) / nb)
+
+
+def crease_kernel(frame: DepthFrame, plane: jnp.ndarray, spacing: tuple[float, float]):
+    """How creased the garment's surface is: ``(planar_fraction, crease_spacing)`` (scalars;
+    the fraction, and metres), traceable (``spacing`` static).
+
+    A rendered triangle mesh is flat within each facet and bends only on its edges; quantised
+    depth is flat on terraces and steps between them. Where the garment is curved at the
+    8 mm scale (:data:`CREASE_SCALE`), the pixel Laplacian of such a surface is zero on most
+    cells and large on thin lines; on a smooth surface, noisy or not, few curved cells are
+    planar. ``crease_spacing`` is the curved region's length per crease crossing along rows and
+    columns. Both are 0 without a curved region of 500 cells.
+    """
+    hm = height_map(frame, plane=plane, spacing=spacing)
+    h, v = hm.height, hm.valid
+    dy, dx = spacing
+    d = min(dy, dx)
+    lap = (
+        jnp.zeros_like(h)
+        .at[1:-1, 1:-1]
+        .set(
+            (h[:-2, 1:-1] + h[2:, 1:-1] - 2 * h[1:-1, 1:-1]) / dy**2
+            + (h[1:-1, :-2] + h[1:-1, 2:] - 2 * h[1:-1, 1:-1]) / dx**2
+        )
+    )
+    ok = v & (h > CREASE_MIN_HEIGHT)
+    for axis in (0, 1):  # away from unmeasured cells and the border (3 cells)
+        for shift in (-3, -2, -1, 1, 2, 3):
+            ok = ok & jnp.roll(v, shift, axis)
+    ok = ok.at[:3].set(False).at[-3:].set(False).at[:, :3].set(False).at[:, -3:].set(False)
+    hc = h - jax.lax.stop_gradient(jnp.mean(h))
+    fxx, fyy = gaussian_derivatives(hc, (CREASE_SCALE / dy, CREASE_SCALE / dx), orders=((2, 0), (0, 2)))
+    coarse = fxx / dx**2 + fyy / dy**2
+    region = ok & (jnp.abs(coarse) > 0.25 * _quantile(coarse, ok, 0.95))
+    n = jnp.sum(region)
+    planar = region & (jnp.abs(lap) <= 0.05 * _quantile(lap, region, 0.95))
+    crease = region & ~planar
+    crossings = jnp.sum(crease[:, 1:] & ~crease[:, :-1]) + jnp.sum(crease[1:] & ~crease[:-1])
+    enough = n >= 500
+    fraction = jnp.where(enough, jnp.sum(planar) / jnp.maximum(n, 1), 0.0)
+    spacing_m = jnp.where(enough, 2.0 * n * d / jnp.maximum(crossings, 1), 0.0)
+    return fraction, spacing_m
+
+
+def crease_sigma(fraction, crease_spacing):
+    """The smoothing scale (m) a creased surface needs: its crease spacing (at most
+    :data:`CREASE_SIGMA_MAX`) when at least :data:`CREASE_PLANAR_FRACTION` of its curved region
+    is planar, else 0. Spanning the creases, the curvatures follow the surface the facets or
+    terraces approximate (the sim's rule, 0.6 × a mesh's 2 cm edge, is the same scale)."""
+    return jnp.where(fraction >= CREASE_PLANAR_FRACTION, jnp.minimum(crease_spacing, CREASE_SIGMA_MAX), 0.0)
+
+
 @functools.partial(jax.jit, static_argnames=("spacing",))
 def _noise_jit(frame, plane, spacing):
     return noise_kernel(frame, plane, spacing)
+
+
+@functools.partial(jax.jit, static_argnames=("spacing",))
+def _crease_jit(frame, plane, spacing):
+    return crease_kernel(frame, plane, spacing)
 
 
 def estimate_noise(frame: DepthFrame, *, plane=None, spacing=None) -> tuple[float, tuple[float, float]]:
@@ -68,9 +152,26 @@ def sigma_for_noise(noise, spacing, *, target: float = 0.15, minimum: float = 0.
 
 
 def suggest_sigma(
-    frame: DepthFrame, *, target: float = 0.15, minimum: float = 0.002, maximum: float | None = None
+    frame: DepthFrame,
+    *,
+    target: float = 0.15,
+    minimum: float = 0.002,
+    maximum: float | None = None,
+    creases: bool = True,
 ) -> float:
-    """A curvature smoothing scale (m) for a concrete frame's noise level: :func:`sigma_for_noise`
-    of :func:`estimate_noise`."""
-    noise, spacing = estimate_noise(frame)
-    return float(sigma_for_noise(noise, spacing, target=target, minimum=minimum, maximum=maximum))
+    """A curvature smoothing scale (m) for a concrete frame: :func:`sigma_for_noise` of
+    :func:`estimate_noise` and, with ``creases``, at least :func:`crease_sigma` of
+    :func:`crease_kernel` (a faceted render or terraced depth), within ``[minimum, maximum]``."""
+    from jaxcloth.geometry.pipeline import grid_spacing, table_plane
+
+    if frame.depth.ndim != 2:
+        raise ValueError(f"suggest_sigma takes one frame (H, W), got depth {frame.depth.shape}")
+    plane = table_plane(frame)
+    noise, spacing = estimate_noise(frame, plane=plane, spacing=grid_spacing(frame, plane))
+    sigma = sigma_for_noise(noise, spacing, target=target, minimum=minimum, maximum=maximum)
+    if creases:
+        fraction, gap = _crease_jit(frame, plane, spacing)
+        sigma = jnp.maximum(sigma, crease_sigma(fraction, gap))
+        if maximum is not None:
+            sigma = jnp.minimum(sigma, maximum)
+    return float(sigma)
