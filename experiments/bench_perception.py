@@ -120,16 +120,21 @@ def bench_full(args):
     f0 = perceive(frames[0], plane_fit)
     ours = sorted(float(v) for v, ok in zip(f0.wrinkles.volume, f0.wrinkles.valid) if ok)[::-1]
     refs, _ = ref_out
+    # the truth of frame 0: its wrinkles' length x triplet width x triplet height (they overlap:
+    # the count is the generator's; experiments/bench_perception_accuracy.py scores separated ones)
+    truth = sorted(w.length * w.width * w.height for w in synthetic.random_wrinkles(12, 100, extent=0.6))
     agree = {
         "wrinkles_jaxcloth": len(ours),
         "wrinkles_reference": len(refs),
+        "wrinkles_true": len(truth),
         "largest_volume_jaxcloth": ours[0] if ours else 0.0,
         "largest_volume_reference": float(refs[0]["volume"]) if refs else 0.0,
+        "largest_volume_true": truth[-1],
     }
     print(
-        f"  frame 0: {agree['wrinkles_jaxcloth']} wrinkles (reference {agree['wrinkles_reference']}), "
-        f"largest volume {agree['largest_volume_jaxcloth'] * 1e6:.1f} cm³ "
-        f"(reference {agree['largest_volume_reference'] * 1e6:.1f} cm³)"
+        f"  frame 0: {agree['wrinkles_jaxcloth']} wrinkles (reference {agree['wrinkles_reference']}, "
+        f"true {agree['wrinkles_true']}), largest volume {agree['largest_volume_jaxcloth'] * 1e6:.1f} cm³ "
+        f"(reference {agree['largest_volume_reference'] * 1e6:.1f}, true {truth[-1] * 1e6:.1f} cm³)"
     )
     return rows, agree
 

@@ -206,7 +206,11 @@ def synthetic_cases(condition: str, n: int, seed: int, sigma=None, reference=Fal
         frame = DepthFrame.from_depth(depth, np.asarray(frame.K), np.asarray(frame.T_world_cam), valid=ok)
         feats, params, s = _perceive_cli(frame, sigma)
         sigmas.append(s)
-        found = reference_wrinkles(frame, s, spacing) if reference else found_wrinkles(feats, float(params.coeff_spring))
+        found = (
+            reference_wrinkles(frame, s, spacing)
+            if reference
+            else found_wrinkles(feats, float(params.coeff_spring))
+        )
         cases.append(([_synthetic_truth(w) for w in wrs], found))
     return cases, sigmas
 

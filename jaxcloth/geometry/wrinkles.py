@@ -82,6 +82,13 @@ class WrinkleGroups:
     n_points: jnp.ndarray
 
 
+#: the lowest the surface may sink, as a fraction of the lower crest end's height above the
+#: table, along a gap longer than the linking distance that the re-link joins: two crests
+#: nearly in line that meet over a saddle (bench_perception's frame 0: crests 19 deg apart
+#: whose ends are 3-5 cm apart, the surface a quarter lower between them) are two wrinkles
+CREST_FLOOR = 0.8
+
+
 def _link_ends(
     label,
     xy,
@@ -93,6 +100,7 @@ def _link_ends(
     origin=None,
     whole=False,
     bridge=None,
+    free_distance=0.0,
 ):
     """Join slots (segments or wrinkle parts) whose ends continue each other.
 
@@ -107,10 +115,11 @@ def _link_ends(
     ``whole`` uses each slot's own line (centroid and mean direction) for its ends and outward
     tangents (straight parts).
 
-    ``bridge = (height, spacing, distance, samples)`` also admits gaps up to ``distance`` (m)
-    over which the surface ``height`` (H, W) never drops below 3/4 of the lower end's height:
-    the crest continues through the gap (over the dome where two crests add up, or under a
-    higher wrinkle that occludes this one) instead of ending in flat cloth.
+    ``bridge = (height, spacing, distance, samples)``: a gap longer than ``free_distance`` (m),
+    up to ``link_distance`` or, beyond it, up to ``distance`` (m), must keep the surface
+    ``height`` (H, W) at :data:`CREST_FLOOR` of the lower end's height or more: the crest
+    continues through the gap (over the dome where two crests add up, or under a higher wrinkle
+    that occludes this one) instead of ending in flat cloth or in the saddle between two crests.
 
     Returns the joined labels in [0, N) (the smallest slot of each group), −1 kept.
     """
@@ -193,12 +202,13 @@ def _link_ends(
             return flat_h[r * w_img + c]
 
         h_end = h_at(ends_x, ends_y)
-        floor_h = 0.75 * jnp.minimum(h_end[:, None], h_end[None, :])
+        floor_h = CREST_FLOOR * jnp.minimum(h_end[:, None], h_end[None, :])
         lowest = jnp.full(dist.shape, jnp.inf, height.dtype)
         for t in np.linspace(0.0, 1.0, samples + 2)[1:-1]:
             lowest = jnp.minimum(lowest, h_at(ends_x[:, None] + t * gx, ends_y[:, None] + t * gy))
-        bridged = (dist < bridge_distance) & (lowest >= floor_h) & (floor_h > 0)
-        reach = reach | bridged
+        continues = (lowest >= floor_h) & (floor_h > 0)
+        # a longer gap where the surface sinks is a saddle between two crests
+        reach = (reach & ((dist < free_distance) | continues)) | ((dist < bridge_distance) & continues)
         scale = jnp.maximum(link_distance, bridge_distance)  # bridge_distance 0: plain links
     cand = (
         end_ok[:, None]
@@ -291,7 +301,15 @@ def group_wrinkles(
     agree = jnp.abs(tx[nb] * tx[:, None] + ty[nb] * ty[:, None]) > cos_lim
     seg = components(nbr, active, edge_ok=agree)
     seg_slot = compact_labels(seg, active.astype(jnp.float32), max_segments)
-    label = _link_ends(seg_slot, xy, tangent_xy, max_segments, spacing_px, link_distance, link_angle)
+    label = _link_ends(
+        seg_slot,
+        xy,
+        tangent_xy,
+        max_segments,
+        spacing_px,
+        link_distance,
+        link_angle,
+    )
     label = compact_labels(label, (label >= 0).astype(jnp.float32), k)
 
     def fit_all(label):
@@ -353,6 +371,7 @@ def group_wrinkles(
             origin=origin,
             whole=True,
             bridge=bridge,
+            free_distance=link_distance,
         )
         label = compact_labels(label, (label >= 0).astype(jnp.float32), k)
 
