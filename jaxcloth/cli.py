@@ -1,6 +1,7 @@
 """The ``jaxcloth`` command.
 
-    jaxcloth perceive DEPTH... [--intrinsics K.json] [--depth-scale S] [--sigma M] [--out DIR] [--json FILE]
+    jaxcloth perceive DEPTH... [--rgb COLOUR...] [--intrinsics K.json] [--depth-scale S] [--sigma M]
+        [--out DIR] [--json FILE]
     jaxcloth flatten --episodes N --garment G --arms dual|single --sensor ideal|xtion|stereo
                      --seed S --out DIR [--starts BANK] [--workers W | --ray ADDRESS]
                      [--set NAME=VALUE ...] [--render N]
@@ -28,7 +29,7 @@ from pathlib import Path
 
 
 def _perceive(args) -> int:
-    from jaxcloth.frames import expand_inputs, perceive_file, perceive_files
+    from jaxcloth.frames import COLOUR_SUFFIXES, expand_inputs, perceive_file, perceive_files
     from jaxcloth.io import InputError, overlay_png
 
     paths = expand_inputs(args.depth)
@@ -37,11 +38,17 @@ def _perceive(args) -> int:
             f"no depth files in {' '.join(args.depth)} ({', '.join(('.png', '.npy', '.ply', '.pcd'))})"
         )
     out = Path(args.out)
+    rgb = expand_inputs(args.rgb or [], COLOUR_SUFFIXES)
     if len(paths) > 1:
         if args.json:
             raise InputError("--json names one file: with several inputs the reports go to OUT/<stem>/")
         rows = perceive_files(
-            paths, out, sigma=args.sigma, intrinsics=args.intrinsics, depth_scale=args.depth_scale
+            paths,
+            out,
+            sigma=args.sigma,
+            intrinsics=args.intrinsics,
+            depth_scale=args.depth_scale,
+            rgb=rgb,
         )
         bad = [r for r in rows if r["status"] != "ok"]
         for r in bad:
@@ -51,8 +58,14 @@ def _perceive(args) -> int:
         tail = f", median {ms[len(ms) // 2]:.0f} ms per frame" if ms else ""
         print(f"{len(ok)} of {len(rows)} frames perceived{tail} -> {out}/<stem>/, {out / 'summary.csv'}")
         return 0 if not bad else (3 if ok else 2)
+    if len(rgb) > 1:
+        raise InputError(f"one depth file takes one --rgb image, got {len(rgb)}")
     features, report, notes, _, _ = perceive_file(
-        paths[0], sigma=args.sigma, intrinsics=args.intrinsics, depth_scale=args.depth_scale
+        paths[0],
+        sigma=args.sigma,
+        intrinsics=args.intrinsics,
+        depth_scale=args.depth_scale,
+        rgb=rgb[0] if rgb else None,
     )
     out.mkdir(parents=True, exist_ok=True)
     json_path = Path(args.json) if args.json else out / "perception.json"
@@ -403,6 +416,14 @@ def main(argv: list[str] | None = None) -> int:
         type=float,
         default=None,
         help="curvature smoothing scale, metres (default: from the noise)",
+    )
+    p.add_argument(
+        "--rgb",
+        nargs="+",
+        default=None,
+        metavar="COLOUR",
+        help="colour images registered to the depth (the same pixels), matched by file stem; files, "
+        "folders or globs: the garment mask comes from colour (table GMM and GrabCut)",
     )
     p.add_argument("--out", default="results/perceive", help="output folder (overlay PNG, JSON)")
     p.add_argument("--json", default=None, help="JSON output file (default OUT/perception.json)")

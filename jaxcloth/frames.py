@@ -17,10 +17,23 @@ import os
 import time
 from pathlib import Path
 
-__all__ = ["DEPTH_SUFFIXES", "expand_inputs", "perceive_file", "perceive_files", "SUMMARY_FIELDS"]
+import numpy as np
+
+__all__ = [
+    "DEPTH_SUFFIXES",
+    "COLOUR_SUFFIXES",
+    "expand_inputs",
+    "load_colour",
+    "colour_garment_mask",
+    "perceive_file",
+    "perceive_files",
+    "SUMMARY_FIELDS",
+]
 
 #: the depth files :func:`jaxcloth.io.load_frame` reads
 DEPTH_SUFFIXES = (".png", ".npy", ".ply", ".pcd")
+#: the colour images ``--rgb`` reads (OpenCV)
+COLOUR_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff")
 #: the columns of ``summary.csv``
 SUMMARY_FIELDS = (
     "stem",
@@ -30,24 +43,25 @@ SUMMARY_FIELDS = (
     "halt",
     "max_pull_m",
     "garment_area_m2",
+    "mask",
     "sigma_m",
     "ms",
     "error",
 )
 
 
-def expand_inputs(items) -> list[Path]:
-    """The depth files named by ``items`` (files, folders, glob patterns), in order, each once.
+def expand_inputs(items, suffixes=DEPTH_SUFFIXES) -> list[Path]:
+    """The files named by ``items`` (files, folders, glob patterns), in order, each once.
 
-    A folder stands for its files with a depth suffix (:data:`DEPTH_SUFFIXES`), sorted; a glob
-    for its sorted matches. A name that is none of these is kept, so that reading it reports it
-    (a missing file is an error of that frame, not of the call).
+    A folder stands for its files with one of ``suffixes`` (default :data:`DEPTH_SUFFIXES`),
+    sorted; a glob for its sorted matches. A name that is none of these is kept, so that reading
+    it reports it (a missing file is an error of that frame, not of the call).
     """
     out: list[Path] = []
     for item in items:
         p = Path(item)
         if p.is_dir():
-            out += sorted(q for q in p.iterdir() if q.suffix.lower() in DEPTH_SUFFIXES and q.is_file())
+            out += sorted(q for q in p.iterdir() if q.suffix.lower() in suffixes and q.is_file())
         elif not p.exists() and glob.has_magic(str(item)):
             out += [Path(q) for q in sorted(glob.glob(str(item))) if Path(q).is_file()]
         else:
@@ -55,20 +69,62 @@ def expand_inputs(items) -> list[Path]:
     return list(dict.fromkeys(out))
 
 
-def perceive_file(path, *, params=None, sigma=None, intrinsics=None, depth_scale=None):
+def load_colour(path, shape) -> np.ndarray:
+    """An ``(H, W, 3)`` uint8 colour image (OpenCV's BGR order) registered to a depth frame of
+    ``shape`` ``(H, W)``: the same pixels. Raises :class:`~jaxcloth.io.InputError` naming the
+    problem (unreadable file, another size)."""
+    import cv2
+
+    from jaxcloth.io import InputError
+
+    img = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    if img is None:
+        raise InputError(f"{path}: cannot read a colour image (missing, or not an image)")
+    if img.shape[:2] != tuple(shape):
+        raise InputError(
+            f"{path}: the colour image is {img.shape[1]}x{img.shape[0]} px, the depth {shape[1]}x{shape[0]}: "
+            "--rgb needs a colour image registered to the depth frame (the same pixels)"
+        )
+    return img
+
+
+def colour_garment_mask(image, frame, features, *, seed: int = 0, iterations: int = 3):
+    """``(H, W)`` bool garment mask of a colour image registered to ``frame``, from colour.
+
+    The table's colour model (:class:`jaxcloth.stereo.TableModel`, a Gaussian mixture) is trained
+    on the pixels the depth calls table (valid depth outside the depth garment mask of
+    ``features``, read back into the image); :func:`jaxcloth.stereo.segment` scores every pixel
+    against it and GrabCut refines the result (paper §III). Falls back to the depth mask when
+    fewer than 1,000 pixels are table.
+    """
+    from jaxcloth.geometry import grid_mask_in_image
+    from jaxcloth.stereo import TableModel, segment
+
+    garment = np.asarray(grid_mask_in_image(features.garment, frame, features.height_map))
+    table = np.asarray(frame.valid) & ~garment
+    if table.sum() < 1000:
+        return garment
+    model = TableModel(seed=seed).fit(image, table)
+    return segment(image, model, iterations=iterations)
+
+
+def perceive_file(path, *, params=None, sigma=None, intrinsics=None, depth_scale=None, rgb=None):
     """Perceive one depth file. Returns ``(features, report, notes, sigma, ms)``.
 
     ``params`` (a :class:`~jaxcloth.geometry.PerceptionParams`) gives every other setting and
     the kernels' bound ``sigma_max`` (a larger sigma raises it: see
     :meth:`~jaxcloth.geometry.PerceptionParams.replace`); ``sigma`` (m) None: from the frame's
-    noise (:func:`~jaxcloth.geometry.suggest_sigma`). ``ms`` is the wall time from the file on
-    disk to the JSON report, milliseconds.
+    noise and creases (:func:`~jaxcloth.geometry.suggest_sigma`). ``rgb``: a colour image
+    registered to the depth (:func:`load_colour`): the garment mask comes from colour
+    (:func:`colour_garment_mask`). ``ms`` is the wall time from the file(s) on disk to the JSON
+    report, milliseconds.
     """
     from jaxcloth.geometry import PerceptionParams, perceive, suggest_sigma
     from jaxcloth.io import features_to_json, load_frame
 
     t0 = time.perf_counter()
     frame, notes = load_frame(path, intrinsics=intrinsics, depth_scale=depth_scale)
+    image = None if rgb is None else load_colour(rgb, frame.depth.shape)
     if sigma is None:
         sigma = round(suggest_sigma(frame), 5)
         notes.append(
@@ -77,7 +133,12 @@ def perceive_file(path, *, params=None, sigma=None, intrinsics=None, depth_scale
         )
     params = (params or PerceptionParams()).replace(sigma=sigma)
     features = perceive(frame, params)
-    report = features_to_json(features, source=str(path), notes=notes)
+    method = "depth"
+    if image is not None:
+        features = perceive(frame, params, garment=colour_garment_mask(image, frame, features))
+        method = "colour"
+        notes.append(f"garment mask from colour ({rgb}: table colour model and GrabCut)")
+    report = features_to_json(features, source=str(path), notes=notes, mask_method=method)
     ms = (time.perf_counter() - t0) * 1e3
     return features, report, notes, float(sigma), ms
 
@@ -91,6 +152,7 @@ def _row(path, status, report=None, sigma=None, ms=None, error=""):
             halt=report["halt"],
             max_pull_m=report["max_pull_distance_m"],
             garment_area_m2=report["garment"]["area_m2"],
+            mask=report["garment"]["method"],
             sigma_m=sigma,
             ms=round(ms, 1),
         )
@@ -98,13 +160,24 @@ def _row(path, status, report=None, sigma=None, ms=None, error=""):
 
 
 def perceive_files(
-    paths, out, *, sigma=None, intrinsics=None, depth_scale=None, overlays=True, progress=True, params=None
+    paths,
+    out,
+    *,
+    sigma=None,
+    intrinsics=None,
+    depth_scale=None,
+    overlays=True,
+    progress=True,
+    params=None,
+    rgb=(),
 ) -> list[dict]:
     """Perceive several depth files; write ``OUT/<stem>/perception.json``, ``overlay.png`` and
     ``OUT/summary.csv`` (:data:`SUMMARY_FIELDS`, written as the frames go).
 
-    Two inputs with one stem get ``<stem>``, ``<stem>-2``, … folders. Returns the summary rows;
-    a failed frame's row has ``status`` ``"error"`` and the one-line ``error``.
+    ``rgb``: colour images registered to the depth frames, matched by file stem (a depth file
+    without one keeps the mask from depth). Two inputs with one stem get ``<stem>``,
+    ``<stem>-2``, … folders. Returns the summary rows; a failed frame's row has ``status``
+    ``"error"`` and the one-line ``error``.
     """
     from tqdm.auto import tqdm
 
@@ -114,6 +187,7 @@ def perceive_files(
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     params = params or PerceptionParams()
+    colour = {Path(c).stem: Path(c) for c in rgb}
     rows, used = [], set()
     with open(out / "summary.csv", "w", newline="") as fh:
         writer = csv.DictWriter(fh, fieldnames=SUMMARY_FIELDS)
@@ -126,7 +200,12 @@ def perceive_files(
             used.add(name)
             try:
                 features, report, _, s, ms = perceive_file(
-                    path, params=params, sigma=sigma, intrinsics=intrinsics, depth_scale=depth_scale
+                    path,
+                    params=params,
+                    sigma=sigma,
+                    intrinsics=intrinsics,
+                    depth_scale=depth_scale,
+                    rgb=colour.get(Path(path).stem),
                 )
             except (InputError, ValueError, OSError) as e:
                 row = _row(path, "error", error=str(e).splitlines()[0] if str(e) else type(e).__name__)

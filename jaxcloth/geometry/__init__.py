@@ -50,8 +50,15 @@ __all__ = [
     "wrinkle_contours",
 ]
 
-from jaxcloth.geometry.garment import GarmentMask, garment_mask, height_noise, label_components  # noqa: E402
+from jaxcloth.geometry.garment import (  # noqa: E402
+    GarmentMask,
+    garment_mask,
+    height_noise,
+    label_components,
+    mask_extent,
+)
 from jaxcloth.geometry.grasp import GraspCandidates, grasp_candidates  # noqa: E402
+from jaxcloth.geometry.image_mask import grid_mask_in_image, image_mask_on_grid  # noqa: E402
 from jaxcloth.geometry.noise import (  # noqa: E402
     crease_kernel,
     crease_sigma,
@@ -80,6 +87,9 @@ __all__ += [
     "garment_mask",
     "height_noise",
     "label_components",
+    "mask_extent",
+    "image_mask_on_grid",
+    "grid_mask_in_image",
     "GraspCandidates",
     "PerceptionParams",
     "Triplets",

@@ -32,7 +32,7 @@ import jax.numpy as jnp
 
 from jaxcloth.geometry.filters import box_sum, gaussian_derivatives
 
-__all__ = ["GarmentMask", "height_noise", "table_level", "garment_mask", "label_components"]
+__all__ = ["GarmentMask", "height_noise", "table_level", "garment_mask", "label_components", "mask_extent"]
 
 _BINS = 736  # log-spaced |residual| bins, 1e-7 … 1 m
 _LO, _HI = -7.0, 0.0
@@ -245,13 +245,19 @@ def garment_mask(
     up = jnp.repeat(jnp.repeat(kept, b, 0), b, 1)[:h, :w]
     up_hole = jnp.repeat(jnp.repeat(hole, b, 0), b, 1)[:h, :w]
     mask = (m & up) | up_hole
+    return GarmentMask(mask=mask, threshold=thr, noise=spread, **mask_extent(mask, spacing))
+
+
+def mask_extent(mask: jnp.ndarray, spacing: tuple[float, float]) -> dict:
+    """``area`` (m², scalar) and ``bbox`` (``(4,)`` int32 ``(row0, col0, row1, col1)``,
+    inclusive; all −1 if empty) of a grid mask ``(H, W)`` of ``spacing`` ``(dy, dx)`` m."""
+    h, w = mask.shape
     rows = jnp.any(mask, axis=1)
     cols = jnp.any(mask, axis=0)
     ri = jnp.arange(h)
     ci = jnp.arange(w)
-    any_ = jnp.any(rows)
     bbox = jnp.where(
-        any_,
+        jnp.any(rows),
         jnp.stack(
             [
                 jnp.min(jnp.where(rows, ri, h)),
@@ -262,4 +268,4 @@ def garment_mask(
         ),
         -1,
     ).astype(jnp.int32)
-    return GarmentMask(mask=mask, threshold=thr, noise=spread, area=jnp.sum(mask) * cell_area, bbox=bbox)
+    return dict(area=jnp.sum(mask) * spacing[0] * spacing[1], bbox=bbox)

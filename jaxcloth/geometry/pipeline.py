@@ -30,8 +30,9 @@ from jaxcloth._xla import compute_once
 from jaxcloth.geometry.curvature import surface_curvatures
 from jaxcloth.geometry.filters import box_sum
 from jaxcloth.geometry.frame import DepthFrame, HeightMap, default_grid_spacing, fit_table_plane, height_map
-from jaxcloth.geometry.garment import GarmentMask, garment_mask
+from jaxcloth.geometry.garment import GarmentMask, garment_mask, mask_extent
 from jaxcloth.geometry.grasp import GraspCandidates, grasp_candidates
+from jaxcloth.geometry.image_mask import image_mask_on_grid
 from jaxcloth.geometry.params import PerceptionParams, prepare, sigma_ladder, spacing_ladder
 from jaxcloth.geometry.quantify import Wrinkles, quantify_wrinkles
 from jaxcloth.geometry.shape_index import shape_types
@@ -95,7 +96,7 @@ class Features:
     max_pull: jnp.ndarray
 
 
-def _perceive_heights(hm: HeightMap, params: PerceptionParams) -> Features:
+def _perceive_heights(hm: HeightMap, params: PerceptionParams, garment_image=None, frame=None) -> Features:
     spacing = hm.spacing
     dy, dx = spacing
     h = hm.height
@@ -145,6 +146,9 @@ def _perceive_heights(hm: HeightMap, params: PerceptionParams) -> Features:
         radius=params.garment_radius,
         gap=params.occlusion_gap,
     )
+    if garment_image is not None:  # a mask from colour, in the frame's pixels, replaces it
+        colour = image_mask_on_grid(garment_image, frame, hm)
+        gmask = dataclasses.replace(gmask, mask=colour, **mask_extent(colour, spacing))
     garment = gmask.mask
     ridge = ridge & garment
     contours = contours & garment
@@ -295,8 +299,8 @@ def _height_map(frame: DepthFrame, params: PerceptionParams, spacing, plane=None
 
 
 @functools.partial(jax.jit, static_argnames=("spacing",))
-def _perceive_jit(frame: DepthFrame, params: PerceptionParams, spacing, plane) -> Features:
-    return _perceive_heights(_height_map(frame, params, spacing, plane), params)
+def _perceive_jit(frame: DepthFrame, params: PerceptionParams, spacing, plane, garment=None) -> Features:
+    return _perceive_heights(_height_map(frame, params, spacing, plane), params, garment, frame)
 
 
 _fit_plane = jax.jit(
@@ -320,7 +324,7 @@ def grid_spacing(frame: DepthFrame, plane) -> tuple[float, float]:
     return tuple(spacing_ladder(s) for s in default_grid_spacing(frame, plane))
 
 
-def perceive(frame: DepthFrame, params: PerceptionParams | None = None) -> Features:
+def perceive(frame: DepthFrame, params: PerceptionParams | None = None, *, garment=None) -> Features:
     """Run the whole perception on one depth frame (jit-compiled; see the module docstring).
 
     Args:
@@ -328,6 +332,10 @@ def perceive(frame: DepthFrame, params: PerceptionParams | None = None) -> Featu
       params: :class:`PerceptionParams` (defaults: the paper's values). Its array leaves may be
         traced (``vmap`` over parameter values); ``params.spacing`` must be set when ``frame``
         itself is traced.
+      garment: optional ``(H, W)`` bool garment mask in the frame's pixels (from colour:
+        :func:`jaxcloth.stereo.segment` of an RGB image registered to the depth); it replaces
+        the mask from depth (:func:`~jaxcloth.geometry.garment_mask`), read at each grid cell's
+        projection (:func:`~jaxcloth.geometry.image_mask_on_grid`). One more compile.
 
     Returns:
       :class:`Features`.
@@ -341,12 +349,19 @@ def perceive(frame: DepthFrame, params: PerceptionParams | None = None) -> Featu
             f"perceive takes one frame (H, W), got depth {frame.depth.shape}: use perceive_batch "
             "(or jax.vmap with params.spacing) for a batch"
         )
+    if garment is not None:
+        garment = jnp.asarray(garment)
+        if garment.shape != frame.depth.shape or garment.dtype != jnp.bool_:
+            raise ValueError(
+                f"garment must be a bool mask of the frame's pixels {tuple(frame.depth.shape)}, got "
+                f"{garment.dtype} {tuple(garment.shape)}"
+            )
     plane = None if traced else table_plane(frame, params)
     if params.spacing is None:
         spacing = grid_spacing(frame, plane)
     else:
         spacing = params.spacing if np.isscalar(params.spacing) else tuple(float(s) for s in params.spacing)
-    return _perceive_jit(frame, prepare(params, spacing), spacing, plane)
+    return _perceive_jit(frame, prepare(params, spacing), spacing, plane, garment)
 
 
 @functools.partial(jax.jit, static_argnames=("spacing", "per_frame"))
