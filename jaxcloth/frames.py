@@ -119,23 +119,25 @@ def perceive_file(path, *, params=None, sigma=None, intrinsics=None, depth_scale
     (:func:`colour_garment_mask`). ``ms`` is the wall time from the file(s) on disk to the JSON
     report, milliseconds.
     """
-    from jaxcloth.geometry import PerceptionParams, perceive, suggest_sigma
+    from jaxcloth.geometry import PerceptionParams, perceive, suggest_sigma, table_plane
     from jaxcloth.io import features_to_json, load_frame
 
     t0 = time.perf_counter()
     frame, notes = load_frame(path, intrinsics=intrinsics, depth_scale=depth_scale)
     image = None if rgb is None else load_colour(rgb, frame.depth.shape)
+    params = params or PerceptionParams()
+    plane = table_plane(frame, params)  # fitted once, for sigma and the perception
     if sigma is None:
-        sigma = round(suggest_sigma(frame), 5)
+        sigma = round(suggest_sigma(frame, plane=plane), 5)
         notes.append(
             f"curvature smoothing sigma = {sigma * 1e3:.1f} mm, chosen for the depth noise and the "
             "surface's creases (--sigma)"
         )
-    params = (params or PerceptionParams()).replace(sigma=sigma)
-    features = perceive(frame, params)
+    params = params.replace(sigma=sigma)
+    features = perceive(frame, params, plane=plane)
     method = "depth"
     if image is not None:
-        features = perceive(frame, params, garment=colour_garment_mask(image, frame, features))
+        features = perceive(frame, params, plane=plane, garment=colour_garment_mask(image, frame, features))
         method = "colour"
         notes.append(f"garment mask from colour ({rgb}: table colour model and GrabCut)")
     report = features_to_json(features, source=str(path), notes=notes, mask_method=method)

@@ -73,7 +73,10 @@ def crease_kernel(frame: DepthFrame, plane: jnp.ndarray, spacing: tuple[float, f
     columns. Both are 0 without a curved region of 500 cells.
     """
     hm = height_map(frame, plane=plane, spacing=spacing)
-    h, v = hm.height, hm.valid
+    return _creases(hm.height, hm.valid, spacing)
+
+
+def _creases(h, v, spacing):
     dy, dx = spacing
     d = min(dy, dx)
     lap = (
@@ -117,8 +120,10 @@ def _noise_jit(frame, plane, spacing):
 
 
 @functools.partial(jax.jit, static_argnames=("spacing",))
-def _crease_jit(frame, plane, spacing):
-    return crease_kernel(frame, plane, spacing)
+def _sigma_jit(frame, plane, spacing):
+    """Noise and creases of one frame from one height map: ``(noise, fraction, gap)``."""
+    hm = height_map(frame, plane=plane, spacing=spacing)
+    return (height_noise(hm.height, hm.valid), *_creases(hm.height, hm.valid, spacing))
 
 
 def estimate_noise(frame: DepthFrame, *, plane=None, spacing=None) -> tuple[float, tuple[float, float]]:
@@ -158,19 +163,24 @@ def suggest_sigma(
     minimum: float = 0.002,
     maximum: float | None = None,
     creases: bool = True,
+    plane=None,
 ) -> float:
     """A curvature smoothing scale (m) for a concrete frame: :func:`sigma_for_noise` of
     :func:`estimate_noise` and, with ``creases``, at least :func:`crease_sigma` of
-    :func:`crease_kernel` (a faceted render or terraced depth), within ``[minimum, maximum]``."""
+    :func:`crease_kernel` (a faceted render or terraced depth), within ``[minimum, maximum]``.
+    ``plane``: the ``(4,)`` table plane (default: fitted, :func:`~jaxcloth.geometry.table_plane`;
+    pass the one :func:`~jaxcloth.geometry.perceive` will use to fit it once). Noise and creases
+    come from one jitted call on one height map."""
     from jaxcloth.geometry.pipeline import grid_spacing, table_plane
 
     if frame.depth.ndim != 2:
         raise ValueError(f"suggest_sigma takes one frame (H, W), got depth {frame.depth.shape}")
-    plane = table_plane(frame)
-    noise, spacing = estimate_noise(frame, plane=plane, spacing=grid_spacing(frame, plane))
+    plane = table_plane(frame) if plane is None else jnp.asarray(plane, jnp.float32)
+    spacing = grid_spacing(frame, plane)
+    spacing = (float(spacing), float(spacing)) if np.ndim(spacing) == 0 else tuple(map(float, spacing))
+    noise, fraction, gap = _sigma_jit(frame, plane, spacing)
     sigma = sigma_for_noise(noise, spacing, target=target, minimum=minimum, maximum=maximum)
     if creases:
-        fraction, gap = _crease_jit(frame, plane, spacing)
         sigma = jnp.maximum(sigma, crease_sigma(fraction, gap))
         if maximum is not None:
             sigma = jnp.minimum(sigma, maximum)

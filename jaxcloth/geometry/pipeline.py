@@ -324,7 +324,9 @@ def grid_spacing(frame: DepthFrame, plane) -> tuple[float, float]:
     return tuple(spacing_ladder(s) for s in default_grid_spacing(frame, plane))
 
 
-def perceive(frame: DepthFrame, params: PerceptionParams | None = None, *, garment=None) -> Features:
+def perceive(
+    frame: DepthFrame, params: PerceptionParams | None = None, *, garment=None, plane=None
+) -> Features:
     """Run the whole perception on one depth frame (jit-compiled; see the module docstring).
 
     Args:
@@ -336,6 +338,9 @@ def perceive(frame: DepthFrame, params: PerceptionParams | None = None, *, garme
         :func:`jaxcloth.stereo.segment` of an RGB image registered to the depth); it replaces
         the mask from depth (:func:`~jaxcloth.geometry.garment_mask`), read at each grid cell's
         projection (:func:`~jaxcloth.geometry.image_mask_on_grid`). One more compile.
+      plane: optional ``(4,)`` world table plane of a concrete frame (default
+        :func:`table_plane`: ``params.plane`` or fitted), e.g. the one a camera loop already
+        fitted for :func:`~jaxcloth.geometry.suggest_sigma`.
 
     Returns:
       :class:`Features`.
@@ -356,7 +361,12 @@ def perceive(frame: DepthFrame, params: PerceptionParams | None = None, *, garme
                 f"garment must be a bool mask of the frame's pixels {tuple(frame.depth.shape)}, got "
                 f"{garment.dtype} {tuple(garment.shape)}"
             )
-    plane = None if traced else table_plane(frame, params)
+    if traced:
+        plane = None
+    elif plane is None:
+        plane = table_plane(frame, params)
+    else:
+        plane = jnp.asarray(plane, jnp.float32).reshape(4)
     if params.spacing is None:
         spacing = grid_spacing(frame, plane)
     else:
