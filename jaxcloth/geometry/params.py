@@ -64,6 +64,10 @@ class PerceptionParams:
       mahalanobis_threshold: central-point outlier threshold (paper §V-A: 0.5).
       min_wrinkle_height: wrinkles whose mean triplet height is lower are dropped, m (ours:
         1 mm, below what the halting rule can ever act on).
+      wrinkle_noise_factor: ... and so are those lower than this many times the table's
+        measured height spread (the garment mask's ``noise``; ours: 3, the garment threshold's
+        factor: on the Xtion model's 1.5 mm spread, 2–4 mm bumps of smoothed noise were
+        wrinkles whose pull kept a flat towel from halting).
       min_wrinkle_aspect: wrinkles shorter than this times their width are dropped (ours: 1; a
         wrinkle is elongated, and the fragments where two crests meet are not).
       garment_height: the garment mask's lowest height threshold, m (ours: 1 mm, the cloth's
@@ -127,6 +131,7 @@ class PerceptionParams:
     triplet_symmetry: jnp.ndarray = _leaf(0.1)
     mahalanobis_threshold: jnp.ndarray = _leaf(0.5)
     min_wrinkle_height: jnp.ndarray = _leaf(0.001)
+    wrinkle_noise_factor: jnp.ndarray = _leaf(3.0)
     min_wrinkle_aspect: jnp.ndarray = _leaf(1.0)
     garment_height: jnp.ndarray = _leaf(0.001)
     garment_noise_factor: jnp.ndarray = _leaf(3.0)
@@ -282,6 +287,7 @@ _LEAF_RANGES = {
     "triplet_symmetry": (0.0, 1.0),
     "mahalanobis_threshold": (0.0, 100.0),
     "min_wrinkle_height": (0.0, 0.2),  # m
+    "wrinkle_noise_factor": (0.0, 100.0),
     "min_wrinkle_aspect": (0.0, 100.0),
     "garment_height": (0.0, 0.2),  # m
     "garment_noise_factor": (0.0, 100.0),

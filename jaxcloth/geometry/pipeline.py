@@ -239,7 +239,7 @@ def _perceive_heights(hm: HeightMap, params: PerceptionParams, garment_image=Non
     descent = jnp.where(valid, curv.height, h)
     trip = compute_once(triplets)(h, lap, types, valid, ridge_rc, direction, pts.valid, hm, descent)
 
-    wrinkles, trip_w = quantify_wrinkles(trip, groups, u, params, spacing)
+    wrinkles, trip_w = quantify_wrinkles(trip, groups, u, params, spacing, gmask.noise)
     max_pull = jnp.max(jnp.where(wrinkles.valid, wrinkles.pull_distance, 0.0))
     grasp = grasp_candidates(
         trip,

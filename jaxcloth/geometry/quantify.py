@@ -76,7 +76,7 @@ def _curve_points(groups, k_idx_u, spacing):
     return jnp.stack([xy[..., 1] / dy, xy[..., 0] / dx], -1)
 
 
-def quantify_wrinkles(trip, groups, u, params, spacing):
+def quantify_wrinkles(trip, groups, u, params, spacing, noise=0.0):
     """Measure and rank the wrinkles of one frame.
 
     Args:
@@ -85,6 +85,8 @@ def quantify_wrinkles(trip, groups, u, params, spacing):
       u: ``(N,)`` each ridge point's normalised coordinate along its wrinkle's axis.
       params: :class:`~jaxcloth.geometry.PerceptionParams`.
       spacing: static ``(dy, dx)`` m per cell.
+      noise: the table's height spread, m (scalar): wrinkles lower than
+        ``params.wrinkle_noise_factor`` times it are dropped.
 
     Returns:
       ``(wrinkles, triplet_wrinkle)``: :class:`Wrinkles` sorted by volume and ``(N,)`` int32,
@@ -140,7 +142,7 @@ def quantify_wrinkles(trip, groups, u, params, spacing):
     ok = (
         has_pts
         & (n_trip >= params.min_wrinkle_triplets)
-        & (height >= params.min_wrinkle_height)
+        & (height >= jnp.maximum(params.min_wrinkle_height, params.wrinkle_noise_factor * sg(noise)))
         & (length >= params.min_wrinkle_aspect * width)
     )
     ends = curve[:, jnp.array([0, m_samples - 1])]
