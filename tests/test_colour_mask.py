@@ -65,6 +65,7 @@ def test_colour_mask_replaces_the_depth_mask():
         perceive(frame, params, garment=np.zeros((10, 10), bool))
 
 
+@pytest.mark.slow
 def test_cli_rgb_matched_by_stem(tmp_path):
     from jaxcloth.cli import main
 

@@ -94,23 +94,34 @@ def test_crease_kernel_under_vmap_equals_a_loop():
         np.testing.assert_allclose([float(got[0][i]), float(got[1][i])], [float(w) for w in want], rtol=5e-3)
 
 
-@pytest.mark.parametrize("diagonal", ["rising", "falling"])
-def test_cli_defaults_follow_the_crest_on_faceted_cloth(diagonal):
+def _check_cli_direction(angle, diagonal):
+    frame = _faceted_frame(angle, diagonal)
+    params = PerceptionParams().replace(sigma=round(suggest_sigma(frame), 5))
+    w = perceive(frame, params).wrinkles
+    valid = np.asarray(w.valid)
+    assert valid.sum() >= 1, (angle, diagonal)
+    # the image's y axis points down: a crest at +angle in (x, y-down) is at +angle here
+    got = np.rad2deg(float(w.direction[0]))
+    err = abs((got - angle + 90) % 180 - 90)
+    assert err <= 5.0, (angle, diagonal, got)
+    assert valid.sum() == 1, (angle, diagonal, np.rad2deg(np.asarray(w.direction)[valid]))
+
+
+@pytest.mark.parametrize("angle, diagonal", [(20, "rising"), (135, "falling")])
+def test_cli_defaults_follow_the_crest_on_faceted_cloth(angle, diagonal):
     """The CLI's defaults (sigma from suggest_sigma, every other setting the default) give one
-    wrinkle along the crest, within 5 degrees, at angles across the half turn."""
+    wrinkle along the crest, within 5 degrees (the slow test sweeps the half turn)."""
+    _check_cli_direction(angle, diagonal)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("diagonal", ["rising", "falling"])
+def test_cli_defaults_follow_the_crest_at_every_angle(diagonal):
     for angle in (0, 20, 45, 70, 100, 135, 160):
-        frame = _faceted_frame(angle, diagonal)
-        params = PerceptionParams().replace(sigma=round(suggest_sigma(frame), 5))
-        w = perceive(frame, params).wrinkles
-        valid = np.asarray(w.valid)
-        assert valid.sum() >= 1, (angle, diagonal)
-        # the image's y axis points down: a crest at +angle in (x, y-down) is at +angle here
-        got = np.rad2deg(float(w.direction[0]))
-        err = abs((got - angle + 90) % 180 - 90)
-        assert err <= 5.0, (angle, diagonal, got)
-        assert valid.sum() == 1, (angle, diagonal, np.rad2deg(np.asarray(w.direction)[valid]))
+        _check_cli_direction(angle, diagonal)
 
 
+@pytest.mark.slow
 def test_quantisation_stripes_do_not_become_wrinkles(tilt_deg=6.0):
     """Kinect-class depth in 3-4 mm steps on a table tilted about the image's vertical axis
     shows vertical terraces (stripes): with the CLI's defaults a flat garment has no wrinkle,

@@ -232,6 +232,7 @@ def _old_grasp_trials(cfg: GraspConfig, seeds, planner):
     ]
 
 
+@pytest.mark.slow  # 42 s; the default run keeps the flattening task's records checked
 def test_the_grasp_task_gives_the_old_trial_loops_records(planner, tmp_path):
     cfg = GraspConfig(garment="towel", resolution=13, shots=2)
     seeds = [0, 1, 2]
@@ -353,6 +354,7 @@ def ray_cluster():
                 os.environ[k] = v
 
 
+@pytest.mark.slow  # 113 s (a real two-node cluster); make test-slow runs it
 def test_a_two_node_ray_cluster_gives_the_in_process_records_even_when_an_actor_dies(
     ray_cluster, bank, local, tmp_path
 ):
