@@ -16,6 +16,7 @@ rectified left camera (its ``K`` and world pose), with ``valid`` from the matche
 
 from __future__ import annotations
 
+import concurrent.futures
 import dataclasses
 import math
 
@@ -130,6 +131,8 @@ class StereoHeadSensor:
         self._cv2 = cv2
         self.fill_window = fill_window
         self.fill_fraction = fill_fraction
+        # the matcher's searches run on this sensor's own two threads, for every frame
+        self._pool = concurrent.futures.ThreadPoolExecutor(2, thread_name_prefix="stereo-head")
 
     def match_pair(self, left_rgb, right_rgb):
         """Rectify and match one rendered pair: ``(depth (H, W) m, valid (H, W))``."""
@@ -139,7 +142,7 @@ class StereoHeadSensor:
         ml, mr = self.rect["maps_left"], self.rect["maps_right"]
         left = cv2.remap(to_gray(left_rgb), ml[0], ml[1], cv2.INTER_LINEAR)
         right = cv2.remap(to_gray(right_rgb), mr[0], mr[1], cv2.INTER_LINEAR)
-        disp = match(left, right, self.params)
+        disp = match(left, right, self.params, executor=self._pool)
         d = np.asarray(disp.dx)
         depth = depth_from_disparity(d, self.K[0, 0], self.baseline)
         valid = np.asarray(disp.valid) & np.isfinite(depth)
@@ -174,3 +177,4 @@ class StereoHeadSensor:
 
     def close(self):
         self.pair.close()
+        self._pool.shutdown(wait=True)

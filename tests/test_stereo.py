@@ -107,7 +107,7 @@ def _stepped_base(rng, shape):
 @pytest.mark.parametrize("K", [1, 3, 5])
 @pytest.mark.parametrize("shape", [(9, 11), (12, 7)])  # wide and tall: row and column paths differ in length
 def test_sgm_on_residual_candidates_equals_loops_over_absolute_disparities(K, shape):
-    from jaxcloth.stereo.matcher import _sgm
+    from jaxcloth.stereo.sgm import sgm as _sgm
 
     rng = np.random.default_rng(K)
     C = rng.uniform(0, 20, (K, *shape)).astype(np.float32)
@@ -122,7 +122,8 @@ def test_sgm_on_residual_candidates_equals_loops_over_absolute_disparities(K, sh
 @pytest.mark.parametrize("shifted", [True, False])
 def test_int16_sgm_of_census_costs_equals_loops_over_absolute_disparities(shifted):
     """Census costs are box means of bit counts: int16 paths at scale 90 are exact."""
-    from jaxcloth.stereo.matcher import _int16_scale, _sgm
+    from jaxcloth.stereo.sgm import int16_scale as _int16_scale
+    from jaxcloth.stereo.sgm import sgm as _sgm
 
     p = MatchParams()  # window 7 (48 bits), aggregate 3, P1 1.1, P2 13
     assert _int16_scale(p) == 90
@@ -141,7 +142,7 @@ def test_int16_sgm_of_census_costs_equals_loops_over_absolute_disparities(shifte
 
 
 def test_int16_scale_is_used_only_where_exact_and_in_range():
-    from jaxcloth.stereo.matcher import _int16_scale
+    from jaxcloth.stereo.sgm import int16_scale as _int16_scale
 
     assert _int16_scale(MatchParams(P1=1.0, P2=12.0)) == 9
     assert _int16_scale(MatchParams(aggregate=1, P1=1.5, P2=10.0)) == 2
@@ -154,7 +155,8 @@ def test_int16_scale_is_used_only_where_exact_and_in_range():
 def test_pyramid_level_is_the_binomial_blur_at_the_even_pixels(shape):
     from scipy import ndimage
 
-    from jaxcloth.stereo.matcher import _BINOMIAL, _down
+    from jaxcloth.stereo.pyramid import BINOMIAL as _BINOMIAL
+    from jaxcloth.stereo.pyramid import pyramid_down as _down
 
     img = np.random.default_rng(2).uniform(0, 255, shape).astype(np.float32)
     rows = ndimage.correlate1d(img, _BINOMIAL, 0, mode="nearest")
@@ -163,7 +165,7 @@ def test_pyramid_level_is_the_binomial_blur_at_the_even_pixels(shape):
 
 
 def test_census_costs_are_hamming_distances_of_the_windows():
-    from jaxcloth.stereo.matcher import _census
+    from jaxcloth.stereo.costs import census_transform as _census
 
     rng = np.random.default_rng(0)
     img = rng.integers(0, 6, (12, 14)).astype(np.float32)  # ties: equal is not darker
@@ -177,7 +179,9 @@ def test_census_costs_are_hamming_distances_of_the_windows():
 
 
 def test_census_candidate_costs_match_a_direct_count_and_mask_the_outside():
-    from jaxcloth.stereo.matcher import MatchParams, _census, _cost_model
+    from jaxcloth.stereo.costs import census_transform as _census
+    from jaxcloth.stereo.costs import cost_model as _cost_model
+    from jaxcloth.stereo.matcher import MatchParams
 
     rng = np.random.default_rng(1)
     left, right = (rng.uniform(0, 9, (10, 13)).astype(np.float32) for _ in range(2))
@@ -201,7 +205,7 @@ def test_census_candidate_costs_match_a_direct_count_and_mask_the_outside():
 
 
 def test_gathered_runs_are_the_clipped_pixels_of_each_candidate():
-    from jaxcloth.stereo.matcher import _gather_run
+    from jaxcloth.stereo.costs import gather_run as _gather_run
 
     rng = np.random.default_rng(4)
     img = rng.uniform(0, 1, (2, 9, 11)).astype(np.float32)
@@ -222,7 +226,7 @@ def test_gathered_runs_are_the_clipped_pixels_of_each_candidate():
 def test_median_filter_equals_scipy(size):
     import scipy.ndimage as ndi
 
-    from jaxcloth.stereo.matcher import _median
+    from jaxcloth.stereo.pyramid import median_filter as _median
 
     rng = np.random.default_rng(size)
     for shape in ((40, 53), (6, 5), (1, 9)):

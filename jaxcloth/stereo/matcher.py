@@ -29,7 +29,7 @@ counterpart:
    the same right pixel).
 
 With ``stripes`` > 1 the image is matched in overlapping bands of rows (like StereoSGBM's 3WAY
-mode), which run on two threads when ``match`` is called eagerly.
+mode), which run on the caller's threads (``executor``) when ``match`` is called eagerly.
 
 Convention (the CLI's and the data's): left pixel ``(x, y)`` matches right pixel
 ``(x − d, y − d_y)``; ``d`` is channel 0, ``d_y`` channel 1 of :attr:`Disparity.field`.
@@ -48,11 +48,16 @@ smoothing, and 11.2 % for the ZNCC search without SGM that this module had befor
 speed drifts from day to day; the ratios are what carries over.
 
 Census SGM runs in exact int16 arithmetic where the costs and penalties allow it (the
-defaults do: :func:`_int16_scale`), which made the default setting 1.26× and the fast one
+defaults do: :func:`jaxcloth.stereo.sgm.int16_scale`), which made the default setting 1.26× and the fast one
 1.09× faster (geometric means over the 8 pairs, the float32 paths in the same run).
 
 Every size is static (``MatchParams`` is hashable): ``match`` jits once per image size and
 ``jax.vmap`` runs it over a batch of pairs.
+
+This module is the driver (parameters, the coarse-to-fine search, sub-pixel fits, checks,
+bands and threads); the stages are :mod:`jaxcloth.stereo.pyramid` (halving, upsampling,
+median), :mod:`jaxcloth.stereo.costs` (census, ZNCC, cost volumes) and
+:mod:`jaxcloth.stereo.sgm` (semi-global aggregation).
 """
 
 from __future__ import annotations
@@ -64,14 +69,15 @@ import functools
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jax import lax
 
 from jaxcloth._xla import compute_once
 from jaxcloth.geometry.filters import box_sum
+from jaxcloth.stereo.costs import cost_model, cost_volume
+from jaxcloth.stereo.pyramid import median_filter, pyramid_down, upsample_field
+from jaxcloth.stereo.sgm import int16_scale, sgm
 
 __all__ = ["MatchParams", "Disparity", "match", "to_gray"]
 
-_BINOMIAL = np.array([1.0, 4.0, 6.0, 4.0, 1.0]) / 16.0
 _COSTS = ("census", "zncc")
 
 
@@ -187,286 +193,6 @@ def to_gray(image) -> np.ndarray:
     return a.astype(np.float32)
 
 
-def _down(img):
-    """Blur with the 5-tap binomial (edge-replicated) and keep the even pixels: the blur is
-    computed at those pixels only (strided slices; equal to blurring, then decimating)."""
-    H, W = img.shape[-2:]
-    xp = jnp.pad(img, [(0, 0)] * (img.ndim - 2) + [(2, 2), (2, 2)], mode="edge")
-
-    def blur(a, axis, n):  # outputs at the even pixels 0, 2, ..., 2(n − 1) of ``axis``
-        def tap(k):
-            return lax.slice_in_dim(a, 2 + k, 2 + k + 2 * n - 1, stride=2, axis=axis)
-
-        w0, w1, w2 = (np.float32(w) for w in _BINOMIAL[2:])
-        return tap(0) * w0 + (tap(1) + tap(-1)) * w1 + (tap(2) + tap(-2)) * w2
-
-    return blur(blur(xp, -2, (H + 1) // 2), -1, (W + 1) // 2)
-
-
-def _up(field, shape):
-    """Sample a coarse field at (y / 2, x / 2) (the decimation keeps even pixels), values × 2:
-    even pixels take the coarse value, odd ones the mean of their two neighbours (the last
-    clipped), by slices (no gathers)."""
-
-    def axis(f, n_out, ax):
-        sl = functools.partial(lax.slice_in_dim, f, axis=ax)
-        nxt = jnp.concatenate([sl(1, None), sl(-1, None)], ax)  # the next pixel (the last: itself)
-        both = jnp.stack([f, 0.5 * (f + nxt)], ax + 1)  # (..., n, 2, ...): even, odd
-        shape = list(f.shape)
-        shape[ax] *= 2
-        return lax.slice_in_dim(both.reshape(shape), 0, n_out, axis=ax)
-
-    return 2.0 * axis(axis(field, shape[0], 0), shape[1], 1)
-
-
-def _median(x, size):
-    """``size`` × ``size`` median filter (edge-replicated). 3 × 3: each column's three values
-    sorted once, then the median of the window is the median of (the largest of its three
-    column minima, the median of its column medians, the smallest of its column maxima), an
-    exact identity for 3 × 3 windows (no sort, which is slow on XLA:CPU)."""
-    if size == 1:
-        return x
-    r = size // 2
-    xp = jnp.pad(x, r, mode="edge")
-    H, W = x.shape
-    if size != 3:
-        taps = [xp[i : i + H, j : j + W] for i in range(size) for j in range(size)]
-        return jnp.median(jnp.stack(taps), axis=0)
-    a, b, c = xp[:-2], xp[1:-1], xp[2:]  # (H, W + 2): the rows above, at and below
-    lo, hi = jnp.minimum(a, b), jnp.maximum(a, b)
-    lo, mid, hi = jnp.minimum(lo, c), jnp.minimum(hi, jnp.maximum(lo, c)), jnp.maximum(hi, c)
-    cols = [slice(j, j + W) for j in range(3)]
-    big_lo = jnp.maximum(jnp.maximum(lo[:, cols[0]], lo[:, cols[1]]), lo[:, cols[2]])
-    small_hi = jnp.minimum(jnp.minimum(hi[:, cols[0]], hi[:, cols[1]]), hi[:, cols[2]])
-    return _med3(big_lo, _med3(mid[:, cols[0]], mid[:, cols[1]], mid[:, cols[2]]), small_hi)
-
-
-def _med3(a, b, c):
-    return jnp.maximum(jnp.minimum(a, b), jnp.minimum(jnp.maximum(a, b), c))
-
-
-def _census(img, window):
-    """Census transform: ``(n_words, H, W)`` uint32, bit set where a neighbour is darker than
-    the centre (edge-replicated), ``window² − 1`` bits in 32-bit words."""
-    H, W = img.shape
-    r = window // 2
-    xp = jnp.pad(img, r, mode="edge")
-    words, code, bit = [], jnp.zeros((H, W), jnp.uint32), 0
-    for i in range(window):
-        for j in range(window):
-            if i == r and j == r:
-                continue
-            code = code | ((xp[i : i + H, j : j + W] < img).astype(jnp.uint32) << bit)
-            bit += 1
-            if bit == 32:
-                words.append(code)
-                code, bit = jnp.zeros((H, W), jnp.uint32), 0
-    if bit:
-        words.append(code)
-    return jnp.stack(words)
-
-
-def _gather(image, bx, by):
-    """``image[..., y − by, x − bx]`` (clipped) and whether it lies inside ``(H, W)``; ``bx``, ``by``
-    ``(H, W)`` int arrays, or Python ints (a shift: no gather)."""
-    H, W = image.shape[-2:]
-    if isinstance(bx, int) and isinstance(by, int):
-        # edge-padded by the shift either side: pixel (y, x) of the cut holds image[y − by, x − bx]
-        pad = jnp.pad(image, [(0, 0)] * (image.ndim - 2) + [(abs(by),) * 2, (abs(bx),) * 2], mode="edge")
-        oy, ox = abs(by) - by, abs(bx) - bx
-        cx, cy = np.arange(W)[None, :] - bx, np.arange(H)[:, None] - by
-        inb = jnp.asarray((cx >= 0) & (cx < W) & (cy >= 0) & (cy < H))
-        return pad[..., oy : oy + H, ox : ox + W], inb
-    cx, cy = jnp.arange(W)[None, :] - bx, jnp.arange(H)[:, None] - by
-    inb = (cx >= 0) & (cx < W) & (cy >= 0) & (cy < H)
-    idx = (jnp.clip(cy, 0, H - 1) * W + jnp.clip(cx, 0, W - 1)).reshape(-1)
-    flat = image.reshape(*image.shape[:-2], H * W)
-    return flat[..., idx].reshape(image.shape), inb
-
-
-def _gather_run(image, bx, by, n):
-    """``image[..., y − by, x − bx − k]`` for ``k < n`` (clipped, like :func:`_gather`):
-    ``(..., H, W, n)``, and whether each lies inside ``(H, W)``: ``(H, W, n)``. One gather of
-    ``n`` neighbouring pixels per ``(y, x)`` from the image's runs ``runs[..., y, x', k] =
-    image[..., y, x' − k]`` (``n`` edge-padded copies), instead of ``n`` gathers."""
-    H, W = image.shape[-2:]
-    lead = [(0, 0)] * (image.ndim - 1)
-    runs = jnp.stack([jnp.pad(image, lead + [(k, n - 1 - k)], mode="edge") for k in range(n)], -1)
-    Wp = W + n - 1
-    cx, cy = jnp.arange(W)[None, :] - bx, jnp.arange(H)[:, None] - by
-    idx = (jnp.clip(cy, 0, H - 1) * Wp + jnp.clip(cx, 0, Wp - 1)).reshape(-1)
-    g = runs.reshape(*image.shape[:-2], H * Wp, n)[..., idx, :].reshape(*image.shape, n)
-    k = np.arange(n)
-    inb = (cx[..., None] - k >= 0) & (cx[..., None] - k < W) & ((cy >= 0) & (cy < H))[..., None]
-    return g, inb
-
-
-@jax.tree_util.register_pytree_node_class
-class _CensusCost:
-    """Census costs: the Hamming distance of ``window`` × ``window`` census codes, averaged over
-    an ``aggregate`` box. A pytree (the codes are its leaves): computed once per level."""
-
-    def __init__(self, cl, cr, window, aggregate):
-        self.cl, self.cr, self.window, self.agg = cl, cr, window, aggregate
-        self.bad = float(window * window - 1)  # outside the right image: every bit differs
-
-    @classmethod
-    def of(cls, left, right, p: MatchParams):
-        return cls(_census(left, p.window), _census(right, p.window), p.window, p.aggregate)
-
-    def tree_flatten(self):
-        return (self.cl, self.cr), (self.window, self.agg)
-
-    @classmethod
-    def tree_unflatten(cls, aux, leaves):
-        return cls(*leaves, *aux)
-
-    def candidates(self, bx, by, n):
-        """Unaggregated costs ``(n, H, W)`` of the disparities ``bx + k`` (right x − bx − k, y − by)."""
-        if not (isinstance(bx, int) and isinstance(by, int)):
-            g, inb = _gather_run(self.cr, bx, by, n)  # (n_words, H, W, n)
-            c = jnp.sum(lax.population_count(self.cl[..., None] ^ g), 0).astype(jnp.float32)
-            return jnp.moveaxis(jnp.where(inb, c, self.bad), -1, 0)
-        out = []
-        for k in range(n):  # shifts
-            g, inb = _gather(self.cr, bx + k, by)
-            c = jnp.sum(lax.population_count(self.cl ^ g), 0).astype(jnp.float32)
-            out.append(jnp.where(inb, c, self.bad))
-        return jnp.stack(out)
-
-    def aggregate(self, costs):
-        return box_sum(costs, self.agg) / float(self.agg**2) if self.agg > 1 else costs
-
-
-@jax.tree_util.register_pytree_node_class
-class _ZNCCCost:
-    """``zncc_weight · (1 − ZNCC)`` over a ``window`` box (box filters); a pytree like census."""
-
-    def __init__(self, left, right, sl, vl, window, weight):
-        self.left, self.right, self.sl, self.vl = left, right, sl, vl
-        self.w, self.n, self.weight = window, float(window**2), weight
-
-    @classmethod
-    def of(cls, left, right, p: MatchParams):
-        n = float(p.window**2)
-        sl = box_sum(left, p.window)
-        return cls(left, right, sl, box_sum(left * left, p.window) - sl * sl / n, p.window, p.zncc_weight)
-
-    def tree_flatten(self):
-        return (self.left, self.right, self.sl, self.vl), (self.w, self.weight)
-
-    @classmethod
-    def tree_unflatten(cls, aux, leaves):
-        return cls(*leaves, *aux)
-
-    def candidates(self, bx, by, n):
-        if isinstance(bx, int) and isinstance(by, int):  # shifts
-            g, inb = zip(*(_gather(self.right, bx + k, by) for k in range(n)))
-            g, inb = jnp.stack(g), jnp.stack(inb)  # (n, H, W)
-        else:
-            g, inb = (jnp.moveaxis(a, -1, 0) for a in _gather_run(self.right, bx, by, n))
-        sr = box_sum(g, self.w)
-        vr = box_sum(g * g, self.w) - sr * sr / self.n
-        cov = box_sum(self.left * g, self.w) - self.sl * sr / self.n
-        z = cov / jnp.sqrt(jnp.maximum(self.vl * vr, 1e-12))
-        return jnp.where(inb, self.weight * (1.0 - z), 2.0 * self.weight)
-
-    def aggregate(self, costs):
-        return costs  # the ZNCC window is its aggregation
-
-
-def _volume(cost, base_x, base_y, n, offsets_y):
-    """Costs of the candidates ``base_x + k`` (``k < n``): ``(n, H, W)`` (each horizontal
-    candidate at its best vertical offset ``base_y + offsets_y``) and the index of that offset."""
-    vol = cost.aggregate(jnp.stack([cost.candidates(base_x, base_y + oy, n) for oy in offsets_y]))
-    if len(offsets_y) == 1:
-        return vol[0], jnp.zeros(vol.shape[1:], jnp.int32)
-    return jnp.min(vol, 0), jnp.argmin(vol, 0)
-
-
-def _cost_model(left, right, p: MatchParams):
-    return (_CensusCost if p.cost == "census" else _ZNCCCost).of(left, right, p)
-
-
-def _sgm_paths(C, base, P1, P2, shifted, axis):
-    """Both SGM paths along ``axis`` (1: columns, 2: rows) of ``C (K, H, W)``, the costs of the
-    candidates ``base + k`` (``base (H, W)`` int); returns the sum of the two path costs
-    ``(K, H, W)``. The scan runs over the path's pixels, the forward and the backward path side
-    by side in its lanes (``(K, 2M)`` a step), and starts from zero path costs with no step,
-    so its first output is the cost itself."""
-    K = C.shape[0]
-    xs = jnp.moveaxis(C, axis, 0)  # (N, K, M)
-    M = xs.shape[-1]
-    xs = jnp.concatenate([xs, xs[::-1]], -1)  # (N, K, 2M): forward lanes, then backward
-    dt = C.dtype
-    P1, P2 = np.asarray(P1, dt), np.asarray(P2, dt)
-    # the edge rows of the unshifted carry: never a minimum (integers: far above any path cost)
-    big = np.inf if jnp.issubdtype(dt, jnp.floating) else jnp.iinfo(dt).max // 2
-    if shifted:
-        # This pixel's candidate i and the previous pixel's candidate j differ by db + i − j
-        # in absolute disparity (db: the step of the base), so a step is a (K, K) min-plus
-        # product with the penalties T[i, j] (0, P1 or P2) of those differences, made per step
-        # from its 2K − 1 diagonals (cheaper than a precomputed (N, K, K, 2M) array). Any j may
-        # be reached for P2, so min_j(prev_j + T[i, j]) ≤ min(prev) + P2.
-        b = jnp.moveaxis(base, axis - 1, 0)
-        b = jnp.concatenate([b, b[::-1]], -1)  # (N, 2M)
-        db = jnp.concatenate([jnp.zeros_like(b[:1]), b[1:] - b[:-1]], 0)
-        diag = jnp.arange(-(K - 1), K)[:, None]  # i − j
-        pick = np.subtract.outer(np.arange(K), np.arange(K)) + K - 1  # (K, K) → its diagonal
-
-        def step(prev, inp):
-            cost, d = inp  # (K, 2M), (2M,)
-            delta = jnp.abs(d[None] + diag)  # (2K − 1, 2M)
-            t = jnp.where(delta == 0, np.asarray(0, dt), jnp.where(delta == 1, P1, P2))[pick]
-            out = cost + jnp.min(prev[None] + t, 1) - jnp.min(prev, 0)
-            return out, out
-
-        _, Ls = lax.scan(step, jnp.zeros(xs.shape[1:], dt), (xs, db))
-    else:
-        edge = jnp.full((1, 2 * M), big, dt)
-
-        def step(pad, cost):  # pad: the previous path costs between two edge rows, (K + 2, 2M)
-            prev = pad[1:-1]
-            m = jnp.min(prev, 0)
-            out = cost + jnp.minimum(jnp.minimum(prev, jnp.minimum(pad[:-2], pad[2:]) + P1), m + P2) - m
-            return jnp.concatenate([edge, out, edge], 0), out
-
-        _, Ls = lax.scan(step, jnp.concatenate([edge, jnp.zeros(xs.shape[1:], dt), edge], 0), xs)
-    S = Ls[..., :M] + Ls[::-1, :, M:]  # forward + backward at each pixel: (N, K, M)
-    return jnp.moveaxis(S, 0, axis)
-
-
-def _sgm(C, base, P1, P2, shifted, scale=None):
-    """Four-path SGM of ``C (K, H, W)``: the summed path costs ``(K, H, W)`` float32.
-
-    With an integer ``scale`` (:func:`_int16_scale`), the costs and penalties times ``scale``
-    are integers, and the paths run in exact int16 arithmetic (twice the lanes of float32 in
-    a vector register: 1.8-2.6x faster on the benchmark's larger volumes); the sums are
-    returned divided by ``scale``."""
-    if scale is not None:
-        C = jnp.round(C * np.float32(scale)).astype(jnp.int16)
-        P1, P2 = round(P1 * scale), round(P2 * scale)
-    S = _sgm_paths(C, base, P1, P2, shifted, 2) + _sgm_paths(C, base, P1, P2, shifted, 1)
-    return S if scale is None else S.astype(jnp.float32) / np.float32(scale)
-
-
-def _int16_scale(p: MatchParams) -> int | None:
-    """The smallest ``scale`` that makes census SGM exact in int16, or None (float32 SGM).
-
-    A census cost is a mean of Hamming distances over the ``aggregate`` box, so ``aggregate²``
-    times it is an integer; ``scale`` is ``aggregate²`` times the least of 1, 2, 5, 10, ..., 100
-    that also makes ``P1`` and ``P2`` integers. A path's cost is at most the largest cost plus
-    ``P2`` (each step subtracts the previous pixel's minimum), so the four paths' sum is at most
-    ``4 (window² − 1 + P2) scale``, which must stay below 2^15."""
-    if p.cost != "census":
-        return None
-    for q in (1, 2, 5, 10, 20, 50, 100):
-        scale = p.aggregate**2 * q
-        if all(abs(v * scale - round(v * scale)) < 1e-6 for v in (p.P1, p.P2)):
-            return scale if 4 * (p.window**2 - 1 + p.P2) * scale < 2**15 else None
-    return None
-
-
 def _equiangular(sm, s0, sp):
     """Sub-pixel offset of the minimum of a V (two lines of opposite slope) through the costs
     at −1, 0, +1: unbiased for costs that grow linearly with the shift (census, SAD), where a
@@ -490,8 +216,8 @@ def _one_way(left, right, p: MatchParams):
     """Coarse-to-fine search from ``left`` to ``right``: (dx, dy, cost)."""
     pyr_l, pyr_r = [left], [right]
     for _ in range(p.levels):
-        pyr_l.append(_down(pyr_l[-1]))
-        pyr_r.append(_down(pyr_r[-1]))
+        pyr_l.append(pyramid_down(pyr_l[-1]))
+        pyr_r.append(pyramid_down(pyr_r[-1]))
     ry = p.radius_y if p.max_vertical > 0 else 0
     dx = dy = None
     for level in range(p.levels, -1, -1):
@@ -504,23 +230,27 @@ def _one_way(left, right, p: MatchParams):
             bx, by = lo, 0  # the same candidates everywhere: shifts, not gathers
             nx, oy = hi - lo + 1, range(-vy, vy + 1)
         else:
-            dx = jnp.clip(_up(dx, L.shape), p.min_disparity / s_l, p.max_disparity / s_l)
-            dy = jnp.clip(_up(dy, L.shape), -p.max_vertical / s_l, p.max_vertical / s_l)
+            dx = jnp.clip(upsample_field(dx, L.shape), p.min_disparity / s_l, p.max_disparity / s_l)
+            dy = jnp.clip(upsample_field(dy, L.shape), -p.max_vertical / s_l, p.max_vertical / s_l)
             bx = jnp.round(dx).astype(jnp.int32) - p.radius
             by = jnp.round(dy).astype(jnp.int32)
             nx, oy = 2 * p.radius + 1, range(-ry, ry + 1)
         # each stage materialised once (XLA:CPU would recompute the census codes in every
         # gather, and the gathers in every consumer)
-        cost = compute_once(functools.partial(_cost_model, p=p))(L, R)
+        cost = compute_once(functools.partial(cost_model, p=p))(L, R)
         if dx is None:
-            C, ky = compute_once(functools.partial(_volume, base_x=bx, base_y=by, n=nx, offsets_y=oy))(cost)
+            C, ky = compute_once(functools.partial(cost_volume, base_x=bx, base_y=by, n=nx, offsets_y=oy))(
+                cost
+            )
         else:
-            C, ky = compute_once(functools.partial(_volume, n=nx, offsets_y=oy))(cost, bx, by)  # (K, h, w)
+            C, ky = compute_once(functools.partial(cost_volume, n=nx, offsets_y=oy))(
+                cost, bx, by
+            )  # (K, h, w)
         K = C.shape[0]
         if level >= p.sgm_from:
             base = jnp.zeros(L.shape, jnp.int32) if dx is None else bx  # the coarsest: unshifted
-            sgm = functools.partial(_sgm, P1=p.P1, P2=p.P2, shifted=dx is not None, scale=_int16_scale(p))
-            S = compute_once(sgm)(C, base)
+            smooth = functools.partial(sgm, P1=p.P1, P2=p.P2, shifted=dx is not None, scale=int16_scale(p))
+            S = compute_once(smooth)(C, base)
         else:
             S = C
         k = jnp.argmin(S, 0)
@@ -530,18 +260,26 @@ def _one_way(left, right, p: MatchParams):
         else:
             fy = by + jnp.asarray(list(oy), jnp.int32)[_pick(ky, k)]
         if level > 0:
-            dx = _median(fx.astype(jnp.float32), p.median)
-            dy = _median(fy.astype(jnp.float32), p.median) if p.max_vertical > 0 else fy.astype(jnp.float32)
+            dx = median_filter(fx.astype(jnp.float32), p.median)
+            dy = (
+                median_filter(fy.astype(jnp.float32), p.median)
+                if p.max_vertical > 0
+                else fy.astype(jnp.float32)
+            )
             continue
         inner = (k > 0) & (k < K - 1)
         fit = _equiangular if p.cost == "census" else _parabola
         sub = fit(_pick(S, jnp.maximum(k - 1, 0)), _pick(S, k), _pick(S, jnp.minimum(k + 1, K - 1)))
-        dx = _median(fx + jnp.where(inner, sub, 0.0), p.median)
+        dx = median_filter(fx + jnp.where(inner, sub, 0.0), p.median)
         dy = fy.astype(jnp.float32)
         if ry > 0:  # vertical sub-pixel: the same fit through the costs one row either side
             cy = cost.aggregate(jnp.concatenate([cost.candidates(fx, fy + o, 1) for o in (-1, 0, 1)]))
             dy = dy + fit(cy[0], cy[1], cy[2])
-        return dx, (_median(dy, p.median) if p.max_vertical > 0 else dy), _pick(C, k)  # d_y = 0: no median
+        return (
+            dx,
+            (median_filter(dy, p.median) if p.max_vertical > 0 else dy),
+            _pick(C, k),
+        )  # d_y = 0: no median
 
 
 def _check(left, dx, dy, cost, back, params: MatchParams) -> Disparity:
@@ -639,10 +377,9 @@ def _finish(left, forward, back, params: MatchParams) -> Disparity:
     return _check(left, *joined(forward), None if back is None else joined(back), params)
 
 
-_POOL = concurrent.futures.ThreadPoolExecutor(2, thread_name_prefix="jaxcloth-match")
-
-
-def match(left, right, params: MatchParams | None = None) -> Disparity:
+def match(
+    left, right, params: MatchParams | None = None, *, executor: concurrent.futures.Executor | None = None
+) -> Disparity:
     """Match a stereo pair coarse to fine (module docstring).
 
     Args:
@@ -650,13 +387,17 @@ def match(left, right, params: MatchParams | None = None) -> Disparity:
         same size, any dtype (float32 inside); under ``jax.vmap`` / ``jax.jit`` pass ``(H, W)``
         float arrays.
       params: :class:`MatchParams`.
+      executor: runs the searches of a concrete pair, a :class:`concurrent.futures.Executor`
+        the caller owns (and shuts down), e.g. one thread pool for every frame of a camera
+        loop; None: a pool of two threads for this call (``max_workers=1``: one after the
+        other).
 
     Returns:
       :class:`Disparity` of the left image.
 
     Called on concrete arrays, the searches (the left-right check's two, times the
-    ``stripes`` bands) run on two threads, each its own computation (one search keeps about
-    1.5 of this machine's two cores busy: measured 1.5x faster than on one core; the two
+    ``stripes`` bands) run on the executor's threads, each its own computation (one search keeps
+    about 1.5 of this machine's two cores busy: measured 1.5x faster than on one core; the two
     searches together run 1.1-1.2x faster than one after the other); traced, they are one
     computation (the bands under ``vmap``). Both give the same numbers.
     """
@@ -677,6 +418,10 @@ def match(left, right, params: MatchParams | None = None) -> Disparity:
         fn, s0 = task
         return jax.block_until_ready(fn(left[s0 : s0 + h], right[s0 : s0 + h], p=params))
 
-    done = list(_POOL.map(run, tasks))
+    if executor is None:
+        with concurrent.futures.ThreadPoolExecutor(2, thread_name_prefix="jaxcloth-match") as pool:
+            done = list(pool.map(run, tasks))
+    else:
+        done = list(executor.map(run, tasks))
     n = len(bands)
     return _finish(left, done[:n], done[n:] if params.lr_check else None, params=params)
