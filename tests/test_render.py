@@ -27,6 +27,7 @@ def rendered(tmp_path_factory, planner):
     return out, recs
 
 
+@pytest.mark.slow  # the rendered episodes' fixture: ~50 s on a cold compile cache
 def test_a_contact_sheet_has_one_row_per_perception_of_three_panels(rendered):
     import cv2
 
@@ -55,6 +56,7 @@ def test_a_contact_sheet_has_one_row_per_perception_of_three_panels(rendered):
             assert sheet[top : top + 240, 320 * j : 320 * (j + 1)].std() > 10
 
 
+@pytest.mark.slow  # the rendered episodes' fixture: ~50 s on a cold compile cache
 def test_the_video_opens_and_has_a_frame_per_move_settle_start_and_end(rendered):
     from envs.render import video_frames
     from jaxcloth.policy import flattening_schedule
@@ -67,6 +69,7 @@ def test_the_video_opens_and_has_a_frame_per_move_settle_start_and_end(rendered)
     assert video_frames(out / "renders" / "6" / "episode.mp4") == expected
 
 
+@pytest.mark.slow  # the rendered episodes' fixture: ~50 s on a cold compile cache
 def test_rendering_changes_no_record(rendered, planner):
     out, recs = rendered
     plain = run_episodes(CFG, [6, 8], batch=2, threads=2, progress=False, planner=planner)

@@ -63,6 +63,7 @@ def local(planner):
     return list(run_episodes(CRUMPLED, SEEDS, batch=2, threads=2, progress=False, planner=planner))
 
 
+@pytest.mark.slow  # the bank fixture: ~50 s; make test-slow runs it
 def test_a_bank_restores_bit_identical_states_and_gives_the_same_records(bank, local, planner, monkeypatch):
     import envs.tasks as tasks
     from envs.scene import build_scene
