@@ -66,8 +66,7 @@ class PerceptionParams:
         1 mm, below what the halting rule can ever act on).
       wrinkle_noise_factor: ... and so are those lower than this many times the table's
         measured height spread (the garment mask's ``noise``; ours: 3, the garment threshold's
-        factor: on the Xtion model's 1.5 mm spread, 2–4 mm bumps of smoothed noise were
-        wrinkles whose pull kept a flat towel from halting).
+        factor: a wrinkle must stand out of the sensor's noise).
       min_wrinkle_aspect: wrinkles shorter than this times their width are dropped (ours: 1; a
         wrinkle is elongated, and the fragments where two crests meet are not).
       garment_height: the garment mask's lowest height threshold, m (ours: 1 mm, the cloth's

@@ -84,8 +84,7 @@ class WrinkleGroups:
 
 #: the lowest the surface may sink, as a fraction of the lower crest end's height above the
 #: table, along a gap longer than the linking distance that the re-link joins: two crests
-#: nearly in line that meet over a saddle (bench_perception's frame 0: crests 19 deg apart
-#: whose ends are 3-5 cm apart, the surface a quarter lower between them) are two wrinkles
+#: nearly in line that meet over a saddle, where the surface sinks deeper, stay two wrinkles
 CREST_FLOOR = 0.8
 
 
