@@ -5,12 +5,17 @@
 1. ``candidates`` points are drawn in the parameter box with :mod:`scipy.stats.qmc` (a scrambled
    Sobol sequence, or a Latin hypercube), from ``seed``;
 2. every round, each surviving candidate and the **baseline** (the paper's defaults, unless
-   given) run on the round's new seeds; all of them have run on the same seeds so far, so each
-   candidate is judged on its **paired differences** from the baseline, seed by seed;
-3. the best ``1/eta`` of the candidates by the objective survive; the next round adds ``eta``
+   given) run on the round's new seeds, so each candidate is judged on its **paired
+   differences** from the baseline, seed by seed, over every seed it ran;
+3. from the second round on (``proposals``, the default), one more candidate joins: the
+   minimiser in the box of a response surface (a separable quadratic, weighted least squares)
+   fitted to every feasible candidate's paired difference so far (:func:`propose`). A fixed
+   draw of a few points misses an optimum between them or at the box's edge (where a trend
+   still falls); the surface, fitted across all candidates, points at it;
+4. the best ``1/eta`` of the candidates by the objective survive; the next round adds ``eta``
    times as many new seeds, until one candidate is left. The seeds per round are sized so that
-   all rounds (the baseline's episodes included) spend the ``budget``; what rounding leaves is
-   spent on more seeds for the last survivor.
+   all rounds (the baseline's episodes included) spend the ``budget``; what rounding, or a
+   proposal too near a candidate already run, leaves is spent on more seeds in the last round.
 
 **Objectives** (lower is better; ``OBJECTIVES``):
 
@@ -86,18 +91,21 @@ def draw_candidates(ranges, n: int, seed: int, method: str = "sobol") -> np.ndar
     return qmc.scale(unit, ranges[:, 0], ranges[:, 1])
 
 
-def halving_plan(candidates: int, eta: int, budget: int) -> tuple[list[int], list[int]]:
+def halving_plan(
+    candidates: int, eta: int, budget: int, proposals: bool = False
+) -> tuple[list[int], list[int]]:
     """``(survivors per round, new seeds per round)``: round ``r`` runs ``⌈candidates / eta^r⌉``
-    candidates (until one is left) and the baseline on ``m·eta^r`` new seeds, with ``m`` the
-    largest that keeps all rounds within ``budget`` episodes; the rest of the budget goes to
-    more seeds in the last round. Raises ``ValueError`` if the budget cannot give every round
-    one seed per ``eta^r``."""
+    candidates (until one is left; plus one proposed candidate from round 1 on if ``proposals``)
+    and the baseline on ``m·eta^r`` new seeds, with ``m`` the largest that keeps all rounds within
+    ``budget`` episodes; the rest of the budget goes to more seeds in the last round. Raises
+    ``ValueError`` if the budget cannot give every round one seed per ``eta^r``."""
     if candidates < 2 or eta < 2:
         raise ValueError(f"need candidates >= 2 and eta >= 2, got {candidates}, {eta}")
     n = [candidates]
     while n[-1] > 1:
         n.append(max(1, math.ceil(n[-1] / eta)))
-    weight = sum((k + 1) * eta**r for r, k in enumerate(n))
+    runs = [k + 1 + (1 if proposals and r > 0 else 0) for r, k in enumerate(n)]  # baseline included
+    weight = sum(k * eta**r for r, k in enumerate(runs))
     m = budget // weight
     if m < 1:
         raise ValueError(
@@ -105,7 +113,7 @@ def halving_plan(candidates: int, eta: int, budget: int) -> tuple[list[int], lis
             f"it needs at least {weight} (fewer candidates need less)"
         )
     seeds = [m * eta**r for r in range(len(n))]
-    seeds[-1] += (budget - m * weight) // (n[-1] + 1)
+    seeds[-1] += (budget - m * weight) // runs[-1]
     return n, seeds
 
 
@@ -116,6 +124,42 @@ def bootstrap_ci(diffs: np.ndarray, seed: int, n: int = 4000, level: float = 0.9
     means = diffs[idx].mean(1)
     a = (1 - level) / 2
     return float(np.quantile(means, a)), float(np.quantile(means, 1 - a))
+
+
+#: a proposal closer than this to a candidate already run (in every coordinate, as a fraction of
+#: the range) is not run again
+PROPOSAL_RESOLUTION = 0.02
+
+
+def propose(units: np.ndarray, scores: np.ndarray, weights: np.ndarray) -> np.ndarray | None:
+    """The minimiser in the unit box of a response surface fitted to candidates' scores.
+
+    Args:
+      units: ``(n, d)`` candidates in the unit box (each range mapped to [0, 1]).
+      scores: ``(n,)`` their paired differences from the baseline (lower is better).
+      weights: ``(n,)`` the seeds behind each score (a mean of ``k`` seeds weighs ``k``).
+
+    Returns:
+      ``(d,)`` in [0, 1]: the minimiser of the weighted least-squares surface
+      ``a + Σ b_i u_i + Σ c_i u_i²`` (separable quadratic; linear where ``n < 2d + 2``, so that
+      the fit keeps a residual) over the box. Each coordinate is minimised on its own: at
+      ``−b_i / 2c_i`` clipped to [0, 1] where the surface curves up, else at the better end (a
+      trend that still falls at the range's edge proposes the edge). ``None`` if ``n < d + 2``.
+    """
+    units = np.asarray(units, float)
+    n, d = units.shape
+    if n < d + 2:
+        return None
+    quadratic = n >= 2 * d + 2
+    cols = [np.ones(n), *units.T] + ([*(units**2).T] if quadratic else [])
+    a = np.stack(cols, 1) * np.sqrt(weights)[:, None]
+    coef = np.linalg.lstsq(a, np.asarray(scores, float) * np.sqrt(weights), rcond=None)[0]
+    b = coef[1 : 1 + d]
+    c = coef[1 + d :] if quadratic else np.zeros(d)
+    best = np.where(b + c < 0, 1.0, 0.0)  # the better end: f(1) - f(0) = b + c
+    bowl = c > 0
+    best[bowl] = np.clip(-b[bowl] / (2 * c[bowl]), 0.0, 1.0)
+    return best
 
 
 def successive_halving(
@@ -131,6 +175,7 @@ def successive_halving(
     seed: int = 0,
     first_seed: int = 0,
     method: str = "sobol",
+    proposals: bool = True,
     coverage_tolerance: float = 0.005,
     on_round=None,
 ) -> dict:
@@ -147,13 +192,19 @@ def successive_halving(
       candidates, eta: points drawn, and the survivors' fraction ``1/eta`` per round.
       seed: seed of the draw and of the bootstrap; first_seed: the episodes use seeds
         ``first_seed, first_seed + 1, …`` (round by round).
+      proposals: from the second round on, one more candidate per round: the minimiser of a
+        response surface fitted to every feasible candidate's paired difference so far
+        (:func:`propose`). It joins on the round's new seeds and is judged, like every candidate,
+        by its paired difference from the baseline on the seeds it ran. This reaches optima
+        between the drawn points, and at the box's edge, which a fixed draw misses.
       on_round: called with the result so far after every round (to write it as it goes).
 
     Returns:
       ``{"names", "baseline", "objective", "rounds": [...], "best": {...}, "episodes"}``: each
-      round's seeds, candidates, scores, coverage, feasibility and survivors; the best values,
-      their score, the mean paired difference from the baseline (candidate − baseline) over every
-      seed they ran, its 95 % bootstrap interval, and the episodes used.
+      round's seeds, candidates (``proposed`` marks the surface's), scores, coverage, feasibility
+      and survivors; the best values, their score, the mean paired difference from the baseline
+      (candidate − baseline) over every seed they ran, its 95 % bootstrap interval, and the
+      episodes used.
     """
     if objective not in OBJECTIVES:
         raise ValueError(f"objective must be one of {sorted(OBJECTIVES)}, got {objective!r}")
@@ -164,51 +215,74 @@ def successive_halving(
     if baseline is None or len(baseline) != len(names):
         raise ValueError("give the baseline's values, one per name")
     per_seed, constrained = OBJECTIVES[objective]
-    survivors, seeds_per_round = halving_plan(candidates, eta, budget)
+    survivors, seeds_per_round = halving_plan(candidates, eta, budget, proposals)
+    lo_, span = ranges[:, 0], ranges[:, 1] - ranges[:, 0]
     points = [tuple(float(x) for x in p) for p in draw_candidates(ranges, candidates, seed, method)]
+    proposed: set[int] = set()
     base = tuple(float(x) for x in baseline)
-    history: dict = {}  # value tuple -> {"objective": [...], "coverage": [...]} over seeds so far
+    history: dict = {}  # value tuple -> {seed: (objective, coverage)}
     alive = list(range(candidates))
     rounds, used, next_seed, all_seeds = [], 0, int(first_seed), []
     result: dict = {}
+    rows_by: dict = {}
+
+    def paired(v):
+        h, b = history[v], history[base]
+        s = sorted(h)
+        diff = np.array([h[k][0] - b[k][0] for k in s])
+        obj = np.array([h[k][0] for k in s])
+        return diff, obj, float(np.mean([h[k][1] for k in s])), float(np.mean([b[k][1] for k in s]))
+
     for r, m in enumerate(seeds_per_round):
+        if proposals and r > 0:
+            fit = [i for i in rows_by if rows_by[i]["feasible"]]
+            u = propose(
+                (np.array([points[i] for i in fit]) - lo_) / span,
+                np.array([rows_by[i]["paired_difference"] for i in fit]),
+                np.array([rows_by[i]["seeds"] for i in fit], float),
+            ) if fit else None  # fmt: skip
+            run = np.array(points) if points else np.zeros((0, len(names)))
+            if u is not None and not np.any(np.all(np.abs((run - lo_) / span - u) < PROPOSAL_RESOLUTION, 1)):
+                points.append(tuple(float(x) for x in lo_ + u * span))
+                proposed.add(len(points) - 1)
+                alive.append(len(points) - 1)
+        values = list(dict.fromkeys([points[i] for i in alive] + [base]))
+        last = r + 1 == len(seeds_per_round)
+        if last:  # what the plan or a skipped proposal left goes to the last round
+            m = max(m, (budget - used) // len(values))
         seeds = list(range(next_seed, next_seed + m))
         next_seed += m
         all_seeds += seeds
-        values = list(dict.fromkeys([points[i] for i in alive] + [base]))
         metrics = evaluate(values, seeds)
         used += len(values) * len(seeds)
         for v, met in zip(values, metrics):
-            h = history.setdefault(v, {"objective": [], "coverage": []})
-            h["objective"] += list(per_seed(met))
-            h["coverage"] += list(np.asarray(met["final_coverage"], float))
-        b_obj = np.array(history[base]["objective"])
-        b_cov = float(np.mean(history[base]["coverage"]))
+            h = history.setdefault(v, {})
+            for s, o, c in zip(seeds, per_seed(met), np.asarray(met["final_coverage"], float)):
+                h[s] = (float(o), float(c))
+        b_obj = np.array([history[base][s][0] for s in sorted(history[base])])
+        b_cov = float(np.mean([history[base][s][1] for s in history[base]]))
         rows = []
         for i in alive:
-            h = history[points[i]]
-            diff = np.array(h["objective"]) - b_obj
-            cov = float(np.mean(h["coverage"]))
-            short = max(0.0, b_cov - coverage_tolerance - cov) if constrained else 0.0
+            diff, obj, cov, bcov = paired(points[i])
+            short = max(0.0, bcov - coverage_tolerance - cov) if constrained else 0.0
             rows.append(
                 dict(
                     index=i,
                     values=list(points[i]),
-                    score=float(np.mean(h["objective"])),
+                    proposed=i in proposed,
+                    seeds=len(obj),
+                    score=float(obj.mean()),
                     paired_difference=float(diff.mean()),
                     final_coverage=cov,
                     feasible=short == 0.0,
                     shortfall=short,
                 )  # fmt: skip
             )
+            rows_by[i] = rows[-1]
         order = sorted(
             rows, key=lambda row: (not row["feasible"], row["shortfall"], row["paired_difference"])
         )
-        keep = (
-            [row["index"] for row in order[: survivors[r + 1]]]
-            if r + 1 < len(survivors)
-            else [order[0]["index"]]
-        )
+        keep = [row["index"] for row in order[: survivors[r + 1]]] if not last else [order[0]["index"]]
         rounds.append(
             dict(
                 round=r,
@@ -221,7 +295,7 @@ def successive_halving(
         )
         alive = keep
         best = points[alive[0]]
-        diffs = np.array(history[best]["objective"]) - b_obj
+        diffs, obj, cov, bcov = paired(best)
         lo, hi = bootstrap_ci(diffs, seed)
         result = {
             "names": names,
@@ -231,20 +305,22 @@ def successive_halving(
             "coverage_tolerance": coverage_tolerance,
             "candidates": candidates,
             "eta": eta,
+            "proposals": proposals,
             "budget": budget,
             "rounds": rounds,
             "best": {
                 "values": dict(zip(names, best)),
-                "score": float(np.mean(history[best]["objective"])),
-                "final_coverage": float(np.mean(history[best]["coverage"])),
-                "baseline_score": float(b_obj.mean()),
-                "baseline_coverage": b_cov,
+                "proposed": alive[0] in proposed,
+                "score": float(obj.mean()),
+                "final_coverage": cov,
+                "baseline_score": float(np.mean([history[base][s][0] for s in history[best]])),
+                "baseline_coverage": bcov,
                 "paired_difference": float(diffs.mean()),
                 "paired_difference_ci95": [lo, hi],
-                "seeds": len(all_seeds),
+                "seeds": len(diffs),
             },
             "episodes": used,
-            "done": r + 1 == len(survivors),
+            "done": last,
         }
         if on_round is not None:
             on_round(result)
@@ -265,6 +341,7 @@ def tune_episodes(
     first_seed: int = 0,
     baseline=None,
     method: str = "sobol",
+    proposals: bool = True,
     batch: int = 16,
     progress: bool = True,
     **run,
@@ -308,7 +385,7 @@ def tune_episodes(
 
     result = successive_halving(
         evaluate, names, ranges, budget, baseline=baseline, objective=objective, candidates=candidates,
-        eta=eta, seed=seed, first_seed=first_seed, method=method, on_round=write,
+        eta=eta, seed=seed, first_seed=first_seed, method=method, proposals=proposals, on_round=write,
     )  # fmt: skip
     plot_tune(result, out / "tune.png")
     return result
@@ -341,10 +418,17 @@ def plot_tune(result: dict, path) -> None:
     names = result["names"]
     xs = [v[1][0] for v in last.values()]
     ys = [v[1][1] if len(names) > 1 else v[0] for v in last.values()]
-    sc = b.scatter(xs, ys, c=[v[0] for v in last.values()], cmap="viridis", s=30)
+    kinds = [any(c["index"] == i and c.get("proposed") for r in result["rounds"] for c in r["candidates"])
+             for i in last]  # fmt: skip
+    sc = b.scatter(xs, ys, c=[v[0] for v in last.values()], cmap="viridis", s=30,
+                   marker="o")  # fmt: skip
+    for (x, y), k in zip(zip(xs, ys), kinds):
+        if k:
+            b.scatter([x], [y], marker="D", s=60, facecolors="none", edgecolors="k")
     best = result["best"]["values"]
     b.scatter([best[names[0]]], [best[names[1]] if len(names) > 1 else len(result["rounds"]) - 1],
               marker="*", s=200, color="tab:red")  # fmt: skip
+    b.set_title("◇: proposed by the response surface; ★: best", fontsize=8)
     b.set_xlabel(names[0])
     b.set_ylabel(names[1] if len(names) > 1 else "last round reached")
     fig.colorbar(sc, ax=b, label="last round reached")

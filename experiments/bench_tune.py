@@ -127,11 +127,11 @@ def main(argv=None) -> int:
             first = 100_000
             from envs.tune import halving_plan
 
-            _, per_round = halving_plan(8, 2, args.beyond_budget)
-            n_tune = sum(per_round)
-            bank = build_bank(
-                config, range(first, first + n_tune + args.validate), args.out / "bank_beyond", batch=16
-            )
+            _, per_round = halving_plan(8, 2, args.beyond_budget, proposals=True)
+            tuning = range(first, first + sum(per_round))  # more only if a proposal is skipped
+            # validation seeds: beyond any the tuner can reach (it runs >= 2 settings per seed)
+            fresh = list(range(first + args.beyond_budget, first + args.beyond_budget + args.validate))
+            bank = build_bank(config, [*tuning, *fresh], args.out / "bank_beyond", batch=16)
             t0 = time.perf_counter()
             res = tune_episodes(
                 config, names, ranges, args.beyond_budget, args.out / "tune_beyond", candidates=8, eta=2,
@@ -139,7 +139,6 @@ def main(argv=None) -> int:
             )  # fmt: skip
             tune_s = time.perf_counter() - t0
             won = res["best"]["values"]
-            fresh = list(range(first + n_tune, first + n_tune + args.validate))
             tuned = list(
                 run_episodes(
                     dataclasses.replace(config, perception=tuple(won.items())),

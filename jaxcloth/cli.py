@@ -291,7 +291,8 @@ def _tune(args) -> int:
     result = tune_episodes(
         config, names, ranges, args.budget, args.out, objective=args.objective, candidates=args.candidates,
         eta=args.eta, seed=args.seed, first_seed=args.seed, baseline=baseline, method=args.method,
-        batch=args.batch, threads=args.threads, starts=args.starts, **_executor_args(args),
+        proposals=not args.no_proposals, batch=args.batch, threads=args.threads, starts=args.starts,
+        **_executor_args(args),
     )  # fmt: skip
     best = result["best"]
     lo, hi = best["paired_difference_ci95"]
@@ -491,6 +492,10 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--candidates", type=int, default=8, help="points drawn (scrambled Sobol)")
     p.add_argument("--eta", type=int, default=2, help="keep 1/eta of the candidates per round")
     p.add_argument("--method", default="sobol", choices=("sobol", "lhs"))
+    p.add_argument(
+        "--no-proposals", action="store_true",
+        help="only the drawn candidates (no response-surface candidate from the second round on)",
+    )  # fmt: skip
     p.add_argument(
         "--baseline", default="paper", choices=("paper", "sim"),
         help="the reference: the paper's PerceptionParams defaults or the sim's perception_params",

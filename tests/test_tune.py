@@ -7,7 +7,7 @@ import json
 import numpy as np
 import pytest
 
-from envs.tune import draw_candidates, halving_plan, successive_halving
+from envs.tune import draw_candidates, halving_plan, propose, successive_halving
 
 
 def synthetic(optimum, noise_seed=0, bad_above=None):
@@ -34,7 +34,7 @@ def test_halving_spends_the_budget_and_finds_a_known_optimum():
     evaluate, calls = synthetic(np.array([2.5, 0.01]))
     res = successive_halving(
         evaluate, ["coeff_spring", "halt_distance"], [(0.9, 4.0), (0.003, 0.015)], 200,
-        baseline=[1.1, 0.005], candidates=16, eta=2, seed=3,
+        baseline=[1.1, 0.005], candidates=16, eta=2, seed=3, proposals=False,
     )  # fmt: skip
     assert res["episodes"] <= 200 and res["episodes"] >= 190
     assert res["episodes"] == sum(len(v) * len(s) for v, s in calls)
@@ -50,6 +50,46 @@ def test_halving_spends_the_budget_and_finds_a_known_optimum():
     assert res["best"]["paired_difference"] < 0
     lo, hi = res["best"]["paired_difference_ci95"]
     assert lo <= res["best"]["paired_difference"] <= hi < 0
+
+
+def test_the_response_surface_finds_the_minimiser_between_draws_and_at_the_edge():
+    rng = np.random.default_rng(0)
+    u = rng.uniform(0, 1, (12, 2))
+    bowl = 3 + 2 * (u[:, 0] - 0.3) ** 2 + 5 * (u[:, 1] - 0.8) ** 2  # separable: recovered exactly
+    np.testing.assert_allclose(propose(u, bowl, np.ones(12)), [0.3, 0.8], atol=1e-9)
+    falling = 4 - 2 * u[:, 0] + 0.5 * u[:, 1]  # a trend: the better end of each coordinate
+    np.testing.assert_allclose(propose(u[:4], falling[:4], np.ones(4)), [1.0, 0.0])  # linear fit
+    np.testing.assert_allclose(propose(u, falling, np.ones(12)), [1.0, 0.0], atol=1e-9)
+    cap = 3 - (u[:, 0] - 0.4) ** 2 + (u[:, 1] - 0.5) ** 2  # curves down in x: the better end
+    np.testing.assert_allclose(propose(u, cap, np.ones(12)), [1.0, 0.5], atol=1e-9)
+    assert propose(u[:3], bowl[:3], np.ones(3)) is None  # too few points for a 2-d surface
+
+
+def test_proposals_reach_an_optimum_at_the_boxs_edge_that_the_draw_misses():
+    # RNI falls all the way to the range's top (the grid benchmark's shape), with per-episode noise
+    # that the pairing does not remove: the drawn points stop short of the edge
+    def evaluate(values, seeds):
+        out = []
+        for v in values:
+            x = float(v[0])
+            shared = np.array([np.random.default_rng([7, s]).normal(0, 3) for s in seeds])
+            own = np.array([np.random.default_rng([7, s, round(1e6 * x)]).normal(0, 1) for s in seeds])
+            out.append(
+                {"rni": 9.5 - 1.4 * (x - 0.9) + shared + own, "final_coverage": np.full(len(seeds), 0.99)}
+            )
+        return out
+
+    drawn = draw_candidates([(0.9, 4.0)], 8, 0).max()
+    assert drawn < 3.9
+    plain = successive_halving(evaluate, ["c"], [(0.9, 4.0)], 192, baseline=[1.1], candidates=8, seed=0,
+                               proposals=False)  # fmt: skip
+    res = successive_halving(evaluate, ["c"], [(0.9, 4.0)], 192, baseline=[1.1], candidates=8, seed=0)
+    assert plain["best"]["values"]["c"] <= drawn
+    assert res["best"]["values"]["c"] == pytest.approx(4.0) and res["best"]["proposed"]
+    assert 185 <= res["episodes"] <= 192
+    # one proposal per round from the second, marked in the record
+    assert [sum(c["proposed"] for c in r["candidates"]) for r in res["rounds"]][0] == 0
+    assert all(any(c["proposed"] for c in r["candidates"]) for r in res["rounds"][1:2])
 
 
 def test_a_candidate_below_the_baselines_coverage_does_not_win():
