@@ -37,10 +37,16 @@ def _tiny(noise=0.0, seed=0):
     return synthetic.top_down_frame(z, SP), z
 
 
+#: the tiny perception of the jit/eager/gradient checks: small padded sizes keep the eager run
+#: (op by op) short
+TINY = PerceptionParams(sigma=0.006, sigma_max=0.008, max_triplets=128, max_segments=16, max_wrinkles=4)
+
+
 def test_sigma_and_thresholds_change_without_recompiling_and_jit_equals_eager():
     frame, _ = _tiny()
-    p = PerceptionParams(sigma=0.006, sigma_max=0.008)
+    p = TINY
     f0 = perceive(frame, p)
+    assert bool(f0.wrinkles.valid.any())
     n = compiled_count()
     f1 = perceive(frame, p.replace(sigma=0.0075, min_k_max=1.5, coeff_spring=2.0, garment_noise_factor=4.0))
     perceive(frame, p.replace(sigma=0.0065, halt_distance=0.01))
@@ -53,13 +59,18 @@ def test_sigma_and_thresholds_change_without_recompiling_and_jit_equals_eager():
     assert np.array_equal(np.asarray(e.garment), np.asarray(f0.garment))
     np.testing.assert_allclose(float(e.max_pull), float(f0.max_pull), rtol=1e-4)
 
-    # gradients: the pull distance is linear in Coeff_spring (closed form), and finite in sigma
+
+def test_gradients_of_perceive_in_coeff_spring_and_sigma():
+    frame, _ = _tiny()
+    f0 = perceive(frame, TINY)
+
+    # the pull distance is linear in Coeff_spring (closed form), and finite in sigma
     def pull(c, s):
-        return perceive(frame, p.replace(coeff_spring=c, sigma=s)).max_pull
+        return perceive(frame, TINY.replace(coeff_spring=c, sigma=s)).max_pull
 
     gc, gs = jax.grad(pull, argnums=(0, 1))(jnp.float32(1.1), jnp.float32(0.006))
     assert float(gc) == pytest.approx(float(f0.max_pull) / 1.1, rel=1e-4)
-    assert math.isfinite(float(gs))
+    assert math.isfinite(float(gs)) and float(f0.max_pull) > 0
 
 
 def test_sigma_bound_follows_the_ladder_and_refuses_a_larger_sigma():

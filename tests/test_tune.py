@@ -154,7 +154,8 @@ def test_a_killed_tune_resumes_without_rerunning_episodes(tmp_path, monkeypatch)
 
     cfg = EpisodeConfig(resolution=13, max_iterations=1)
     kw = dict(names=["coeff_spring", "halt_distance"], ranges=[(0.9, 4.0), (0.003, 0.015)], budget=7,
-              candidates=2, eta=2, seed=0, first_seed=20, batch=3, threads=2, progress=False)  # fmt: skip
+              candidates=2, eta=2, seed=0, first_seed=20, batch=3, threads=2, progress=False,
+              proposals=False)  # fmt: skip
     ran = []
     real = episode.run_episodes
 

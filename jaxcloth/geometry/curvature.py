@@ -19,6 +19,7 @@ All square roots and divisions are guarded, so gradients stay finite, also at um
 from __future__ import annotations
 
 import dataclasses
+import functools
 
 import jax
 import jax.numpy as jnp
@@ -203,37 +204,71 @@ def surface_curvatures(
             raise ValueError(f"sigma {float(sigma)!r} m exceeds sigma_max {sigma_max!r} m")
         if sigma_max is None:
             sigma = float(sigma)
+    if valid is not None:
+        valid = jnp.asarray(valid, bool)
+        if valid.shape != height.shape:
+            raise ValueError(f"valid has shape {valid.shape}, height has {height.shape}")
+    if method not in ("gaussian", "bspline"):
+        raise ValueError(f"method must be 'gaussian' or 'bspline', got {method!r}")
+    if method == "bspline":
+        knot_spacing = float(
+            knot_spacing if knot_spacing is not None else max(2.0, 2.0 * float(sigma) / min(dx, dy))
+        )
+    static_sigma = sigma if (method == "gaussian" and sigma_max is None) else None
+    return _curvatures(
+        height, valid, None if static_sigma is not None or method == "bspline" else sigma,
+        spacing=(dy, dx), sigma=static_sigma, method=method, knot_spacing=knot_spacing,
+        penalty=float(penalty), mode=mode, truncate=float(truncate), filled=bool(filled), sigma_max=sigma_max,
+    )  # fmt: skip
+
+
+@functools.partial(
+    jax.jit,
+    static_argnames=(
+        "spacing",
+        "sigma",
+        "method",
+        "knot_spacing",
+        "penalty",
+        "mode",
+        "truncate",
+        "filled",
+        "sigma_max",
+    ),
+)
+def _curvatures(height, valid, traced_sigma, *, spacing, sigma, method, knot_spacing, penalty, mode, truncate,
+                filled, sigma_max) -> SurfaceCurvatures:  # fmt: skip
+    """The compiled part of :func:`surface_curvatures` (its arguments checked there): one
+    program per shape and static setting, instead of one per operation when called eagerly.
+    ``sigma`` is the static smoothing scale of fixed Gaussian kernels, else ``traced_sigma``
+    the traced one (kernels sized by ``sigma_max``)."""
+    dy, dx = spacing
     finite = jnp.isfinite(height)
-    valid = finite if valid is None else (jnp.asarray(valid, bool) & finite)
-    if valid.shape != height.shape:
-        raise ValueError(f"valid has shape {valid.shape}, height has {height.shape}")
+    valid = finite if valid is None else (valid & finite)
     z = height if filled else fill_invalid(height, valid)
     # remove the mean height: derivatives ignore it, float32 rounding does not
     n_valid = jnp.maximum(jnp.sum(valid), 1)
     offset = jax.lax.stop_gradient(jnp.sum(jnp.where(valid, z, 0.0)) / n_valid)
     z = z - offset
 
-    if method == "gaussian" and sigma_max is None:
+    if method == "gaussian" and sigma is not None:
         f, fx, fy, fxx, fxy, fyy = gaussian_derivatives(
             z, (sigma / dy, sigma / dx), truncate=truncate, mode=mode
         )
         hx, hy = fx / dx, fy / dy
         hxx, hxy, hyy = fxx / dx**2, fxy / (dx * dy), fyy / dy**2
     elif method == "gaussian":
-        s = jnp.clip(jnp.asarray(sigma, z.dtype), 1e-9, sigma_max)
+        s = jnp.clip(jnp.asarray(traced_sigma, z.dtype), 1e-9, sigma_max)
         radius = (kernel_radius(sigma_max / dy, truncate), kernel_radius(sigma_max / dx, truncate))
         f, fx, fy, fxx, fxy, fyy = gaussian_derivatives(
             z, jnp.stack([s / dy, s / dx]), mode=mode, radius=radius
         )
         hx, hy = fx / dx, fy / dy
         hxx, hxy, hyy = fxx / dx**2, fxy / (dx * dy), fyy / dy**2
-    elif method == "bspline":
-        ks = knot_spacing if knot_spacing is not None else max(2.0, 2.0 * float(sigma) / min(dx, dy))
-        f, hx, hy, hxx, hxy, hyy = bspline_surface(
-            z, (dy, dx), knot_spacing=float(ks), penalty=penalty, valid=valid
-        )
     else:
-        raise ValueError(f"method must be 'gaussian' or 'bspline', got {method!r}")
+        f, hx, hy, hxx, hxy, hyy = bspline_surface(
+            z, (dy, dx), knot_spacing=knot_spacing, penalty=penalty, valid=valid
+        )
 
     f = f + offset
     k_max, k_min, mean, gauss, vx, vy = compute_once(curvatures_from_derivatives)(hx, hy, hxx, hxy, hyy)

@@ -20,6 +20,7 @@ exactly; cells in occlusion shadows or outside the image are invalid. Invalid ce
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 
 import jax
@@ -434,7 +435,7 @@ def height_map(
     if frame.depth.ndim != 2:
         raise ValueError(f"height_map takes one frame (H, W); got depth {frame.depth.shape}: vmap it")
     if plane is None:
-        plane = fit_table_plane(frame, **(plane_fit or {}))
+        plane = _fit_table_plane(frame, **(plane_fit or {}))
     else:
         plane = jnp.asarray(plane, jnp.float32)
         if plane.shape != (4,):
@@ -444,14 +445,30 @@ def height_map(
         spacing = default_grid_spacing(frame, plane)
     from jaxcloth.geometry.curvature import as_spacing
 
-    dy, dx = as_spacing(spacing)
-    gh, gw = frame.shape if shape is None else (int(shape[0]), int(shape[1]))
+    grid = frame.shape if shape is None else (int(shape[0]), int(shape[1]))
+    return _height_map(
+        frame, plane, tolerance, spacing=as_spacing(spacing), grid=grid, centred=shape is not None,
+        iterations=int(iterations),
+    )  # fmt: skip
+
+
+_fit_table_plane = jax.jit(
+    fit_table_plane, static_argnames=("n_hypotheses", "n_samples", "seed", "refine_iterations")
+)
+
+
+@functools.partial(jax.jit, static_argnames=("spacing", "grid", "centred", "iterations"))
+def _height_map(frame, plane, tolerance, *, spacing, grid, centred, iterations) -> HeightMap:
+    """The compiled part of :func:`height_map` (its arguments checked there): the grid of
+    ``grid`` cells of ``spacing`` (m), centred on the principal ray if ``centred``."""
+    dy, dx = spacing
+    gh, gw = grid
     K = frame.K
     R, t = frame.T_world_cam[:3, :3], frame.T_world_cam[:3, 3]
     n, d = plane[:3], plane[3]
     centre, _, ex, ey, _ = _grid_frame(frame, plane)
     cx, cy = K[0, 2], K[1, 2]
-    if shape is not None:  # centre the grid on the principal ray
+    if centred:  # centre the grid on the principal ray
         cx = jnp.asarray((gw - 1) / 2.0, jnp.float32)
         cy = jnp.asarray((gh - 1) / 2.0, jnp.float32)
     origin = centre - cx * dx * ex - cy * dy * ey

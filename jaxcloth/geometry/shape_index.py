@@ -14,6 +14,9 @@ below ``plane_eps`` are 9 plane. A majority (mode) filter then removes isolated 
 
 from __future__ import annotations
 
+import functools
+
+import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -93,6 +96,7 @@ def curvedness(k_max: jnp.ndarray, k_min: jnp.ndarray) -> jnp.ndarray:
     return jnp.sqrt((jnp.square(k_max) + jnp.square(k_min)) / 2.0)
 
 
+@functools.partial(jax.jit, static_argnames=("window", "n_labels"))
 def majority_filter(labels: jnp.ndarray, window: int, n_labels: int = 10) -> jnp.ndarray:
     """Most frequent label in a ``window × window`` neighbourhood (a rank/mode filter).
 
@@ -131,6 +135,7 @@ def majority_filter(labels: jnp.ndarray, window: int, n_labels: int = 10) -> jnp
     return best
 
 
+@functools.partial(jax.jit, static_argnames=("majority_window",))
 def shape_types(
     k_max: jnp.ndarray,
     k_min: jnp.ndarray,

@@ -14,6 +14,8 @@
 
 from __future__ import annotations
 
+import functools
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -53,6 +55,7 @@ def _interp_along(k: jnp.ndarray, px: jnp.ndarray, py: jnp.ndarray) -> jnp.ndarr
     return jnp.where(mostly_x, k_x, k_y) * (1.0 - t) + k_d * t
 
 
+@functools.partial(jax.jit, static_argnames=("ridge_types", "majority_window"))
 def ridges(
     curv: SurfaceCurvatures,
     *,
@@ -197,11 +200,21 @@ def wrinkle_contours(
         raise ValueError(f"height must be a 2-D (H, W) array, got shape {height.shape}")
     if not jnp.issubdtype(height.dtype, jnp.floating):
         raise TypeError(f"height must be float metres, got dtype {height.dtype}")
-    dy, dx = as_spacing(spacing)
+    if window < 3:
+        raise ValueError(f"window must be >= 3 pixels, got {window}")
+    valid = None if valid is None else jnp.asarray(valid, bool)
+    return _contours(
+        height, valid, min_slope, spacing=as_spacing(spacing), window=window, mode=mode, filled=filled
+    )
+
+
+@functools.partial(jax.jit, static_argnames=("spacing", "window", "mode", "filled"))
+def _contours(height, valid, min_slope, *, spacing, window, mode, filled):
+    """The compiled part of :func:`wrinkle_contours` (its arguments checked there)."""
     finite = jnp.isfinite(height)
-    valid = finite if valid is None else (jnp.asarray(valid, bool) & finite)
-    lap = laplacian(height, (dy, dx), window=window, valid=None if filled else valid, mode=mode)
-    return zero_crossings(lap, valid, min_slope, (dy, dx))
+    valid = finite if valid is None else (valid & finite)
+    lap = laplacian(height, spacing, window=window, valid=None if filled else valid, mode=mode)
+    return zero_crossings(lap, valid, min_slope, spacing)
 
 
 def zero_crossings(lap: jnp.ndarray, valid: jnp.ndarray, min_slope, spacing) -> jnp.ndarray:
