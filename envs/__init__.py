@@ -23,7 +23,16 @@ from envs.executor import execute, pull_and_release
 from envs.executors import InProcess, LocalPool
 from envs.garments import GARMENTS, GarmentMesh, GarmentSpec, garment, garment_mesh
 from envs.loop import Setup, setup
-from envs.metrics import CoverageGrid, coverage, iou_with_flat, max_wrinkle_height, normalized_improvement
+from envs.metrics import (
+    FLAT_COVERAGE,
+    FLAT_HEIGHT_TOLERANCE,
+    CoverageGrid,
+    coverage,
+    iou_with_flat,
+    max_wrinkle_height,
+    normalized_improvement,
+    truly_flat,
+)
 from envs.registry import SCENES, default_config, make_scene, perception_params, register
 from envs.results import FolderBusy, Records, ResultStore, read_records
 from envs.scene import Scene, SceneConfig, build_scene
@@ -72,6 +81,9 @@ __all__ = [
     "make_scene",
     "make_simulator",
     "max_wrinkle_height",
+    "truly_flat",
+    "FLAT_COVERAGE",
+    "FLAT_HEIGHT_TOLERANCE",
     "normalized_improvement",
     "open_bank",
     "perception_params",

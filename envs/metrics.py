@@ -6,7 +6,12 @@
   cancel where layers overlap) and the covered cells counted;
 * **normalized improvement**: ``(C_t − C_0) / (C_max − C_0)`` with ``C_max = 1`` (SoftGym, VCD);
 * **IoU** of the covered mask with the flat garment's mask where the scene laid it out;
-* **max wrinkle height**: the highest vertex above the resting cloth, m.
+* **max wrinkle height**: the highest vertex above the resting cloth, m;
+* **flat by the simulator** (:func:`truly_flat`, the records' ``rni_true``): the max wrinkle
+  height within :data:`FLAT_HEIGHT_TOLERANCE` (3 mm) of the same garment lying flat, and
+  coverage ≥ :data:`FLAT_COVERAGE` (0.98). The flat garment's own max height is the baseline:
+  ``rest_z`` is where its vertices rest, so the baseline is 0 by construction; a settled flat
+  25 × 25 towel measures 0.24 mm below it (``tests/test_envs.py`` checks within 0.3 mm).
 """
 
 from __future__ import annotations
@@ -14,7 +19,21 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-__all__ = ["CoverageGrid", "coverage", "normalized_improvement", "iou_with_flat", "max_wrinkle_height"]
+__all__ = [
+    "CoverageGrid",
+    "FLAT_COVERAGE",
+    "FLAT_HEIGHT_TOLERANCE",
+    "coverage",
+    "normalized_improvement",
+    "iou_with_flat",
+    "max_wrinkle_height",
+    "truly_flat",
+]
+
+#: the simulator's flatness: the highest vertex at most this above the flat garment's, m
+FLAT_HEIGHT_TOLERANCE = 0.003
+#: ... and at least this coverage
+FLAT_COVERAGE = 0.98
 
 _SHIFT = 4  # OpenCV fixed-point bits for sub-pixel polygon vertices
 
@@ -69,3 +88,10 @@ def iou_with_flat(grid: CoverageGrid, vertices: np.ndarray) -> np.ndarray:
 def max_wrinkle_height(scene, vertices: np.ndarray) -> np.ndarray:
     """``(n,)`` highest vertex above the resting cloth (table top + flex radius), m."""
     return np.max(vertices[..., 2], axis=-1) - scene.rest_z
+
+
+def truly_flat(scene, vertices: np.ndarray, cover: np.ndarray) -> np.ndarray:
+    """``(n,)`` bool: flat by the simulator's own measure (module docstring) for worlds'
+    ``vertices`` ``(n, V, 3)`` m and their ``cover`` ``(n,)`` (:func:`coverage`)."""
+    height = max_wrinkle_height(scene, vertices)
+    return (height <= FLAT_HEIGHT_TOLERANCE) & (np.asarray(cover) >= FLAT_COVERAGE)

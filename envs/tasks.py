@@ -27,7 +27,7 @@ import math
 import numpy as np
 
 from envs.config import EpisodeConfig, GraspConfig
-from envs.metrics import coverage, iou_with_flat, max_wrinkle_height, normalized_improvement
+from envs.metrics import coverage, iou_with_flat, max_wrinkle_height, normalized_improvement, truly_flat
 from envs.starts import simulate_starts
 
 __all__ = ["Task", "FlattenTask", "GraspTask", "Decision", "Aftercare", "Episode", "task_for"]
@@ -143,8 +143,11 @@ class FlattenTask(Task):
     wrinkle, its other side, then the next ones; none planable: ``failed``, the state would never
     change again), which is executed with a settle. The episode also ends ``failed`` when its
     simulation goes unstable. RNI, the paper's "required number of iterations", is the number of
-    flattening actions executed until the halt. Coverage and normalized improvement are taken
-    after every action.
+    flattening actions executed until the halt. Coverage, normalized improvement and the true
+    max wrinkle height (from the vertices) are taken after every action. ``rni_true`` is the
+    number of actions until the simulator's own flatness (:func:`~envs.metrics.truly_flat`)
+    first held, whatever perception decided: empty if it never did; a ``flat`` halt before it is
+    a ``premature_halt``. It compares sensors without depending on their own halting decisions.
     """
 
     name = "flatten"
@@ -176,6 +179,9 @@ class FlattenTask(Task):
         "normalized_improvement",
         "final_iou",
         "final_max_wrinkle_height",
+        "max_wrinkle_height",
+        "rni_true",
+        "premature_halt",
         "actions_to_092",
         "steps",
         "wall_time_s",
@@ -188,10 +194,13 @@ class FlattenTask(Task):
         super().__init__(config)
 
     def begin(self, eps, sim, worlds, grid):
-        c0 = coverage(grid, sim.vertices(worlds))
-        for ep, c in zip(eps, c0):
+        v = sim.vertices(worlds)
+        c0 = coverage(grid, v)
+        flat0 = truly_flat(sim.scene, v, c0)
+        for ep, c, f in zip(eps, c0, flat0):
             ep.c0 = float(c)
-            ep.cov, ep.ni, ep.dual = [], [], []
+            ep.cov, ep.ni, ep.dual, ep.height = [], [], [], []
+            ep.true_flat = 0 if f else None  # actions until the simulator's flatness first held
 
     def decide(self, features, eps, planner):
         from jaxcloth.policy import flattening_step
@@ -223,13 +232,19 @@ class FlattenTask(Task):
         rows = decision.worlds
         ended = []
         if len(rows):
-            cov = coverage(grid, sim.vertices(rows))
-            for w, d, c in zip(rows, decision.info.dual_success, cov):
+            v = sim.vertices(rows)
+            cov = coverage(grid, v)
+            height = max_wrinkle_height(sim.scene, v)
+            flat_now = truly_flat(sim.scene, v, cov)
+            for w, d, c, h, f in zip(rows, decision.info.dual_success, cov, height, flat_now):
                 ep = eps[int(w)]
                 ep.it += 1
                 if d:
                     ep.dual.append(ep.it)
                 ep.cov.append(round(float(c), 5))
+                ep.height.append(round(float(h), 5))
+                if f and ep.true_flat is None:
+                    ep.true_flat = ep.it
                 ep.ni.append(round(float(normalized_improvement(c, ep.c0)), 5))
                 if sim.failed[w]:
                     ep.reason = "failed"
@@ -261,6 +276,9 @@ class FlattenTask(Task):
             "normalized_improvement": ep.ni,
             "final_iou": round(float(iou_with_flat(grid, v)[0]), 5),
             "final_max_wrinkle_height": round(float(max_wrinkle_height(sim.scene, v)[0]), 5),
+            "max_wrinkle_height": list(getattr(ep, "height", [])),
+            "rni_true": getattr(ep, "true_flat", None),
+            "premature_halt": ep.reason == "flat" and getattr(ep, "true_flat", None) is None,
             "actions_to_092": to92,
             "steps": int(sim.steps[w]),
             "wall_time_s": round(ep.wall, 3),
@@ -270,19 +288,28 @@ class FlattenTask(Task):
 
     @staticmethod
     def summarize(records) -> dict:
-        """Means over records: RNI (flat episodes, and all), coverage, dual-arm success, failures."""
+        """Means over records: RNI (flat episodes, and all), ``rni_true`` (episodes the
+        simulator saw flat; ``truly_flat`` their fraction), the premature-halt rate (of the
+        episodes perception halted as flat), coverage, dual-arm success, failures."""
         records = list(records)
         if not records:
             return {}
         rni = np.array([r["rni"] for r in records], float)
         flat_ = np.array([r["halt_reason"] == "flat" for r in records])
         dual = [r["dual_arm_success_rate"] for r in records if r["dual_arm_success_rate"] is not None]
+        true = [r["rni_true"] for r in records if r.get("rni_true") is not None]
+        premature = [bool(r.get("premature_halt")) for r in records if r["halt_reason"] == "flat"]
+        height = [r["final_max_wrinkle_height"] for r in records if r["halt_reason"] != "failed"]
         return {
             "episodes": len(records),
             "rni_mean": float(rni.mean()),
             "rni_std": float(rni.std()),
             "rni_mean_flat": float(rni[flat_].mean()) if flat_.any() else math.nan,
             "halted_flat": float(flat_.mean()),
+            "rni_true_mean": float(np.mean(true)) if true else math.nan,
+            "truly_flat": len(true) / len(records),
+            "premature_halt_rate": float(np.mean(premature)) if premature else math.nan,
+            "final_max_wrinkle_height": float(np.mean(height)) if height else math.nan,
             "final_coverage": float(np.mean([r["final_coverage"] for r in records])),
             "initial_coverage": float(np.mean([r["initial_coverage"] for r in records])),
             "dual_arm_success_rate": float(np.mean(dual)) if dual else math.nan,

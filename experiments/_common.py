@@ -164,6 +164,9 @@ def summary_row(label: str, recs: list[dict], paper_rni=None, paper_dual=None) -
         fmt(s.get("dual_arm_success_rate"), ".1f", pct=True),
         fmt(paper_dual, ".1f", pct=True) if paper_dual is not None else "—",
         fmt(s.get("halted_flat"), ".0f", pct=True),
+        f"{fmt(s.get('rni_true_mean'))} ({fmt(s.get('truly_flat'), '.0f', pct=True)})",
+        fmt(s.get("premature_halt_rate"), ".0f", pct=True),
+        fmt(1000 * s["final_max_wrinkle_height"] if "final_max_wrinkle_height" in s else None, ".1f"),
         f"{fmt(s.get('initial_coverage'), '.3f')} → {fmt(s.get('final_coverage'), '.3f')}",
         str(s.get("failed", 0)),
     ]
@@ -177,6 +180,9 @@ SUMMARY_HEADER = [
     "dual-arm success",
     "(paper)",
     "halted flat",
+    "rni_true (flat by sim)",
+    "premature halts",
+    "final true max height mm",
     "coverage start → end",
     "failed",
 ]

@@ -202,7 +202,9 @@ def synthetic_cases(condition: str, n: int, seed: int, sigma=None, reference=Fal
         z = synthetic.wrinkled_surface(shape, spacing, wrs, garment=(0.6, 0.6))
         frame = synthetic.top_down_frame(z, spacing)
         cfg = IDEAL if condition == "ideal" else XtionConfig()
-        depth, ok = sensor_model(np.asarray(frame.depth), cfg, np.random.default_rng([seed, i, 1]))
+        depth, ok = sensor_model(
+            np.asarray(frame.depth), cfg, np.random.default_rng([seed, i, 1]), np.asarray(frame.K)
+        )
         frame = DepthFrame.from_depth(depth, np.asarray(frame.K), np.asarray(frame.T_world_cam), valid=ok)
         feats, params, s = _perceive_cli(frame, sigma)
         sigmas.append(s)

@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from envs import (
+    FLAT_HEIGHT_TOLERANCE,
     GARMENTS,
     IDEAL,
     SCENES,
@@ -26,6 +27,7 @@ from envs import (
     perception_params,
     pull_and_release,
     single_wrinkle,
+    truly_flat,
 )
 from jaxcloth.geometry import perceive
 
@@ -67,13 +69,21 @@ def test_flat_towel_coverage(towel):
     grid = CoverageGrid(towel)
     np.testing.assert_allclose(coverage(grid, sim.vertices()), 1.0, atol=0.01)
     np.testing.assert_allclose(iou_with_flat(grid, sim.vertices()), 1.0, atol=0.01)
-    assert np.all(max_wrinkle_height(towel, sim.vertices()) < 0.003)
+    # the flat garment's baseline for the simulator's flatness (rni_true): its highest vertex
+    # sits at rest_z (measured: 0.24 mm below it, the flex radius pressed into the table)
+    np.testing.assert_allclose(max_wrinkle_height(towel, sim.vertices()), 0.0, atol=3e-4)
+    cov = coverage(grid, sim.vertices())
+    assert truly_flat(towel, sim.vertices(), cov).all()
+    bump = sim.vertices()[:1].copy()
+    bump[0, len(bump[0]) // 2, 2] += FLAT_HEIGHT_TOLERANCE + 0.001
+    assert not truly_flat(towel, bump, cov[:1]).any()
     # a towel folded in half covers half its area
     v = sim.vertices()[:1].copy()
     x = v[0, :, 0]
     mid = np.median(x)
     v[0, x > mid, 0] = 2 * mid - v[0, x > mid, 0]
     assert coverage(grid, v)[0] == pytest.approx(0.5, abs=0.03)
+    assert not truly_flat(towel, v, coverage(grid, v)).any()
     np.testing.assert_allclose(normalized_improvement([0.9, 0.5], [0.5, 0.5]), [0.8, 0.0])
 
 
@@ -270,7 +280,8 @@ def test_xtion_model_is_noisy_quantised_and_seeded(towel):
     z = np.asarray(ideal.depth[0], np.float64)[both]
     step = z**2 / (cfg.quant_focal_px * cfg.quant_baseline) * cfg.quant_subpixel
     r = np.asarray(a.depth[0], np.float64)[both] / step
-    assert np.abs(r - np.round(r)).max() < 1e-3
+    # (the lateral jitter makes a few pixels at the towel's edge read the table's depth)
+    assert np.percentile(np.abs(r - np.round(r)), 99) < 1e-3
     assert np.median(np.abs(np.diff(np.unique(np.round(r))))) == 1  # neighbouring levels are used
     assert np.asarray(a.valid).mean() < np.asarray(ideal.valid).mean()  # dropouts
 
@@ -325,3 +336,64 @@ def test_a_wrinkle_along_the_mesh_rows_is_seen_and_measured():
     np.testing.assert_allclose(wr.height[:, 0], crest / 2, rtol=0.4)
     np.testing.assert_allclose(wr.width[:, 0], w / 2, rtol=0.4)
     assert np.all(np.abs(np.degrees(wr.direction[:, 0]) + 6.43) <= 5.0)  # image y = world -y
+
+
+# ------------------------------------------------------------------ the Xtion model and its sources
+def _plane_depth(z, tilt=0.0, size=(480, 640), f=580.0):
+    """Ideal depth of a plane at ``z`` m on the optical axis, tilted by ``tilt`` rad about the
+    camera's x axis, seen by a pinhole of focal ``f`` px."""
+    h, w = size
+    v, u = np.mgrid[0:h, 0:w].astype(np.float64)
+    ry = (v - (h - 1) / 2) / f
+    # plane through (0, 0, z) with normal (0, sin t, -cos t)... depth t along the ray (x, y, 1)
+    n = np.array([0.0, np.sin(tilt), np.cos(tilt)])
+    return z * n[2] / (n[1] * ry + n[2])
+
+
+@pytest.mark.parametrize("distance", [0.8, 1.0, 1.5])
+def test_xtion_noise_on_a_flat_plane_matches_its_formula(distance):
+    from envs.sensors import sensor_model
+
+    cfg = XtionConfig(random_dropout=0.0)
+    z = np.full((480, 640), distance)
+    depth, ok = sensor_model(z, cfg, np.random.default_rng(7))
+    assert ok.mean() > 0.99
+    measured = (depth[ok] - distance).std()
+    expected = float(cfg.axial_sigma(distance))  # Nguyen et al. 2012 at normal incidence
+    assert measured == pytest.approx(expected, rel=0.10), (measured, expected)
+    # the published figures: 1.5 mm at 0.8 m, 1.9 mm at 1 m, 3.5 mm at 1.5 m
+    assert expected == pytest.approx({0.8: 0.0015, 1.0: 0.00188, 1.5: 0.0035}[distance], rel=0.02)
+    # quantised: neighbouring levels of z² / (f b) / 8
+    r = depth[ok] / float(cfg.step(distance))
+    assert np.abs(r - np.round(r)).max() < 0.05
+    # out of the working range: no depth
+    assert not sensor_model(np.full((8, 8), 0.6), cfg, np.random.default_rng(0))[1].any()
+
+
+def test_xtion_incidence_lateral_noise_and_projector_shadow():
+    from envs.sensors import incidence, projector_shadow, sensor_model
+
+    K = np.array([[580.0, 0, 319.5], [0, 580.0, 239.5], [0, 0, 1]])
+    tilted = _plane_depth(1.0, np.deg2rad(40.0))
+    theta = incidence(tilted, K)
+    # the ray through the image centre meets the 40°-tilted plane at 40°
+    assert np.rad2deg(theta[240, 320]) == pytest.approx(40.0, abs=0.5)
+    cfg = XtionConfig()
+    assert cfg.axial_sigma(1.0, np.deg2rad(40.0)) > cfg.axial_sigma(1.0, 0.0)
+    assert float(cfg.lateral_sigma_px(0.0)) == pytest.approx(0.8)
+    # a 10 cm block on a table 1 m away: the projector (7.5 cm to the camera's +x) leaves a band
+    # left of the block's left edge unlit, f b (1/z_block − 1/z_table) px wide
+    z = np.full((60, 200), 1.0)
+    z[:, 100:150] = 0.9
+    sh = projector_shadow(z, K, 0.075)
+    width = 580 * 0.075 * (1 / 0.9 - 1 / 1.0)  # 4.8 px
+    cols = np.nonzero(sh[30])[0]
+    assert cols.max() == 99 and len(cols) == pytest.approx(width, abs=1.0)
+    assert not sh[:, 100:].any()  # the block's top and the table to its right are lit
+    still = XtionConfig(lateral_px=0.0, lateral_angle_px=0.0, random_dropout=0.0, edge_dropout=0.0)
+    depth, ok = sensor_model(z, still, np.random.default_rng(1), K)
+    assert not ok[:, 96:100].any() and ok[:, 60:90].all()
+    # lateral noise moves the block's edges by about 0.8 px
+    moved = sensor_model(z, XtionConfig(shadow=False, edge_dropout=0.0), np.random.default_rng(2), K)[0]
+    edge = (moved[:, 99:102] < 0.95).mean(0)
+    assert 0.05 < edge[0] < 0.5 and 0.5 < edge[1] < 0.95

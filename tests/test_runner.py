@@ -259,10 +259,26 @@ def test_flattening_removes_a_placed_wrinkle_in_one_action(planner):
     for r in one:
         assert r["halt_reason"] == "flat" and r["rni"] == 1, r
         assert r["final_max_wrinkle_height"] < 0.01 < 0.025
+        _check_true_flatness(r)
+
+
+def _check_true_flatness(r):
+    """A record's simulator-flatness fields agree with its per-action heights and coverage."""
+    from envs import FLAT_COVERAGE, FLAT_HEIGHT_TOLERANCE
+
+    h, c = r["max_wrinkle_height"], r["coverage"]
+    assert len(h) == len(c) == r["iterations"]
+    if r["iterations"]:
+        assert h[-1] == pytest.approx(r["final_max_wrinkle_height"], abs=1e-5)
+    flat_at = [k + 1 for k in range(len(h)) if h[k] <= FLAT_HEIGHT_TOLERANCE and c[k] >= FLAT_COVERAGE]
+    if r["rni_true"] != 0:
+        assert r["rni_true"] == (flat_at[0] if flat_at else None)
+    assert r["premature_halt"] == (r["halt_reason"] == "flat" and r["rni_true"] is None)
 
 
 def test_flattening_raises_the_coverage_of_crumpled_towels(local):
     for r in local:
+        _check_true_flatness(r)
         assert r["iterations"] >= 1 and r["halt_reason"] != "failed"
         assert r["final_coverage"] > r["initial_coverage"] + 0.02, r
         assert max(r["coverage"]) > r["initial_coverage"]
