@@ -30,7 +30,7 @@ demo: $(STAMP)
 	$(PY) -m jaxcloth.demo
 
 test: $(TEST_STAMP)
-	$(PY) -m pytest -n 2 -q
+	$(PY) -m pytest -n 2 --dist loadfile -q
 
 test-slow: $(TEST_STAMP)
 	$(PY) -m pytest -q -m slow
