@@ -293,7 +293,7 @@ def successive_halving(
                 survivors=keep,
             )  # fmt: skip
         )
-        alive = keep
+        alive = list(keep)  # (a proposal joins alive, not the round's record)
         best = points[alive[0]]
         diffs, obj, cov, bcov = paired(best)
         lo, hi = bootstrap_ci(diffs, seed)

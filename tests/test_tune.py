@@ -90,6 +90,9 @@ def test_proposals_reach_an_optimum_at_the_boxs_edge_that_the_draw_misses():
     # one proposal per round from the second, marked in the record
     assert [sum(c["proposed"] for c in r["candidates"]) for r in res["rounds"]][0] == 0
     assert all(any(c["proposed"] for c in r["candidates"]) for r in res["rounds"][1:2])
+    # each round's record keeps its own survivors (a later proposal is not added to them)
+    plan = halving_plan(8, 2, 192, proposals=True)[0]
+    assert [len(r["survivors"]) for r in res["rounds"]] == plan[1:] + [1]
 
 
 def test_a_candidate_below_the_baselines_coverage_does_not_win():
