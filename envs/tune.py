@@ -7,7 +7,8 @@
 2. every round, each surviving candidate and the **baseline** (the paper's defaults, unless
    given) run on the round's new seeds, so each candidate is judged on its **paired
    differences** from the baseline, seed by seed, over every seed it ran;
-3. from the second round on (``proposals``, the default), one more candidate joins: the
+3. optionally (``proposals=True``; off by default, see below), from the second round on one
+   more candidate joins: the
    minimiser in the box of a response surface (a separable quadratic, weighted least squares)
    fitted to every feasible candidate's paired difference so far (:func:`propose`). A fixed
    draw of a few points misses an optimum between them or at the box's edge (where a trend
@@ -16,6 +17,11 @@
    times as many new seeds, until one candidate is left. The seeds per round are sized so that
    all rounds (the baseline's episodes included) spend the ``budget``; what rounding, or a
    proposal too near a candidate already run, leaves is spent on more seeds in the last round.
+
+The proposals reach optima at the box's edge on a synthetic objective (``tests/test_tune.py``),
+but on the grid benchmark (``experiments/bench_tune.py``: Coeff_spring over crumpled towels) the
+winner with them was worse than without (a late proposal judged on fewer seeds won by luck),
+so they stay an option until a fairer comparison of late entrants is in place.
 
 **Objectives** (lower is better; ``OBJECTIVES``):
 
@@ -175,7 +181,7 @@ def successive_halving(
     seed: int = 0,
     first_seed: int = 0,
     method: str = "sobol",
-    proposals: bool = True,
+    proposals: bool = False,
     coverage_tolerance: float = 0.005,
     on_round=None,
 ) -> dict:
@@ -341,7 +347,7 @@ def tune_episodes(
     first_seed: int = 0,
     baseline=None,
     method: str = "sobol",
-    proposals: bool = True,
+    proposals: bool = False,
     batch: int = 16,
     progress: bool = True,
     **run,

@@ -49,9 +49,11 @@ def main(argv=None) -> int:
     p.add_argument("--beyond-budget", type=int, default=1000)
     p.add_argument("--validate", type=int, default=200)
     p.add_argument("--max-iterations", type=int, default=30)
+    p.add_argument("--proposals", action="store_true", help="the tuner's response-surface candidates")
     p.add_argument("--json", type=Path, default=Path("results/bench_tune.jsonl"))
     args = p.parse_args(argv)
     parts = set(args.parts.split(","))
+    suffix = "_proposals" if args.proposals else ""  # the tuner's records and tune.json
 
     import dataclasses
 
@@ -89,8 +91,8 @@ def main(argv=None) -> int:
             best_v = min(table, key=lambda v: table[v][0])
             t0 = time.perf_counter()
             res = tune_episodes(
-                config, ["coeff_spring"], [(0.9, 4.0)], args.tune_budget, args.out / "tune_grid",
-                candidates=8, eta=2, seed=0, first_seed=0, starts=bank, **run,
+                config, ["coeff_spring"], [(0.9, 4.0)], args.tune_budget, args.out / ("tune_grid" + suffix),
+                candidates=8, eta=2, seed=0, first_seed=0, starts=bank, proposals=args.proposals, **run,
             )  # fmt: skip
             tune_s = time.perf_counter() - t0
             won = res["best"]["values"]["coeff_spring"]
@@ -127,15 +129,15 @@ def main(argv=None) -> int:
             first = 100_000
             from envs.tune import halving_plan
 
-            _, per_round = halving_plan(8, 2, args.beyond_budget, proposals=True)
+            _, per_round = halving_plan(8, 2, args.beyond_budget, proposals=args.proposals)
             tuning = range(first, first + sum(per_round))  # more only if a proposal is skipped
             # validation seeds: beyond any the tuner can reach (it runs >= 2 settings per seed)
             fresh = list(range(first + args.beyond_budget, first + args.beyond_budget + args.validate))
             bank = build_bank(config, [*tuning, *fresh], args.out / "bank_beyond", batch=16)
             t0 = time.perf_counter()
             res = tune_episodes(
-                config, names, ranges, args.beyond_budget, args.out / "tune_beyond", candidates=8, eta=2,
-                seed=1, first_seed=first, starts=bank, **run,
+                config, names, ranges, args.beyond_budget, args.out / ("tune_beyond" + suffix), candidates=8,
+                eta=2, seed=1, first_seed=first, starts=bank, proposals=args.proposals, **run,
             )  # fmt: skip
             tune_s = time.perf_counter() - t0
             won = res["best"]["values"]

@@ -291,7 +291,7 @@ def _tune(args) -> int:
     result = tune_episodes(
         config, names, ranges, args.budget, args.out, objective=args.objective, candidates=args.candidates,
         eta=args.eta, seed=args.seed, first_seed=args.seed, baseline=baseline, method=args.method,
-        proposals=not args.no_proposals, batch=args.batch, threads=args.threads, starts=args.starts,
+        proposals=args.proposals, batch=args.batch, threads=args.threads, starts=args.starts,
         **_executor_args(args),
     )  # fmt: skip
     best = result["best"]
@@ -493,8 +493,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--eta", type=int, default=2, help="keep 1/eta of the candidates per round")
     p.add_argument("--method", default="sobol", choices=("sobol", "lhs"))
     p.add_argument(
-        "--no-proposals", action="store_true",
-        help="only the drawn candidates (no response-surface candidate from the second round on)",
+        "--proposals", action="store_true",
+        help="add a response-surface candidate per round from the second on (envs.tune)",
     )  # fmt: skip
     p.add_argument(
         "--baseline", default="paper", choices=("paper", "sim"),

@@ -83,7 +83,8 @@ def test_proposals_reach_an_optimum_at_the_boxs_edge_that_the_draw_misses():
     assert drawn < 3.9
     plain = successive_halving(evaluate, ["c"], [(0.9, 4.0)], 192, baseline=[1.1], candidates=8, seed=0,
                                proposals=False)  # fmt: skip
-    res = successive_halving(evaluate, ["c"], [(0.9, 4.0)], 192, baseline=[1.1], candidates=8, seed=0)
+    res = successive_halving(evaluate, ["c"], [(0.9, 4.0)], 192, baseline=[1.1], candidates=8, seed=0,
+                             proposals=True)  # fmt: skip
     assert plain["best"]["values"]["c"] <= drawn
     assert res["best"]["values"]["c"] == pytest.approx(4.0) and res["best"]["proposed"]
     assert 185 <= res["episodes"] <= 192
