@@ -10,8 +10,8 @@
 * **flat by the simulator** (:func:`truly_flat`, the records' ``rni_true``): the max wrinkle
   height within :data:`FLAT_HEIGHT_TOLERANCE` (3 mm) of the same garment lying flat, and
   coverage ≥ :data:`FLAT_COVERAGE` (0.98). The flat garment's own max height is the baseline:
-  ``rest_z`` is where its vertices rest, so the baseline is 0 by construction; a settled flat
-  25 × 25 towel measures 0.24 mm below it (``tests/test_envs.py`` checks within 0.3 mm).
+  ``rest_z`` is where its vertices rest, so the baseline is 0 by construction
+  (``tests/test_envs.py`` checks a settled flat towel within 0.3 mm of it).
 """
 
 from __future__ import annotations

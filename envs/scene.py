@@ -17,11 +17,8 @@ keep the model small, so inactive grasps cost nothing.
 bending (``yield``) so wrinkles stay, no elasticity damping (it destabilises Euler),
 self-collision optional (``selfcollide="auto"`` for crumpled starts). **No air drag** by
 default, unlike DESIGN §3's 4 s⁻¹: ``air_drag`` (damping ``air_drag`` × vertex mass on each
-vertex's slide joints) at 4 s⁻¹ slows a towel's 0.3 m fall as it should (0.300 s against free
-fall's 0.247 s; 0.250 s without drag), but every episode measured with it failed on the
-simulator's vertex-speed limit: 8 of 8 single-wrinkle episodes in their first action and 8 of 8
-crumpled starts while crumpling (``experiments/air_drag.py``; without drag 0 of 16 failed). The
-cause is not established.
+vertex's slide joints) at 4 s⁻¹ makes episodes go unstable (the simulator's vertex-speed limit
+fails them); ``experiments/air_drag.py`` measures it.
 
 **Table contact** (``table_contact``). By default (``"vertex"``) each cloth vertex carries a sphere
 of the flex radius that touches the table, and the flex's own collision is kept for cloth–cloth
@@ -74,8 +71,8 @@ class SceneConfig:
         per step; see the module docstring).
       plasticity: plastic bending on (keeps wrinkles); off for MJX parity tests.
       timestep, iterations: solver settings (DESIGN §3: 5 ms, 50 CG iterations).
-      air_drag: vertex damping per unit mass, 1/s (DESIGN §3 suggests 4; 0 here: at 4 every
-        measured episode went unstable, see the module docstring).
+      air_drag: vertex damping per unit mass, 1/s (DESIGN §3 suggests 4; 0 here, see the
+        module docstring).
       garment_pos: ``(x, y)`` of the garment's centre on the table, m. Default (None): up to
         0.1 m from the table's centre towards the robot, as far as the garment still lies 2 cm
         inside the table's near edge; the table's far quarter is beyond an MA1400's reach from

@@ -18,10 +18,7 @@
    all rounds (the baseline's episodes included) spend the ``budget``; what rounding, or a
    proposal too near a candidate already run, leaves is spent on more seeds in the last round.
 
-The proposals reach optima at the box's edge on a synthetic objective (``tests/test_tune.py``),
-but on the grid benchmark (``experiments/bench_tune.py``: Coeff_spring over crumpled towels) the
-winner with them was worse than without (a late proposal judged on fewer seeds won by luck),
-so they stay an option until a fairer comparison of late entrants is in place.
+A proposal joins late, so it is judged on fewer seeds than the candidates it competes with.
 
 **Objectives** (lower is better; ``OBJECTIVES``):
 

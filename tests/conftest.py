@@ -11,8 +11,8 @@ import pytest
 os.environ.setdefault("MUJOCO_GL", "egl")
 os.environ.setdefault("MPLBACKEND", "Agg")
 # The tests compile dozens of perception programs and run each only a few times: XLA:CPU's
-# backend at -O0 compiles a 180 x 240 perception in about half the time (17-19 s against
-# 31-34 s) and runs it about 3x slower, a good trade here. The level is part of JAX's
+# backend at -O0 compiles a perception in about half the time and runs it slower, a good
+# trade here. The level is part of JAX's
 # compilation-cache key, so these programs never mix with a user's. Give
 # --xla_backend_optimization_level in XLA_FLAGS to test at another level.
 if "xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):

@@ -237,6 +237,7 @@ def _orient_plane(plane: jnp.ndarray, cam_centre: jnp.ndarray) -> jnp.ndarray:
     return jnp.where(side < 0, -plane, plane)
 
 
+@functools.partial(jax.jit, static_argnames=("n_hypotheses", "n_samples", "seed", "refine_iterations"))
 def fit_table_plane(
     frame: DepthFrame,
     *,
@@ -435,7 +436,7 @@ def height_map(
     if frame.depth.ndim != 2:
         raise ValueError(f"height_map takes one frame (H, W); got depth {frame.depth.shape}: vmap it")
     if plane is None:
-        plane = _fit_table_plane(frame, **(plane_fit or {}))
+        plane = fit_table_plane(frame, **(plane_fit or {}))
     else:
         plane = jnp.asarray(plane, jnp.float32)
         if plane.shape != (4,):
@@ -450,11 +451,6 @@ def height_map(
         frame, plane, tolerance, spacing=as_spacing(spacing), grid=grid, centred=shape is not None,
         iterations=int(iterations),
     )  # fmt: skip
-
-
-_fit_table_plane = jax.jit(
-    fit_table_plane, static_argnames=("n_hypotheses", "n_samples", "seed", "refine_iterations")
-)
 
 
 @functools.partial(jax.jit, static_argnames=("spacing", "grid", "centred", "iterations"))

@@ -303,18 +303,13 @@ def _perceive_jit(frame: DepthFrame, params: PerceptionParams, spacing, plane, g
     return _perceive_heights(_height_map(frame, params, spacing, plane), params, garment, frame)
 
 
-_fit_plane = jax.jit(
-    fit_table_plane, static_argnames=("n_hypotheses", "n_samples", "seed", "refine_iterations")
-)
-
-
 def table_plane(frame: DepthFrame, params: PerceptionParams | None = None) -> jnp.ndarray:
     """The ``(4,)`` world table plane :func:`perceive` uses for a single concrete frame:
     ``params.plane`` if given, else :func:`fit_table_plane` (jit-compiled once per frame shape)."""
     params = PerceptionParams() if params is None else params
     if params.plane is not None:
         return jnp.asarray(params.plane, jnp.float32)
-    return _fit_plane(frame, inlier_threshold=jnp.float32(params.plane_threshold))
+    return fit_table_plane(frame, inlier_threshold=jnp.float32(params.plane_threshold))
 
 
 def grid_spacing(frame: DepthFrame, plane) -> tuple[float, float]:
