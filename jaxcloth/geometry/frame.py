@@ -27,6 +27,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jaxcloth.compile_cache import persistent_jit
 from jaxcloth.geometry.filters import fill_invalid
 
 __all__ = [
@@ -237,7 +238,7 @@ def _orient_plane(plane: jnp.ndarray, cam_centre: jnp.ndarray) -> jnp.ndarray:
     return jnp.where(side < 0, -plane, plane)
 
 
-@functools.partial(jax.jit, static_argnames=("n_hypotheses", "n_samples", "seed", "refine_iterations"))
+@persistent_jit(static_argnames=("n_hypotheses", "n_samples", "seed", "refine_iterations"))
 def fit_table_plane(
     frame: DepthFrame,
     *,
@@ -342,18 +343,20 @@ def fit_table_plane(
     return _orient_plane(jnp.concatenate([n_best, d_w[None]]), frame.T_world_cam[:3, 3])
 
 
-def _grid_frame(frame: DepthFrame, plane: jnp.ndarray):
-    """Principal-ray hit point, distance along the ray, and the plane axes (u, v)."""
-    R, t = frame.T_world_cam[:3, :3], frame.T_world_cam[:3, 3]
+def _grid_frame(frame: DepthFrame, plane: jnp.ndarray, xp=jnp):
+    """Principal-ray hit point, distance along the ray, and the plane axes (u, v) (``xp=np``: on
+    the host, for concrete values)."""
+    T = xp.asarray(frame.T_world_cam)
+    R, t = T[:3, :3], T[:3, 3]
     n, d = plane[:3], plane[3]
     ez = R[:, 2]
     denom = n @ ez
-    s = -(n @ t + d) / jnp.where(jnp.abs(denom) > 1e-9, denom, -1e-9)
+    s = -(n @ t + d) / xp.where(xp.abs(denom) > 1e-9, denom, -1e-9)
     centre = t + s * ez
     ex = R[:, 0] - (n @ R[:, 0]) * n
-    ex = ex / jnp.linalg.norm(ex)
+    ex = ex / xp.linalg.norm(ex)
     ey = R[:, 1] - (n @ R[:, 1]) * n - (ex @ R[:, 1]) * ex
-    ey = ey / jnp.linalg.norm(ey)
+    ey = ey / xp.linalg.norm(ey)
     return centre, s, ex, ey, denom
 
 
@@ -363,7 +366,7 @@ def default_grid_spacing(frame: DepthFrame, plane) -> tuple[float, float]:
         raise ValueError(
             "height_map needs a static grid spacing under jit/vmap: pass spacing=(dy, dx) in metres"
         )
-    _, s, _, _, denom = _grid_frame(frame, jnp.asarray(plane, jnp.float32))
+    _, s, _, _, denom = _grid_frame(frame, np.asarray(plane, np.float32), xp=np)
     s, denom = float(s), float(denom)
     if not (denom < 0 and s > 0):
         raise ValueError("the camera does not look at the table plane (its principal ray misses it)")

@@ -9,12 +9,11 @@ of the perception, the new value does not recompile it either.
 
 from __future__ import annotations
 
-import functools
-
 import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jaxcloth.compile_cache import persistent_jit
 from jaxcloth.geometry.filters import gaussian_derivatives
 from jaxcloth.geometry.frame import DepthFrame, height_map
 from jaxcloth.geometry.garment import height_noise
@@ -110,16 +109,24 @@ def crease_sigma(fraction, crease_spacing):
     """The smoothing scale (m) a creased surface needs: its crease spacing (at most
     :data:`CREASE_SIGMA_MAX`) when at least :data:`CREASE_PLANAR_FRACTION` of its curved region
     is planar, else 0. Spanning the creases, the curvatures follow the surface the facets or
-    terraces approximate (the sim's rule, 0.6 × a mesh's 2 cm edge, is the same scale)."""
-    return jnp.where(fraction >= CREASE_PLANAR_FRACTION, jnp.minimum(crease_spacing, CREASE_SIGMA_MAX), 0.0)
+    terraces approximate (the sim's rule, 0.6 × a mesh's 2 cm edge, is the same scale).
+    NumPy in, NumPy out; JAX arrays (traced or not) in, JAX out."""
+    xp = _xp(fraction, crease_spacing)
+    return xp.where(fraction >= CREASE_PLANAR_FRACTION, xp.minimum(crease_spacing, CREASE_SIGMA_MAX), 0.0)
 
 
-@functools.partial(jax.jit, static_argnames=("spacing",))
+def _xp(*values):
+    """``jnp`` if any value is a JAX array (or tracer), else ``np``: helpers on host numbers stay
+    off the device (each eager JAX op on a new shape is a compile)."""
+    return jnp if any(isinstance(v, jax.Array) for v in values) else np
+
+
+@persistent_jit(static_argnames=("spacing",))
 def _noise_jit(frame, plane, spacing):
     return noise_kernel(frame, plane, spacing)
 
 
-@functools.partial(jax.jit, static_argnames=("spacing",))
+@persistent_jit(static_argnames=("spacing",))
 def _sigma_jit(frame, plane, spacing):
     """Noise and creases of one frame from one height map: ``(noise, fraction, gap)``."""
     hm = height_map(frame, plane=plane, spacing=spacing)
@@ -147,13 +154,15 @@ def sigma_for_noise(noise, spacing, *, target: float = 0.15, minimum: float = 0.
     Gaussian second derivatives of white noise ``σ_n`` have a standard deviation of about
     ``0.244 σ_n / (σ_px³ dx²)``; the scale is chosen so that this is ``target`` (1/m, well below
     the default plane threshold of 0.5 m⁻¹), never below ``minimum`` and, if given, never above
-    ``maximum`` (m). Works on numbers and traced arrays alike.
+    ``maximum`` (m). Works on numbers and traced arrays alike (NumPy in, NumPy out; JAX in, JAX
+    out).
     """
     d = float(np.min(np.atleast_1d(spacing)))
-    noise = jnp.asarray(noise, jnp.float32)
-    sigma_px = jnp.cbrt(0.244 * jnp.maximum(noise, 0.0) / (target * d * d))
-    sigma = jnp.maximum(minimum, sigma_px * d)
-    return sigma if maximum is None else jnp.minimum(sigma, maximum)
+    xp = _xp(noise)
+    noise = xp.asarray(noise, xp.float32)
+    sigma_px = xp.cbrt(0.244 * xp.maximum(noise, 0.0) / (target * d * d))
+    sigma = xp.maximum(minimum, sigma_px * d)
+    return sigma if maximum is None else xp.minimum(sigma, maximum)
 
 
 def suggest_sigma(
@@ -178,10 +187,10 @@ def suggest_sigma(
     plane = table_plane(frame) if plane is None else jnp.asarray(plane, jnp.float32)
     spacing = grid_spacing(frame, plane)
     spacing = (float(spacing), float(spacing)) if np.ndim(spacing) == 0 else tuple(map(float, spacing))
-    noise, fraction, gap = _sigma_jit(frame, plane, spacing)
+    noise, fraction, gap = (np.float32(v) for v in jax.device_get(_sigma_jit(frame, plane, spacing)))
     sigma = sigma_for_noise(noise, spacing, target=target, minimum=minimum, maximum=maximum)
     if creases:
-        sigma = jnp.maximum(sigma, crease_sigma(fraction, gap))
+        sigma = np.maximum(sigma, crease_sigma(fraction, gap))
         if maximum is not None:
-            sigma = jnp.minimum(sigma, maximum)
+            sigma = np.minimum(sigma, maximum)
     return float(sigma)

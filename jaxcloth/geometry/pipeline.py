@@ -27,6 +27,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxcloth._xla import compute_once
+from jaxcloth.compile_cache import persistent_jit
 from jaxcloth.geometry.curvature import surface_curvatures
 from jaxcloth.geometry.filters import box_sum
 from jaxcloth.geometry.frame import DepthFrame, HeightMap, default_grid_spacing, fit_table_plane, height_map
@@ -298,7 +299,7 @@ def _height_map(frame: DepthFrame, params: PerceptionParams, spacing, plane=None
     )
 
 
-@functools.partial(jax.jit, static_argnames=("spacing",))
+@persistent_jit(static_argnames=("spacing",))
 def _perceive_jit(frame: DepthFrame, params: PerceptionParams, spacing, plane, garment=None) -> Features:
     return _perceive_heights(_height_map(frame, params, spacing, plane), params, garment, frame)
 
@@ -309,7 +310,7 @@ def table_plane(frame: DepthFrame, params: PerceptionParams | None = None) -> jn
     params = PerceptionParams() if params is None else params
     if params.plane is not None:
         return jnp.asarray(params.plane, jnp.float32)
-    return fit_table_plane(frame, inlier_threshold=jnp.float32(params.plane_threshold))
+    return fit_table_plane(frame, inlier_threshold=np.float32(params.plane_threshold))
 
 
 def grid_spacing(frame: DepthFrame, plane) -> tuple[float, float]:
@@ -369,7 +370,7 @@ def perceive(
     return _perceive_jit(frame, prepare(params, spacing), spacing, plane, garment)
 
 
-@functools.partial(jax.jit, static_argnames=("spacing", "per_frame"))
+@persistent_jit(static_argnames=("spacing", "per_frame"))
 def _perceive_map(
     frames: DepthFrame, params: PerceptionParams, spacing, per_frame: bool, active: jnp.ndarray
 ) -> Features:
@@ -445,4 +446,4 @@ def _array_leaves(params: PerceptionParams) -> dict:
 def compiled_count() -> int:
     """How many compiled variants of :func:`perceive` this process holds (one per frame shape,
     grid spacing and static parameters): a camera loop's check that nothing recompiles."""
-    return _perceive_jit._cache_size()
+    return _perceive_jit.cache_size()

@@ -22,7 +22,6 @@ import functools
 import jax
 import jax.numpy as jnp
 import numpy as np
-from scipy.interpolate import BSpline
 
 __all__ = ["bspline_knots", "bspline_surface"]
 
@@ -54,6 +53,8 @@ def bspline_knots(n: int, knot_spacing: float) -> np.ndarray:
 @functools.lru_cache(maxsize=64)
 def _operators(n: int, knot_spacing: float, penalty: float):
     """Basis matrices ``B0, B1, B2`` (n, m), fit operator ``A`` (m, n), Gram and penalty (m, m)."""
+    from scipy.interpolate import BSpline  # here: importing scipy.interpolate takes 0.7 s
+
     t = bspline_knots(n, knot_spacing)
     m = t.size - 4
     spl = BSpline(t, np.eye(m), 3, extrapolate=True)
