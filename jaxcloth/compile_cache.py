@@ -107,9 +107,10 @@ class PersistentJit:
     ``<cache>/export``, else it exports ``fn`` there. The exported program's compile then comes
     from the compilation cache, so a new process reaches the result without tracing or lowering
     ``fn`` (seconds for the perception). Called under ``jit``, ``vmap`` or ``grad`` (tracers among
-    the arguments), or with the cache off, it is the plain ``jax.jit`` (differentiable as
-    ever), or under ``jax.disable_jit()``. Results are those of the plain ``jax.jit``: the same lowered program. If a program
-    cannot be exported or the folder cannot be written, the call falls back to the plain jit.
+    the arguments), under ``jax.disable_jit()``, or with the cache off, it is the plain
+    ``jax.jit`` (differentiable as ever). Results are those of the plain ``jax.jit``: the same
+    lowered program. If a program cannot be exported or the folder cannot be written, the call
+    falls back to the plain jit.
     Like JAX's own cache, the folder is trusted code (its files are unpickled).
     """
 
