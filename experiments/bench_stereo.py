@@ -4,8 +4,9 @@
 
 For each of the 8 primary pairs (the data README: flagged pairs are skipped) and each method —
 jaxcloth (1-D search on these rectified pairs), jaxcloth_2d (also ±2 px vertically),
-jaxcloth_fast (the occlusion check instead of the left-right check's second search, and two
-row bands on the two cores: ``MatchParams(lr_check=False, occlusion_check=True, stripes=2)``),
+jaxcloth_fast (the occlusion check instead of the left-right check's second search, two row
+bands on the two cores, a 5 × 5 census and a 5 × 5 median: ``MatchParams(lr_check=False,
+occlusion_check=True, stripes=2, window=5, median=5)``),
 StereoSGBM HH and 3WAY (blockSize 5, P1 600, P2 2400) and StereoBM (blockSize 11),
 all run in this process with the same disparity range (the GT maximum rounded up to 16) — on
 non-occluded pixels with ground truth (occlusion from the left GT with the README's z-buffer
@@ -176,7 +177,7 @@ def run_opencv(kind, left, right, ndisp):
 JAXCLOTH = {
     "jaxcloth": {},
     "jaxcloth_2d": {"max_vertical": 2},
-    "jaxcloth_fast": {"lr_check": False, "occlusion_check": True, "stripes": 2},
+    "jaxcloth_fast": {"lr_check": False, "occlusion_check": True, "stripes": 2, "median": 5, "window": 5},
 }
 
 

@@ -600,3 +600,24 @@ def test_stereo_head_depth_agrees_with_the_ideal_depth():
     assert np.percentile(pw[2], 99.5) - scene.table_z > 0.015
     stereo.close()
     ideal.close()
+
+
+def test_median_filter_matches_scipy_for_3_and_5():
+    """The min/max-network medians equal scipy.ndimage's (edge-replicated), ties included."""
+    from scipy import ndimage
+
+    from jaxcloth.stereo.pyramid import median_filter, merge_sort_network
+
+    rng = np.random.default_rng(3)
+    for shape in ((40, 57), (9, 6)):
+        for x in (rng.normal(size=shape), rng.integers(0, 3, size=shape)):
+            x = x.astype(np.float32)
+            for size in (3, 5):
+                got = np.asarray(jax.jit(lambda a, s=size: median_filter(a, s))(x))
+                np.testing.assert_array_equal(got, ndimage.median_filter(x, size=size, mode="nearest"))
+    # the network sorts every 0/1 input of 16 (the 0-1 principle: then it sorts any input)
+    bits = (np.arange(2**16)[:, None] >> np.arange(16)) & 1
+    v = [bits[:, i] for i in range(16)]
+    for i, j in merge_sort_network(16):
+        v[i], v[j] = np.minimum(v[i], v[j]), np.maximum(v[i], v[j])
+    assert np.all(np.diff(np.stack(v, 1), axis=1) >= 0)

@@ -2,7 +2,7 @@
 upsampling of a disparity field, and the median filter between levels.
 
 All three are slices and elementwise operations (no gathers, no sorts: both are slow on
-XLA:CPU); shapes are static, so they trace once per image size.
+XLA:CPU; the 5 × 5 median is a min/max sorting network); shapes are static, so they trace once per image size.
 """
 
 from __future__ import annotations
@@ -12,6 +12,8 @@ import functools
 import jax.numpy as jnp
 import numpy as np
 from jax import lax
+
+from jaxcloth._xla import compute_once
 
 __all__ = ["BINOMIAL", "pyramid_down", "upsample_field", "median_filter"]
 
@@ -51,19 +53,59 @@ def upsample_field(field, shape):
     return 2.0 * axis(axis(field, shape[0], 0), shape[1], 1)
 
 
+@functools.cache
+def merge_sort_network(n: int) -> tuple[tuple[int, int], ...]:
+    """Batcher's odd-even merge sort for ``n`` inputs (a power of two): the compare-exchange
+    pairs ``(i, j)``, ``i < j``, in order; after them position ``i`` holds the ``i``-th smallest."""
+    if n & (n - 1):
+        raise ValueError(f"n must be a power of two, got {n}")
+    pairs = []
+    p = 1
+    while p < n:
+        k = p
+        while k >= 1:
+            for j in range(k % p, n - k, 2 * k):
+                for i in range(min(k, n - j - k)):
+                    if (i + j) // (2 * p) == (i + j + k) // (2 * p):
+                        pairs.append((i + j, i + j + k))
+            k //= 2
+        p *= 2
+    return tuple(pairs)
+
+
+def _network_median(taps):
+    """Median of an odd number of equal-shape arrays by a min/max sorting network on the taps
+    padded to a power of two with +inf, folded here: a comparison with a padding wire is a
+    rename, not a min/max (XLA drops the comparisons the middle output does not need)."""
+    n = 1 << (len(taps) - 1).bit_length()
+    v = list(taps) + [None] * (n - len(taps))  # None: +inf
+    for i, j in merge_sort_network(n):
+        if v[j] is None:
+            continue
+        if v[i] is None:
+            v[i], v[j] = v[j], None
+            continue
+        v[i], v[j] = jnp.minimum(v[i], v[j]), jnp.maximum(v[i], v[j])
+    return v[len(taps) // 2]
+
+
 def median_filter(x, size):
-    """``size`` × ``size`` median filter (edge-replicated). 3 × 3: each column's three values
-    sorted once, then the median of the window is the median of (the largest of its three
-    column minima, the median of its column medians, the smallest of its column maxima), an
-    exact identity for 3 × 3 windows (no sort, which is slow on XLA:CPU)."""
+    """``size`` × ``size`` median filter (edge-replicated; NaN-free input). 3 × 3: each
+    column's three values sorted once, then the median of the window is the median of (the
+    largest of its three column minima, the median of its column medians, the smallest of its
+    column maxima), an exact identity for 3 × 3 windows. 5 × 5: a min/max sorting network of the
+    25 taps. No sort (slow on XLA:CPU) either way."""
     if size == 1:
         return x
     r = size // 2
     xp = jnp.pad(x, r, mode="edge")
     H, W = x.shape
-    if size != 3:
-        taps = [xp[i : i + H, j : j + W] for i in range(size) for j in range(size)]
-        return jnp.median(jnp.stack(taps), axis=0)
+    if size != 3:  # materialised once (XLA:CPU would repeat the network in every consumer)
+
+        def network(a):
+            return _network_median([a[i : i + H, j : j + W] for i in range(size) for j in range(size)])
+
+        return compute_once(network)(xp)
     a, b, c = xp[:-2], xp[1:-1], xp[2:]  # (H, W + 2): the rows above, at and below
     lo, hi = jnp.minimum(a, b), jnp.maximum(a, b)
     lo, mid, hi = jnp.minimum(lo, c), jnp.minimum(hi, jnp.maximum(lo, c)), jnp.maximum(hi, c)
