@@ -340,6 +340,10 @@ def build_scene(config: SceneConfig | None = None) -> Scene:
     fovy_stereo = 2 * math.degrees(math.atan((cell.stereo_resolution[1] / 2) / cell.stereo_focal_px))
     for name, T in (("stereo_left", left), ("stereo_right", right)):
         spec.worldbody.add_camera(name=name, pos=T[:3, 3], quat=_quat(_cv_to_mj(T[:3, :3])), fovy=fovy_stereo)
+    # the off-screen buffer holds the stereo head's images at this scale (at least 1280 x 960)
+    offscreen = spec.visual.global_
+    sw, sh = (int(round(r * config.stereo_scale)) for r in cell.stereo_resolution)
+    offscreen.offwidth, offscreen.offheight = max(offscreen.offwidth, sw), max(offscreen.offheight, sh)
     model = spec.compile()
 
     vertex_bodies = np.array([model.body(f"cloth_{i}").id for i in range(len(mesh.vertices))])

@@ -621,3 +621,18 @@ def test_median_filter_matches_scipy_for_3_and_5():
     for i, j in merge_sort_network(16):
         v[i], v[j] = np.minimum(v[i], v[j]), np.maximum(v[i], v[j])
     assert np.all(np.diff(np.stack(v, 1), axis=1) >= 0)
+
+
+def test_the_off_screen_buffer_holds_the_stereo_head_at_its_scale():
+    from envs import make_scene
+    from envs.stereo_sensor import StereoPair
+
+    for scale, size in ((0.125, (408, 616)), (0.5, (1632, 2464))):
+        scene = make_scene("towel", resolution=9, stereo_scale=scale)
+        g = scene.model.vis.global_
+        assert g.offwidth >= max(1280, size[1]) and g.offheight >= max(960, size[0])
+        pair = StereoPair(scene)
+        assert pair.size == size
+        left, _ = pair.render(scene.model.qpos0)
+        assert left.shape == (*size, 3) and left.std() > 0  # rendered, not blank
+        pair.close()
