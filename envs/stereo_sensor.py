@@ -81,7 +81,7 @@ class StereoHeadSensor:
     Args:
       scene: the :class:`Scene`.
       params: :class:`~jaxcloth.stereo.MatchParams` (the disparity range is set from the
-        working volume; other fields as given).
+        working volume; other fields as given; default ``levels=4, window=7, refine=1``).
       scale: render scale of the real head's resolution (default the scene's).
       fill_window, fill_fraction: pinhole filling (see ``_fill_holes``; 1: off).
     """
@@ -126,7 +126,10 @@ class StereoHeadSensor:
         f = self.K[0, 0]
         dmin = int(math.floor(f * self.baseline / z.max())) - 4
         dmax = int(math.ceil(f * self.baseline / z.min())) + 4
-        base = params or MatchParams(levels=4, window=7)
+        # one Gauss-Newton step on the images after the cost fit: the fit alone puts half the
+        # garment's disparities within 0.1 px of a whole pixel (terraces of depth), the step
+        # about a quarter, near the 0.2 of uniform fractions (experiments/sensor_depth_quality.py)
+        base = params or MatchParams(levels=4, window=7, refine=1)
         self.params = dataclasses.replace(base, min_disparity=dmin, max_disparity=dmax, max_vertical=0)
         self._cv2 = cv2
         self.fill_window = fill_window

@@ -636,3 +636,24 @@ def test_the_off_screen_buffer_holds_the_stereo_head_at_its_scale():
         left, _ = pair.render(scene.model.qpos0)
         assert left.shape == (*size, 3) and left.std() > 0  # rendered, not blank
         pair.close()
+
+
+def test_refine_removes_the_pixel_locking_of_the_cost_fit():
+    """A smooth texture shifted by a known sub-pixel disparity: the cost fit alone is pulled
+    towards the whole pixel (0.3 px off at 5.3 px); one Gauss-Newton step on the images is
+    within 0.06 px at 5.3 and 7.75 px."""
+    from scipy import ndimage
+
+    rng = np.random.default_rng(0)
+    left = (ndimage.gaussian_filter(rng.normal(size=(96, 160)), 1.5) * 400 + 128).astype(np.float32)
+    for true in (5.3, 7.75):
+        right = ndimage.shift(left, (0, -true), order=3, mode="nearest")  # left x = right x - d
+        err = []
+        for refine in (0, 1):
+            d = match(left, right, MatchParams(max_disparity=16, levels=1, refine=refine)).dx
+            err.append(float(np.nanmean(np.abs(np.asarray(d)[8:-8, 24:-8] - true))))
+        assert err[1] < 0.06, (true, err)
+        if true == 5.3:
+            assert err[0] > 0.2 and err[1] < 0.25 * err[0], err
+    with pytest.raises(ValueError, match="refine"):
+        MatchParams(refine=-1)

@@ -113,6 +113,11 @@ class MatchParams:
       stripe_margin: rows of context either side of a band, px; None: ``4 · 2^levels`` (four
         rows of the coarsest level; on the benchmark 2, 3, 4 and 8 coarsest rows gave the same
         mean bad-2.0 within 0.02 points).
+      refine: Gauss-Newton steps on the images after the finest level's sub-pixel fit (0: none):
+        each moves ``d`` by ``Σ (R_d − L) ∂R_d/∂x / Σ (∂R_d/∂x)²`` over a ``window`` box (``R_d``:
+        the right image sampled at ``x − d``, linearly), at most half a pixel. The cost fit
+        alone locks sub-pixel disparities towards whole pixels (depth in terraces); the
+        images' own gradients do not.
     """
 
     max_disparity: int = 64
@@ -135,6 +140,7 @@ class MatchParams:
     occlusion_check: bool = False
     stripes: int = 1
     stripe_margin: int | None = None
+    refine: int = 0
 
     def __post_init__(self):
         if self.max_disparity <= self.min_disparity:
@@ -153,6 +159,8 @@ class MatchParams:
             raise ValueError(f"median must be 1, 3 or 5, got {self.median}")
         if not (0 <= self.P1 <= self.P2):
             raise ValueError(f"0 <= P1 <= P2 is required, got P1={self.P1}, P2={self.P2}")
+        if self.refine < 0:
+            raise ValueError(f"refine >= 0 is required, got {self.refine}")
         if self.stripes < 1 or (self.stripe_margin is not None and self.stripe_margin < 0):
             raise ValueError(
                 f"stripes >= 1 and stripe_margin >= 0 are required, got {self.stripes}, {self.stripe_margin}"
@@ -272,6 +280,8 @@ def _one_way(left, right, p: MatchParams):
         sub = fit(_pick(S, jnp.maximum(k - 1, 0)), _pick(S, k), _pick(S, jnp.minimum(k + 1, K - 1)))
         dx = median_filter(fx + jnp.where(inner, sub, 0.0), p.median)
         dy = fy.astype(jnp.float32)
+        if p.refine:
+            dx = compute_once(functools.partial(_refine, p=p))(L, R, dx, fy)
         if ry > 0:  # vertical sub-pixel: the same fit through the costs one row either side
             cy = cost.aggregate(jnp.concatenate([cost.candidates(fx, fy + o, 1) for o in (-1, 0, 1)]))
             dy = dy + fit(cy[0], cy[1], cy[2])
@@ -280,6 +290,32 @@ def _one_way(left, right, p: MatchParams):
             (median_filter(dy, p.median) if p.max_vertical > 0 else dy),
             _pick(C, k),
         )  # d_y = 0: no median
+
+
+def _refine(left, right, dx, rows_dy, p: MatchParams):
+    """:attr:`MatchParams.refine` Gauss-Newton steps of the horizontal disparity ``dx (H, W)``
+    on the images (the right image's rows ``y − rows_dy``, integer)."""
+    H, W = left.shape
+    xs = jnp.arange(W, dtype=jnp.float32)[None, :]
+    rows = jnp.clip(jnp.arange(H)[:, None] - rows_dy, 0, H - 1)
+    padded = jnp.pad(right, ((0, 0), (1, 1)), mode="edge")
+    grad = 0.5 * (padded[:, 2:] - padded[:, :-2])  # ∂R/∂x, central
+
+    def sample(img, x):  # img at (rows, x), linear along x, clamped at the edges
+        x = jnp.clip(x, 0.0, W - 1.0)
+        x0 = jnp.minimum(jnp.floor(x), W - 2).astype(jnp.int32)
+        f = x - x0
+        a = img[rows, x0]
+        return a + f * (img[rows, x0 + 1] - a)
+
+    for _ in range(p.refine):
+        x = xs - dx
+        g = sample(grad, x)
+        r = sample(right, x) - left
+        num, den = box_sum(r * g, p.window), box_sum(g * g, p.window)
+        step = jnp.where(den > 1e-6, num / jnp.where(den > 1e-6, den, 1.0), 0.0)
+        dx = dx + jnp.clip(step, -0.5, 0.5)
+    return dx
 
 
 def _check(left, dx, dy, cost, back, params: MatchParams) -> Disparity:
