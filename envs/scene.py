@@ -80,7 +80,9 @@ class SceneConfig:
       garment_yaw: rotation of the garment on the table, rad.
       camera_size: ``(height, width)`` of the Xtion-like camera, pixels (Xtion: 480 × 640).
       camera_fovy: its vertical field of view, degrees (Xtion Pro: 45°).
-      stereo_scale: the stereo cameras render at the real head's resolution times this.
+      stereo_scale: the stereo cameras render at the real head's resolution times this (1/2:
+        the smallest scale whose depth beats the Xtion model's on crumpled towels and stays
+        ≥ 0.9 valid, experiments/sensor_depth_quality.py).
       texture_seed: seed of the garment's procedural fabric texture.
       cell: the cell table.
     """
@@ -98,7 +100,7 @@ class SceneConfig:
     garment_yaw: float = 0.0
     camera_size: tuple[int, int] = (480, 640)
     camera_fovy: float = 45.0
-    stereo_scale: float = 0.125
+    stereo_scale: float = 0.5
     texture_seed: int = 0
     cell: CellSpec = CELL
 

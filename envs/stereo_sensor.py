@@ -5,8 +5,8 @@ its exact calibration, and depth by the JAX matcher.
 procedural fabric texture, the table a wood grain) and gives the pair's calibration as a
 :class:`~jaxcloth.stereo.StereoCalibration` built from the MuJoCo cameras (pinhole, no
 distortion; ``X_right = R · X_left + T``). The real head's cameras are 16 MP DSLRs (4928 × 3264,
-f = 7,300 px); the simulated ones render at ``SceneConfig.stereo_scale`` of that (1/8: 616 × 408,
-f = 912 px, about 1.5 mm per pixel on the table).
+f = 7,300 px); the simulated ones render at ``SceneConfig.stereo_scale`` of that (by default 1/2:
+2464 × 1632, f = 3,650 px, about 0.4 mm per pixel on the table).
 
 :class:`StereoHeadSensor` rectifies the pair (OpenCV), matches it with
 :func:`jaxcloth.stereo.match` over the disparity range of the working volume (the table top up

@@ -591,8 +591,9 @@ def test_stereo_head_depth_agrees_with_the_ideal_depth():
     ok = (ui >= 0) & (ui < z_ideal.shape[1]) & (vi >= 0) & (vi < z_ideal.shape[0])
     err = np.abs(q[2][ok] - z_ideal[vi[ok], ui[ok]])
     err = err[np.isfinite(err)]
-    # depth resolution of the simulated head (1/8 of the DSLRs): one pixel of disparity is
-    # Z² / (f B) ≈ 12 mm at 2 m; ask for a third of a pixel (median) and 1 px (90 %)
+    # depth resolution of the simulated head (a fraction of the DSLRs): one pixel of disparity is
+    # Z² / (f B), 12 mm at 2 m at 1/8 of their size, 3 mm at 1/2; ask for a third of a pixel
+    # (median) and 1 px (90 %)
     px = np.median(depth[valid]) ** 2 / (K[0, 0] * stereo.baseline)
     assert np.median(err) < 0.35 * px, (np.median(err), px)
     assert np.percentile(err, 90) < 1.0 * px
