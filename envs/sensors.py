@@ -255,13 +255,15 @@ class DepthSensor(OwnsRenderer):
         depths, valids = [], []
         for key, q, f in zip(keys, qpos, frames):
             z = self.render_depth(q)
-            z, ok = self._sensor_model(z, int(key), int(f))
+            z, ok = self.measure(z, int(key), int(f))
             depths.append(np.where(ok, z, 0.0).astype(np.float32))
             valids.append(ok)
         self._frames += 1
         return stack_frames(depths, valids, self.K, self.T_world_cam)
 
-    def _sensor_model(self, z: np.ndarray, key: int, frame: int):
+    def measure(self, z: np.ndarray, key: int, frame: int):
+        """This sensor's reading ``(depth, valid)`` of the ideal depth image ``z`` (m): the
+        :func:`sensor_model`, its noise drawn from ``(seed, key, frame)`` as in :meth:`frames`."""
         return sensor_model(z, self.config, np.random.default_rng([self.seed, key, frame]), self.K)
 
 

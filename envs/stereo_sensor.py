@@ -126,9 +126,8 @@ class StereoHeadSensor:
         f = self.K[0, 0]
         dmin = int(math.floor(f * self.baseline / z.max())) - 4
         dmax = int(math.ceil(f * self.baseline / z.min())) + 4
-        # one Gauss-Newton step on the images after the cost fit: the fit alone puts half the
-        # garment's disparities within 0.1 px of a whole pixel (terraces of depth), the step
-        # about a quarter, near the 0.2 of uniform fractions (experiments/sensor_depth_quality.py)
+        # one Gauss-Newton step on the images after the cost fit, which alone locks sub-pixel
+        # disparities towards whole pixels (terraced depth; experiments/sensor_depth_quality.py)
         base = params or MatchParams(levels=4, window=7, refine=1)
         self.params = dataclasses.replace(base, min_disparity=dmin, max_disparity=dmax, max_vertical=0)
         self._cv2 = cv2

@@ -56,13 +56,11 @@ def quality(err, valid, garment, disparity) -> dict:
 
 
 def xtion_state(sensor, ideal, q, key):
-    from envs.sensors import sensor_model
-
     """One Xtion frame of state ``q``: error, valid, garment, disparity and render/model ms."""
     t0 = time.perf_counter()
     z_true = ideal.render_depth(q)
     t1 = time.perf_counter()
-    z, ok = sensor_model(z_true, sensor.config, np.random.default_rng([sensor.seed, key, 0]), sensor.K)
+    z, ok = sensor.measure(z_true, key, 0)
     t2 = time.perf_counter()
     garment = ideal.render_silhouette(q)
     cfg = sensor.config

@@ -53,7 +53,7 @@ def bspline_knots(n: int, knot_spacing: float) -> np.ndarray:
 @functools.lru_cache(maxsize=64)
 def _operators(n: int, knot_spacing: float, penalty: float):
     """Basis matrices ``B0, B1, B2`` (n, m), fit operator ``A`` (m, n), Gram and penalty (m, m)."""
-    from scipy.interpolate import BSpline  # here: importing scipy.interpolate takes 0.7 s
+    from scipy.interpolate import BSpline  # on use: slow to import, and most callers never need it
 
     t = bspline_knots(n, knot_spacing)
     m = t.size - 4

@@ -2,7 +2,8 @@
 upsampling of a disparity field, and the median filter between levels.
 
 All three are slices and elementwise operations (no gathers, no sorts: both are slow on
-XLA:CPU; the 5 × 5 median is a min/max sorting network); shapes are static, so they trace once per image size.
+XLA:CPU; the 5 × 5 median is a min/max sorting network); shapes are static, so they trace once
+per image size.
 """
 
 from __future__ import annotations
