@@ -6,10 +6,12 @@
 Inputs: 16-bit depth PNGs (default: the shared real Kinect-class depth frames,
 ``../shared/data/real/clopema_ctu/cloD*.png``). Batch 1, frame by frame, after a warm-up pass
 (one compile per frame shape and grid-spacing step). Each timed pass perceives every frame with its own
-noise-chosen sigma and with every threshold jittered by up to ±20 % (a camera loop that tunes
-them live); the compile counts before and after show whether anything recompiled. Breakdown per
-frame: load, plane (the jitted table-plane fit), sigma (the jitted noise kernel), perceive (the
-whole jitted perception, garment mask included; the mask alone is timed apart), JSON; end to
+noise-chosen sigma (``PerceptionParams(sigma_auto=True)``: chosen inside the compiled
+perception from its own height map) and with every threshold jittered by up to ±20 % (a camera
+loop that tunes them live); the compile counts before and after show whether anything
+recompiled. Breakdown per frame: load, plane (the jitted table-plane fit, done once and given to
+the perception), perceive (the whole jitted perception, sigma and garment mask included; the
+two are also timed apart on the frame's height map, outside the end-to-end time), JSON; end to
 end is load → JSON. The NumPy reference (``reference_numpy.py``) runs the same frames once for
 the ratio. ``--no-first`` skips the first-result test: a new process to its first result, with
 an empty (cold) and then a filled (warm) compilation cache. Targets (issue 24): ≤ 60 ms per
@@ -74,6 +76,7 @@ def main(argv=None) -> int:
     from jaxcloth.frames import expand_inputs
     from jaxcloth.geometry import (
         PerceptionParams,
+        auto_sigma,
         compiled_count,
         garment_mask,
         grid_spacing,
@@ -90,8 +93,11 @@ def main(argv=None) -> int:
         return 2
     rng = np.random.default_rng(args.seed)
     leaves = [n for n in PerceptionParams.sweep_names() if n != "sigma"]
-    base = PerceptionParams(sigma_max=0.016)
+    base = PerceptionParams(sigma_auto=True)
     mask_jit = jax.jit(lambda h, v, spacing: garment_mask(h, v, spacing), static_argnums=2)
+    sigma_jit = jax.jit(
+        lambda h, v, spacing: auto_sigma(h, v, spacing, maximum=base.sigma_max), static_argnums=2
+    )
     hm_jit = jax.jit(lambda f, pl_, spacing: height_map(f, plane=pl_, spacing=spacing), static_argnums=2)
 
     def one(path, jitter):
@@ -101,10 +107,7 @@ def main(argv=None) -> int:
         t.append(time.perf_counter())
         plane = table_plane(frame).block_until_ready()
         t.append(time.perf_counter())
-        sigma = suggest_sigma(frame)
-        t.append(time.perf_counter())
-        params = base.replace(sigma=sigma, **jitter)
-        features = perceive(frame, params)
+        features = perceive(frame, base.replace(**jitter), plane=plane)
         jax.block_until_ready(features)
         t.append(time.perf_counter())
         features_to_json(features, source=str(path), notes=notes)
@@ -112,13 +115,13 @@ def main(argv=None) -> int:
         spacing = grid_spacing(frame, plane)
         hm = hm_jit(frame, plane, spacing)
         jax.block_until_ready(hm)
-        t0 = time.perf_counter()
-        jax.block_until_ready(mask_jit(hm.height, hm.valid, spacing))
-        mask_ms = (time.perf_counter() - t0) * 1e3
+        apart = {}
+        for name, fn in (("mask", mask_jit), ("sigma", sigma_jit)):
+            t0 = time.perf_counter()
+            jax.block_until_ready(fn(hm.height, hm.valid, spacing))
+            apart[name] = (time.perf_counter() - t0) * 1e3
         d = np.diff(t) * 1e3
-        return dict(
-            load=d[0], plane=d[1], sigma=d[2], perceive=d[3], json=d[4], total=t[-1] - t[0], mask=mask_ms
-        )
+        return dict(load=d[0], plane=d[1], perceive=d[2], json=d[3], total=t[-1] - t[0], **apart)
 
     def jitter():
         return {n: float(getattr(base, n)) * float(rng.uniform(0.8, 1.2)) for n in leaves}
@@ -159,8 +162,8 @@ def main(argv=None) -> int:
     print(
         f"camera loop, {len(paths)} frames x {args.passes} passes, batch 1, sigma and thresholds varying:\n"
         f"  end to end (PNG -> JSON) median {med['total']:.1f} ms, p90 {p90:.1f} ms (target <= 60 ms)\n"
-        f"  load {med['load']:.1f}, plane {med['plane']:.1f}, sigma {med['sigma']:.1f}, perceive "
-        f"{med['perceive']:.1f} (of which the garment mask alone {med['mask']:.1f}), "
+        f"  load {med['load']:.1f}, plane {med['plane']:.1f}, perceive {med['perceive']:.1f} (sigma and "
+        f"garment mask included; alone: sigma {med['sigma']:.1f}, mask {med['mask']:.1f}), "
         f"JSON {med['json']:.1f} ms\n"
         f"  recompiles while timing: {recompiles} (compiled perceptions: {n_compiled}, one per shape and "
         f"spacing step; warm-up {warm_s:.1f} s)\n"

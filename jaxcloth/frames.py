@@ -2,8 +2,8 @@
 
 :func:`expand_inputs` turns files, folders and globs into the depth files they name;
 :func:`perceive_files` perceives them one by one with one compiled perception per frame shape
-and grid spacing (sigma is chosen per frame from its noise by a jitted kernel and is a traced
-leaf, so a new value does not recompile), writes each frame's JSON report and overlay, and
+and grid spacing (sigma is chosen per frame from its noise and creases inside the compiled
+perception, so a new value does not recompile), writes each frame's JSON report and overlay, and
 ``summary.csv`` with one row per frame. A file that cannot be read or perceived is reported and
 skipped; the others go on.
 """
@@ -114,27 +114,32 @@ def perceive_file(path, *, params=None, sigma=None, intrinsics=None, depth_scale
     ``params`` (a :class:`~jaxcloth.geometry.PerceptionParams`) gives every other setting and
     the kernels' bound ``sigma_max`` (a larger sigma raises it: see
     :meth:`~jaxcloth.geometry.PerceptionParams.replace`); ``sigma`` (m) None: from the frame's
-    noise and creases (:func:`~jaxcloth.geometry.suggest_sigma`). ``rgb``: a colour image
+    noise and creases, chosen inside the compiled perception (``sigma_auto``: the rule of
+    :func:`~jaxcloth.geometry.suggest_sigma`, within ``[params.sigma, sigma_max]``, so that
+    frames with new noise levels do not recompile). ``rgb``: a colour image
     registered to the depth (:func:`load_colour`): the garment mask comes from colour
     (:func:`colour_garment_mask`). ``ms`` is the wall time from the file(s) on disk to the JSON
     report, milliseconds.
     """
-    from jaxcloth.geometry import PerceptionParams, perceive, suggest_sigma, table_plane
+    from jaxcloth.geometry import PerceptionParams, perceive, table_plane
     from jaxcloth.io import features_to_json, load_frame
 
     t0 = time.perf_counter()
     frame, notes = load_frame(path, intrinsics=intrinsics, depth_scale=depth_scale)
     image = None if rgb is None else load_colour(rgb, frame.depth.shape)
     params = params or PerceptionParams()
-    plane = table_plane(frame, params)  # fitted once, for sigma and the perception
+    plane = table_plane(frame, params)  # fitted once, for the grid spacing and the perception
+    if sigma is None:  # chosen inside the compiled perception: one compile for every frame
+        params = params.replace(sigma_auto=True)
+    else:
+        params = params.replace(sigma=sigma, sigma_auto=False)
+    features = perceive(frame, params, plane=plane)
     if sigma is None:
-        sigma = round(suggest_sigma(frame, plane=plane), 5)
+        sigma = float(features.sigma)
         notes.append(
             f"curvature smoothing sigma = {sigma * 1e3:.1f} mm, chosen for the depth noise and the "
             "surface's creases (--sigma)"
         )
-    params = params.replace(sigma=sigma)
-    features = perceive(frame, params, plane=plane)
     method = "depth"
     if image is not None:
         features = perceive(frame, params, plane=plane, garment=colour_garment_mask(image, frame, features))
@@ -212,7 +217,6 @@ def perceive_files(
             except (InputError, ValueError, OSError) as e:
                 row = _row(path, "error", error=str(e).splitlines()[0] if str(e) else type(e).__name__)
             else:
-                params = params.replace(sigma=s)  # carries the grown sigma_max to the next frame
                 d = out / name
                 d.mkdir(exist_ok=True)
                 (d / "perception.json").write_text(json.dumps(report, indent=2))

@@ -4,6 +4,7 @@ gradients, the jitted noise kernel, the garment mask, PCD files and many frames 
 from __future__ import annotations
 
 import csv
+import dataclasses
 import math
 import struct
 from pathlib import Path
@@ -84,11 +85,42 @@ def test_sigma_bound_follows_the_ladder_and_refuses_a_larger_sigma():
     assert p.replace(sigma=0.0025).sigma_max == p.sigma_max  # within the bound: same compile
     assert p.replace(sigma=0.009).sigma_max >= 0.009
     assert PerceptionParams.sweep(sigma=[0.002, 0.007]).sigma_max >= 0.007
-    import dataclasses
 
     frame, _ = _tiny()
     with pytest.raises(ValueError, match="exceeds sigma_max"):
         perceive(frame, dataclasses.replace(p, sigma=jnp.float32(0.02)))
+
+
+def test_sigma_auto_is_suggest_sigma_inside_the_perception():
+    from jaxcloth.geometry import AUTO_SIGMA_MAX, suggest_sigma
+
+    assert PerceptionParams(sigma_auto=True).sigma_max == AUTO_SIGMA_MAX
+    assert PerceptionParams().replace(sigma_auto=True).sigma_max == AUTO_SIGMA_MAX
+    assert PerceptionParams(sigma_auto=True, sigma_max=0.004).sigma_max == 0.004
+    auto = TINY.replace(sigma=0.002, sigma_auto=True)
+    n = None
+    for noise, seed in ((0.0005, 1), (0.0015, 2)):
+        frame, _ = _tiny(noise, seed)
+        f = perceive(frame, auto)
+        if n is None:
+            n = compiled_count()
+        assert compiled_count() == n  # a new noise level, a new sigma: no new compile
+        want = suggest_sigma(frame)
+        assert 0.002 < want < AUTO_SIGMA_MAX
+        assert float(f.sigma) == pytest.approx(want, rel=1e-5)
+        # the same features as the perception given that sigma
+        g = perceive(frame, auto.replace(sigma=float(f.sigma), sigma_auto=False, sigma_max=auto.sigma_max))
+        assert np.array_equal(np.asarray(g.wrinkles.valid), np.asarray(f.wrinkles.valid))
+        np.testing.assert_allclose(float(g.max_pull), float(f.max_pull), rtol=1e-5)
+        # the floor and the ceiling hold
+        assert float(perceive(frame, auto.replace(sigma=0.012)).sigma) == pytest.approx(0.012)
+    low = dataclasses.replace(auto, sigma_max=0.004)
+    assert float(perceive(frame, low).sigma) == pytest.approx(0.004)
+
+    def pull(c):  # the gradient in a threshold still flows with the scale chosen inside
+        return perceive(frame, auto.replace(coeff_spring=c)).max_pull
+
+    assert float(jax.grad(pull)(jnp.float32(1.1))) == pytest.approx(float(f.max_pull) / 1.1, rel=1e-4)
 
 
 def test_noise_kernel_measures_white_noise():

@@ -60,6 +60,7 @@ from jaxcloth.geometry.garment import (  # noqa: E402
 from jaxcloth.geometry.grasp import GraspCandidates, grasp_candidates  # noqa: E402
 from jaxcloth.geometry.image_mask import grid_mask_in_image, image_mask_on_grid  # noqa: E402
 from jaxcloth.geometry.noise import (  # noqa: E402
+    auto_sigma,
     crease_kernel,
     crease_sigma,
     estimate_noise,
@@ -67,6 +68,7 @@ from jaxcloth.geometry.noise import (  # noqa: E402
     sigma_for_noise,
     suggest_sigma,
 )
+from jaxcloth.geometry.params import AUTO_SIGMA_MAX  # noqa: E402
 from jaxcloth.geometry.pipeline import (  # noqa: E402
     Features,
     PerceptionParams,
@@ -110,4 +112,6 @@ __all__ += [
     "crease_sigma",
     "sigma_for_noise",
     "suggest_sigma",
+    "auto_sigma",
+    "AUTO_SIGMA_MAX",
 ]

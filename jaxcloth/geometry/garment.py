@@ -115,19 +115,20 @@ def _dilate(m, size):
 
 def _run_min(lab, cls, axis, reverse):
     """Each cell's smallest label from the start of its run of equal ``cls`` along ``axis`` (in
-    the scan's direction): a segmented cumulative minimum as one ``cummax`` of run-offset keys."""
-    n = lab.size
-    if reverse:
-        lab, cls = jnp.flip(lab, axis), jnp.flip(cls, axis)
-    first = jnp.ones_like(cls, bool)
-    prev = jnp.roll(cls, 1, axis)
-    inner = jnp.arange(cls.shape[axis]) > 0
+    the scan's direction): a segmented cumulative minimum, one associative scan of
+    ``(run starts here, label)`` pairs (XLA:CPU's cumulative reductions are several times
+    slower)."""
+    n = cls.shape[axis]
+    k = jnp.arange(n)
+    # a run starts where the previous cell in the scan's direction differs (or at the border)
+    inner = k < n - 1 if reverse else k > 0
     inner = inner[:, None] if axis == 0 else inner[None, :]
-    first = ~(inner & (prev == cls))
-    run = jnp.cumsum(first.astype(jnp.int32), axis=axis)
-    key = run * n + (n - 1 - lab)
-    out = n - 1 - (jax.lax.cummax(key, axis=axis) - run * n)
-    return jnp.flip(out, axis) if reverse else out
+    first = ~(inner & (jnp.roll(cls, -1 if reverse else 1, axis) == cls))
+
+    def combine(a, b):  # a precedes b in the scan
+        return a[0] | b[0], jnp.where(b[0], b[1], jnp.minimum(a[1], b[1]))
+
+    return jax.lax.associative_scan(combine, (first, lab), axis=axis, reverse=reverse)[1]
 
 
 def label_components(cls: jnp.ndarray) -> jnp.ndarray:

@@ -1,7 +1,9 @@
 """Depth noise of a frame and the curvature smoothing scale it calls for: jitted kernels.
 
 :func:`estimate_noise` measures the white-noise standard deviation of a frame's height map;
-:func:`suggest_sigma` turns it into the ``sigma`` of :class:`~jaxcloth.geometry.PerceptionParams`.
+:func:`suggest_sigma` turns it into the ``sigma`` of :class:`~jaxcloth.geometry.PerceptionParams`
+(:func:`auto_sigma` is the same rule on a height map, traceable: the perception's own choice
+with ``PerceptionParams(sigma_auto=True)``).
 Both compile once per frame shape and grid spacing (the table plane and the depth are traced),
 so that a camera loop can choose sigma per frame in milliseconds; with ``sigma`` a traced leaf
 of the perception, the new value does not recompile it either.
@@ -21,6 +23,7 @@ from jaxcloth.geometry.garment import height_noise
 __all__ = [
     "estimate_noise",
     "suggest_sigma",
+    "auto_sigma",
     "noise_kernel",
     "sigma_for_noise",
     "crease_kernel",
@@ -126,11 +129,39 @@ def _noise_jit(frame, plane, spacing):
     return noise_kernel(frame, plane, spacing)
 
 
-@persistent_jit(static_argnames=("spacing",))
-def _sigma_jit(frame, plane, spacing):
-    """Noise and creases of one frame from one height map: ``(noise, fraction, gap)``."""
+def auto_sigma(
+    height: jnp.ndarray,
+    valid: jnp.ndarray,
+    spacing: tuple[float, float],
+    *,
+    target=0.15,
+    minimum=0.002,
+    maximum=None,
+    creases: bool = True,
+) -> jnp.ndarray:
+    """The curvature smoothing scale (m, a scalar) for a height map, traceable: the rule of
+    :func:`suggest_sigma` on an ``(H, W)`` table-relative ``height`` (m) with its ``valid``
+    cells, on a grid of static ``spacing`` ``(dy, dx)`` (m).
+
+    :func:`sigma_for_noise` of :func:`~jaxcloth.geometry.garment.height_noise` and, with
+    ``creases``, at least :func:`crease_sigma` of the height map's creases, within
+    ``[minimum, maximum]`` (``maximum`` None: no ceiling). ``target``, ``minimum`` and
+    ``maximum`` may be traced. The perception runs it on its own height map when
+    :attr:`~jaxcloth.geometry.PerceptionParams.sigma_auto` is set.
+    """
+    sigma = sigma_for_noise(height_noise(height, valid), spacing, target=target, minimum=minimum)
+    sigma = jnp.asarray(sigma, jnp.float32)
+    if creases:
+        sigma = jnp.maximum(sigma, crease_sigma(*_creases(height, valid, spacing)))
+    return sigma if maximum is None else jnp.minimum(sigma, maximum)
+
+
+@persistent_jit(static_argnames=("spacing", "creases"))
+def _sigma_jit(frame, plane, spacing, target, minimum, maximum, creases):
     hm = height_map(frame, plane=plane, spacing=spacing)
-    return (height_noise(hm.height, hm.valid), *_creases(hm.height, hm.valid, spacing))
+    return auto_sigma(
+        hm.height, hm.valid, spacing, target=target, minimum=minimum, maximum=maximum, creases=creases
+    )
 
 
 def estimate_noise(frame: DepthFrame, *, plane=None, spacing=None) -> tuple[float, tuple[float, float]]:
@@ -179,7 +210,7 @@ def suggest_sigma(
     :func:`crease_kernel` (a faceted render or terraced depth), within ``[minimum, maximum]``.
     ``plane``: the ``(4,)`` table plane (default: fitted, :func:`~jaxcloth.geometry.table_plane`;
     pass the one :func:`~jaxcloth.geometry.perceive` will use to fit it once). Noise and creases
-    come from one jitted call on one height map."""
+    come from one jitted call on one height map (:func:`auto_sigma`)."""
     from jaxcloth.geometry.pipeline import grid_spacing, table_plane
 
     if frame.depth.ndim != 2:
@@ -187,10 +218,6 @@ def suggest_sigma(
     plane = table_plane(frame) if plane is None else jnp.asarray(plane, jnp.float32)
     spacing = grid_spacing(frame, plane)
     spacing = (float(spacing), float(spacing)) if np.ndim(spacing) == 0 else tuple(map(float, spacing))
-    noise, fraction, gap = (np.float32(v) for v in jax.device_get(_sigma_jit(frame, plane, spacing)))
-    sigma = sigma_for_noise(noise, spacing, target=target, minimum=minimum, maximum=maximum)
-    if creases:
-        sigma = np.maximum(sigma, crease_sigma(fraction, gap))
-        if maximum is not None:
-            sigma = np.minimum(sigma, maximum)
+    bound = np.float32(np.inf if maximum is None else maximum)
+    sigma = _sigma_jit(frame, plane, spacing, np.float32(target), np.float32(minimum), bound, creases)
     return float(sigma)

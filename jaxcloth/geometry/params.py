@@ -16,7 +16,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-__all__ = ["PerceptionParams", "prepare", "sigma_ladder", "spacing_ladder", "SPACING_STEPS"]
+__all__ = ["PerceptionParams", "prepare", "sigma_ladder", "spacing_ladder", "SPACING_STEPS", "AUTO_SIGMA_MAX"]
 
 
 def _static(default, doc=""):
@@ -77,7 +77,8 @@ class PerceptionParams:
       garment_min_fraction: ... and so are those under this fraction of the largest (ours: 0.05).
       sigma: curvature smoothing scale, m (the Gaussian derivatives' standard deviation; ours:
         2 mm, more for noisy depth, see :func:`jaxcloth.geometry.suggest_sigma`). Clipped to
-        ``sigma_max``.
+        ``sigma_max``. With ``sigma_auto`` it is the smallest scale the automatic choice may
+        take.
 
     Static fields (recompile when changed):
       sigma_max: the largest ``sigma`` (m) the compiled kernels hold: it sizes the Gaussian
@@ -86,6 +87,12 @@ class PerceptionParams:
         (1, 1.41, 2, 2.83, 4, … mm) that holds ``sigma``, set at construction; a larger
         ``sigma`` given to :meth:`replace` or :meth:`sweep` moves it up the ladder, and
         :func:`perceive` refuses a concrete ``sigma`` above it;
+      sigma_auto: True: the compiled perception chooses sigma itself, from the height map it
+        perceives (:func:`jaxcloth.geometry.auto_sigma`: the noise and crease rules of
+        :func:`~jaxcloth.geometry.suggest_sigma`), within ``[sigma, sigma_max]``;
+        :attr:`Features.sigma` gives the value used. It costs no second height map and no
+        recompile per frame. Turning it on raises an unset or smaller ``sigma_max`` to
+        :data:`AUTO_SIGMA_MAX` (the crease rule's ceiling);
       method: ``"gaussian"`` or ``"bspline"`` (the B-spline's knots are static: with
       ``knot_spacing`` None they come from the concrete ``sigma``, which then recompiles);
       knot_spacing: B-spline knots, px (None: from sigma); penalty: P-spline λ;
@@ -139,6 +146,7 @@ class PerceptionParams:
     sigma: jnp.ndarray = _leaf(0.002)
 
     sigma_max: float | None = _static(None)
+    sigma_auto: bool = _static(False)
     method: str = _static("gaussian")
     knot_spacing: float | None = _static(None)
     penalty: float = _static(0.0)
@@ -176,16 +184,24 @@ class PerceptionParams:
         # placeholders: then the bound is already set, or stays None and perceive says so)
         if self.sigma_max is None:
             bound = _sigma_bound(self.sigma)
+            if self.sigma_auto:
+                bound = AUTO_SIGMA_MAX if bound is None else max(bound, AUTO_SIGMA_MAX)
             if bound is not None:
                 object.__setattr__(self, "sigma_max", bound)
 
     def replace(self, **changes) -> PerceptionParams:
         """A copy with some fields changed (numbers become float32 array leaves). A new ``sigma``
-        above ``sigma_max`` moves ``sigma_max`` up the ladder (unless it is given too)."""
+        above ``sigma_max`` moves ``sigma_max`` up the ladder, and turning ``sigma_auto`` on raises
+        it to at least :data:`AUTO_SIGMA_MAX` (unless it is given too)."""
         leaves = {f.name for f in dataclasses.fields(self) if not f.metadata.get("static")}
         changes = {k: (jnp.asarray(v, jnp.float32) if k in leaves else v) for k, v in changes.items()}
-        if "sigma" in changes and "sigma_max" not in changes:
-            changes["sigma_max"] = _grow_bound(self.sigma_max, changes["sigma"])
+        if "sigma_max" not in changes:
+            bound = self.sigma_max
+            if "sigma" in changes:
+                bound = _grow_bound(bound, changes["sigma"])
+            if changes.get("sigma_auto") and not self.sigma_auto:
+                bound = AUTO_SIGMA_MAX if bound is None else max(bound, AUTO_SIGMA_MAX)
+            changes["sigma_max"] = bound
         return dataclasses.replace(self, **changes)
 
     @classmethod
@@ -233,6 +249,9 @@ class PerceptionParams:
 
 #: the ladder of sigma_max values: 1 mm × √2^k
 _SIGMA_LADDER_BASE = 0.001
+#: the kernels' bound with ``sigma_auto`` (m): the crease rule's ceiling
+#: (:data:`jaxcloth.geometry.noise.CREASE_SIGMA_MAX`), a step of the ladder
+AUTO_SIGMA_MAX = 0.016
 
 
 def sigma_ladder(sigma: float) -> float:
@@ -333,6 +352,8 @@ def prepare(params: PerceptionParams, spacing) -> PerceptionParams:
                 "hold at most sigma_max (use params.replace(sigma=...), which raises the bound)"
             )
     if params.method == "bspline" and params.knot_spacing is None:
+        if params.sigma_auto:
+            raise ValueError("method='bspline' with sigma_auto needs a static knot_spacing (pixels)")
         if sigma is None:
             raise ValueError("method='bspline' with a traced sigma needs a static knot_spacing (pixels)")
         d = float(np.min(np.atleast_1d(spacing)))

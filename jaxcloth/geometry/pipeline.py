@@ -34,6 +34,7 @@ from jaxcloth.geometry.frame import DepthFrame, HeightMap, default_grid_spacing,
 from jaxcloth.geometry.garment import GarmentMask, garment_mask, mask_extent
 from jaxcloth.geometry.grasp import GraspCandidates, grasp_candidates
 from jaxcloth.geometry.image_mask import image_mask_on_grid
+from jaxcloth.geometry.noise import auto_sigma
 from jaxcloth.geometry.params import PerceptionParams, prepare, sigma_ladder, spacing_ladder
 from jaxcloth.geometry.quantify import Wrinkles, quantify_wrinkles
 from jaxcloth.geometry.shape_index import shape_types
@@ -79,6 +80,8 @@ class Features:
       grasp: :class:`GraspCandidates` over the triplets.
       halt: scalar bool: every pull distance is below ``halt_distance`` (the garment is flat).
       max_pull: scalar, the largest pull distance, m.
+      sigma: scalar, the curvature smoothing scale used, m (``params.sigma`` clipped to
+        ``sigma_max``, or the perception's own choice with ``params.sigma_auto``).
     """
 
     height_map: HeightMap
@@ -95,6 +98,7 @@ class Features:
     grasp: GraspCandidates
     halt: jnp.ndarray
     max_pull: jnp.ndarray
+    sigma: jnp.ndarray
 
 
 def _perceive_heights(hm: HeightMap, params: PerceptionParams, garment_image=None, frame=None) -> Features:
@@ -102,6 +106,12 @@ def _perceive_heights(hm: HeightMap, params: PerceptionParams, garment_image=Non
     dy, dx = spacing
     h = hm.height
     valid = hm.valid
+    sg = jax.lax.stop_gradient
+    if params.sigma_auto:  # the scale is a choice made on the data: no gradient through it
+        sigma = auto_sigma(sg(h), valid, spacing, minimum=params.sigma, maximum=params.sigma_max)
+    else:
+        sigma = jnp.minimum(params.sigma, params.sigma_max)
+    params = dataclasses.replace(params, sigma=sigma)
     curv = surface_curvatures(
         h,
         spacing,
@@ -162,7 +172,6 @@ def _perceive_heights(hm: HeightMap, params: PerceptionParams, garment_image=Non
 
     # Structure (which points, which wrinkle, which direction) carries no gradient; the
     # measurements along it (heights, contour crossings, geodesics) do.
-    sg = jax.lax.stop_gradient
     pts = compute_once(functools.partial(select_ridge_points, n=params.max_triplets))(ridge_pts, curv.k_max)
     pr, pc = pts.rc[:, 0], pts.rc[:, 1]
     cdir = sg(jnp.stack([curv.dir_x[pr, pc], curv.dir_y[pr, pc]], -1))
@@ -265,6 +274,7 @@ def _perceive_heights(hm: HeightMap, params: PerceptionParams, garment_image=Non
         grasp=grasp,
         halt=max_pull < params.halt_distance,
         max_pull=max_pull,
+        sigma=sigma,
     )
 
 
