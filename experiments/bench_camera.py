@@ -59,6 +59,24 @@ def first_result(path: Path, cache: str) -> float:
     return time.perf_counter() - t0
 
 
+def machine_check_ms(reps: int = 7) -> float:
+    """Median milliseconds of a fixed workload that uses both cores as XLA does (a jitted 1024²
+    float32 matmul and 2^20 elementwise sines): this shared machine's speed drifts by tens of
+    per cent within minutes, so runs are compared beside this figure."""
+    import jax
+    import jax.numpy as jnp
+
+    x = jnp.asarray(np.random.default_rng(0).random((1024, 1024)), jnp.float32)
+    f = jax.jit(lambda a: jnp.sin(a @ a).sum())
+    f(x).block_until_ready()
+    ts = []
+    for _ in range(reps):
+        t0 = time.perf_counter()
+        f(x).block_until_ready()
+        ts.append(time.perf_counter() - t0)
+    return float(np.median(ts)) * 1e3
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("inputs", nargs="*", default=[str(DEFAULT / "cloD*.png")])
@@ -131,7 +149,9 @@ def main(argv=None) -> int:
         one(q, {})
     warm_s = time.perf_counter() - t0
     n_compiled = compiled_count()
+    check_before = machine_check_ms()
     rows = [one(q, jitter()) for _ in range(args.passes) for q in paths]
+    check = (check_before + machine_check_ms()) / 2
     recompiles = compiled_count() - n_compiled
     med = {k: float(np.median([r[k] for r in rows])) for k in rows[0]}
     med["total"] *= 1e3
@@ -157,7 +177,7 @@ def main(argv=None) -> int:
         "benchmark": "camera", "time": time.strftime("%Y-%m-%dT%H:%M:%S"), "cores": os.cpu_count(),
         "frames": len(paths), "passes": args.passes, "median_ms": med, "p90_total_ms": p90,
         "recompiles": recompiles, "compiled_functions": n_compiled, "warmup_s": warm_s,
-        "reference_ms": ref_med, "ratio": ref_med / med["perceive"],
+        "reference_ms": ref_med, "ratio": ref_med / med["perceive"], "machine_check_ms": check,
     }  # fmt: skip
     print(
         f"camera loop, {len(paths)} frames x {args.passes} passes, batch 1, sigma and thresholds varying:\n"
@@ -167,7 +187,8 @@ def main(argv=None) -> int:
         f"JSON {med['json']:.1f} ms\n"
         f"  recompiles while timing: {recompiles} (compiled perceptions: {n_compiled}, one per shape and "
         f"spacing step; warm-up {warm_s:.1f} s)\n"
-        f"  NumPy reference perceive: {ref_med:.0f} ms/frame; jaxcloth perceive {row['ratio']:.1f}x faster"
+        f"  NumPy reference perceive: {ref_med:.0f} ms/frame; jaxcloth perceive {row['ratio']:.1f}x faster\n"
+        f"  machine check (a fixed jitted matmul, around the timed passes): {check:.1f} ms"
     )
     if not args.no_first:
         with tempfile.TemporaryDirectory() as d:

@@ -98,13 +98,13 @@ def test_sigma_auto_is_suggest_sigma_inside_the_perception():
     assert PerceptionParams().replace(sigma_auto=True).sigma_max == AUTO_SIGMA_MAX
     assert PerceptionParams(sigma_auto=True, sigma_max=0.004).sigma_max == 0.004
     auto = TINY.replace(sigma=0.002, sigma_auto=True)
-    n = None
-    for noise, seed in ((0.0005, 1), (0.0015, 2)):
-        frame, _ = _tiny(noise, seed)
-        f = perceive(frame, auto)
-        if n is None:
-            n = compiled_count()
-        assert compiled_count() == n  # a new noise level, a new sigma: no new compile
+    frames = [_tiny(noise, seed)[0] for noise, seed in ((0.0001, 1), (0.0003, 2))]
+    perceive(frames[0], auto)
+    n = compiled_count()
+    feats = [perceive(frame, auto) for frame in frames]
+    assert compiled_count() == n  # a new noise level, a new sigma: no new compile
+    assert float(feats[0].sigma) != float(feats[1].sigma)
+    for frame, f in zip(frames, feats):
         want = suggest_sigma(frame)
         assert 0.002 < want < AUTO_SIGMA_MAX
         assert float(f.sigma) == pytest.approx(want, rel=1e-5)
@@ -113,7 +113,7 @@ def test_sigma_auto_is_suggest_sigma_inside_the_perception():
         assert np.array_equal(np.asarray(g.wrinkles.valid), np.asarray(f.wrinkles.valid))
         np.testing.assert_allclose(float(g.max_pull), float(f.max_pull), rtol=1e-5)
         # the floor and the ceiling hold
-        assert float(perceive(frame, auto.replace(sigma=0.012)).sigma) == pytest.approx(0.012)
+        assert float(perceive(frame, auto.replace(sigma=0.012)).sigma) == pytest.approx(max(0.012, want))
     low = dataclasses.replace(auto, sigma_max=0.004)
     assert float(perceive(frame, low).sigma) == pytest.approx(0.004)
 

@@ -134,6 +134,23 @@ def test_ridge_graph_components_and_crossings_match_scipy():
         np.testing.assert_array_equal(np.asarray(batch[i]), np.asarray(_graph(jnp.asarray(m), n)[2]))
 
 
+def test_select_ridge_points_takes_all_in_raster_order_or_the_strongest():
+    rng = np.random.default_rng(5)
+    strength = rng.random((30, 40)).astype(np.float32)
+    for p in (0.02, 0.3):  # fewer ridge pixels than slots; more
+        m = rng.random((30, 40)) < p
+        pts = jax.tree.map(np.asarray, jax.jit(select_ridge_points, static_argnums=2)(m, strength, 64))
+        flat = np.flatnonzero(m)
+        if flat.size <= 64:
+            want = flat  # all of them, in raster order (np.nonzero)
+        else:
+            want = np.sort(flat[np.argsort(-strength.ravel()[flat])[:64]])
+        got = pts.rc[pts.valid, 0] * 40 + pts.rc[pts.valid, 1]
+        np.testing.assert_array_equal(np.sort(got), want)
+        assert pts.valid.sum() == min(64, flat.size)
+        assert np.all(pts.index.ravel()[got] == np.flatnonzero(pts.valid))
+
+
 # --------------------------------------------------------------------------- triplets
 
 

@@ -127,7 +127,10 @@ class DepthFrame:
                 raise ValueError(f"valid has shape {v.shape}, depth has {d.shape}")
             ok &= v.astype(bool)
         if ok.any():
-            med = float(np.median(d[ok]))
+            # a units check: the median of every 4th row and column (the whole image if that
+            # sample has no valid pixel) tells metres from millimetres
+            sub = d[::4, ::4][ok[::4, ::4]]
+            med = float(np.median(sub if sub.size else d[ok]))
             if med > 20.0:
                 raise ValueError(
                     f"median depth is {med:.4g}: that is not metres (millimetres?); pass depth_scale"
@@ -169,7 +172,7 @@ def _validate_frame(depth, valid, K, T):
         raise ValueError("T_world_cam's rotation is not a proper rotation matrix")
     if not np.all(valid.reshape(batch + (-1,)).any(axis=-1)):
         raise ValueError("the frame has no valid depth pixel (all missing: NaN, inf or 0)")
-    if np.any(~np.isfinite(depth[valid])) or np.any(depth[valid] <= 0):
+    if np.any(valid & ~(np.isfinite(depth) & (depth > 0))):
         raise ValueError("depth is non-finite or non-positive at pixels marked valid")
 
 
@@ -375,15 +378,18 @@ def default_grid_spacing(frame: DepthFrame, plane) -> tuple[float, float]:
 
 
 def _corner_table(depth, valid):
-    """Flat depth (0 where invalid) padded with one zero row and column, for :func:`_bilinear`."""
-    d = jnp.where(valid, depth, 0.0)
-    return jnp.pad(d, ((0, 1), (0, 1))).reshape(-1)
+    """Flat depth (0 where invalid) padded with one zero row and column, for :func:`_bilinear`:
+    each entry packs a pixel and its right neighbour as one complex64 (real, imaginary), so that
+    one gather fetches two corners."""
+    d = jnp.pad(jnp.where(valid, depth, 0.0), ((0, 1), (0, 1))).reshape(-1)
+    return jax.lax.complex(d, jnp.roll(d, -1))
 
 
 def _bilinear(table, shape, u, v):
     """Valid-weighted bilinear depth at image coordinates (u, v) from :func:`_corner_table`.
 
-    Four flat gathers and (H, W)-plane arithmetic (trailing axes of 4 are slow on XLA:CPU).
+    Two flat gathers of corner pairs and (H, W)-plane arithmetic (trailing axes of 4 are slow on
+    XLA:CPU, and four float gathers took 3x as long).
     """
     h, w = shape
     wp = w + 1
@@ -394,8 +400,8 @@ def _bilinear(table, shape, u, v):
     ui = jnp.clip(u0, 0, w - 1).astype(jnp.int32)
     vi = jnp.clip(v0, 0, h - 1).astype(jnp.int32)
     i00 = vi * wp + ui
-    q00, q01 = jnp.take(table, i00), jnp.take(table, i00 + 1)
-    q10, q11 = jnp.take(table, i00 + wp), jnp.take(table, i00 + wp + 1)
+    top, bottom = jnp.take(table, i00), jnp.take(table, i00 + wp)
+    q00, q01, q10, q11 = top.real, top.imag, bottom.real, bottom.imag
     # corners left of / above the image are outside: zero weight
     wu0 = jnp.where(u0 >= 0, 1 - fu, 0.0)
     wv0 = jnp.where(v0 >= 0, 1 - fv, 0.0)

@@ -113,49 +113,45 @@ def _dilate(m, size):
     return box_sum(m, size) > 0
 
 
-def _run_min(lab, cls, axis, reverse):
-    """Each cell's smallest label from the start of its run of equal ``cls`` along ``axis`` (in
-    the scan's direction): a segmented cumulative minimum, one associative scan of
-    ``(run starts here, label)`` pairs (XLA:CPU's cumulative reductions are several times
-    slower)."""
-    n = cls.shape[axis]
-    k = jnp.arange(n)
-    # a run starts where the previous cell in the scan's direction differs (or at the border)
-    inner = k < n - 1 if reverse else k > 0
-    inner = inner[:, None] if axis == 0 else inner[None, :]
-    first = ~(inner & (jnp.roll(cls, -1 if reverse else 1, axis) == cls))
-
-    def combine(a, b):  # a precedes b in the scan
-        return a[0] | b[0], jnp.where(b[0], b[1], jnp.minimum(a[1], b[1]))
-
-    return jax.lax.associative_scan(combine, (first, lab), axis=axis, reverse=reverse)[1]
+def _run_ids(cls: jnp.ndarray, axis: int) -> jnp.ndarray:
+    """``(H, W)`` int32: the run of equal ``cls`` along ``axis`` that each cell belongs to, the
+    runs numbered in raster order of that axis (per-row prefix counts of run starts, an
+    associative scan, plus row offsets)."""
+    if axis == 0:
+        return _run_ids(cls.T, 1).T
+    h, w = cls.shape
+    first = jnp.ones((h, w), bool).at[:, 1:].set(cls[:, 1:] != cls[:, :-1])
+    row = jax.lax.associative_scan(jnp.add, first.astype(jnp.int32), axis=1)
+    offset = jnp.cumsum(row[:, -1]) - row[:, -1]
+    return row + offset[:, None] - 1
 
 
 def label_components(cls: jnp.ndarray) -> jnp.ndarray:
     """4-connected components of equal values of the integer grid ``cls`` ``(H, W)``.
 
     Returns ``(H, W)`` int32 labels: each component's smallest flat index (row-major). Each round
-    carries the smallest label along whole runs of equal ``cls`` in the four axis directions
-    (segmented cumulative minima) and then jumps pointers (``l = l[l]``); rounds repeat until no
-    label changes (about as many as the components have turns, not their length).
+    gives every cell the smallest label of its whole run of equal ``cls`` along the rows, then
+    along the columns (a segment minimum over runs found once), and then jumps pointers
+    (``l = l[l]``); rounds repeat until no label changes (about as many as the components have
+    turns, not their length).
     """
     h, w = cls.shape
-    if h * w * (max(h, w) + 1) >= 2**31:
-        raise ValueError(f"label_components: a {h} x {w} grid is too large for int32 run keys")
-    idx = jnp.arange(h * w, dtype=jnp.int32).reshape(h, w)
+    n = h * w
+    if n >= 2**31:
+        raise ValueError(f"label_components: a {h} x {w} grid is too large for int32 labels")
+    runs = [_run_ids(cls, 1).reshape(-1), _run_ids(cls, 0).reshape(-1)]
 
     def body(state):
         lab, _ = state
-        new = lab
-        for axis in (1, 0):
-            for reverse in (False, True):
-                new = jnp.minimum(new, _run_min(new, cls, axis, reverse))
-        flat = new.reshape(-1)
+        flat = lab.reshape(-1)
+        for run in runs:
+            flat = jax.ops.segment_min(flat, run, num_segments=n)[run]
         for _ in range(2):
             flat = flat[flat]
         new = flat.reshape(h, w)
         return new, jnp.any(new != lab)
 
+    idx = jnp.arange(n, dtype=jnp.int32).reshape(h, w)
     lab, _ = jax.lax.while_loop(lambda s: s[1], body, (idx, jnp.bool_(True)))
     return lab
 
@@ -173,6 +169,7 @@ def garment_mask(
     spacing: tuple[float, float],
     *,
     smoothed: jnp.ndarray | None = None,
+    noise=None,
     min_height=0.001,
     noise_factor=3.0,
     min_area=0.002,
@@ -188,6 +185,7 @@ def garment_mask(
       spacing: static ``(dy, dx)`` m per cell.
       smoothed: ``(H, W)`` height to threshold (default ``height`` under a Gaussian of 1.5
         cells: enough to quiet sensor noise, little enough to keep the outline within a cell).
+      noise: the raw height's :func:`height_noise` (m), if already measured.
       min_height: the lowest threshold, m (the garment's thickness on ideal depth).
       noise_factor: the threshold is at least this many noise standard deviations.
       min_area: m², smaller components are dropped.
@@ -207,7 +205,8 @@ def garment_mask(
     thr = level + margin
     # where the raw height is quiet enough for the same threshold, test it instead: smoothing
     # moves a garment's outline out by about a cell
-    quiet = noise_factor * height_noise(height, valid) <= margin
+    noise = height_noise(height, valid) if noise is None else noise
+    quiet = noise_factor * noise <= margin
     raw = valid & (jnp.where(quiet, height, smoothed) > thr)
     r = max(0, int(round(radius / min(dy, dx))))
     m = raw

@@ -138,6 +138,7 @@ def auto_sigma(
     minimum=0.002,
     maximum=None,
     creases: bool = True,
+    noise=None,
 ) -> jnp.ndarray:
     """The curvature smoothing scale (m, a scalar) for a height map, traceable: the rule of
     :func:`suggest_sigma` on an ``(H, W)`` table-relative ``height`` (m) with its ``valid``
@@ -146,10 +147,12 @@ def auto_sigma(
     :func:`sigma_for_noise` of :func:`~jaxcloth.geometry.garment.height_noise` and, with
     ``creases``, at least :func:`crease_sigma` of the height map's creases, within
     ``[minimum, maximum]`` (``maximum`` None: no ceiling). ``target``, ``minimum`` and
-    ``maximum`` may be traced. The perception runs it on its own height map when
+    ``maximum`` may be traced; ``noise``: the height map's ``height_noise`` (m), if already
+    measured. The perception runs it on its own height map when
     :attr:`~jaxcloth.geometry.PerceptionParams.sigma_auto` is set.
     """
-    sigma = sigma_for_noise(height_noise(height, valid), spacing, target=target, minimum=minimum)
+    noise = height_noise(height, valid) if noise is None else noise
+    sigma = sigma_for_noise(noise, spacing, target=target, minimum=minimum)
     sigma = jnp.asarray(sigma, jnp.float32)
     if creases:
         sigma = jnp.maximum(sigma, crease_sigma(*_creases(height, valid, spacing)))

@@ -31,7 +31,7 @@ from jaxcloth.compile_cache import persistent_jit
 from jaxcloth.geometry.curvature import surface_curvatures
 from jaxcloth.geometry.filters import box_sum
 from jaxcloth.geometry.frame import DepthFrame, HeightMap, default_grid_spacing, fit_table_plane, height_map
-from jaxcloth.geometry.garment import GarmentMask, garment_mask, mask_extent
+from jaxcloth.geometry.garment import GarmentMask, garment_mask, height_noise, mask_extent
 from jaxcloth.geometry.grasp import GraspCandidates, grasp_candidates
 from jaxcloth.geometry.image_mask import image_mask_on_grid
 from jaxcloth.geometry.noise import auto_sigma
@@ -107,8 +107,9 @@ def _perceive_heights(hm: HeightMap, params: PerceptionParams, garment_image=Non
     h = hm.height
     valid = hm.valid
     sg = jax.lax.stop_gradient
+    noise = height_noise(sg(h), valid)  # the raw height's noise: for sigma and the garment mask
     if params.sigma_auto:  # the scale is a choice made on the data: no gradient through it
-        sigma = auto_sigma(sg(h), valid, spacing, minimum=params.sigma, maximum=params.sigma_max)
+        sigma = auto_sigma(sg(h), valid, spacing, minimum=params.sigma, maximum=params.sigma_max, noise=noise)
     else:
         sigma = jnp.minimum(params.sigma, params.sigma_max)
     params = dataclasses.replace(params, sigma=sigma)
@@ -150,6 +151,7 @@ def _perceive_heights(hm: HeightMap, params: PerceptionParams, garment_image=Non
         h,
         valid,
         spacing,
+        noise=noise,
         min_height=params.garment_height,
         noise_factor=params.garment_noise_factor,
         min_area=params.garment_min_area,

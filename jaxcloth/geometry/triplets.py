@@ -74,18 +74,29 @@ class Triplets:
     valid: jnp.ndarray
 
 
-def bilinear(img: jnp.ndarray, rows: jnp.ndarray, cols: jnp.ndarray) -> jnp.ndarray:
-    """Bilinear sample of ``(H, W)`` ``img`` at float ``(rows, cols)`` (clamped to the image)."""
+def pair_table(img: jnp.ndarray) -> jnp.ndarray:
+    """The flat complex64 table of ``(H, W)`` float32 ``img`` that :func:`bilinear` gathers from:
+    entry ``i`` packs ``img.flat[i]`` (real part) and its right neighbour ``img.flat[i + 1]``
+    (imaginary part), so that one gather fetches two of the four corners. Build it once when
+    one image is sampled many times (a loop)."""
+    flat = img.reshape(-1)
+    return jax.lax.complex(flat, jnp.roll(flat, -1))
+
+
+def bilinear(img: jnp.ndarray, rows: jnp.ndarray, cols: jnp.ndarray, table=None) -> jnp.ndarray:
+    """Bilinear sample of ``(H, W)`` float32 ``img`` at float ``(rows, cols)`` (clamped to the
+    image); ``table``: its :func:`pair_table`, if already built. Two gathers of corner pairs
+    (four single gathers took XLA:CPU 3x as long)."""
     h, w = img.shape
     r = jnp.clip(rows, 0.0, h - 1.0)
     c = jnp.clip(cols, 0.0, w - 1.0)
     r0 = jnp.clip(jnp.floor(r), 0, h - 2).astype(jnp.int32)
     c0 = jnp.clip(jnp.floor(c), 0, w - 2).astype(jnp.int32)
     fr, fc = r - r0, c - c0
-    flat = img.reshape(-1)
+    table = pair_table(img) if table is None else table
     i00 = r0 * w + c0
-    v00, v01 = flat[i00], flat[i00 + 1]
-    v10, v11 = flat[i00 + w], flat[i00 + w + 1]
+    top, bottom = table[i00], table[i00 + w]
+    v00, v01, v10, v11 = top.real, top.imag, bottom.real, bottom.imag
     return (1 - fr) * ((1 - fc) * v00 + fc * v01) + fr * ((1 - fc) * v10 + fc * v11)
 
 
@@ -107,9 +118,11 @@ def _search(height, lap, types, valid, start, step_rc, max_steps, max_gap=0):
     # measured cells and concave shape types in one int8 lookup: bit 0 measured, bit 1 concave
     flags = (valid.astype(jnp.int8) + 2 * (types <= SADDLE_RUT).astype(jnp.int8)).reshape(-1)
 
+    h_pairs, l_pairs = pair_table(hs), pair_table(ls)
+
     def sample(k):
         p = st + k.astype(st.dtype) * sr
-        return p, bilinear(hs, p[:, 0], p[:, 1]), bilinear(ls, p[:, 0], p[:, 1])
+        return p, bilinear(hs, p[:, 0], p[:, 1], h_pairs), bilinear(ls, p[:, 0], p[:, 1], l_pairs)
 
     def cond(state):
         k, active = state[0], state[1]
