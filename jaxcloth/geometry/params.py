@@ -24,9 +24,7 @@ def _static(default, doc=""):
 
 
 def _leaf(default, doc=""):
-    return dataclasses.field(
-        default_factory=lambda: jnp.asarray(default, jnp.float32), metadata=dict(doc=doc)
-    )
+    return dataclasses.field(default_factory=lambda: np.asarray(default, np.float32), metadata=dict(doc=doc))
 
 
 @jax.tree_util.register_dataclass
@@ -175,11 +173,13 @@ class PerceptionParams:
 
     def __post_init__(self):
         # numbers given for array leaves become float32 arrays (a Python float is weakly typed
-        # for jit: mixing the two would compile twice)
+        # for jit: mixing the two would compile twice). Host (NumPy) arrays: a jitted call takes
+        # them as cheaply as device arrays, and making 22 device arrays per construction cost
+        # a camera loop about 2 ms a frame
         for f in dataclasses.fields(self):
             x = getattr(self, f.name)
             if not f.metadata.get("static") and isinstance(x, (int, float, np.number, np.ndarray)):
-                object.__setattr__(self, f.name, jnp.asarray(x, jnp.float32))
+                object.__setattr__(self, f.name, _host_leaf(x))
         # resolve the kernel bound from a concrete sigma (pytree unflattening passes tracers or
         # placeholders: then the bound is already set, or stays None and perceive says so)
         if self.sigma_max is None:
@@ -194,7 +194,7 @@ class PerceptionParams:
         above ``sigma_max`` moves ``sigma_max`` up the ladder, and turning ``sigma_auto`` on raises
         it to at least :data:`AUTO_SIGMA_MAX` (unless it is given too)."""
         leaves = {f.name for f in dataclasses.fields(self) if not f.metadata.get("static")}
-        changes = {k: (jnp.asarray(v, jnp.float32) if k in leaves else v) for k, v in changes.items()}
+        changes = {k: (_as_leaf(v) if k in leaves else v) for k, v in changes.items()}
         if "sigma_max" not in changes:
             bound = self.sigma_max
             if "sigma" in changes:
@@ -245,6 +245,20 @@ class PerceptionParams:
         if "sigma" in values:
             out["sigma_max"] = _grow_bound(base.sigma_max, out["sigma"])
         return dataclasses.replace(base, **out)
+
+
+def _host_leaf(x) -> np.ndarray:
+    """A number or NumPy array as a float32 NumPy array (a copy, so the caller's array cannot
+    change the params)."""
+    return np.array(x, np.float32)
+
+
+def _as_leaf(x):
+    """An array leaf's value: host numbers stay on the host (:func:`_host_leaf`); JAX arrays and
+    tracers become float32 JAX values."""
+    if isinstance(x, (int, float, np.number, np.ndarray)):
+        return _host_leaf(x)
+    return jnp.asarray(x, jnp.float32)
 
 
 #: the ladder of sigma_max values: 1 mm × √2^k
