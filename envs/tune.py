@@ -7,12 +7,16 @@
 2. every round, each surviving candidate and the **baseline** (the paper's defaults, unless
    given) run on the round's new seeds, so each candidate is judged on its **paired
    differences** from the baseline, seed by seed, over every seed it ran;
-3. optionally (``proposals=True``; off by default, see below), from the second round on one
-   more candidate joins: the
+3. with ``proposals=True`` (the default), from the second round on one more candidate joins:
+   the
    minimiser in the box of a response surface (a separable quadratic, weighted least squares)
    fitted to every feasible candidate's paired difference so far (:func:`propose`). A fixed
    draw of a few points misses an optimum between them or at the box's edge (where a trend
-   still falls); the surface, fitted across all candidates, points at it;
+   still falls); the surface, fitted across all candidates, points at it. A proposal on a
+   candidate already run (within :data:`PROPOSAL_RESOLUTION`) that an earlier round dropped
+   revives it instead: it rejoins with its seeds so far and runs the round's new ones (a
+   candidate dropped by the noise of a few seeds, which the surface of all the evidence still
+   prefers, gets the seeds to show it);
 4. the best ``1/eta`` of the candidates by the objective survive; the next round adds ``eta``
    times as many new seeds, until one candidate is left. The seeds per round are sized so that
    all rounds (the baseline's episodes included) spend the ``budget``; what rounding, or a
@@ -178,7 +182,7 @@ def successive_halving(
     seed: int = 0,
     first_seed: int = 0,
     method: str = "sobol",
-    proposals: bool = False,
+    proposals: bool = True,
     coverage_tolerance: float = 0.005,
     on_round=None,
 ) -> dict:
@@ -198,8 +202,9 @@ def successive_halving(
       proposals: from the second round on, one more candidate per round: the minimiser of a
         response surface fitted to every feasible candidate's paired difference so far
         (:func:`propose`). It joins on the round's new seeds and is judged, like every candidate,
-        by its paired difference from the baseline on the seeds it ran. This reaches optima
-        between the drawn points, and at the box's edge, which a fixed draw misses.
+        by its paired difference from the baseline on the seeds it ran (or revives a dropped
+        candidate it falls on). This reaches optima between the drawn points, and at the box's
+        edge, which a fixed draw misses. False: the drawn candidates only.
       on_round: called with the result so far after every round (to write it as it goes).
 
     Returns:
@@ -222,6 +227,7 @@ def successive_halving(
     lo_, span = ranges[:, 0], ranges[:, 1] - ranges[:, 0]
     points = [tuple(float(x) for x in p) for p in draw_candidates(ranges, candidates, seed, method)]
     proposed: set[int] = set()
+    revived: set[int] = set()
     base = tuple(float(x) for x in baseline)
     history: dict = {}  # value tuple -> {seed: (objective, coverage)}
     alive = list(range(candidates))
@@ -245,10 +251,16 @@ def successive_halving(
                 np.array([rows_by[i]["seeds"] for i in fit], float),
             ) if fit else None  # fmt: skip
             run = np.array(points) if points else np.zeros((0, len(names)))
-            if u is not None and not np.any(np.all(np.abs((run - lo_) / span - u) < PROPOSAL_RESOLUTION, 1)):
+            near = np.all(np.abs((run - lo_) / span - u) < PROPOSAL_RESOLUTION, 1) if u is not None else None
+            if u is not None and not np.any(near):
                 points.append(tuple(float(x) for x in lo_ + u * span))
                 proposed.add(len(points) - 1)
                 alive.append(len(points) - 1)
+            elif u is not None:
+                i = int(np.flatnonzero(near)[0])
+                if i not in alive:  # the surface points again at a candidate dropped earlier
+                    alive.append(i)
+                    revived.add(i)
         values = list(dict.fromkeys([points[i] for i in alive] + [base]))
         last = r + 1 == len(seeds_per_round)
         if last:  # what the plan or a skipped proposal left goes to the last round
@@ -273,6 +285,7 @@ def successive_halving(
                     index=i,
                     values=list(points[i]),
                     proposed=i in proposed,
+                    revived=i in revived,
                     seeds=len(obj),
                     score=float(obj.mean()),
                     paired_difference=float(diff.mean()),
@@ -344,7 +357,7 @@ def tune_episodes(
     first_seed: int = 0,
     baseline=None,
     method: str = "sobol",
-    proposals: bool = False,
+    proposals: bool = True,
     batch: int = 16,
     progress: bool = True,
     **run,

@@ -9,7 +9,8 @@ Sources and their truth (world frame, metres, radians):
 * ``synthetic``: garments of :func:`jaxcloth.synthetic.separated_wrinkles` (1–4 raised-cosine
   wrinkles, 1–4 cm high crests, 2–6 cm wide, footprints 2 cm apart), seen top-down at 1 m on a
   480 × 640 grid of 1.7 mm; ``xtion`` passes the ideal depth through the Xtion model
-  (:func:`envs.sensors.sensor_model`). Sigma: the CLI's default (:func:`suggest_sigma`: noise and creases).
+  (:func:`envs.sensors.sensor_model`). Sigma: the CLI's default (noise and creases, chosen
+  inside the perception: ``sigma_auto``).
 * ``reference``: the ``synthetic`` garments with ideal depth perceived by the NumPy reference
   (``experiments/reference_numpy.py``) at the same sigma: which of the two is right where they
   disagree.
@@ -152,13 +153,14 @@ def _synthetic_truth(wr) -> dict:
 
 
 def _perceive_cli(frame, sigma=None):
-    """The CLI's defaults: sigma from the frame's noise and creases (:func:`suggest_sigma`)."""
-    from jaxcloth.geometry import PerceptionParams, perceive, suggest_sigma
+    """The CLI's defaults: sigma from the frame's noise and creases, chosen inside the compiled
+    perception (``PerceptionParams(sigma_auto=True)``: :func:`suggest_sigma`'s rule), unless
+    given. Returns the features, the params and the sigma used."""
+    from jaxcloth.geometry import PerceptionParams, perceive
 
-    params = PerceptionParams()
-    s = round(suggest_sigma(frame), 5) if sigma is None else sigma
-    params = params.replace(sigma=s)
-    return perceive(frame, params), params, s
+    params = PerceptionParams(sigma_auto=True) if sigma is None else PerceptionParams().replace(sigma=sigma)
+    features = perceive(frame, params)
+    return features, params, float(features.sigma)
 
 
 def reference_wrinkles(frame, sigma: float, spacing: float) -> list[dict]:

@@ -49,11 +49,16 @@ def main(argv=None) -> int:
     p.add_argument("--beyond-budget", type=int, default=1000)
     p.add_argument("--validate", type=int, default=200)
     p.add_argument("--max-iterations", type=int, default=30)
-    p.add_argument("--proposals", action="store_true", help="the tuner's response-surface candidates")
+    p.add_argument(
+        "--proposals",
+        action=argparse.BooleanOptionalAction,
+        default=True,
+        help="the tuner's response-surface candidates (default on; --no-proposals: records in *_noprop)",
+    )
     p.add_argument("--json", type=Path, default=Path("results/bench_tune.jsonl"))
     args = p.parse_args(argv)
     parts = set(args.parts.split(","))
-    suffix = "_proposals" if args.proposals else ""  # the tuner's records and tune.json
+    suffix = "" if args.proposals else "_noprop"  # the tuner's records and tune.json
 
     import dataclasses
 

@@ -39,6 +39,14 @@ def _perceive(args) -> int:
         )
     out = Path(args.out)
     rgb = expand_inputs(args.rgb or [], COLOUR_SUFFIXES)
+    params = None
+    if args.sigma_max is not None:
+        from jaxcloth.geometry import PerceptionParams
+
+        lo, hi = PerceptionParams.leaf_range("sigma")
+        if not lo <= args.sigma_max <= hi:
+            raise InputError(f"--sigma-max {args.sigma_max!r} is outside [{lo}, {hi}] m (metres)")
+        params = PerceptionParams(sigma_auto=True, sigma_max=args.sigma_max)
     if len(paths) > 1:
         if args.json:
             raise InputError("--json names one file: with several inputs the reports go to OUT/<stem>/")
@@ -49,6 +57,7 @@ def _perceive(args) -> int:
             intrinsics=args.intrinsics,
             depth_scale=args.depth_scale,
             rgb=rgb,
+            params=params,
         )
         bad = [r for r in rows if r["status"] != "ok"]
         for r in bad:
@@ -62,6 +71,7 @@ def _perceive(args) -> int:
         raise InputError(f"one depth file takes one --rgb image, got {len(rgb)}")
     features, report, notes, _, _ = perceive_file(
         paths[0],
+        params=params,
         sigma=args.sigma,
         intrinsics=args.intrinsics,
         depth_scale=args.depth_scale,
@@ -416,7 +426,15 @@ def main(argv: list[str] | None = None) -> int:
         "--sigma",
         type=float,
         default=None,
-        help="curvature smoothing scale, metres (default: from the noise)",
+        help="curvature smoothing scale, metres (default: from the noise and creases, chosen "
+        "inside the compiled perception, at most --sigma-max)",
+    )
+    p.add_argument(
+        "--sigma-max",
+        type=float,
+        default=None,
+        help="the largest automatic sigma, metres: it sizes the compiled kernels (default 0.016; "
+        "a noisier sensor may need more)",
     )
     p.add_argument(
         "--rgb",
@@ -493,8 +511,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--eta", type=int, default=2, help="keep 1/eta of the candidates per round")
     p.add_argument("--method", default="sobol", choices=("sobol", "lhs"))
     p.add_argument(
-        "--proposals", action="store_true",
-        help="add a response-surface candidate per round from the second on (envs.tune)",
+        "--proposals", action=argparse.BooleanOptionalAction, default=True,
+        help="add a response-surface candidate per round from the second on (envs.tune; default on)",
     )  # fmt: skip
     p.add_argument(
         "--baseline", default="paper", choices=("paper", "sim"),

@@ -140,6 +140,11 @@ def perceive_file(path, *, params=None, sigma=None, intrinsics=None, depth_scale
             f"curvature smoothing sigma = {sigma * 1e3:.1f} mm, chosen for the depth noise and the "
             "surface's creases (--sigma)"
         )
+        if sigma >= params.sigma_max * (1 - 1e-6):
+            notes.append(
+                f"sigma reached its bound sigma_max = {params.sigma_max * 1e3:.1f} mm: the depth is "
+                "noisier than the bound allows for (--sigma-max raises it)"
+            )
     method = "depth"
     if image is not None:
         features = perceive(frame, params, plane=plane, garment=colour_garment_mask(image, frame, features))

@@ -285,6 +285,8 @@ def test_cli_many_frames_summary_and_a_bad_file(tmp_path):
         assert r["status"] == "ok" and int(r["wrinkles"]) >= 1 and float(r["garment_area_m2"]) > 0.02
         assert (out / r["stem"] / "perception.json").exists() and (out / r["stem"] / "overlay.png").exists()
     assert main(["perceive", str(d / "broken.npy"), str(tmp_path / "none.npy"), "--out", str(out)]) == 2
+    # a bound in millimetres is refused before any work
+    assert main(["perceive", str(d / "f0.npy"), "--sigma-max", "16", "--out", str(out)]) == 2
 
 
 def test_garment_mask_and_noise_kernel_under_vmap_equal_a_loop():

@@ -96,8 +96,7 @@ def test_crease_kernel_under_vmap_equals_a_loop():
 
 def _check_cli_direction(angle, diagonal):
     frame = _faceted_frame(angle, diagonal)
-    params = PerceptionParams().replace(sigma=round(suggest_sigma(frame), 5))
-    w = perceive(frame, params).wrinkles
+    w = perceive(frame, PerceptionParams(sigma_auto=True)).wrinkles  # the CLI's defaults
     valid = np.asarray(w.valid)
     assert valid.sum() >= 1, (angle, diagonal)
     # the image's y axis points down: a crest at +angle in (x, y-down) is at +angle here
@@ -109,7 +108,8 @@ def _check_cli_direction(angle, diagonal):
 
 @pytest.mark.parametrize("angle, diagonal", [(20, "rising"), (135, "falling")])
 def test_cli_defaults_follow_the_crest_on_faceted_cloth(angle, diagonal):
-    """The CLI's defaults (sigma from suggest_sigma, every other setting the default) give one
+    """The CLI's defaults (sigma chosen inside the perception by suggest_sigma's rule, every other
+    setting the default) give one
     wrinkle along the crest, within 5 degrees (the slow test sweeps the half turn)."""
     _check_cli_direction(angle, diagonal)
 
@@ -138,7 +138,7 @@ def test_quantisation_stripes_do_not_become_wrinkles(tilt_deg=6.0):
         frame = DepthFrame.from_depth(
             np.round(depth / step) * step, np.asarray(ideal.K), np.asarray(ideal.T_world_cam)
         )
-        w = perceive(frame, PerceptionParams().replace(sigma=round(suggest_sigma(frame), 5))).wrinkles
+        w = perceive(frame, PerceptionParams(sigma_auto=True)).wrinkles  # the CLI's defaults
         valid = np.asarray(w.valid)
         assert valid.sum() == len(wrinkles), np.rad2deg(np.asarray(w.direction)[valid])
         if wrinkles:

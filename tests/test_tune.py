@@ -96,6 +96,29 @@ def test_proposals_reach_an_optimum_at_the_boxs_edge_that_the_draw_misses():
     assert [len(r["survivors"]) for r in res["rounds"]] == plan[1:] + [1]
 
 
+def test_a_proposal_on_a_dropped_candidate_revives_it(monkeypatch):
+    import envs.tune as tune
+
+    def evaluate(values, seeds):  # the lowest value is best, the highest worst
+        return [
+            {"rni": np.full(len(seeds), 5.0 + float(v[0])), "final_coverage": np.full(len(seeds), 0.99)}
+            for v in values
+        ]
+
+    drawn = draw_candidates([(0.0, 1.0)], 4, 0)[:, 0]
+    worst = int(np.argmax(drawn))
+    # the surface points at the worst drawn candidate, which round 0 drops
+    monkeypatch.setattr(tune, "propose", lambda units, scores, weights: np.array([drawn[worst]]))
+    res = tune.successive_halving(evaluate, ["a"], [(0.0, 1.0)], 60, baseline=[0.5], candidates=4, seed=0)
+    r0, r1 = res["rounds"][:2]
+    assert worst not in r0["survivors"]
+    back = [c for c in r1["candidates"] if c["index"] == worst]
+    assert len(back) == 1 and back[0]["revived"] and not back[0]["proposed"]
+    assert back[0]["seeds"] == len(r0["seeds"]) + len(r1["seeds"])  # its earlier seeds count
+    assert len(res["rounds"][1]["candidates"]) == 3  # two survivors and the revived one
+    assert res["best"]["values"]["a"] == pytest.approx(drawn.min())
+
+
 def test_a_candidate_below_the_baselines_coverage_does_not_win():
     # the optimum lies where coverage falls: the default objective keeps to the baseline's coverage
     evaluate, _ = synthetic(np.array([3.5]), bad_above=3.0)
