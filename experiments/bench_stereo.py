@@ -16,12 +16,17 @@ Mpix/s (best of 3 runs, after a warm-up that compiles). Invalid pixels are fille
 the smaller nearest valid neighbour before the error metrics, as the README's reference does.
 
 Inputs. Each method gets the pair as stored (colour PNGs), as a user would pass it: jaxcloth
-converts it to grey inside ``match`` (timed), StereoSGBM matches all three channels
+converts it to grey inside ``match`` (timed; ``jaxcloth_fast_grey`` is ``jaxcloth_fast`` given
+the grey pair, ``to_gray`` outside the timing, as the grey SGBM variants are given theirs: the
+same disparities), StereoSGBM matches all three channels
 (``sgbm_hh_colour``, ``sgbm_3way_colour``; the data README's reference numbers are these: this
 script reproduces them within 0.2 points, against 1.3-1.5 points more bad-2.0 on grey), and
 StereoBM, which takes one channel, the grey images. ``sgbm_hh`` and ``sgbm_3way`` are StereoSGBM
 on the grey images (8-bit, ``cv2.IMREAD_GRAYSCALE``): faster (about 1.6x for 3WAY) and less
 accurate; the summary compares jaxcloth with both.
+
+The jaxcloth methods share one two-thread pool (``match(..., executor=...)``, a camera loop's
+use; OpenCV keeps its own pool too): without it each call starts its threads.
 
 JSON (appended to FILE): per method the means over pairs, e.g.
 ``{"jaxcloth": {"bad1": ..., "bad2": ..., "mae": ..., "density": ..., "mpix_s": ...}, ...}``.
@@ -179,6 +184,16 @@ JAXCLOTH = {
     "jaxcloth_2d": {"max_vertical": 2},
     "jaxcloth_fast": {"lr_check": False, "occlusion_check": True, "stripes": 2, "median": 5, "window": 5},
 }
+JAXCLOTH["jaxcloth_fast_grey"] = JAXCLOTH["jaxcloth_fast"]  # the grey pair prepared outside the timing
+_POOL = []  # one thread pool for every jaxcloth call (created on first use)
+
+
+def _pool():
+    import concurrent.futures
+
+    if not _POOL:
+        _POOL.append(concurrent.futures.ThreadPoolExecutor(2, thread_name_prefix="bench-match"))
+    return _POOL[0]
 
 
 def run_jaxcloth(left, right, ndisp, **overrides):
@@ -189,7 +204,7 @@ def run_jaxcloth(left, right, ndisp, **overrides):
     p = dataclasses.replace(MatchParams(), max_disparity=ndisp, **overrides)
 
     def fn():  # the images as given (colour: converted to grey inside match, in the time)
-        r = match(left, right, p)
+        r = match(left, right, p, executor=_pool())
         r.dx.block_until_ready()
         return r
 
@@ -213,6 +228,8 @@ def main(argv=None) -> int:
         print(f"bench_stereo: error: unknown method(s): {', '.join(unknown)}", file=sys.stderr)
         return 2
     cv2.setNumThreads(os.cpu_count() or 1)
+    from jaxcloth.stereo.matcher import to_gray
+
     per = {m: [] for m in methods}
     print(
         f"{'pair':24} {'method':16} {'bad1%':>7} {'bad2%':>7} {'MAE':>6} {'dens':>5} {'|dy|':>5} "
@@ -226,7 +243,8 @@ def main(argv=None) -> int:
         mpix = left.size / 1e6
         for m in methods:
             if m in JAXCLOTH:
-                d, v, dy, dt = run_jaxcloth(*colour, ndisp, **JAXCLOTH[m])
+                pair = tuple(map(to_gray, colour)) if m.endswith("_grey") else colour
+                d, v, dy, dt = run_jaxcloth(*pair, ndisp, **JAXCLOTH[m])
                 r = metrics(d, v, gt, occ, dy)
             else:
                 kind, inputs = OPENCV[m]
@@ -245,7 +263,7 @@ def main(argv=None) -> int:
             f"  {m:16} bad1 {r['bad1']:6.2f} %  bad2 {r['bad2']:6.2f} %  MAE {r['mae']:.3f}  "
             f"density {r['density']:.3f}  {r['mpix_s']:.2f} Mpix/s"
         )
-    for name in ("jaxcloth", "jaxcloth_fast"):
+    for name in ("jaxcloth", "jaxcloth_fast", "jaxcloth_fast_grey"):
         for ref, what in (("sgbm_3way_colour", "colour"), ("sgbm_3way", "grey")):
             if name in means and ref in means:
                 j, s = means[name], means[ref]

@@ -198,7 +198,7 @@ def to_gray(image) -> np.ndarray:
         a = a[..., :3].astype(np.float32) @ np.array([0.299, 0.587, 0.114], np.float32)
     if a.ndim != 2:
         raise ValueError(f"image must be (H, W) or (H, W, 3), got shape {np.shape(image)}")
-    return a.astype(np.float32)
+    return np.asarray(a, np.float32)  # no copy when already float32
 
 
 def _equiangular(sm, s0, sp):
