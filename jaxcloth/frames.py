@@ -116,12 +116,14 @@ def perceive_file(path, *, params=None, sigma=None, intrinsics=None, depth_scale
     :meth:`~jaxcloth.geometry.PerceptionParams.replace`); ``sigma`` (m) None: from the frame's
     noise and creases, chosen inside the compiled perception (``sigma_auto``: the rule of
     :func:`~jaxcloth.geometry.suggest_sigma`, within ``[params.sigma, sigma_max]``, so that
-    frames with new noise levels do not recompile). ``rgb``: a colour image
+    frames with new noise levels do not recompile; a frame whose rule asks for more than the
+    default bound is perceived again with kernels sized for it, unless ``params`` already set
+    ``sigma_auto`` and its bound). ``rgb``: a colour image
     registered to the depth (:func:`load_colour`): the garment mask comes from colour
     (:func:`colour_garment_mask`). ``ms`` is the wall time from the file(s) on disk to the JSON
     report, milliseconds.
     """
-    from jaxcloth.geometry import PerceptionParams, perceive, table_plane
+    from jaxcloth.geometry import PerceptionParams, perceive, suggest_sigma, table_plane
     from jaxcloth.io import features_to_json, load_frame
 
     t0 = time.perf_counter()
@@ -129,6 +131,7 @@ def perceive_file(path, *, params=None, sigma=None, intrinsics=None, depth_scale
     image = None if rgb is None else load_colour(rgb, frame.depth.shape)
     params = params or PerceptionParams()
     plane = table_plane(frame, params)  # fitted once, for the grid spacing and the perception
+    bound_given = params.sigma_auto  # the caller set the automatic choice's bound
     if sigma is None:  # chosen inside the compiled perception: one compile for every frame
         params = params.replace(sigma_auto=True)
     else:
@@ -136,14 +139,26 @@ def perceive_file(path, *, params=None, sigma=None, intrinsics=None, depth_scale
     features = perceive(frame, params, plane=plane)
     if sigma is None:
         sigma = float(features.sigma)
+        at_bound = sigma >= params.sigma_max * (1 - 1e-6)
+        if at_bound and not bound_given:
+            # noisier than the default bound holds: the rule's own sigma, with kernels sized
+            # for it (one more compile for such frames)
+            wanted = suggest_sigma(frame, plane=plane)
+            if wanted > sigma * (1 + 1e-6):
+                params = params.replace(sigma=wanted, sigma_auto=False)
+                features = perceive(frame, params, plane=plane)
+                notes.append(
+                    f"the noise calls for sigma = {wanted * 1e3:.1f} mm, above the automatic bound "
+                    f"{sigma * 1e3:.1f} mm: perceived with kernels for it (one more compile)"
+                )
+                sigma, at_bound = float(features.sigma), False
         notes.append(
             f"curvature smoothing sigma = {sigma * 1e3:.1f} mm, chosen for the depth noise and the "
             "surface's creases (--sigma)"
         )
-        if sigma >= params.sigma_max * (1 - 1e-6):
+        if at_bound:
             notes.append(
-                f"sigma reached its bound sigma_max = {params.sigma_max * 1e3:.1f} mm: the depth is "
-                "noisier than the bound allows for (--sigma-max raises it)"
+                f"sigma reached its bound sigma_max = {params.sigma_max * 1e3:.1f} mm (--sigma-max raises it)"
             )
     method = "depth"
     if image is not None:

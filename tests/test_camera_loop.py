@@ -256,8 +256,13 @@ def test_shared_pcd_is_read_and_perceived():
     pts, shape = read_pcd(REAL / "flatnfold_sample" / "test_8192.pcd")
     assert shape is None and pts.shape == (8192, 3)
     assert np.all(np.isfinite(pts)) and np.ptp(pts, 0).max() < 3.0  # metres, a table-top scene
-    _, report, _, _, _ = perceive_file(REAL / "flatnfold_sample" / "test_8192.pcd")
+    _, report, notes, sigma, _ = perceive_file(REAL / "flatnfold_sample" / "test_8192.pcd")
     assert report["garment"]["area_m2"] > 0
+    # a coarse raster of a sparse cloud: the noise rule asks for more than the automatic bound,
+    # and the frame is perceived again with kernels sized for it
+    from jaxcloth.geometry import AUTO_SIGMA_MAX
+
+    assert sigma > AUTO_SIGMA_MAX and any("above the automatic bound" in n for n in notes)
 
 
 def test_cli_many_frames_summary_and_a_bad_file(tmp_path):
