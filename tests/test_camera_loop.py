@@ -93,7 +93,9 @@ def test_sigma_bound_follows_the_ladder_and_refuses_a_larger_sigma():
 
 def test_sigma_auto_is_suggest_sigma_inside_the_perception():
     from jaxcloth.geometry import AUTO_SIGMA_MAX, suggest_sigma
+    from jaxcloth.geometry.noise import CREASE_SIGMA_MAX
 
+    assert AUTO_SIGMA_MAX == CREASE_SIGMA_MAX  # the bound holds the crease rule's largest scale
     assert PerceptionParams(sigma_auto=True).sigma_max == AUTO_SIGMA_MAX
     assert PerceptionParams().replace(sigma_auto=True).sigma_max == AUTO_SIGMA_MAX
     assert PerceptionParams(sigma_auto=True, sigma_max=0.004).sigma_max == 0.004

@@ -389,7 +389,7 @@ def _bilinear(table, shape, u, v):
     """Valid-weighted bilinear depth at image coordinates (u, v) from :func:`_corner_table`.
 
     Two flat gathers of corner pairs and (H, W)-plane arithmetic (trailing axes of 4 are slow on
-    XLA:CPU, and four float gathers took 3x as long).
+    XLA:CPU, and so are many single-float gathers).
     """
     h, w = shape
     wp = w + 1

@@ -174,8 +174,8 @@ class PerceptionParams:
     def __post_init__(self):
         # numbers given for array leaves become float32 arrays (a Python float is weakly typed
         # for jit: mixing the two would compile twice). Host (NumPy) arrays: a jitted call takes
-        # them as cheaply as device arrays, and making 22 device arrays per construction cost
-        # a camera loop about 2 ms a frame
+        # them as cheaply as device arrays, while making a device array is a dispatch per leaf,
+        # paid by every params a camera loop builds
         for f in dataclasses.fields(self):
             x = getattr(self, f.name)
             if not f.metadata.get("static") and isinstance(x, (int, float, np.number, np.ndarray)):

@@ -43,7 +43,8 @@ class RidgePoints:
 def _first_true(mask: jnp.ndarray, n: int) -> jnp.ndarray:
     """Flat (raster-order) indices of the first ``n`` True cells of the ``(H, W)`` ``mask``, 0
     beyond them: ``jnp.nonzero(mask.ravel(), size=n, fill_value=0)``, from per-row prefix
-    counts (an associative scan) and row offsets, in half of ``jnp.nonzero``'s time on XLA:CPU."""
+    counts (an associative scan) and row offsets: XLA:CPU runs this faster than ``jnp.nonzero``'s
+    flat cumulative sum."""
     h, w = mask.shape
     m = mask.astype(jnp.int32)
     row = jax.lax.associative_scan(jnp.add, m, axis=1)

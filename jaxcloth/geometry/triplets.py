@@ -86,7 +86,7 @@ def pair_table(img: jnp.ndarray) -> jnp.ndarray:
 def bilinear(img: jnp.ndarray, rows: jnp.ndarray, cols: jnp.ndarray, table=None) -> jnp.ndarray:
     """Bilinear sample of ``(H, W)`` float32 ``img`` at float ``(rows, cols)`` (clamped to the
     image); ``table``: its :func:`pair_table`, if already built. Two gathers of corner pairs
-    (four single gathers took XLA:CPU 3x as long)."""
+    (on XLA:CPU, fewer and wider gathers are faster than four single ones)."""
     h, w = img.shape
     r = jnp.clip(rows, 0.0, h - 1.0)
     c = jnp.clip(cols, 0.0, w - 1.0)
