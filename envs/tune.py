@@ -20,7 +20,8 @@
 4. the best ``1/eta`` of the candidates by the objective survive; the next round adds ``eta``
    times as many new seeds, until one candidate is left. The seeds per round are sized so that
    all rounds (the baseline's episodes included) spend the ``budget``; what rounding, or a
-   proposal too near a candidate already run, leaves is spent on more seeds in the last round.
+   proposal that falls on a candidate still running, leaves is spent on more seeds in the last
+   round.
 
 A proposal joins late, so it is judged on fewer seeds than the candidates it competes with.
 
@@ -250,17 +251,16 @@ def successive_halving(
                 np.array([rows_by[i]["paired_difference"] for i in fit]),
                 np.array([rows_by[i]["seeds"] for i in fit], float),
             ) if fit else None  # fmt: skip
-            run = np.array(points) if points else np.zeros((0, len(names)))
-            near = np.all(np.abs((run - lo_) / span - u) < PROPOSAL_RESOLUTION, 1) if u is not None else None
-            if u is not None and not np.any(near):
-                points.append(tuple(float(x) for x in lo_ + u * span))
-                proposed.add(len(points) - 1)
-                alive.append(len(points) - 1)
-            elif u is not None:
-                i = int(np.flatnonzero(near)[0])
-                if i not in alive:  # the surface points again at a candidate dropped earlier
-                    alive.append(i)
-                    revived.add(i)
+            if u is not None:
+                run = np.array(points) if points else np.zeros((0, len(names)))
+                near = np.flatnonzero(np.all(np.abs((run - lo_) / span - u) < PROPOSAL_RESOLUTION, 1))
+                if len(near) == 0:  # a new point
+                    points.append(tuple(float(x) for x in lo_ + u * span))
+                    proposed.add(len(points) - 1)
+                    alive.append(len(points) - 1)
+                elif int(near[0]) not in alive:  # the surface points again at one dropped earlier
+                    alive.append(int(near[0]))
+                    revived.add(int(near[0]))
         values = list(dict.fromkeys([points[i] for i in alive] + [base]))
         last = r + 1 == len(seeds_per_round)
         if last:  # what the plan or a skipped proposal left goes to the last round

@@ -36,6 +36,7 @@ The data is read from its folder and never copied.
 from __future__ import annotations
 
 import argparse
+import functools
 import os
 import sys
 import time
@@ -185,15 +186,14 @@ JAXCLOTH = {
     "jaxcloth_fast": {"lr_check": False, "occlusion_check": True, "stripes": 2, "median": 5, "window": 5},
 }
 JAXCLOTH["jaxcloth_fast_grey"] = JAXCLOTH["jaxcloth_fast"]  # the grey pair prepared outside the timing
-_POOL = []  # one thread pool for every jaxcloth call (created on first use)
 
 
+@functools.cache
 def _pool():
+    """The one thread pool of every jaxcloth call (created on first use)."""
     import concurrent.futures
 
-    if not _POOL:
-        _POOL.append(concurrent.futures.ThreadPoolExecutor(2, thread_name_prefix="bench-match"))
-    return _POOL[0]
+    return concurrent.futures.ThreadPoolExecutor(2, thread_name_prefix="bench-match")
 
 
 def run_jaxcloth(left, right, ndisp, **overrides):

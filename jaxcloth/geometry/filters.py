@@ -37,6 +37,7 @@ __all__ = [
     "gaussian_derivatives",
     "box_sum",
     "fill_invalid",
+    "pair_table",
 ]
 
 
@@ -363,3 +364,12 @@ def fill_invalid(z: jnp.ndarray, valid: jnp.ndarray) -> jnp.ndarray:
     for m, c in zip(reversed(means[:-1]), reversed(confs[:-1])):
         f = c * m + (1.0 - c) * _push(f, m.shape[-2:])
     return jnp.where(valid, z, f)
+
+
+def pair_table(img: jnp.ndarray) -> jnp.ndarray:
+    """The flat complex64 table of an ``(H, W)`` float32 ``img`` for bilinear sampling: entry
+    ``i`` packs ``img.flat[i]`` (real part) and its right neighbour ``img.flat[i + 1]``
+    (imaginary part; the last entry wraps to the first pixel), so that one gather fetches two
+    of a sample's four corners. Build it once when one image is sampled many times (a loop)."""
+    flat = img.reshape(-1)
+    return jax.lax.complex(flat, jnp.roll(flat, -1))

@@ -28,7 +28,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxcloth.compile_cache import persistent_jit
-from jaxcloth.geometry.filters import fill_invalid
+from jaxcloth.geometry.filters import fill_invalid, pair_table
 
 __all__ = [
     "DepthFrame",
@@ -378,11 +378,9 @@ def default_grid_spacing(frame: DepthFrame, plane) -> tuple[float, float]:
 
 
 def _corner_table(depth, valid):
-    """Flat depth (0 where invalid) padded with one zero row and column, for :func:`_bilinear`:
-    each entry packs a pixel and its right neighbour as one complex64 (real, imaginary), so that
-    one gather fetches two corners."""
-    d = jnp.pad(jnp.where(valid, depth, 0.0), ((0, 1), (0, 1))).reshape(-1)
-    return jax.lax.complex(d, jnp.roll(d, -1))
+    """The :func:`~jaxcloth.geometry.filters.pair_table` of the depth (0 where invalid) padded
+    with one zero row and column, for :func:`_bilinear`."""
+    return pair_table(jnp.pad(jnp.where(valid, depth, 0.0), ((0, 1), (0, 1))))
 
 
 def _bilinear(table, shape, u, v):

@@ -40,6 +40,7 @@ import jax
 import jax.numpy as jnp
 
 from jaxcloth._xla import compute_once
+from jaxcloth.geometry.filters import pair_table
 from jaxcloth.geometry.shape_index import SADDLE_RUT
 
 __all__ = ["Triplets", "match_triplets", "bilinear", "cross_section_length"]
@@ -74,19 +75,11 @@ class Triplets:
     valid: jnp.ndarray
 
 
-def pair_table(img: jnp.ndarray) -> jnp.ndarray:
-    """The flat complex64 table of ``(H, W)`` float32 ``img`` that :func:`bilinear` gathers from:
-    entry ``i`` packs ``img.flat[i]`` (real part) and its right neighbour ``img.flat[i + 1]``
-    (imaginary part), so that one gather fetches two of the four corners. Build it once when
-    one image is sampled many times (a loop)."""
-    flat = img.reshape(-1)
-    return jax.lax.complex(flat, jnp.roll(flat, -1))
-
-
 def bilinear(img: jnp.ndarray, rows: jnp.ndarray, cols: jnp.ndarray, table=None) -> jnp.ndarray:
     """Bilinear sample of ``(H, W)`` float32 ``img`` at float ``(rows, cols)`` (clamped to the
-    image); ``table``: its :func:`pair_table`, if already built. Two gathers of corner pairs
-    (on XLA:CPU, fewer and wider gathers are faster than four single ones)."""
+    image); ``table``: its :func:`~jaxcloth.geometry.filters.pair_table`, if already built. Two
+    gathers of corner pairs (on XLA:CPU, fewer and wider gathers are faster than four single
+    ones)."""
     h, w = img.shape
     r = jnp.clip(rows, 0.0, h - 1.0)
     c = jnp.clip(cols, 0.0, w - 1.0)
