@@ -2,8 +2,9 @@
 
 A scene is the front table, the turntable and two MA1400 arms (from the one cell table in
 :mod:`jaxcloth.policy.cell`; here fixed at their home pose, visual only, hidden from the
-simulated sensors), an Xtion-like camera looking straight down at the table, the two cameras of
-the stereo head, two mocap grippers and the garment as a flex.
+simulated sensors), a top camera looking straight down at the table (the ideal sensor's), the
+Xtion's camera where an arm holds it (:func:`xtion_camera_pose`), the two cameras of the stereo
+head, two mocap grippers and the garment as a flex.
 
 **Grasping.** Each gripper is a mocap body with one ``connect`` equality to a garment vertex,
 inactive at start. Which vertex is grasped is only known at run time, so the equality's second
@@ -48,6 +49,7 @@ __all__ = [
     "TABLE_CONTACTS",
     "build_scene",
     "xtion_intrinsics",
+    "xtion_camera_pose",
     "stereo_camera_poses",
 ]
 
@@ -78,8 +80,9 @@ class SceneConfig:
         inside the table's near edge; the table's far quarter is beyond an MA1400's reach from
         the cell's mounts (measured with the planner's IK: grasps at y < −1.35 m fail).
       garment_yaw: rotation of the garment on the table, rad.
-      camera_size: ``(height, width)`` of the Xtion-like camera, pixels (Xtion: 480 × 640).
-      camera_fovy: its vertical field of view, degrees (Xtion Pro: 45°).
+      camera_size: ``(height, width)`` of the Xtion's and the top camera's images, pixels
+        (Xtion: 480 × 640).
+      camera_fovy: their vertical field of view, degrees (Xtion Pro: 45°).
       stereo_scale: the stereo cameras render at the real head's resolution times this (1/2:
         the smallest scale whose depth beats the Xtion model's on crumpled towels and stays
         ≥ 0.9 valid, experiments/sensor_depth_quality.py).
@@ -187,10 +190,26 @@ def _fabric_texture(seed: int, size: int = 256) -> np.ndarray:
 
 
 def xtion_intrinsics(config: SceneConfig) -> np.ndarray:
-    """Pinhole ``K`` (3, 3) of the Xtion-like camera, pixels."""
+    """Pinhole ``K`` (3, 3) of the Xtion's (and the top) camera, pixels."""
     h, w = config.camera_size
     f = (h / 2) / math.tan(math.radians(config.camera_fovy) / 2)
     return np.array([[f, 0, (w - 1) / 2], [0, f, (h - 1) / 2], [0, 0, 1.0]])
+
+
+def xtion_camera_pose(cell: CellSpec = CELL) -> np.ndarray:
+    """World pose ``(4, 4)`` (OpenCV axes: x right, y down, z forward) of the Xtion an arm holds
+    (:class:`~jaxcloth.policy.cell.CellSpec`'s ``xtion_range`` and ``xtion_tilt``): aimed at the
+    table centre from ``xtion_range`` m, its optical axis tilted ``xtion_tilt`` rad from the
+    vertical towards the robot (world +y at turntable 0), image x along world +x as the top
+    camera's."""
+    target = np.array([cell.table_centre[0], cell.table_centre[1], cell.table_top])
+    back = np.array([0.0, math.sin(cell.xtion_tilt), math.cos(cell.xtion_tilt)])
+    fwd = -back
+    right = np.array([1.0, 0.0, 0.0])
+    T = np.eye(4)
+    T[:3, :3] = np.stack([right, np.cross(fwd, right), fwd], 1)
+    T[:3, 3] = target + cell.xtion_range * back
+    return T
 
 
 def stereo_camera_poses(cell: CellSpec = CELL) -> tuple[np.ndarray, np.ndarray]:
@@ -330,13 +349,18 @@ def build_scene(config: SceneConfig | None = None) -> Scene:
                 group=3,
             )
     spec.geom("table").material = "tabletop"
-    # cameras: the Xtion-like one straight above the table centre, the stereo head's two
+    # cameras: the top one straight above the table centre (the ideal sensor's), the Xtion where
+    # an arm holds it, the stereo head's two
     cx, cy = config.garment_pos
     spec.worldbody.add_camera(
-        name="xtion",
-        pos=[cell.table_centre[0], cell.table_centre[1], top + cell.xtion_height],
+        name="top",
+        pos=[cell.table_centre[0], cell.table_centre[1], top + cell.top_camera_height],
         quat=[1, 0, 0, 0],
         fovy=config.camera_fovy,
+    )
+    T = xtion_camera_pose(cell)
+    spec.worldbody.add_camera(
+        name="xtion", pos=T[:3, 3], quat=_quat(_cv_to_mj(T[:3, :3])), fovy=config.camera_fovy
     )
     left, right = stereo_camera_poses(cell)
     fovy_stereo = 2 * math.degrees(math.atan((cell.stereo_resolution[1] / 2) / cell.stereo_focal_px))

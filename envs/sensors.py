@@ -1,10 +1,12 @@
 """Simulated depth sensors returning :class:`jaxcloth.geometry.DepthFrame` batches.
 
 * :class:`DepthSensor` with ``XtionConfig(noise=False)``: the ideal rendered depth (MuJoCo's
-  off-screen renderer, ``MUJOCO_GL=egl`` on a CPU) of the Xtion-like camera straight above the
+  off-screen renderer, ``MUJOCO_GL=egl`` on a CPU) of the top camera, straight above the
   table. Depth is along the optical axis, metres; pixels that see no geometry are invalid.
 * the same with ``XtionConfig()`` (the default): an ASUS Xtion / Kinect-v1-like structured-light
-  sensor. The parameters and their sources:
+  sensor, seen from where an arm holds it (:func:`envs.scene.xtion_camera_pose`: 1.10 m from
+  the table centre, tilted 10° towards the robot, as the CloPeMa project's own depth maps see
+  their table; the paper gives no pose). The parameters and their sources:
 
   - 640 × 480 px, 45° vertical field of view (Xtion Pro Live data sheet: 58° × 45°), so
     f = 580 px; range 0.8–3.5 m (data sheet);
@@ -20,8 +22,9 @@
     not a published figure);
   - **lateral noise** (Nguyen et al. 2012): ``σ_L(θ) = 0.8 + 0.035 θ / (π/2 − θ)`` px: each
     pixel reads the ideal depth at a position jittered by that much (it moves depth edges);
-  - **disparity quantisation** (Khoshelham & Elberink 2012): 1/8 px steps of the 580 px, 7.5 cm
-    baseline projector–camera pair give depth steps ``z² / (580 · 0.075) / 8`` (2.9 mm at 1 m,
+  - **disparity quantisation** (Khoshelham & Elberink 2012): the sensor measures the disparity
+    ``f b / z`` of the 580 px, 7.5 cm baseline projector–camera pair in 1/8 px steps, so depth
+    takes the levels ``f b / (k / 8)``, steps of about ``z² / (580 · 0.075) / 8`` (2.9 mm at 1 m,
     7 cm at 5 m as they report; the CTU CloPeMa depth maps in ``shared/data/real`` show 3–4 mm
     steps at 1.1 m);
   - **projector shadow**: the projector sits ``quant_baseline`` to the camera's +x (Kinect v1:
@@ -31,10 +34,10 @@
     with probability ``edge_dropout``, others with ``random_dropout`` (our figures).
 
   :meth:`XtionConfig.axial_sigma` is the formula; ``tests/test_envs.py`` measures the model's
-  noise on flat planes at 0.8, 1.0 and 1.5 m against it (within 10 %). With the camera 1.0 m
-  above the table it gives about 1.9 mm of noise and 2.9 mm steps: less than the 0.5–1.0 cm the
-  paper gives for its robot's Xtion (§II footnote; §VI-B: "usually more than 0.5 cm"), which
-  this model reaches only at about 1.8–2.5 m. Every random draw comes from
+  noise on flat planes at 0.8, 1.0 and 1.5 m against it (within 10 %). At the arm's 1.10 m it
+  gives about 2.1 mm of noise and 3.5 mm steps: less than the 0.5–1.0 cm the paper gives for
+  its robot's Xtion (§II footnote; §VI-B: "usually more than 0.5 cm"), which this model reaches
+  only at about 1.8–2.5 m. Every random draw comes from
   ``(seed, world, frame counter)``, so a run is reproducible.
 
 Worlds are rendered one by one into a spare ``MjData`` (state copied from the batch,
@@ -191,15 +194,20 @@ class DepthSensor(OwnsRenderer):
       scene: the :class:`Scene`.
       config: :class:`XtionConfig` (``IDEAL`` for the ideal sensor).
       size: ``(height, width)`` pixels (default the scene's camera size).
-      camera: the camera name.
+      camera: the camera name. Default: ``"xtion"`` (the Xtion where an arm holds it,
+        :func:`envs.scene.xtion_camera_pose`) for a noisy ``config``, ``"top"`` (straight down
+        at the table centre) for the ideal one. Give ``camera="xtion"`` to render the ideal
+        depth of the Xtion's own view.
       seed: seed of the noise.
     """
 
     def __init__(
-        self, scene: Scene, config: XtionConfig = XtionConfig(), *, size=None, camera="xtion", seed=0
+        self, scene: Scene, config: XtionConfig = XtionConfig(), *, size=None, camera=None, seed=0
     ):
         self.scene = scene
         self.config = config
+        if camera is None:
+            camera = "xtion" if config.noise else "top"
         self.camera = camera
         self.size = tuple(size or scene.config.camera_size)
         self.seed = seed
@@ -211,7 +219,7 @@ class DepthSensor(OwnsRenderer):
         self._opt.geomgroup[3] = 0
         cfg = dataclasses.replace(scene.config, camera_size=self.size)
         self.K = xtion_intrinsics(cfg)
-        if camera != "xtion":
+        if camera not in ("xtion", "top"):
             self.K = pinhole_intrinsics(self.size, m.cam_fovy[m.camera(camera).id])
         mujoco.mj_kinematics(m, self._data)
         mujoco.mj_camlight(m, self._data)
@@ -343,7 +351,10 @@ def sensor_model(
         corr = cv2.GaussianBlur(corr, (k, k), cfg.corr_px)
         corr /= max(corr.std(), 1e-12)
     noisy = zc + sigma * (white + math.sqrt(cfg.correlated_fraction) * corr)
-    noisy = np.round(noisy / step) * step
+    # disparity quantisation: the sensor measures disparity d = f b / z in 1/8 px steps
+    fb = cfg.quant_focal_px * cfg.quant_baseline
+    levels = np.maximum(np.round(fb / np.maximum(noisy, 1e-6) / cfg.quant_subpixel), 1.0)
+    noisy = fb / (levels * cfg.quant_subpixel)
     # dropouts at depth discontinuities and at random
     big = np.where(ok, z, 1e6)
     pad = np.pad(big, 1, mode="edge")

@@ -7,13 +7,13 @@ render scale against its cost (issue 25, items 1 and 2).
 Each state (a crumpled 25 × 25 towel start, one per seed) is seen by the Xtion model and by the
 stereo head rendered at each ``--scales`` of the real head's 4928 × 3264 px (f = 7,300 px,
 baseline 0.287 m, REFERENCE §6). Each sensor's depth is compared with the ideal render of the
-same state from the same camera, on the garment (MuJoCo's segmentation render of the flex):
+same state from the same camera (the Xtion's on the arm, the head's left camera), on the garment (MuJoCo's segmentation render of the flex):
 
 * the depth error along the camera's axis, ``z_sensor − z_ideal`` (m): RMSE and the 95th
   percentile of its magnitude, over garment pixels both have;
 * the valid fraction: garment pixels with depth over garment pixels;
 * terracing: the sensor's disparities ``f · b / z`` (stereo: the matcher's rectified pair; the
-  Xtion: its projector-camera pair, 580 px × 7.5 cm, quantised to 1/8 px before its noise) on
+  Xtion: its projector-camera pair, 580 px × 7.5 cm, whose readings are quantised to 1/8 px) on
   the garment, their fractional parts in 10 bins, and the share within 0.1 px of a whole
   disparity: 0.20 if the fractions are uniform, more where the depth terraces at whole-pixel
   disparities.
@@ -133,7 +133,7 @@ def main(argv=None) -> int:
     }  # fmt: skip
 
     xt = DepthSensor(world.sensor.scene, XtionConfig())
-    ideal = DepthSensor(world.sensor.scene, IDEAL)
+    ideal = DepthSensor(world.sensor.scene, IDEAL, camera=xt.camera)  # the Xtion's own view
     rows, render_ms, model_ms = [], [], []
     for s, q in zip(seeds, qpos):
         err, ok, garment, disp, r_ms, m_ms = xtion_state(xt, ideal, q, s)

@@ -267,23 +267,71 @@ def test_rendered_depth_agrees_with_vertex_heights(towel):
 def test_xtion_model_is_noisy_quantised_and_seeded(towel):
     sim = make_simulator(towel, 1, nthread=1)
     flat(sim)
-    ideal = DepthSensor(towel, IDEAL).frames(sim)
+    ideal = DepthSensor(towel, IDEAL, camera="xtion").frames(sim)  # the Xtion's own view
     a = DepthSensor(towel, XtionConfig(), seed=3).frames(sim)
     b = DepthSensor(towel, XtionConfig(), seed=3).frames(sim)
     np.testing.assert_array_equal(np.asarray(a.depth), np.asarray(b.depth))
     both = np.asarray(a.valid[0]) & np.asarray(ideal.valid[0])
     diff = np.asarray(a.depth[0])[both] - np.asarray(ideal.depth[0])[both]
-    assert 0.001 < diff.std() < 0.01  # millimetres of noise at 1 m
-    # quantised to the model's disparity steps: z² / (f b) / 8 at the true depth (2.9 mm at 1 m);
-    # without quantisation the residuals would spread over ±half a step
+    assert 0.001 < diff.std() < 0.01  # millimetres of noise at 1.1 m
+    # quantised to the model's disparity levels: f b / z in whole 1/8 px (depth steps of
+    # z² / (f b) / 8, 3.5 mm at 1.1 m); without quantisation r would spread over whole pixels
     cfg = XtionConfig()
-    z = np.asarray(ideal.depth[0], np.float64)[both]
-    step = z**2 / (cfg.quant_focal_px * cfg.quant_baseline) * cfg.quant_subpixel
-    r = np.asarray(a.depth[0], np.float64)[both] / step
-    # (the lateral jitter makes a few pixels at the towel's edge read the table's depth)
-    assert np.percentile(np.abs(r - np.round(r)), 99) < 1e-3
+    zm = np.asarray(a.depth[0], np.float64)[both]
+    r = cfg.quant_focal_px * cfg.quant_baseline / zm / cfg.quant_subpixel
+    assert np.abs(r - np.round(r)).max() < 1e-3
     assert np.median(np.abs(np.diff(np.unique(np.round(r))))) == 1  # neighbouring levels are used
     assert np.asarray(a.valid).mean() < np.asarray(ideal.valid).mean()  # dropouts
+
+
+def _tool_poses(camera: np.ndarray, forward: np.ndarray, yaws: int = 12) -> np.ndarray:
+    """TCP poses ``(yaws, 4, 4)`` of an arm whose flange carries a camera at ``camera`` looking
+    along ``forward`` (the tool axis), for ``yaws`` turns about that axis."""
+    from jaxcloth.policy.cell import CELL
+
+    z = forward / np.linalg.norm(forward)
+    x0 = np.cross([0.0, 1.0, 0.0], z) if abs(z[1]) < 0.9 else np.cross([1.0, 0.0, 0.0], z)
+    x0 /= np.linalg.norm(x0)
+    out = []
+    for a in np.linspace(0, 2 * np.pi, yaws, endpoint=False):
+        x = np.cos(a) * x0 + np.sin(a) * np.cross(z, x0)
+        T = np.eye(4)
+        T[:3, :3] = np.stack([x, np.cross(z, x), z], 1)
+        T[:3, 3] = camera + (CELL.tool_gripper + CELL.tool_tip) * z
+        out.append(T)
+    return np.array(out)
+
+
+def test_xtion_is_where_an_arm_can_hold_it(towel):
+    from envs.scene import xtion_camera_pose
+    from jaxcloth.policy.cell import CELL
+    from jaxcloth.policy.planning import ArmIK
+
+    T = xtion_camera_pose(CELL)
+    centre = np.array([*CELL.table_centre, CELL.table_top])
+    ray = centre - T[:3, 3]
+    assert np.linalg.norm(ray) == pytest.approx(CELL.xtion_range)
+    np.testing.assert_allclose(ray / np.linalg.norm(ray), T[:3, 2], atol=1e-12)  # aimed at the centre
+    assert math.degrees(math.acos(-T[2, 2])) == pytest.approx(10.0)
+    assert T[1, 3] > CELL.table_centre[1]  # on the robot's side of the table
+    # an arm holds it at its flange, looking along the tool axis; straight down, 1.0 m above the
+    # table centre is beyond both arms (0.90 m is not)
+    iks = [ArmIK(arm, restarts=40, iterations=60) for arm in ("r1", "r2")]
+    held = [ik.solve(_tool_poses(T[:3, 3], T[:3, 2]))[1].any() for ik in iks]
+    assert any(held)
+    down = np.array([0.0, 0.0, -1.0])
+    assert not any(ik.solve(_tool_poses(centre + [0, 0, 1.0], down))[1].any() for ik in iks)
+    assert any(ik.solve(_tool_poses(centre + [0, 0, 0.9], down))[1].any() for ik in iks)
+    # its frames see the whole flat towel, and its depth is the plane's
+    sim = make_simulator(towel, 1, nthread=1)
+    flat(sim)
+    sensor = DepthSensor(towel, IDEAL, camera="xtion")
+    fr = sensor.frames(sim)
+    garment = sensor.render_silhouette(sim.qpos_rows([0])[0])
+    sensor.close()
+    assert not (garment[0].any() or garment[-1].any() or garment[:, 0].any() or garment[:, -1].any())
+    assert garment.mean() > 0.1
+    np.testing.assert_allclose(np.asarray(fr.T_world_cam[0]), T, atol=1e-5)
 
 
 @pytest.mark.slow  # ~145 s on a cold machine: MuJoCo Warp compiles its kernels for the CPU

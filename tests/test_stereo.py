@@ -508,7 +508,7 @@ def test_segmentation_of_rendered_garments_on_the_table():
         pose_state(m, d, qpos)
         if seg:
             r.enable_segmentation_rendering()
-        r.update_scene(d, camera="xtion", scene_option=opt)
+        r.update_scene(d, camera="top", scene_option=opt)
         out = r.render().copy()
         if seg:
             r.disable_segmentation_rendering()

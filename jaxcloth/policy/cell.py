@@ -94,8 +94,17 @@ class CellSpec:
       stereo_baseline, stereo_vergence: from the public calibration of the Glasgow head
         (REFERENCE §6): 0.287 m, the cameras converge by 8.4° in total.
       stereo_focal_px, stereo_resolution: that head, 7,300 px at 4928 × 3264.
-      xtion_height: an Xtion-like camera looking straight down at the table centre, this far
-        above the table top (ours: 1.0 m, the paper's Xtion range).
+      top_camera_height: the top camera (the ideal sensor's): straight down at the table centre, this
+        far above the table top.
+      xtion_range, xtion_tilt: the Xtion carried on an arm (Fig. 1's caption: "each arm features
+        a specialised gripper ... and a ASUS Xtion Pro"), aimed at the table centre from this
+        distance along its optical axis, the axis tilted this far from the vertical towards the
+        robot. The paper gives no viewing pose. The CloPeMa project's own Kinect-class depth
+        maps of spread garments (``shared/data/real/clopema_ctu``) see the table 1.06–1.19 m
+        away along the optical axis, tilted 2–16° (plane fits of its three frames); rounded,
+        1.10 m and 10°. The arm can hold it there (the Xtion at the flange, looking along the
+        tool axis: ``tests/test_sensors.py``), while straight down it reaches only 0.90 m above
+        the table centre.
     """
 
     turntable_base_z: float = 0.011
@@ -120,7 +129,9 @@ class CellSpec:
     stereo_vergence: float = 8.4 * D
     stereo_focal_px: float = 7300.0
     stereo_resolution: tuple[int, int] = (4928, 3264)
-    xtion_height: float = 1.0
+    top_camera_height: float = 1.0
+    xtion_range: float = 1.10
+    xtion_tilt: float = 10 * D
 
     def mount(self, arm: str) -> ArmMount:
         for m in self.mounts:
