@@ -201,9 +201,7 @@ class DepthSensor(OwnsRenderer):
       seed: seed of the noise.
     """
 
-    def __init__(
-        self, scene: Scene, config: XtionConfig = XtionConfig(), *, size=None, camera=None, seed=0
-    ):
+    def __init__(self, scene: Scene, config: XtionConfig = XtionConfig(), *, size=None, camera=None, seed=0):
         self.scene = scene
         self.config = config
         if camera is None:

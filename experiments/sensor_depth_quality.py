@@ -7,7 +7,8 @@ render scale against its cost (issue 25, items 1 and 2).
 Each state (a crumpled 25 × 25 towel start, one per seed) is seen by the Xtion model and by the
 stereo head rendered at each ``--scales`` of the real head's 4928 × 3264 px (f = 7,300 px,
 baseline 0.287 m, REFERENCE §6). Each sensor's depth is compared with the ideal render of the
-same state from the same camera (the Xtion's on the arm, the head's left camera), on the garment (MuJoCo's segmentation render of the flex):
+same state from the same camera (the Xtion's on the arm, the head's left camera), on the
+garment (MuJoCo's segmentation render of the flex):
 
 * the depth error along the camera's axis, ``z_sensor − z_ideal`` (m): RMSE and the 95th
   percentile of its magnitude, over garment pixels both have;
