@@ -6,10 +6,9 @@
    Sobol sequence, or a Latin hypercube), from ``seed``;
 2. every round, each surviving candidate and the **baseline** (the paper's defaults, unless
    given) run on the round's new seeds, so each candidate is judged on its **paired
-   differences** from the baseline, seed by seed, over every seed it ran;
+   differences** from the baseline, seed by seed;
 3. with ``proposals=True`` (the default), from the second round on one more candidate joins:
-   the
-   minimiser in the box of a response surface (a separable quadratic, weighted least squares)
+   the minimiser in the box of a response surface (a separable quadratic, weighted least squares)
    fitted to every feasible candidate's paired difference so far (:func:`propose`). A fixed
    draw of a few points misses an optimum between them or at the box's edge (where a trend
    still falls); the surface, fitted across all candidates, points at it. A proposal on a
@@ -17,13 +16,22 @@
    revives it instead: it rejoins with its seeds so far and runs the round's new ones (a
    candidate dropped by the noise of a few seeds, which the surface of all the evidence still
    prefers, gets the seeds to show it);
-4. the best ``1/eta`` of the candidates by the objective survive; the next round adds ``eta``
+4. the best ``1/eta`` of the candidates by the objective survive, ranked by the mean paired
+   difference over the seeds that all of the round's candidates ran (every seed so far when
+   none joined late; the round's new seeds when a proposal did). A late entrant so meets the
+   others on the same seeds, and not their longer histories, whose first seeds are the ones
+   the survivors were chosen on: their means there are optimistic (the winner's curse). On a
+   replay of the grid benchmark's recorded episodes (``experiments/bench_tune.py``), this
+   took the winner within 5 % of the grid's best more often than ranking every candidate on
+   all its seeds (the README gives the figures). Feasibility (the coverage constraint) uses
+   all of a candidate's seeds. The next round adds ``eta``
    times as many new seeds, until one candidate is left. The seeds per round are sized so that
    all rounds (the baseline's episodes included) spend the ``budget``; what rounding, or a
    proposal that falls on a candidate still running, leaves is spent on more seeds in the last
    round.
 
-A proposal joins late, so it is judged on fewer seeds than the candidates it competes with.
+A proposal joins late: its reported score and paired difference cover fewer seeds than the
+candidates it competes with.
 
 **Objectives** (lower is better; ``OBJECTIVES``):
 
@@ -210,8 +218,9 @@ def successive_halving(
 
     Returns:
       ``{"names", "baseline", "objective", "rounds": [...], "best": {...}, "episodes"}``: each
-      round's seeds, candidates (``proposed`` marks the surface's), scores, coverage, feasibility
-      and survivors; the best values, their score, the mean paired difference from the baseline
+      round's seeds, candidates (``proposed`` marks the surface's; ``shared_difference``, the
+      ranking's paired difference over the ``shared_seeds`` all of them ran), scores, coverage,
+      feasibility and survivors; the best values, their score, the mean paired difference from the baseline
       (candidate − baseline) over every seed they ran, its 95 % bootstrap interval, and the
       episodes used.
     """
@@ -295,8 +304,17 @@ def successive_halving(
                 )  # fmt: skip
             )
             rows_by[i] = rows[-1]
+        # ranked on the seeds every one of them ran: a candidate that joined late (a proposal)
+        # is compared with the others on the same seeds, not with their longer histories,
+        # whose first seeds are those the survivors were chosen on (their means there are
+        # optimistic: the winner's curse)
+        shared = sorted(set.intersection(*(set(history[points[row["index"]]]) for row in rows)))
+        for row in rows:
+            h, b = history[points[row["index"]]], history[base]
+            row["shared_seeds"] = len(shared)
+            row["shared_difference"] = float(np.mean([h[k][0] - b[k][0] for k in shared]))
         order = sorted(
-            rows, key=lambda row: (not row["feasible"], row["shortfall"], row["paired_difference"])
+            rows, key=lambda row: (not row["feasible"], row["shortfall"], row["shared_difference"])
         )
         keep = [row["index"] for row in order[: survivors[r + 1]]] if not last else [order[0]["index"]]
         rounds.append(

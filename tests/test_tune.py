@@ -119,6 +119,39 @@ def test_a_proposal_on_a_dropped_candidate_revives_it(monkeypatch):
     assert res["best"]["values"]["a"] == pytest.approx(drawn.min())
 
 
+def test_a_late_entrant_is_ranked_on_the_seeds_it_shares(monkeypatch):
+    import envs.tune as tune
+
+    # every setting's true RNI is 5 + a, and the proposal (a = 0) is the best; the drawn
+    # candidates got lucky on round 0's seeds (2 actions fewer there), so on all their seeds
+    # the best drawn one (a = 0.05) looks better than the proposal; on the seeds both ran it is not
+    drawn = draw_candidates([(0.0, 1.0)], 4, 0)[:, 0]
+    first: set = set()
+
+    def evaluate(values, seeds):
+        first.update(seeds if not first else ())
+        luck = np.array([-2.0 if s in first else 0.0 for s in seeds])
+        return [
+            {
+                "rni": 5.0 + float(v[0]) + (luck if np.isin(v[0], drawn) else np.zeros(len(seeds))),
+                "final_coverage": np.full(len(seeds), 0.99),
+            }
+            for v in values
+        ]
+
+    monkeypatch.setattr(tune, "propose", lambda units, scores, weights: np.array([0.0]))
+    res = tune.successive_halving(evaluate, ["a"], [(0.0, 1.0)], 60, baseline=[0.5], candidates=4, seed=0)
+    r1 = res["rounds"][1]
+    entrant = next(c for c in r1["candidates"] if c["proposed"])
+    lucky = next(c for c in r1["candidates"] if c["values"][0] == pytest.approx(drawn.min()))
+    assert entrant["values"][0] == 0.0 and entrant["shared_seeds"] == len(r1["seeds"])
+    assert lucky["seeds"] == len(res["rounds"][0]["seeds"]) + len(r1["seeds"])
+    assert lucky["paired_difference"] < entrant["paired_difference"]  # all seeds: the luck counts
+    assert lucky["shared_difference"] > entrant["shared_difference"]  # the same seeds: it does not
+    assert r1["survivors"] == [entrant["index"]]
+    assert res["best"]["values"]["a"] == 0.0
+
+
 def test_a_candidate_below_the_baselines_coverage_does_not_win():
     # the optimum lies where coverage falls: the default objective keeps to the baseline's coverage
     evaluate, _ = synthetic(np.array([3.5]), bad_above=3.0)
