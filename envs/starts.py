@@ -23,6 +23,7 @@ simulating the start again, so a record does not depend on where its start came 
 from __future__ import annotations
 
 import collections
+import dataclasses
 import hashlib
 import json
 import math
@@ -47,6 +48,9 @@ __all__ = [
 
 BANK_FORMAT = 1
 #: SceneConfig fields that change the physics of a start (the rest only change rendering)
+#: the cell's fields (name prefixes) that place cameras: no part of a start's physics
+CAMERA_CELL_FIELDS = ("stereo_", "xtion_", "top_camera_")
+
 PHYSICAL_FIELDS = (
     "garment",
     "resolution",
@@ -134,6 +138,13 @@ def bank_manifest(config, sim) -> dict:
     """The manifest fields a start of ``config`` in ``sim`` depends on (without its seeds)."""
     scene = config.scene_config()
     physical = {f: getattr(scene, f) for f in PHYSICAL_FIELDS}
+    if physical.get("cell") is not None:  # the cameras' placement does not touch the physics
+        cell = physical["cell"]
+        physical["cell"] = {
+            f.name: getattr(cell, f.name)
+            for f in dataclasses.fields(cell)
+            if not f.name.startswith(CAMERA_CELL_FIELDS)
+        }
     start = {"start": config.start_name}
     if config.start == "single_wrinkle":
         start |= {

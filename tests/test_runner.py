@@ -117,6 +117,28 @@ def test_building_a_bank_resumes(bank, tmp_path, monkeypatch):
     assert made == SEEDS[2:]  # nothing left to make
 
 
+def test_a_banks_physics_hash_ignores_where_the_cameras_are(monkeypatch):
+    from types import SimpleNamespace
+
+    from envs.config import EpisodeConfig
+    from envs.starts import bank_manifest
+
+    sim = SimpleNamespace(state_fields=[], state_sizes=[], state_size=0)
+    real = EpisodeConfig.scene_config
+
+    def with_cell(**change):
+        def scene_config(self):
+            sc = real(self)
+            return dataclasses.replace(sc, cell=dataclasses.replace(sc.cell, **change))
+
+        monkeypatch.setattr(EpisodeConfig, "scene_config", scene_config)
+        return bank_manifest(CRUMPLED, sim)["scene_hash"]
+
+    base = with_cell()
+    assert with_cell(xtion_range=1.4, xtion_tilt=0.3, top_camera_height=1.2, stereo_head=(0, 0, 2)) == base
+    assert with_cell(table_top=0.75) != base  # the table is physics
+
+
 def test_a_mismatched_bank_is_refused_before_any_work(bank, tmp_path, capsys):
     from envs import open_bank
 
