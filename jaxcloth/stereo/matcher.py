@@ -277,7 +277,10 @@ def _one_way(left, right, p: MatchParams):
             continue
         inner = (k > 0) & (k < K - 1)
         fit = _equiangular if p.cost == "census" else _parabola
-        sub = fit(_pick(S, jnp.maximum(k - 1, 0)), _pick(S, k), _pick(S, jnp.minimum(k + 1, K - 1)))
+        if K == 3:  # inner only where k = 1: the three costs are the volume's planes, no gathers
+            sub = fit(S[0], S[1], S[2])
+        else:
+            sub = fit(_pick(S, jnp.maximum(k - 1, 0)), _pick(S, k), _pick(S, jnp.minimum(k + 1, K - 1)))
         dx = median_filter(fx + jnp.where(inner, sub, 0.0), p.median)
         dy = fy.astype(jnp.float32)
         if p.refine:
