@@ -307,8 +307,8 @@ def test_stripes_partition_the_rows_and_match_like_the_whole_image():
         for s0, c0, c1 in bands:  # each band holds its core, with the margin unless at an edge
             assert 0 <= s0 and s0 + h <= Hn and s0 <= c0 and c1 <= s0 + h
             assert c0 - s0 >= min(m, c0) and s0 + h - c1 >= min(m, Hn - c1)
-    for levels in (1, 2, 3):  # the default margin: four rows of the coarsest level
-        assert _bands(400, MatchParams(stripes=2, levels=levels))[0] == 200 + 2 * 4 * 2**levels
+    for levels in (1, 2, 3):  # the default margin: two rows of the coarsest level
+        assert _bands(400, MatchParams(stripes=2, levels=levels))[0] == 200 + 2 * 2 * 2**levels
     left, right, d = _pair(FIELDS["slanted plane"][0])
     p = MatchParams(max_disparity=32, levels=3, stripes=2)
     r = match(left, right, p)

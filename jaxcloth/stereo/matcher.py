@@ -110,9 +110,10 @@ class MatchParams:
       stripes: match ``stripes`` bands of rows independently (each with ``stripe_margin`` rows
         of context either side; on two threads when called eagerly, like StereoSGBM's 3WAY
         mode), and join them. SGM's vertical paths end at a band's edge, inside the margin.
-      stripe_margin: rows of context either side of a band, px; None: ``4 · 2^levels`` (four
-        rows of the coarsest level; on the benchmark 2, 3, 4 and 8 coarsest rows gave the same
-        mean bad-2.0 within 0.02 points).
+      stripe_margin: rows of context either side of a band, px; None: ``2 · 2^levels`` (two
+        rows of the coarsest level). The margin is matched twice (by both bands), so it costs
+        time; on the benchmark (``experiments/bench_stereo.py``) 1, 2, 3, 4 and 8 coarsest rows
+        gave the same mean bad-2.0 within 0.02 points.
       refine: Gauss-Newton steps on the images after the finest level's sub-pixel fit (0: none):
         each moves ``d`` by ``Σ (R_d − L) ∂R_d/∂x / Σ (∂R_d/∂x)²`` over a ``window`` box (``R_d``:
         the right image sampled at ``x − d``, linearly), at most half a pixel. The cost fit
@@ -355,7 +356,7 @@ def _bands(H: int, p: MatchParams):
     (one band: the whole image)."""
     if p.stripes == 1:
         return H, [(0, 0, H)]
-    margin = 4 * 2**p.levels if p.stripe_margin is None else p.stripe_margin
+    margin = 2 * 2**p.levels if p.stripe_margin is None else p.stripe_margin
     core = -(-H // p.stripes)
     h = min(H, core + 2 * margin)
     cores = [(i * core, min(H, (i + 1) * core)) for i in range(p.stripes) if i * core < H]
