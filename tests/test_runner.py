@@ -47,7 +47,7 @@ def planner():
     return Planner()
 
 
-SEEDS = [6, 8, 9]  # crumpled enough at this resolution to need actions (some seeds halt at once)
+SEEDS = [5, 6, 8]  # crumpled enough at this resolution to need actions (some seeds halt at once: 9 did)
 
 
 @pytest.fixture(scope="module")
