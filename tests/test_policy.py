@@ -183,6 +183,14 @@ def test_ik_survives_an_exactly_singular_step(monkeypatch):
     # the library's and torch's numerics): the planner's solve does not raise
     q, ok, pe, re = ik.solve(P)
     assert ok[0]  # the first pose is reachable (the second is not, within tolerance)
+    lim = np.array([[j.lower, j.upper] for j in MA1400_JOINTS])
+
+    def solved(q, ok, pe, re):
+        np.testing.assert_allclose(ik.fk(q[ok])[:, :3, 3], P[ok, :3, 3], atol=1.01e-3)
+        assert np.all(pe[ok] <= 1e-3) and np.all(re[ok] <= 0.01)
+        assert np.all((q[ok] >= lim[:, 0] - 1e-6) & (q[ok] <= lim[:, 1] + 1e-6))
+
+    solved(q, ok, pe, re)
     # a solver that raises (an exactly singular step): the damped solver's answer is used
     calls = []
 
@@ -195,7 +203,8 @@ def test_ik_survives_an_exactly_singular_step(monkeypatch):
     before = ik.fallback_solves
     q2, ok2, pe2, re2 = ik.solve(P)
     assert len(calls) == 1 and ik.fallback_solves - before == 1
-    assert ok2[0] and pe2[0] <= ik.pos_tol
+    assert ok2[0]
+    solved(q2, ok2, pe2, re2)
 
 
 def test_the_reach_test_keeps_every_reachable_pose_and_is_tight(planner):
