@@ -47,10 +47,9 @@ __all__ = [
 ]
 
 BANK_FORMAT = 1
-#: SceneConfig fields that change the physics of a start (the rest only change rendering)
 #: the cell's fields (name prefixes) that place cameras: no part of a start's physics
 CAMERA_CELL_FIELDS = ("stereo_", "xtion_", "top_camera_")
-
+#: SceneConfig fields that change the physics of a start (the rest only change rendering)
 PHYSICAL_FIELDS = (
     "garment",
     "resolution",

@@ -20,12 +20,9 @@
    difference over the seeds that all of the round's candidates ran (every seed so far when
    none joined late; the round's new seeds when a proposal did). A late entrant so meets the
    others on the same seeds, and not their longer histories, whose first seeds are the ones
-   the survivors were chosen on: their means there are optimistic (the winner's curse). On a
-   replay of the grid benchmark's recorded episodes (``experiments/bench_tune.py``), this
-   took the winner within 5 % of the grid's best more often than ranking every candidate on
-   all its seeds (the README gives the figures). Feasibility (the coverage constraint) uses
-   all of a candidate's seeds. The next round adds ``eta``
-   times as many new seeds, until one candidate is left. The seeds per round are sized so that
+   the survivors were chosen on: their means there are optimistic (the winner's curse).
+   Feasibility (the coverage constraint) uses all of a candidate's seeds. The next round adds
+   ``eta`` times as many new seeds, until one candidate is left. The seeds per round are sized so that
    all rounds (the baseline's episodes included) spend the ``budget``; what rounding, or a
    proposal that falls on a candidate still running, leaves is spent on more seeds in the last
    round.

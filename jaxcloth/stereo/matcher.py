@@ -112,8 +112,7 @@ class MatchParams:
         mode), and join them. SGM's vertical paths end at a band's edge, inside the margin.
       stripe_margin: rows of context either side of a band, px; None: ``2 · 2^levels`` (two
         rows of the coarsest level). The margin is matched twice (by both bands), so it costs
-        time; on the benchmark (``experiments/bench_stereo.py``) 1, 2, 3, 4 and 8 coarsest rows
-        gave the same mean bad-2.0 within 0.02 points.
+        time; wider margins did not change ``experiments/bench_stereo.py``'s accuracy.
       refine: Gauss-Newton steps on the images after the finest level's sub-pixel fit (0: none):
         each moves ``d`` by ``Σ (R_d − L) ∂R_d/∂x / Σ (∂R_d/∂x)²`` over a ``window`` box (``R_d``:
         the right image sampled at ``x − d``, linearly), at most half a pixel. The cost fit
