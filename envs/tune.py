@@ -22,10 +22,10 @@
    others on the same seeds, and not their longer histories, whose first seeds are the ones
    the survivors were chosen on: their means there are optimistic (the winner's curse).
    Feasibility (the coverage constraint) uses all of a candidate's seeds. The next round adds
-   ``eta`` times as many new seeds, until one candidate is left. The seeds per round are sized so that
-   all rounds (the baseline's episodes included) spend the ``budget``; what rounding, or a
-   proposal that falls on a candidate still running, leaves is spent on more seeds in the last
-   round.
+   ``eta`` times as many new seeds, until one candidate is left. The seeds per round are sized
+   so that all rounds (the baseline's episodes included) spend the ``budget``; what rounding,
+   or a proposal that falls on a candidate still running, leaves is spent on more seeds in the
+   last round.
 
 A proposal joins late: its reported score and paired difference cover fewer seeds than the
 candidates it competes with.
