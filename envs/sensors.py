@@ -52,7 +52,7 @@ import math
 import mujoco
 import numpy as np
 
-from envs.scene import Scene, xtion_intrinsics
+from envs.scene import Scene
 from jaxcloth.geometry import DepthFrame
 
 __all__ = [
@@ -215,10 +215,7 @@ class DepthSensor(OwnsRenderer):
         self._renderer.enable_depth_rendering()
         self._opt = mujoco.MjvOption()
         self._opt.geomgroup[3] = 0
-        cfg = dataclasses.replace(scene.config, camera_size=self.size)
-        self.K = xtion_intrinsics(cfg)
-        if camera not in ("xtion", "top"):
-            self.K = pinhole_intrinsics(self.size, m.cam_fovy[m.camera(camera).id])
+        self.K = pinhole_intrinsics(self.size, m.cam_fovy[m.camera(camera).id])
         mujoco.mj_kinematics(m, self._data)
         mujoco.mj_camlight(m, self._data)
         self.T_world_cam = camera_pose_cv(m, self._data, camera)
