@@ -137,13 +137,11 @@ def bank_manifest(config, sim) -> dict:
     """The manifest fields a start of ``config`` in ``sim`` depends on (without its seeds)."""
     scene = config.scene_config()
     physical = {f: getattr(scene, f) for f in PHYSICAL_FIELDS}
-    if physical.get("cell") is not None:  # the cameras' placement does not touch the physics
-        cell = physical["cell"]
-        physical["cell"] = {
-            f.name: getattr(cell, f.name)
-            for f in dataclasses.fields(cell)
-            if not f.name.startswith(CAMERA_CELL_FIELDS)
-        }
+    physical["cell"] = {  # the cameras' placement does not touch the physics
+        f.name: getattr(scene.cell, f.name)
+        for f in dataclasses.fields(scene.cell)
+        if not f.name.startswith(CAMERA_CELL_FIELDS)
+    }
     start = {"start": config.start_name}
     if config.start == "single_wrinkle":
         start |= {
