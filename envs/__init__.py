@@ -34,10 +34,10 @@ from envs.metrics import (
     truly_flat,
 )
 from envs.registry import SCENES, default_config, make_scene, perception_params, register
-from envs.results import FolderBusy, Records, ResultStore, read_records
+from envs.results import FolderBusy, Records, ResultStore, TornRecords, read_records
 from envs.scene import Scene, SceneConfig, build_scene
 from envs.sensors import IDEAL, DepthSensor, XtionConfig
-from envs.starts import BankMismatch, StartBank, StartCache, build_bank
+from envs.starts import BankMismatch, DamagedBank, StartBank, StartCache, build_bank
 from envs.tasks import FlattenTask, GraspTask, Task, task_for
 from envs.wrinkles import flat, highly_wrinkled, single_wrinkle
 
@@ -46,6 +46,7 @@ __all__ = [
     "IDEAL",
     "SCENES",
     "BankMismatch",
+    "DamagedBank",
     "CoverageGrid",
     "DepthSensor",
     "EpisodeConfig",
@@ -61,6 +62,7 @@ __all__ = [
     "FolderBusy",
     "Records",
     "ResultStore",
+    "TornRecords",
     "Scene",
     "SceneConfig",
     "Setup",

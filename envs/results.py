@@ -5,8 +5,10 @@
 * an exclusive lock (``OUT/.lock``): a second run on the same folder, which would redo the first
   one's unfinished episodes, is refused;
 * ``OUT/episodes.jsonl``: one JSON line per finished episode of every task, appended and synced
-  the moment it ends (an interrupted run loses only what was under way; a torn last line from a
-  kill is dropped when the folder is opened again);
+  the moment it ends (an interrupted run loses only what was under way); a line that is not a
+  JSON record (torn by a kill, damaged by hand) is moved to ``OUT/episodes.jsonl.torn`` with a
+  :class:`TornRecords` warning naming its line when the folder is opened, so its episode runs
+  again and nothing is lost;
 * ``OUT/<task>.csv`` (``episodes.csv`` for flattening, ``grasping.csv`` for grasp trials): the
   same records as CSV rows with every field of the task's schema (lists as JSON); a record field
   outside the schema is an error, never silently dropped; a CSV whose header is not the schema
@@ -24,12 +26,29 @@ import csv
 import fcntl
 import json
 import os
+import warnings
 from collections.abc import Iterable, Iterator
 from pathlib import Path
 
-__all__ = ["ResultStore", "Records", "FolderBusy", "folder_lock", "job_key", "read_records", "matches"]
+__all__ = [
+    "ResultStore",
+    "Records",
+    "FolderBusy",
+    "TornRecords",
+    "folder_lock",
+    "job_key",
+    "read_records",
+    "matches",
+]
 
 JSONL = "episodes.jsonl"
+#: where lines of ``episodes.jsonl`` that are not records are moved (appended, as they were)
+TORN = "episodes.jsonl.torn"
+
+
+class TornRecords(UserWarning):
+    """Lines of a results file that were not JSON records were moved aside (the message names
+    them); their episodes run again."""
 
 
 class FolderBusy(RuntimeError):
@@ -98,7 +117,7 @@ class ResultStore:
         self._stack = contextlib.ExitStack()
         self._stack.enter_context(folder_lock(self.out_dir))
         self.jsonl = self.out_dir / JSONL
-        self._drop_torn_tail()
+        self._move_torn_lines()
         self._csv_checked: set[str] = set()
 
     def __enter__(self):
@@ -111,24 +130,48 @@ class ResultStore:
         """Release the folder's lock."""
         self._stack.close()
 
-    def _drop_torn_tail(self) -> None:
-        """Cut a last line that is not valid JSON (a write torn by a kill); end a whole last line
-        that lost only its newline."""
+    def _move_torn_lines(self) -> None:
+        """Move every line of the JSON lines that is not a JSON object (a write torn by a kill,
+        a line damaged by hand) to :data:`TORN`, warn naming the lines, and end a whole last
+        line that lost only its newline. The file is rewritten atomically."""
         if not self.jsonl.exists():
             return
         data = self.jsonl.read_bytes()
-        body = data.rstrip(b"\n")
-        if not body:
+        lines = data.split(b"\n")
+        if lines and lines[-1] == b"":
+            lines.pop()
+        keep, torn = [], []
+        for number, line in enumerate(lines, 1):
+            if not line.strip():
+                continue
+            try:
+                ok = isinstance(json.loads(line), dict)
+            except (json.JSONDecodeError, UnicodeDecodeError):
+                ok = False
+            (keep if ok else torn).append((number, line))
+        if not torn:
+            if data and not data.endswith(b"\n"):
+                with self.jsonl.open("ab") as f:
+                    f.write(b"\n")
             return
-        start = body.rfind(b"\n") + 1
-        try:
-            json.loads(body[start:])
-        except json.JSONDecodeError:
-            self.jsonl.write_bytes(body[:start])
-            return
-        if not data.endswith(b"\n"):
-            with self.jsonl.open("ab") as f:
-                f.write(b"\n")
+        aside = self.out_dir / TORN
+        with aside.open("ab") as f:
+            f.write(b"".join(line + b"\n" for _, line in torn))
+            f.flush()
+            os.fsync(f.fileno())
+        tmp = self.jsonl.with_name(f".{JSONL}.tmp")
+        with tmp.open("wb") as f:
+            f.write(b"".join(line + b"\n" for _, line in keep))
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, self.jsonl)
+        numbers = ", ".join(str(n) for n, _ in torn[:10]) + (" ..." if len(torn) > 10 else "")
+        warnings.warn(
+            f"{self.jsonl}: {len(torn)} line(s) not a JSON record (line {numbers}) moved to {aside}; "
+            "their episodes run again",
+            TornRecords,
+            stacklevel=3,
+        )
 
     # ------------------------------------------------------------------ writing
     def write(self, record: dict, schema: tuple[str, ...], csv_name: str = "episodes.csv") -> None:

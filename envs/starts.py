@@ -16,8 +16,13 @@ simulating the start again, so a record does not depend on where its start came 
   ``steps (n,)``; its manifest ``shard-NNNNN.json`` (written last: a shard without one is
   unfinished) gives the scene (readable fields and a hash of every physical field of the
   :class:`~envs.scene.SceneConfig` and of the start), the MuJoCo version, the state spec (the
-  fields and their sizes) and the seeds. A bank serves one scene and start: a run whose scene or
-  MuJoCo differs is refused before any work with an error naming the difference.
+  fields and their sizes), the numerical fingerprint of the machine that simulated the starts
+  (:func:`jaxcloth.reproducibility.continuation`: package versions and code paths) and the seeds.
+  A bank serves one scene and start: a run whose scene, MuJoCo or fingerprint differs (its own
+  simulation of the seeds would not continue the same) is refused before any work with an error
+  naming the difference. A shard that cannot be read (truncated, not a zip, arrays of the wrong
+  shape) or a manifest that is not JSON is named in a :class:`DamagedBank` error when the bank is
+  opened, before any work.
 """
 
 from __future__ import annotations
@@ -29,15 +34,18 @@ import json
 import math
 import os
 import time
+import zipfile
 from pathlib import Path
 
 import mujoco
 import numpy as np
 
 from envs.wrinkles import flat, highly_wrinkled, single_wrinkle
+from jaxcloth.reproducibility import continuation, differences
 
 __all__ = [
     "BankMismatch",
+    "DamagedBank",
     "StartBank",
     "StartCache",
     "bank_manifest",
@@ -46,7 +54,10 @@ __all__ = [
     "wrinkle_draws",
 ]
 
-BANK_FORMAT = 1
+#: 2: manifests carry the builder's numerical fingerprint (format 1 banks have none: rebuild them)
+BANK_FORMAT = 2
+#: the arrays of a shard (``held`` is kept for readers of format 1)
+SHARD_ARRAYS = ("seeds", "states", "steps")
 #: the cell's fields (name prefixes) that place cameras: no part of a start's physics
 CAMERA_CELL_FIELDS = ("stereo_", "xtion_", "top_camera_")
 #: SceneConfig fields that change the physics of a start (the rest only change rendering)
@@ -130,7 +141,12 @@ class StartCache:
 
 
 class BankMismatch(ValueError):
-    """A bank of starts built for another scene, start or MuJoCo than the run's."""
+    """A bank of starts built for another scene, start, MuJoCo or numerical fingerprint than the
+    run's."""
+
+
+class DamagedBank(ValueError):
+    """A bank of starts with a shard or manifest that cannot be read (the message names it)."""
 
 
 def bank_manifest(config, sim) -> dict:
@@ -162,6 +178,7 @@ def bank_manifest(config, sim) -> dict:
         "mujoco": mujoco.__version__,
         "state_spec": {"fields": list(sim.state_fields), "sizes": [int(s) for s in sim.state_sizes]},
         "state_size": int(sim.state_size),
+        "fingerprint": continuation(),
     }
 
 
@@ -181,6 +198,17 @@ def _mismatch(want: dict, have: dict, where: str) -> str | None:
         )
     if have.get("state_spec") != want["state_spec"] or have.get("state_size") != want["state_size"]:
         return f"the bank of starts {where} holds another state layout ({have.get('state_spec')})"
+    if have.get("format", 1) < 2 or "fingerprint" not in have:
+        return (
+            f"the bank of starts {where} has no numerical fingerprint (format {have.get('format', 1)}): "
+            "rebuild it with this version (jaxcloth starts build)"
+        )
+    diff = differences(want["fingerprint"], have["fingerprint"])
+    if diff:
+        return (
+            f"the bank of starts {where} was simulated with another numerical fingerprint, so this "
+            f"machine would not continue its starts the same: {'; '.join(diff[:3])} (builder -> here)"
+        )
     return None
 
 
@@ -202,10 +230,11 @@ class StartBank:
         self.manifests: dict[str, dict] = {}
         self._where: dict[int, tuple[str, int]] = {}  # seed -> (shard, row)
         for mf in sorted(self.path.glob("shard-*.json")):
-            man = json.loads(mf.read_text())
             name = mf.stem
             if not (self.path / f"{name}.npz").exists():
                 continue
+            man = _read_manifest(mf)
+            _check_shard(self.path / f"{name}.npz", man)
             self.manifests[name] = man
             for row, seed in enumerate(man["seeds"]):
                 self._where.setdefault(int(seed), (name, row))
@@ -243,10 +272,15 @@ class StartBank:
                 raise BankMismatch(why)
 
     def shard(self, name: str) -> dict[str, np.ndarray]:
-        """The arrays of one shard (loaded once, kept among the ``cache_shards`` last used)."""
+        """The arrays of one shard (loaded once, kept among the ``cache_shards`` last used).
+        Raises :class:`DamagedBank` if its data fails the zip's checksums."""
         if name not in self._cache:
-            with np.load(self.path / f"{name}.npz") as z:
-                self._cache[name] = {k: z[k] for k in ("seeds", "states", "steps")}
+            path = self.path / f"{name}.npz"
+            try:
+                with np.load(path) as z:
+                    self._cache[name] = {k: z[k] for k in SHARD_ARRAYS}
+            except (zipfile.BadZipFile, ValueError, OSError, EOFError) as e:
+                raise DamagedBank(f"{_damaged(path)} ({e})") from None
             while len(self._cache) > self._cache_shards:
                 self._cache.popitem(last=False)
         self._cache.move_to_end(name)
@@ -264,6 +298,48 @@ class StartBank:
             return None
         arrays = self.shard(loc[0])
         return arrays["states"][loc[1]], int(arrays["steps"][loc[1]])
+
+
+def _damaged(path: Path) -> str:
+    return (
+        f"the bank of starts {path.parent} has a damaged shard {path.name}: delete {path.stem}.npz and "
+        f"{path.stem}.json and run the same 'jaxcloth starts build' again to remake its seeds"
+    )
+
+
+def _read_manifest(path: Path) -> dict:
+    """A shard's manifest, or :class:`DamagedBank` naming it."""
+    try:
+        man = json.loads(path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError, OSError) as e:
+        raise DamagedBank(f"{_damaged(path.with_suffix('.npz'))} (its manifest is not JSON: {e})") from None
+    need = ("scene", "scene_hash", "seeds", "state_size")
+    lacks = [k for k in need if k not in man] if isinstance(man, dict) else list(need)
+    if lacks or not isinstance(man["seeds"], list):
+        what = f"lacks {', '.join(lacks)}" if lacks else "has no seed list"
+        raise DamagedBank(f"{_damaged(path.with_suffix('.npz'))} (its manifest {what})")
+    return man
+
+
+def _check_shard(path: Path, man: dict) -> None:
+    """Check that the shard ``path`` is a whole ``.npz`` whose arrays have the shapes its manifest
+    says (their headers only: opening a bank reads no state), else :class:`DamagedBank`."""
+    n = len(man["seeds"])
+    want = {"seeds": (n,), "states": (n, int(man["state_size"])), "steps": (n,)}
+    try:
+        with zipfile.ZipFile(path) as z:
+            names = set(z.namelist())
+            for key, shape in want.items():
+                if f"{key}.npy" not in names:
+                    raise ValueError(f"no {key} array")
+                with z.open(f"{key}.npy") as f:
+                    major, _ = np.lib.format.read_magic(f)
+                    read = np.lib.format.read_array_header_1_0 if major == 1 else np.lib.format.read_array_header_2_0
+                    got, _, _ = read(f)
+                if tuple(got) != shape:
+                    raise ValueError(f"{key} has shape {tuple(got)}, the manifest says {shape}")
+    except (zipfile.BadZipFile, ValueError, OSError, EOFError) as e:
+        raise DamagedBank(f"{_damaged(path)} ({e})") from None
 
 
 def _write_shard(path: Path, index: int, manifest: dict, seeds, states, steps) -> None:

@@ -25,13 +25,57 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+import warnings
 from pathlib import Path
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse with a one-line error (the usage is in ``--help``), exit status 2."""
+
+    def error(self, message):
+        self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+
+
+#: the largest count an argument takes (episodes, starts, a budget): far beyond any run, well
+#: below what a list of jobs can hold
+MOST = 10_000_000
+
+
+def _int_at_least(low: int, most: int = MOST):
+    """An argparse type: an int in ``[low, most]``."""
+
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{text!r} is not a whole number") from None
+        if not low <= value <= most:
+            raise argparse.ArgumentTypeError(f"must be in [{low}, {most:,}], got {value}")
+        return value
+
+    parse.__name__ = f"int in [{low}, {most}]"
+    return parse
+
+
+_COUNT = _int_at_least(1)
+#: seeds: NumPy's generators take any int >= 0; banks and records keep them as int64
+_SEED = _int_at_least(0, 2**62)
 
 
 def _perceive(args) -> int:
     from jaxcloth.frames import COLOUR_SUFFIXES, expand_inputs, perceive_file, perceive_files
     from jaxcloth.io import InputError, overlay_png
 
+    import math
+
+    if args.depth_scale is not None and not (math.isfinite(args.depth_scale) and args.depth_scale > 0):
+        raise InputError(f"--depth-scale must be a positive number of metres per unit, got {args.depth_scale}")
+    if args.sigma is not None:
+        from jaxcloth.geometry import PerceptionParams
+
+        lo, hi = PerceptionParams.leaf_range("sigma")
+        if not lo <= args.sigma <= hi:
+            raise InputError(f"--sigma {args.sigma!r} is outside [{lo}, {hi}] m (metres)")
     paths = expand_inputs(args.depth)
     if not paths:
         raise InputError(
@@ -342,14 +386,15 @@ def _starts_build(args) -> int:
 
 
 def _episode_args(p, episodes: int):
-    p.add_argument("--episodes", type=int, default=episodes, help="episodes (per value for sweep)")
+    p.add_argument("--episodes", type=_int_at_least(1 if episodes else 0), default=episodes,
+                   help="episodes (per value for sweep)")  # fmt: skip
     _scene_args(p)
     p.add_argument("--arms", default="dual", choices=("dual", "single"))
     p.add_argument("--sensor", default="ideal", choices=("ideal", "xtion", "stereo"))
-    p.add_argument("--seed", type=int, default=0, help="first episode seed (seeds S, S+1, ...)")
-    p.add_argument("--max-iterations", type=int, default=30, help="iteration cap")
-    p.add_argument("--batch", type=int, default=16, help="worlds simulated together (per worker or actor)")
-    p.add_argument("--threads", type=int, default=None, help="MuJoCo threads in all (default: all CPUs)")
+    p.add_argument("--seed", type=_SEED, default=0, help="first episode seed (seeds S, S+1, ...)")
+    p.add_argument("--max-iterations", type=_int_at_least(0, 10_000), default=30, help="iteration cap")
+    p.add_argument("--batch", type=_int_at_least(1, 4096), default=16, help="worlds simulated together (per worker or actor)")
+    p.add_argument("--threads", type=_int_at_least(1, 4096), default=None, help="MuJoCo threads in all (default: all CPUs)")
     p.add_argument(
         "--starts",
         default=None,
@@ -359,7 +404,7 @@ def _episode_args(p, episodes: int):
     )
     p.add_argument(
         "--workers",
-        type=int,
+        type=_int_at_least(1, 4096),
         default=1,
         help="local worker processes, each with its own batch and threads/workers MuJoCo threads (2 keeps "
         "both cores of a 2-core machine busy; each pays a 30-60 s start); the same records",
@@ -376,7 +421,7 @@ def _episode_args(p, episodes: int):
 def _scene_args(p):
     p.add_argument("--garment", default="towel", help="towel, tshirt, shorts, ...")
     p.add_argument("--start", default="crumpled", choices=("crumpled", "single_wrinkle", "flat"))
-    p.add_argument("--resolution", type=int, default=25, help="garment vertices per side")
+    p.add_argument("--resolution", type=_int_at_least(3, 200), default=25, help="garment vertices per side")
     p.add_argument(
         "--table-contact",
         default="vertex",
@@ -391,7 +436,7 @@ def _examples(*lines: str) -> str:
 
 def main(argv: list[str] | None = None) -> int:
     raw = argparse.RawDescriptionHelpFormatter
-    parser = argparse.ArgumentParser(
+    parser = _Parser(
         prog="jaxcloth",
         description="jaxcloth: garment perception and flattening",
         formatter_class=raw,
@@ -401,7 +446,7 @@ def main(argv: list[str] | None = None) -> int:
             "jaxcloth starts build --garment towel --count 1000 --out banks/towel",
         ),
     )
-    sub = parser.add_subparsers(dest="command", required=True)
+    sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
     p = sub.add_parser(
         "perceive",
         help="wrinkles, halting and grasp candidates of one depth map",
@@ -468,7 +513,7 @@ def main(argv: list[str] | None = None) -> int:
     )
     p.add_argument(
         "--render",
-        type=int,
+        type=_int_at_least(0),
         default=0,
         metavar="N",
         help="render the first N episodes run: OUT/renders/<seed>/sheet.png (one row per iteration: "
@@ -505,10 +550,10 @@ def main(argv: list[str] | None = None) -> int:
     _episode_args(p, 0)
     p.add_argument("--params", required=True, help="comma-separated PerceptionParams leaves")
     p.add_argument("--ranges", required=True, help="LOW:HIGH per parameter, comma-separated")
-    p.add_argument("--budget", type=int, required=True, help="episodes in all (the baseline's included)")
+    p.add_argument("--budget", type=_COUNT, required=True, help="episodes in all (the baseline's included)")
     p.add_argument("--objective", default="rni", help="rni (at the baseline's coverage), rni_any or coverage")
-    p.add_argument("--candidates", type=int, default=8, help="points drawn (scrambled Sobol)")
-    p.add_argument("--eta", type=int, default=2, help="keep 1/eta of the candidates per round")
+    p.add_argument("--candidates", type=_int_at_least(1, 10_000), default=8, help="points drawn (scrambled Sobol)")
+    p.add_argument("--eta", type=_int_at_least(2, 100), default=2, help="keep 1/eta of the candidates per round")
     p.add_argument("--method", default="sobol", choices=("sobol", "lhs"))
     p.add_argument(
         "--proposals", action=argparse.BooleanOptionalAction, default=True,
@@ -529,7 +574,7 @@ def main(argv: list[str] | None = None) -> int:
             "jaxcloth starts build --garment shorts --start crumpled --count 64 --out banks/shorts",
         ),
     )
-    starts = p.add_subparsers(dest="action", required=True)
+    starts = p.add_subparsers(dest="action", required=True, parser_class=_Parser)
     b = starts.add_parser(
         "build",
         help="simulate starts and write them to a bank (resumes)",
@@ -540,10 +585,10 @@ def main(argv: list[str] | None = None) -> int:
         ),
     )
     _scene_args(b)
-    b.add_argument("--count", type=int, required=True, help="starts (seeds S .. S + count - 1)")
-    b.add_argument("--seed", type=int, default=0, help="first seed")
-    b.add_argument("--batch", type=int, default=16, help="worlds simulated together; one shard each")
-    b.add_argument("--threads", type=int, default=None, help="MuJoCo threads (default: all CPUs)")
+    b.add_argument("--count", type=_COUNT, required=True, help="starts (seeds S .. S + count - 1)")
+    b.add_argument("--seed", type=_SEED, default=0, help="first seed")
+    b.add_argument("--batch", type=_int_at_least(1, 4096), default=16, help="worlds simulated together; one shard each")
+    b.add_argument("--threads", type=_int_at_least(1, 4096), default=None, help="MuJoCo threads (default: all CPUs)")
     b.add_argument("--out", required=True, metavar="BANK", help="the bank's folder")
     b.set_defaults(func=_starts_build)
     p = sub.add_parser(
@@ -559,10 +604,10 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("right", help="right image, same size")
     p.add_argument("--calib", default=None, help="stereo calibration (OpenCV YAML or JSON): writes depth")
     p.add_argument("--rectify", action="store_true", help="rectify with --calib before matching")
-    p.add_argument("--max-disparity", type=int, default=64, help="px")
-    p.add_argument("--min-disparity", type=int, default=0, help="px")
-    p.add_argument("--max-vertical", type=int, default=2, help="vertical disparity searched either way, px")
-    p.add_argument("--levels", type=int, default=3, help="pyramid levels")
+    p.add_argument("--max-disparity", type=_int_at_least(1, 4096), default=64, help="px")
+    p.add_argument("--min-disparity", type=_int_at_least(0, 4096), default=0, help="px")
+    p.add_argument("--max-vertical", type=_int_at_least(0, 256), default=2, help="vertical disparity searched either way, px")
+    p.add_argument("--levels", type=_int_at_least(1, 12), default=3, help="pyramid levels")
     p.add_argument("--out", default="results/match", help="output folder")
     p.set_defaults(func=_match)
     args = parser.parse_args(argv)
@@ -572,6 +617,11 @@ def main(argv: list[str] | None = None) -> int:
     from jaxcloth.io import InputError
 
     enable_compilation_cache()
+
+    def one_line(message, category, filename, lineno, file=None, line=None):
+        print(f"jaxcloth {args.command}: warning: {message}", file=sys.stderr)
+
+    warnings.showwarning = one_line
     try:
         return args.func(args)
     except (InputError, ValueError, FileNotFoundError) as e:

@@ -28,6 +28,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxcloth.compile_cache import persistent_jit
+from jaxcloth.geometry import linalg
 from jaxcloth.geometry.filters import fill_invalid, pair_table
 
 __all__ = [
@@ -180,7 +181,7 @@ def back_project(frame: DepthFrame) -> jnp.ndarray:
     """World points ``(H, W, 3)`` (metres) of every pixel of a single frame (junk where invalid)."""
     h, w = frame.shape
     v, u = jnp.meshgrid(jnp.arange(h, dtype=jnp.float32), jnp.arange(w, dtype=jnp.float32), indexing="ij")
-    rays = jnp.stack([u, v, jnp.ones_like(u)], -1) @ jnp.linalg.inv(frame.K).T
+    rays = jnp.stack([u, v, jnp.ones_like(u)], -1) @ linalg.inv3(frame.K).T
     pc = rays * frame.depth[..., None]
     R, t = frame.T_world_cam[:3, :3], frame.T_world_cam[:3, 3]
     return pc @ R.T + t
@@ -275,7 +276,7 @@ def fit_table_plane(
         indexing="ij",
     )
     dep = frame.depth[::stride, ::stride]
-    rays = jnp.stack([u.reshape(-1), v.reshape(-1), jnp.ones(u.size)], -1) @ jnp.linalg.inv(frame.K).T
+    rays = jnp.stack([u.reshape(-1), v.reshape(-1), jnp.ones(u.size)], -1) @ linalg.inv3(frame.K).T
     pc = rays * dep.reshape(-1, 1)
     pts = pc @ frame.T_world_cam[:3, :3].T + frame.T_world_cam[:3, 3]
     ok = frame.valid[::stride, ::stride].reshape(-1)
@@ -317,8 +318,7 @@ def fit_table_plane(
         cw = jnp.sum(p * wi[:, None], 0) / jnp.maximum(wi.sum(), 1.0)
         q = (p - cw) * wi[:, None]
         cov = q.T @ q
-        _, vecs = jnp.linalg.eigh(cov)
-        n_new = vecs[:, 0]
+        n_new = linalg.min_eigenvector3(cov)
         n_new = jnp.where(n_new @ n_best < 0, -n_new, n_new)
         enough = wi.sum() >= 3
         n_best = jnp.where(enough, n_new, n_best)
@@ -484,7 +484,7 @@ def _height_map(frame, plane, tolerance, *, spacing, grid, centred, iterations) 
     # its pixel: homogeneous K p_c, linear in (col, row, h)
     ko, ka, kb, kc = K @ o_c, K @ a_c, K @ b_c, K @ c_c
     base = [ko[i] + cols * ka[i] + rows * kb[i] for i in range(3)]
-    k_inv = jnp.linalg.inv(K)
+    k_inv = linalg.inv3(K)
     # world height of the back-projected sample: n·(R (depth · K⁻¹ [u, v, 1]) + t) + d
     m = n @ R @ k_inv  # (3,)
     h0 = n @ t + d

@@ -10,6 +10,8 @@ from __future__ import annotations
 import jax.numpy as jnp
 import numpy as np
 
+from jaxcloth.geometry import linalg
+
 __all__ = ["poly_eval", "poly_slope", "poly_fit"]
 
 
@@ -67,7 +69,7 @@ def poly_fit(xy: jnp.ndarray, w: jnp.ndarray, degree: int = 5):
     rhs = jnp.stack([jnp.sum(w * v * powers[kk], 1) for kk in range(m)], -1)  # (K, m)
     idx = np.arange(m)[:, None] + np.arange(m)[None, :]
     lhs = mom[:, idx] + (1e-9 * sw)[:, None, None] * jnp.eye(m)
-    coeffs = jnp.linalg.solve(lhs, rhs[..., None])[..., 0]
+    coeffs = linalg.solve_small(lhs, rhs)
     fit = sum(coeffs[:, kk : kk + 1] * powers[kk] for kk in range(m))
     centroid = jnp.stack([cx, cy], -1)
     axis = jnp.stack([ax, ay], -1)

@@ -23,6 +23,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jaxcloth.geometry import linalg
+
 __all__ = ["bspline_knots", "bspline_surface"]
 
 
@@ -52,7 +54,9 @@ def bspline_knots(n: int, knot_spacing: float) -> np.ndarray:
 
 @functools.lru_cache(maxsize=64)
 def _operators(n: int, knot_spacing: float, penalty: float):
-    """Basis matrices ``B0, B1, B2`` (n, m), fit operator ``A`` (m, n), Gram and penalty (m, m)."""
+    """Basis matrices ``B0, B1, B2`` (n, m), fit operator ``A`` (m, n), Gram and penalty (m, m),
+    and ``(Gram + penalty)⁻¹`` (m, m), in float64 without BLAS (:mod:`jaxcloth.geometry.linalg`:
+    the same operators on every machine)."""
     from scipy.interpolate import BSpline  # on use: slow to import, and most callers never need it
 
     t = bspline_knots(n, knot_spacing)
@@ -64,10 +68,11 @@ def _operators(n: int, knot_spacing: float, penalty: float):
     b2 = spl.derivative(2)(x)
     d = np.diff(np.eye(m), n=2, axis=0)
     # Scale the penalty with the samples per basis function, so λ means the same at any spacing.
-    pen = penalty * knot_spacing * (d.T @ d)
-    gram = b0.T @ b0
-    a = np.linalg.solve(gram + pen, b0.T)
-    return b0, b1, b2, a, gram, pen
+    pen = penalty * knot_spacing * linalg.matmul(d.T, d)
+    gram = linalg.matmul(b0.T, b0)
+    a = linalg.solve(gram + pen, b0.T)
+    lam_inv = linalg.inv(gram + pen)
+    return b0, b1, b2, a, gram, pen, lam_inv
 
 
 def _fit_coefficients(z, ops_y, ops_x):
@@ -83,7 +88,7 @@ def _weighted_coefficients(z, w, c0, ops_y, ops_x, iterations):
     by, bx = jnp.asarray(ops_y[0], dt), jnp.asarray(ops_x[0], dt)
     gy, gx = jnp.asarray(ops_y[4], dt), jnp.asarray(ops_x[4], dt)
     gyl, gxl = gy + jnp.asarray(ops_y[5], dt), gx + jnp.asarray(ops_x[5], dt)
-    gyl_inv, gxl_inv = jnp.linalg.inv(gyl), jnp.linalg.inv(gxl)
+    gyl_inv, gxl_inv = jnp.asarray(ops_y[6], dt), jnp.asarray(ops_x[6], dt)
 
     def normal(c):
         fit = by @ c @ bx.T

@@ -127,9 +127,17 @@ class StereoCalibration:
         if not path.exists():
             raise FileNotFoundError(f"calibration file not found: {path}")
         if path.suffix == ".json":
-            d = json.loads(path.read_text())
+            try:
+                d = json.loads(path.read_text())
+            except (json.JSONDecodeError, UnicodeDecodeError) as e:
+                raise ValueError(f"{path}: not a JSON calibration ({e})") from None
+            if not isinstance(d, dict):
+                raise ValueError(f"{path}: a JSON calibration is an object of K1, D1, K2, D2, R, T, image_size")
         else:
-            fs = cv2.FileStorage(str(path), cv2.FILE_STORAGE_READ)
+            try:
+                fs = cv2.FileStorage(str(path), cv2.FILE_STORAGE_READ)
+            except (cv2.error, SystemError) as e:
+                raise ValueError(f"{path}: not an OpenCV YAML/XML calibration ({str(e).strip()[:120]})") from None
             d = {}
             for k in ("K1", "D1", "K2", "D2", "R", "T", "image_size"):
                 node = fs.getNode(k)
@@ -142,6 +150,13 @@ class StereoCalibration:
         missing = {"K1", "D1", "K2", "D2", "R", "T", "image_size"} - set(d)
         if missing:
             raise ValueError(f"{path}: missing {sorted(missing)}")
+        try:
+            return cls._from_fields(d)
+        except (TypeError, ValueError) as e:
+            raise ValueError(f"{path}: a field has the wrong size or type ({e})") from None
+
+    @classmethod
+    def _from_fields(cls, d: dict) -> StereoCalibration:
         return cls(
             K1=np.asarray(d["K1"], float).reshape(3, 3),
             D1=np.asarray(d["D1"], float).ravel(),
