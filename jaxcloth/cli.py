@@ -11,6 +11,7 @@
                   [--starts BANK] [--workers W | --ray ADDRESS] --out DIR
     jaxcloth starts build --garment G --start crumpled --count N --seed S --out BANK
     jaxcloth match LEFT RIGHT [--calib FILE] [--out DIR] [--max-disparity D] [--max-vertical V]
+    jaxcloth check [--golden FILE] [--data DIR] [--cases A,B] [--write FILE]
 
 A bad input (missing file, unknown extension, 3-channel PNG, no valid depth, an unknown garment
 or parameter, a bank of starts built for another scene or MuJoCo) prints a one-line error and
@@ -204,6 +205,48 @@ def _match(args) -> int:
         f"median |d_y| {np.nanmedian(np.abs(field[..., 1])) if ok.any() else float('nan'):.2f} px -> "
         + ", ".join(str(out / w) for w in written)
     )
+    return 0
+
+
+def _check(args) -> int:
+    """Reproduce the golden records here; 0 when every record agrees, 1 when one differs."""
+    from envs import golden
+    from jaxcloth.reproducibility import continuation, differences, fingerprint
+
+    cases = [c.strip() for c in args.cases.split(",") if c.strip()] if args.cases else list(golden.CASES)
+    unknown = sorted(set(cases) - set(golden.CASES))
+    if unknown:
+        raise ValueError(f"--cases: unknown {unknown}; the cases are {', '.join(golden.CASES)}")
+    data = Path(args.data) if args.data else None
+    if data is not None and not data.is_dir():
+        raise FileNotFoundError(f"--data {data}: no such folder (the shared real data, shared/data/real)")
+    args.golden = args.golden or str(golden.GOLDEN_PATH)
+    want = None if args.write else golden.load(args.golden)
+    if want is not None:
+        cases = [c for c in cases if c in want["records"]]
+    fp = fingerprint()
+    print(f"jaxcloth check: {fp['cpu']} ({', '.join(fp['cpu_flags'])}); XLA {fp['xla_isa']}, "
+          f"NumPy {fp['numpy_dispatch']}, torch {fp['torch_capability']}, OpenBLAS {fp['openblas_core']}")  # fmt: skip
+    late = [f"{k} ({how})" for k, (_, how) in fp["pins"].items() if how.startswith("not pinned")]
+    if late:
+        print(f"note: {'; '.join(late)}: import jaxcloth first")
+    have = golden.make_golden(cases, data=data)
+    if args.write:
+        golden.write(have, args.write)
+        print(f"golden records of {', '.join(have['records'])} -> {args.write}")
+        return 0
+    if "real_frames" in want["records"] and "real_frames" not in have["records"]:
+        print("note: real_frames not checked (give --data shared/data/real)")
+    lines = golden.compare(want, have)
+    n = sum(len(v) for k, v in want["records"].items() if k in have["records"])
+    if lines:
+        for line in lines:
+            print(f"DIFFERS {line}")
+        fp_diff = differences(continuation(want["fingerprint"]), continuation(have["fingerprint"]))
+        print(f"jaxcloth check: {len(lines)} of {n} records differ from {args.golden}"
+              + (f" (this process differs in: {'; '.join(fp_diff)})" if fp_diff else ""))  # fmt: skip
+        return 1
+    print(f"jaxcloth check: all {n} records of {', '.join(have['records'])} agree with {args.golden}")
     return 0
 
 
@@ -610,6 +653,21 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--levels", type=_int_at_least(1, 12), default=3, help="pyramid levels")
     p.add_argument("--out", default="results/match", help="output folder")
     p.set_defaults(func=_match)
+    p = sub.add_parser(
+        "check",
+        help="reproduce the golden records on this machine (under two minutes)",
+        formatter_class=raw,
+        epilog=_examples(
+            "jaxcloth check",
+            "jaxcloth check --data ../shared/data/real",
+            "jaxcloth check --cases flatten_ideal,grasp",
+        ),
+    )
+    p.add_argument("--golden", default=None, help="the golden records (default: the package's, envs/golden_records.json)")
+    p.add_argument("--data", default=None, help="the shared real data folder: checks real_frames too")
+    p.add_argument("--cases", default=None, help="comma-separated subset of the cases")
+    p.add_argument("--write", default=None, metavar="FILE", help="write this machine's records as golden to FILE")
+    p.set_defaults(func=_check)
     args = parser.parse_args(argv)
 
     from envs.results import FolderBusy

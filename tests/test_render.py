@@ -34,7 +34,7 @@ def test_a_contact_sheet_has_one_row_per_perception_of_three_panels(rendered):
     out, recs = rendered
     assert sorted(p.name for p in (out / "renders").iterdir()) == ["6"]  # the first seed only
     r = recs[0]
-    assert r["seed"] == 6 and r["iterations"] == 2
+    assert r["seed"] == 6 and r["iterations"] >= 1  # an action to see (seed 6 acts: the golden records)
     sheet = cv2.imread(str(out / "renders" / "6" / "sheet.png"))
     rows = r["iterations"] + 1  # the last perception halts or meets the cap
     assert sheet.shape == (rows * (18 + 240), 3 * 320, 3)
