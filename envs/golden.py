@@ -43,16 +43,26 @@ REL_TOL = 1e-6
 #: fields that are not results (time) or that name the run rather than its outcome
 SKIP_FIELDS = ("wall_time_s",)
 FORMAT = 1
+#: the worlds of every golden run: one batch shape, so the cases share their compiled perception
+#: (the runner makes no more worlds than a run has seeds: every run has BATCH seeds)
+BATCH = 4
 #: the golden seeds of each case
 FLATTEN_SEEDS = (0, 1, 2, 3)
-GRASP_SEEDS = (0, 1)
+GRASP_SEEDS = (0, 1, 2, 3)
+#: seeds of each single-wrinkle angle (placements jittered per seed, as the benchmark's repeats)
+WRINKLE_SEEDS = (0, 1, 2, 3)
 WRINKLE_ANGLES_DEG = (-45.0, -15.0, 15.0, 45.0)
+#: the real frames' height-map grid, m per cell (a Kinect frame at ~1.1 m: about 2 mm)
+REAL_FRAME_SPACING = (0.002, 0.002)
 
 
 def _flatten(sensor: str):
+    """A crumpled 13 × 13 towel, dual arm: three actions with ideal depth, two with the Xtion
+    (whose group also compiles the real frames' perception: ``jaxcloth check`` stays within
+    two minutes on two cores)."""
     from envs.config import EpisodeConfig
 
-    return EpisodeConfig(resolution=13, max_iterations=3, sensor=sensor)
+    return EpisodeConfig(resolution=13, max_iterations=3 if sensor == "ideal" else 2, sensor=sensor)
 
 
 def _cases() -> dict:
@@ -71,7 +81,7 @@ def _cases() -> dict:
                     max_iterations=2,
                     wrinkle=(math.radians(a), 0.03, 0.08),
                 ),
-                (0,),
+                WRINKLE_SEEDS,
             )
             for a in WRINKLE_ANGLES_DEG
         ],
@@ -104,7 +114,7 @@ def stage_digests(config, seeds, planner) -> dict:
     from jaxcloth.policy import plan_flattening
 
     task = task_for(config)
-    world = setup(task.config, len(seeds), 1)
+    world = setup(task.config, BATCH, 1)
     try:
         sim, sensor = world.sim, world.sensor
         ids = np.arange(len(seeds))
@@ -112,7 +122,11 @@ def stage_digests(config, seeds, planner) -> dict:
         task.simulate_starts(sim, ids, list(seeds))
         states = sim.get_state(ids)
         frames = sensor.frames(sim, ids, keys=np.asarray(seeds), frame_index=np.zeros(len(seeds), int))
-        feats = perceive_batch(frames, world.params)
+        # the runner's fixed batch: idle rows repeat a frame and are masked out
+        row = np.minimum(np.arange(BATCH), len(seeds) - 1)
+        frames = jax.tree.map(lambda x: x[row], frames)
+        active = np.arange(BATCH) < len(seeds)
+        feats = jax.tree.map(lambda x: x[: len(seeds)], perceive_batch(frames, world.params, active=active))
         leaves = [np.asarray(x) for x in jax.tree.leaves(feats)]
         plans = jax.tree.map(np.asarray, plan_flattening(feats))
         act = planner.plan(plans, arms=getattr(task.config, "arms", "dual"))
@@ -132,7 +146,7 @@ def stage_digests(config, seeds, planner) -> dict:
 def _episode_records(config, seeds, planner) -> list[dict]:
     from envs.episode import run_episodes
 
-    recs = run_episodes(config, list(seeds), batch=len(seeds), threads=1, progress=False, planner=planner)
+    recs = run_episodes(config, list(seeds), batch=BATCH, threads=1, progress=False, planner=planner)
     return [{k: v for k, v in r.items() if k not in SKIP_FIELDS} for r in recs]
 
 
@@ -144,10 +158,14 @@ def _real_frames(data: Path | None) -> list[dict] | None:
     if not paths:
         return None
     from jaxcloth.frames import perceive_file
+    from jaxcloth.geometry import PerceptionParams
 
+    # one grid spacing for every frame (the spacing is a static size: one compiled perception;
+    # by default the frames' own spacings, 2.0 and 2.2 mm, would compile it twice)
+    params = PerceptionParams(spacing=REAL_FRAME_SPACING)
     out = []
     for p in paths:
-        _, report, _, sigma, _ = perceive_file(p)
+        _, report, _, sigma, _ = perceive_file(p, params=params)
         out.append({"frame": p.name, "sigma": round(float(sigma), 7), **_rounded(report)})
     return out
 
@@ -163,14 +181,20 @@ def _rounded(value, digits: int = 7):
     return value
 
 
-def make_golden(cases=CASES, *, data: str | Path | None = None, progress=print) -> dict:
+#: the cases grouped by the perception program they compile (one batch of ideal frames; one of
+#: Xtion frames; the real frames' own): ``make_golden`` runs the groups in parallel processes
+GROUPS = (("flatten_ideal", "grasp", "single_wrinkle"), ("flatten_xtion", "real_frames"))
+
+
+def make_golden(cases=CASES, *, data: str | Path | None = None, workers: int = 1, progress=print) -> dict:
     """Run the golden cases (a subset of :data:`CASES`) and return the golden document:
     ``{"format", "fingerprint", "tolerance", "records": {case: [...]}, "stages": {case: {...}},
     "seconds": {case: s}}``. ``data``: the folder of the shared real data (``shared/data/real``),
-    without which ``real_frames`` is left out."""
-    from jaxcloth.policy import Planner
-
-    planner = Planner()
+    without which ``real_frames`` is left out. ``workers`` > 1 runs the :data:`GROUPS` in that
+    many processes at once (the same records: each depends on its seed and config alone)."""
+    cases = [c for c in CASES if c in set(cases)]
+    groups = [[c for c in g if c in cases] for g in GROUPS]
+    groups = [g for g in groups if g]
     out = {
         "format": FORMAT,
         "fingerprint": fingerprint(),
@@ -179,6 +203,33 @@ def make_golden(cases=CASES, *, data: str | Path | None = None, progress=print) 
         "stages": {},
         "seconds": {},
     }
+    data = None if data is None else str(data)
+    if workers > 1 and len(groups) > 1:
+        import multiprocessing
+        from concurrent.futures import ProcessPoolExecutor, as_completed
+
+        ctx = multiprocessing.get_context("spawn")
+        with ProcessPoolExecutor(min(workers, len(groups)), mp_context=ctx) as pool:
+            futures = [pool.submit(_run_cases, g, data) for g in groups]
+            parts = [f.result() for f in as_completed(futures)]
+    else:
+        parts = [_run_cases(g, data) for g in groups]
+    for part in parts:
+        for key in ("records", "stages", "seconds"):
+            out[key].update(part[key])
+    out["records"] = {c: out["records"][c] for c in cases if c in out["records"]}
+    if progress:
+        for c in out["records"]:
+            progress(f"  {c}: {len(out['records'][c])} records in {out['seconds'][c]:.1f} s")
+    return out
+
+
+def _run_cases(cases, data: str | None) -> dict:
+    """The records, stage digests and seconds of ``cases`` (one process)."""
+    from jaxcloth.policy import Planner
+
+    planner = Planner()
+    out = {"records": {}, "stages": {}, "seconds": {}}
     table = _cases()
     for name in cases:
         t0 = time.perf_counter()
@@ -191,14 +242,12 @@ def make_golden(cases=CASES, *, data: str | Path | None = None, progress=print) 
             recs, stages = [], {}
             for config, seeds in table[name]:
                 recs += _episode_records(config, seeds, planner)
-                if not config.start == "single_wrinkle":
+                if config.start != "single_wrinkle":
                     stages.update(stage_digests(config, seeds, planner))
             out["records"][name] = recs
             if stages:
                 out["stages"][name] = stages
         out["seconds"][name] = round(time.perf_counter() - t0, 1)
-        if progress:
-            progress(f"  {name}: {len(out['records'][name])} records in {out['seconds'][name]:.1f} s")
     return out
 
 

@@ -230,7 +230,7 @@ def _check(args) -> int:
     late = [f"{k} ({how})" for k, (_, how) in fp["pins"].items() if how.startswith("not pinned")]
     if late:
         print(f"note: {'; '.join(late)}: import jaxcloth first")
-    have = golden.make_golden(cases, data=data)
+    have = golden.make_golden(cases, data=data, workers=args.workers)
     if args.write:
         golden.write(have, args.write)
         print(f"golden records of {', '.join(have['records'])} -> {args.write}")
@@ -667,6 +667,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--data", default=None, help="the shared real data folder: checks real_frames too")
     p.add_argument("--cases", default=None, help="comma-separated subset of the cases")
     p.add_argument("--write", default=None, metavar="FILE", help="write this machine's records as golden to FILE")
+    p.add_argument("--workers", type=_int_at_least(1, 64), default=2,
+                   help="processes running the cases at once (default 2: both cores of a 2-core machine)")  # fmt: skip
     p.set_defaults(func=_check)
     args = parser.parse_args(argv)
 
