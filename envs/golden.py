@@ -166,6 +166,7 @@ def _real_frames(data: Path | None) -> list[dict] | None:
     out = []
     for p in paths:
         _, report, _, sigma, _ = perceive_file(p, params=params)
+        report["source"] = p.name  # where the data lies is not a result
         out.append({"frame": p.name, "sigma": round(float(sigma), 7), **_rounded(report)})
     return out
 

@@ -17,6 +17,13 @@
   depends only on its seed and config);
 * **starts** from a bank travel through Ray's object store (one object per shard, shared by the
   actors of a node), so nodes need no shared filesystem;
+* **fingerprints**: every worker actor compares the numerical fingerprint of its process
+  (:func:`jaxcloth.reproducibility.continuation`: package versions and the code paths in force)
+  with the driver's before it takes a job, and refuses to run on a mismatch: a run on mixed
+  machines either gives the records any node would give, or stops with a
+  :class:`~jaxcloth.reproducibility.FingerprintMismatch` naming the node and the items; the
+  actors get the driver's NumPy pin (``NPY_DISABLE_CPU_FEATURES``) in their environment, since
+  Ray's worker imports NumPy before jaxcloth can pin it;
 * **threads**: Ray does not pin an actor's threads, so each actor runs MuJoCo on
   ``cpus_per_actor`` threads (``OMP_NUM_THREADS`` and ``MKL_NUM_THREADS`` likewise); the IK's
   torch runs on one thread everywhere (its batches are small, and a thread count changes float
@@ -37,6 +44,7 @@ import traceback
 from envs.executors import _Planners, _Setups, check_positive_int, hand_out
 from envs.loop import Jobs, run_stream
 from envs.starts import StartCache
+from jaxcloth.reproducibility import FingerprintMismatch, continuation, differences
 
 __all__ = ["RayExecutor", "require_ray"]
 
@@ -136,9 +144,18 @@ class _Worker:
         arrays = self.shards[key]
         return arrays["states"][row], int(arrays["steps"][row])
 
-    def run(self, call, board, rank, task, total, batch, planner_params):
+    def run(self, call, board, rank, task, total, batch, planner_params, want=None):
         import ray
 
+        if want is not None:
+            diff = differences(want, continuation())
+            if diff:
+                where = ray.util.get_node_ip_address()
+                raise FingerprintMismatch(
+                    f"Ray node {where} (actor {rank}) would not give the driver's records: "
+                    f"{'; '.join(diff[:4])} (driver -> node); run on machines of one fingerprint "
+                    "(jaxcloth check shows a machine's)"
+                )
         planner = self.planners.get(planner_params)
         world = self.setups.get(task.config, min(batch, total), batch, self.threads)
 
@@ -207,6 +224,8 @@ class RayExecutor:
                 "OMP_NUM_THREADS": str(cpus_per_actor),
                 "MKL_NUM_THREADS": str(cpus_per_actor),
                 "PYTHONUNBUFFERED": "1",
+                # read when NumPy loads, which in a Ray worker is before jaxcloth (see above)
+                **{k: os.environ[k] for k in ("NPY_DISABLE_CPU_FEATURES", "JAXCLOTH_NATIVE_ISA") if k in os.environ},
             }
         }
         self._worker_cls = ray.remote(_Worker).options(num_cpus=cpus_per_actor, runtime_env=env)
@@ -287,9 +306,10 @@ class RayExecutor:
         ray.get(board.start.remote(call, self._put_starts(jobs, starts), len(self.actors)))
         total = len(jobs)
         spare = self.replacements
+        want = continuation()
 
         def launch(rank):
-            return self.actors[rank].run.remote(call, board, rank, task, total, batch, planner_params)
+            return self.actors[rank].run.remote(call, board, rank, task, total, batch, planner_params, want)
 
         self._learn_pids()
         running = {launch(r): r for r in self.actors}
@@ -319,6 +339,8 @@ class RayExecutor:
                             self.actors[self._next_rank] = self._new_actor()
                             self._next_rank += 1
                     except ray.exceptions.RayTaskError as e:
+                        if isinstance(e.cause, FingerprintMismatch):
+                            raise FingerprintMismatch(str(e.cause)) from None
                         raise RuntimeError(str(e.cause if e.cause is not None else e)) from None
                 if not self.actors:
                     raise RuntimeError(

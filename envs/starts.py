@@ -18,9 +18,10 @@ simulating the start again, so a record does not depend on where its start came 
   :class:`~envs.scene.SceneConfig` and of the start), the MuJoCo version, the state spec (the
   fields and their sizes), the numerical fingerprint of the machine that simulated the starts
   (:func:`jaxcloth.reproducibility.continuation`: package versions and code paths) and the seeds.
-  A bank serves one scene and start: a run whose scene, MuJoCo or fingerprint differs (its own
-  simulation of the seeds would not continue the same) is refused before any work with an error
-  naming the difference. A shard that cannot be read (truncated, not a zip, arrays of the wrong
+  A bank serves one scene and start: a run whose scene, MuJoCo or start fingerprint differs
+  (:func:`~jaxcloth.reproducibility.start_items`: MuJoCo, NumPy and its dispatch, on which a
+  simulated start depends, so that this machine would make other starts) is refused before any
+  work with an error naming the difference. A shard that cannot be read (truncated, not a zip, arrays of the wrong
   shape) or a manifest that is not JSON is named in a :class:`DamagedBank` error when the bank is
   opened, before any work.
 """
@@ -41,7 +42,7 @@ import mujoco
 import numpy as np
 
 from envs.wrinkles import flat, highly_wrinkled, single_wrinkle
-from jaxcloth.reproducibility import continuation, differences
+from jaxcloth.reproducibility import continuation, differences, start_items
 
 __all__ = [
     "BankMismatch",
@@ -203,11 +204,11 @@ def _mismatch(want: dict, have: dict, where: str) -> str | None:
             f"the bank of starts {where} has no numerical fingerprint (format {have.get('format', 1)}): "
             "rebuild it with this version (jaxcloth starts build)"
         )
-    diff = differences(want["fingerprint"], have["fingerprint"])
+    diff = differences(start_items(have["fingerprint"]), start_items(want["fingerprint"]))
     if diff:
         return (
-            f"the bank of starts {where} was simulated with another numerical fingerprint, so this "
-            f"machine would not continue its starts the same: {'; '.join(diff[:3])} (builder -> here)"
+            f"the bank of starts {where} was simulated with another numerical fingerprint, so its "
+            f"starts are not the ones this machine makes: {'; '.join(diff[:3])} (builder -> here)"
         )
     return None
 

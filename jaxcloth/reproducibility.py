@@ -39,13 +39,16 @@ import sys
 
 __all__ = [
     "BASELINE",
+    "FingerprintMismatch",
     "CONTINUATION_ITEMS",
     "PACKAGES",
+    "START_ITEMS",
     "continuation",
     "cpu_flags",
     "differences",
     "fingerprint",
     "pin",
+    "start_items",
 ]
 
 #: the common instruction-set baseline (x86-64-v3: AVX, AVX2, FMA, BMI2)
@@ -89,6 +92,11 @@ _OFF_VALUES = {"1", "true", "yes", "on"}
 
 #: what :func:`pin` did in this process: knob -> (value in force, how it came to be)
 _PINNED: dict[str, tuple[str | None, str]] = {}
+
+
+class FingerprintMismatch(ValueError):
+    """Two processes that must give the same records compute them with different code paths or
+    package versions (the message names the items)."""
 
 
 def cpu_flags() -> set[str]:
@@ -270,6 +278,9 @@ def fingerprint() -> dict:
         "pins": {k: list(v) for k, v in pin().items()},
         "xla_isa": _effective_xla_isa(flags),
         "xla_ynn": _XLA_NO_YNN not in os.environ.get("XLA_FLAGS", "").split(),
+        # every XLA flag but the dumps: the optimisation level, fast math and the like change the
+        # compiled numerics too
+        "xla_flags": sorted(t for t in os.environ.get("XLA_FLAGS", "").split() if not t.startswith("--xla_dump")),
         "numpy_dispatch": _numpy_dispatch(flags),
         "torch_capability": _torch_capability(flags),
         "mkl_cbwr": os.environ.get("MKL_CBWR"),
@@ -284,9 +295,20 @@ def fingerprint() -> dict:
 #: the fingerprint items a record's numbers depend on: where two processes agree on these, the
 #: same seed gives the same record (the CPU model, OpenBLAS's kernel and the pins' bookkeeping
 #: are left out: they only explain a difference in these)
-CONTINUATION_ITEMS = ("packages", "xla_isa", "xla_ynn", "numpy_dispatch", "torch_capability", "mkl_cbwr", "opencv_dispatch",
+CONTINUATION_ITEMS = (
+    "packages",
+    "xla_isa",
+    "xla_ynn",
+    "xla_flags",
+    "numpy_dispatch",
+    "torch_capability",
+    "mkl_cbwr",
+    "opencv_dispatch",
     "opencv_ipp",
 )
+#: the items a simulated start depends on (MuJoCo's physics and NumPy's draws and arithmetic in
+#: the crumpling moves): a bank of starts is refused where these differ
+START_ITEMS = ("mujoco", "numpy", "numpy_dispatch")
 
 
 def continuation(fp: dict | None = None) -> dict:
@@ -294,6 +316,12 @@ def continuation(fp: dict | None = None) -> dict:
     (:data:`CONTINUATION_ITEMS`)."""
     fp = fingerprint() if fp is None else fp
     return {k: fp.get(k) for k in CONTINUATION_ITEMS}
+
+
+def start_items(cont: dict) -> dict:
+    """The :data:`START_ITEMS` of a continuation fingerprint (:func:`continuation`)."""
+    packages = cont.get("packages") or {}
+    return {"mujoco": packages.get("mujoco"), "numpy": packages.get("numpy"), "numpy_dispatch": cont.get("numpy_dispatch")}
 
 
 def differences(want: dict, have: dict) -> list[str]:

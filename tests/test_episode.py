@@ -8,7 +8,7 @@ import json
 import numpy as np
 import pytest
 
-from envs import EpisodeConfig, LocalPool, StartCache, read_records, run_episodes, summarize
+from envs import EpisodeConfig, LocalPool, StartCache, TornRecords, read_records, run_episodes, summarize
 from envs.wrinkles import flat, single_wrinkle
 
 # a small towel and a short cap keep these fast; the loop is the same as the full-size one
@@ -146,7 +146,9 @@ def test_an_interrupted_run_resumes_without_loss_or_duplicates(tmp_path, planner
     assert len(first) == 1
     with (out / "episodes.jsonl").open("a") as f:
         f.write('{"seed": 1, "garment": "tow')  # a write torn by a kill
-    second = run_episodes(CFG, [0, 1], batch=2, threads=2, out_dir=out, progress=False, planner=planner)
+    with pytest.warns(TornRecords, match="line 2"):
+        second = run_episodes(CFG, [0, 1], batch=2, threads=2, out_dir=out, progress=False, planner=planner)
+    assert (out / "episodes.jsonl.torn").read_text() == '{"seed": 1, "garment": "tow\n'  # kept aside
     assert second.ran == 1  # seed 0 was finished, seed 1 is run again
     assert [r["seed"] for r in second] == [0, 1] and _strip(second[:1]) == _strip(first)
     recs = read_records(out / "episodes.jsonl")

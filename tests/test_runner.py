@@ -494,3 +494,18 @@ def test_records_are_read_in_job_order_first_record_per_job_and_torn_lines_skipp
     assert recs[1]["x"] == 21 and [r["x"] for r in recs[2:]] == [30, 20] and recs[-1]["x"] == 20
     made = Records(jobs[:2], made={(2, None): {"x": 2}})
     assert list(made) == [{"x": 2}] and len(made) == 1
+
+
+@pytest.mark.slow  # a real two-node cluster (the fixture above)
+def test_a_ray_run_on_mixed_fingerprints_is_refused_naming_the_node(ray_cluster, monkeypatch, tmp_path):
+    import envs.ray_executor as ray_executor
+    from jaxcloth.reproducibility import FingerprintMismatch, continuation
+
+    # the driver pretends to another NumPy: every actor's own fingerprint then differs from it
+    other = continuation()
+    other["packages"] = dict(other["packages"], numpy="0.0.0")
+    monkeypatch.setattr(ray_executor, "continuation", lambda: other)
+    with ray_executor.RayExecutor(ray_cluster, replacements=0) as ex:
+        with pytest.raises(FingerprintMismatch, match=r"Ray node 127\.0\.0\.1 .*numpy 0\.0\.0 ->"):
+            run_episodes(CRUMPLED, SEEDS[:1], executor=ex, out_dir=tmp_path / "mixed", batch=1, progress=False)
+    assert not list((tmp_path / "mixed").glob("episodes.jsonl")) or not (tmp_path / "mixed" / "episodes.jsonl").read_text()
