@@ -150,9 +150,11 @@ class _Worker:
         if want is not None:
             diff = differences(want, continuation())
             if diff:
-                where = ray.util.get_node_ip_address()
+                import socket
+
+                where = f"{socket.gethostname()} ({ray.get_runtime_context().get_node_id()[:8]})"
                 raise FingerprintMismatch(
-                    f"Ray node {where} (actor {rank}) would not give the driver's records: "
+                    f"Ray node {where}, actor {rank}, would not give the driver's records: "
                     f"{'; '.join(diff[:4])} (driver -> node); run on machines of one fingerprint "
                     "(jaxcloth check shows a machine's)"
                 )
@@ -225,7 +227,8 @@ class RayExecutor:
                 "MKL_NUM_THREADS": str(cpus_per_actor),
                 "PYTHONUNBUFFERED": "1",
                 # read when NumPy loads, which in a Ray worker is before jaxcloth (see above)
-                **{k: os.environ[k] for k in ("NPY_DISABLE_CPU_FEATURES", "JAXCLOTH_NATIVE_ISA") if k in os.environ},
+                **{k: os.environ[k] for k in ("NPY_DISABLE_CPU_FEATURES", "JAXCLOTH_NATIVE_ISA")
+                   if k in os.environ},  # fmt: skip
             }
         }
         self._worker_cls = ray.remote(_Worker).options(num_cpus=cpus_per_actor, runtime_env=env)

@@ -21,9 +21,9 @@ simulating the start again, so a record does not depend on where its start came 
   A bank serves one scene and start: a run whose scene, MuJoCo or start fingerprint differs
   (:func:`~jaxcloth.reproducibility.start_items`: MuJoCo, NumPy and its dispatch, on which a
   simulated start depends, so that this machine would make other starts) is refused before any
-  work with an error naming the difference. A shard that cannot be read (truncated, not a zip, arrays of the wrong
-  shape) or a manifest that is not JSON is named in a :class:`DamagedBank` error when the bank is
-  opened, before any work.
+  work with an error naming the difference. A shard that cannot be read (truncated, not a zip,
+  arrays of the wrong shape) or a manifest that is not JSON is named in a :class:`DamagedBank`
+  error when the bank is opened, before any work.
 """
 
 from __future__ import annotations
@@ -335,7 +335,8 @@ def _check_shard(path: Path, man: dict) -> None:
                     raise ValueError(f"no {key} array")
                 with z.open(f"{key}.npy") as f:
                     major, _ = np.lib.format.read_magic(f)
-                    read = np.lib.format.read_array_header_1_0 if major == 1 else np.lib.format.read_array_header_2_0
+                    fmt = np.lib.format
+                    read = fmt.read_array_header_1_0 if major == 1 else fmt.read_array_header_2_0
                     got, _, _ = read(f)
                 if tuple(got) != shape:
                     raise ValueError(f"{key} has shape {tuple(got)}, the manifest says {shape}")

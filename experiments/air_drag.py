@@ -18,6 +18,10 @@ Writes DIR/air_drag.txt and DIR/<drag>/<start>/episodes.jsonl (resumes).
 
 from __future__ import annotations
 
+# isort: off
+import jaxcloth  # noqa: F401 - first: it fixes the numerical libraries' code paths before they load
+# isort: on
+
 import dataclasses
 import sys
 import time

@@ -20,6 +20,10 @@ frame end to end, no recompiles, ≤ 5 s to the first result with a warm cache.
 
 from __future__ import annotations
 
+# isort: off
+import jaxcloth  # noqa: F401 - first: it fixes the numerical libraries' code paths before they load
+# isort: on
+
 import argparse
 import os
 import subprocess

@@ -36,6 +36,10 @@ is appended to ``--json``.
 
 from __future__ import annotations
 
+# isort: off
+import jaxcloth  # noqa: F401 - first: it fixes the numerical libraries' code paths before they load
+# isort: on
+
 import argparse
 import os
 import platform

@@ -17,6 +17,10 @@ same things, and appends one JSON row (machine, config, times).
 
 from __future__ import annotations
 
+# isort: off
+import jaxcloth  # noqa: F401 - first: it fixes the numerical libraries' code paths before they load
+# isort: on
+
 import argparse
 import os
 import platform

@@ -12,6 +12,10 @@ dual-arm success rate; appends a JSON row with ``seconds_per_world`` and ``ik_su
 
 from __future__ import annotations
 
+# isort: off
+import jaxcloth  # noqa: F401 - first: it fixes the numerical libraries' code paths before they load
+# isort: on
+
 import argparse
 import os
 import platform

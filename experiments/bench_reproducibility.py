@@ -96,16 +96,18 @@ def main(argv=None) -> int:
             print(f"round {r + 1} {name:8s}: perception {res['perception_ms_per_frame']:6.1f} ms/frame, "
                   f"{res['episodes_per_hour']:6.0f} episodes/h  ({res['jaxcloth']}; {res['fingerprint']})",
                   flush=True)  # fmt: skip
-    med = {k: {m: statistics.median(x[m] for x in v) for m in ("perception_ms_per_frame", "episodes_per_hour")}
-           for k, v in rows.items()}  # fmt: skip
+    metrics = ("perception_ms_per_frame", "episodes_per_hour")
+    med = {k: {m: statistics.median(x[m] for x in v) for m in metrics} for k, v in rows.items()}
     ratio_p = med["this"]["perception_ms_per_frame"] / med["baseline"]["perception_ms_per_frame"]
     ratio_e = med["this"]["episodes_per_hour"] / med["baseline"]["episodes_per_hour"]
     print(f"perception ms/frame: baseline {med['baseline']['perception_ms_per_frame']:.1f}, this "
           f"{med['this']['perception_ms_per_frame']:.1f} (x{ratio_p:.3f}); episodes/h: baseline "
-          f"{med['baseline']['episodes_per_hour']:.0f}, this {med['this']['episodes_per_hour']:.0f} (x{ratio_e:.3f})")  # fmt: skip
+          f"{med['baseline']['episodes_per_hour']:.0f}, this {med['this']['episodes_per_hour']:.0f} "
+          f"(x{ratio_e:.3f})")  # fmt: skip
     args.out.parent.mkdir(parents=True, exist_ok=True)
     with args.out.open("a") as f:
-        f.write(json.dumps({"time": time.strftime("%Y-%m-%dT%H:%M:%S"), "medians": med, "rounds": rows}) + "\n")
+        row = {"time": time.strftime("%Y-%m-%dT%H:%M:%S"), "medians": med, "rounds": rows}
+        f.write(json.dumps(row) + "\n")
     return 0
 
 

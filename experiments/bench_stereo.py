@@ -35,6 +35,10 @@ The data is read from its folder and never copied.
 
 from __future__ import annotations
 
+# isort: off
+import jaxcloth  # noqa: F401 - first: it fixes the numerical libraries' code paths before they load
+# isort: on
+
 import argparse
 import functools
 import os

@@ -10,6 +10,10 @@ Writes DIR/episodes.jsonl (resumes), DIR/benchmark_single_wrinkle.txt and DIR/si
 
 from __future__ import annotations
 
+# isort: off
+import jaxcloth  # noqa: F401 - first: it fixes the numerical libraries' code paths before they load
+# isort: on
+
 import dataclasses
 import json
 import math

@@ -10,6 +10,10 @@ Writes DIR/episodes.jsonl (resumes), DIR/garment_types.txt, DIR/garment_types.pn
 
 from __future__ import annotations
 
+# isort: off
+import jaxcloth  # noqa: F401 - first: it fixes the numerical libraries' code paths before they load
+# isort: on
+
 import json
 import sys
 

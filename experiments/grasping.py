@@ -15,6 +15,10 @@ DIR/grasping.txt, DIR/grasping.json and DIR/grasping.png.
 
 from __future__ import annotations
 
+# isort: off
+import jaxcloth  # noqa: F401 - first: it fixes the numerical libraries' code paths before they load
+# isort: on
+
 import json
 import sys
 

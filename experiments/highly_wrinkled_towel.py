@@ -12,6 +12,10 @@ The conditions are the paper's two sensors (the simulated stereo head, matched b
 
 from __future__ import annotations
 
+# isort: off
+import jaxcloth  # noqa: F401 - first: it fixes the numerical libraries' code paths before they load
+# isort: on
+
 import json
 import sys
 

@@ -7,6 +7,10 @@ frame at a time. Not used by the package.
 
 from __future__ import annotations
 
+# isort: off
+import jaxcloth  # noqa: F401 - first: it fixes the numerical libraries' code paths before they load
+# isort: on
+
 import numpy as np
 from scipy import ndimage
 from skimage.filters.rank import majority

@@ -28,6 +28,10 @@ sensor model alike. One JSON row is appended to ``--json``.
 
 from __future__ import annotations
 
+# isort: off
+import jaxcloth  # noqa: F401 - first: it fixes the numerical libraries' code paths before they load
+# isort: on
+
 import argparse
 import os
 import sys

@@ -20,6 +20,10 @@ DIR/sweep_<param>.json, DIR/sweep.png and prints the table per parameter with th
 
 from __future__ import annotations
 
+# isort: off
+import jaxcloth  # noqa: F401 - first: it fixes the numerical libraries' code paths before they load
+# isort: on
+
 import contextlib
 import json
 import sys

@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
 import warnings
 from pathlib import Path
@@ -67,10 +68,10 @@ def _perceive(args) -> int:
     from jaxcloth.frames import COLOUR_SUFFIXES, expand_inputs, perceive_file, perceive_files
     from jaxcloth.io import InputError, overlay_png
 
-    import math
-
     if args.depth_scale is not None and not (math.isfinite(args.depth_scale) and args.depth_scale > 0):
-        raise InputError(f"--depth-scale must be a positive number of metres per unit, got {args.depth_scale}")
+        raise InputError(
+            f"--depth-scale must be a positive number of metres per unit, got {args.depth_scale}"
+        )
     if args.sigma is not None:
         from jaxcloth.geometry import PerceptionParams
 
@@ -226,7 +227,8 @@ def _check(args) -> int:
         cases = [c for c in cases if c in want["records"]]
     fp = fingerprint()
     print(f"jaxcloth check: {fp['cpu']} ({', '.join(fp['cpu_flags'])}); XLA {fp['xla_isa']}, "
-          f"NumPy {fp['numpy_dispatch']}, torch {fp['torch_capability']}, OpenBLAS {fp['openblas_core']}")  # fmt: skip
+          f"NumPy {fp['numpy_dispatch']}, torch {fp['torch_capability']}, "
+          f"OpenBLAS {fp['openblas_core']}")  # fmt: skip
     late = [f"{k} ({how})" for k, (_, how) in fp["pins"].items() if how.startswith("not pinned")]
     if late:
         print(f"note: {'; '.join(late)}: import jaxcloth first")
@@ -436,8 +438,10 @@ def _episode_args(p, episodes: int):
     p.add_argument("--sensor", default="ideal", choices=("ideal", "xtion", "stereo"))
     p.add_argument("--seed", type=_SEED, default=0, help="first episode seed (seeds S, S+1, ...)")
     p.add_argument("--max-iterations", type=_int_at_least(0, 10_000), default=30, help="iteration cap")
-    p.add_argument("--batch", type=_int_at_least(1, 4096), default=16, help="worlds simulated together (per worker or actor)")
-    p.add_argument("--threads", type=_int_at_least(1, 4096), default=None, help="MuJoCo threads in all (default: all CPUs)")
+    p.add_argument("--batch", type=_int_at_least(1, 4096), default=16,
+                   help="worlds simulated together (per worker or actor)")  # fmt: skip
+    p.add_argument("--threads", type=_int_at_least(1, 4096), default=None,
+                   help="MuJoCo threads in all (default: all CPUs)")  # fmt: skip
     p.add_argument(
         "--starts",
         default=None,
@@ -595,8 +599,10 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--ranges", required=True, help="LOW:HIGH per parameter, comma-separated")
     p.add_argument("--budget", type=_COUNT, required=True, help="episodes in all (the baseline's included)")
     p.add_argument("--objective", default="rni", help="rni (at the baseline's coverage), rni_any or coverage")
-    p.add_argument("--candidates", type=_int_at_least(1, 10_000), default=8, help="points drawn (scrambled Sobol)")
-    p.add_argument("--eta", type=_int_at_least(2, 100), default=2, help="keep 1/eta of the candidates per round")
+    p.add_argument("--candidates", type=_int_at_least(1, 10_000), default=8,
+                   help="points drawn (scrambled Sobol)")  # fmt: skip
+    p.add_argument("--eta", type=_int_at_least(2, 100), default=2,
+                   help="keep 1/eta of the candidates per round")  # fmt: skip
     p.add_argument("--method", default="sobol", choices=("sobol", "lhs"))
     p.add_argument(
         "--proposals", action=argparse.BooleanOptionalAction, default=True,
@@ -630,8 +636,10 @@ def main(argv: list[str] | None = None) -> int:
     _scene_args(b)
     b.add_argument("--count", type=_COUNT, required=True, help="starts (seeds S .. S + count - 1)")
     b.add_argument("--seed", type=_SEED, default=0, help="first seed")
-    b.add_argument("--batch", type=_int_at_least(1, 4096), default=16, help="worlds simulated together; one shard each")
-    b.add_argument("--threads", type=_int_at_least(1, 4096), default=None, help="MuJoCo threads (default: all CPUs)")
+    b.add_argument("--batch", type=_int_at_least(1, 4096), default=16,
+                   help="worlds simulated together; one shard each")  # fmt: skip
+    b.add_argument("--threads", type=_int_at_least(1, 4096), default=None,
+                   help="MuJoCo threads (default: all CPUs)")  # fmt: skip
     b.add_argument("--out", required=True, metavar="BANK", help="the bank's folder")
     b.set_defaults(func=_starts_build)
     p = sub.add_parser(
@@ -649,7 +657,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--rectify", action="store_true", help="rectify with --calib before matching")
     p.add_argument("--max-disparity", type=_int_at_least(1, 4096), default=64, help="px")
     p.add_argument("--min-disparity", type=_int_at_least(0, 4096), default=0, help="px")
-    p.add_argument("--max-vertical", type=_int_at_least(0, 256), default=2, help="vertical disparity searched either way, px")
+    p.add_argument("--max-vertical", type=_int_at_least(0, 256), default=2,
+                   help="vertical disparity searched either way, px")  # fmt: skip
     p.add_argument("--levels", type=_int_at_least(1, 12), default=3, help="pyramid levels")
     p.add_argument("--out", default="results/match", help="output folder")
     p.set_defaults(func=_match)
@@ -663,12 +672,14 @@ def main(argv: list[str] | None = None) -> int:
             "jaxcloth check --cases flatten_ideal,grasp",
         ),
     )
-    p.add_argument("--golden", default=None, help="the golden records (default: the package's, envs/golden_records.json)")
+    p.add_argument("--golden", default=None,
+                   help="the golden records (default: the package's, envs/golden_records.json)")  # fmt: skip
     p.add_argument("--data", default=None, help="the shared real data folder: checks real_frames too")
     p.add_argument("--cases", default=None, help="comma-separated subset of the cases")
-    p.add_argument("--write", default=None, metavar="FILE", help="write this machine's records as golden to FILE")
+    p.add_argument("--write", default=None, metavar="FILE",
+                   help="write this machine's records as golden to FILE")  # fmt: skip
     p.add_argument("--workers", type=_int_at_least(1, 64), default=2,
-                   help="processes running the cases at once (default 2: both cores of a 2-core machine)")  # fmt: skip
+                   help="processes running the cases at once (default 2: both cores of 2)")  # fmt: skip
     p.set_defaults(func=_check)
     args = parser.parse_args(argv)
 

@@ -82,7 +82,18 @@ _OPENCV_AVX512 = {
     "AVX512-ICL": ("avx512_vbmi2", "avx512_bitalg", "avx512_vpopcntdq"),
 }
 #: CPU flags the fingerprint lists (the ones the libraries above dispatch on)
-_FLAGS = ("sse4_2", "avx", "avx2", "fma", "f16c", "avx512f", "avx512bw", "avx512vl", "avx512_fp16", "amx_tile")
+_FLAGS = (
+    "sse4_2",
+    "avx",
+    "avx2",
+    "fma",
+    "f16c",
+    "avx512f",
+    "avx512bw",
+    "avx512vl",
+    "avx512_fp16",
+    "amx_tile",
+)
 #: NumPy's AVX-512 dispatch targets by the name its version uses (2.4 renamed them to x86-64-v4 groups)
 _NUMPY_AVX512 = {
     "new": "X86_V4 AVX512_ICL AVX512_SPR",
@@ -171,7 +182,11 @@ def pin() -> dict[str, tuple[str | None, str]]:
         if (_version("jaxlib") or "").startswith(_XLA_NO_YNN_JAXLIB) and "ynn_fusion_type" not in xla:
             extra.append(_XLA_NO_YNN)
         os.environ["XLA_FLAGS"] = " ".join([xla, *extra]).strip()
-        how = "pinned" if "jax" not in sys.modules else "pinned after jax was imported (in force unless it had computed)"
+        how = (
+            "pinned"
+            if "jax" not in sys.modules
+            else "pinned after jax was imported (in force unless it had computed)"
+        )
         _PINNED["XLA_FLAGS"] = (os.environ["XLA_FLAGS"], how)
     _set("NPY_DISABLE_CPU_FEATURES", _numpy_names(), "numpy")
     avx512 = [name for name, need in _OPENCV_AVX512.items() if set(need) <= flags]
@@ -280,7 +295,9 @@ def fingerprint() -> dict:
         "xla_ynn": _XLA_NO_YNN not in os.environ.get("XLA_FLAGS", "").split(),
         # every XLA flag but the dumps: the optimisation level, fast math and the like change the
         # compiled numerics too
-        "xla_flags": sorted(t for t in os.environ.get("XLA_FLAGS", "").split() if not t.startswith("--xla_dump")),
+        "xla_flags": sorted(
+            t for t in os.environ.get("XLA_FLAGS", "").split() if not t.startswith("--xla_dump")
+        ),
         "numpy_dispatch": _numpy_dispatch(flags),
         "torch_capability": _torch_capability(flags),
         "mkl_cbwr": os.environ.get("MKL_CBWR"),
@@ -321,7 +338,11 @@ def continuation(fp: dict | None = None) -> dict:
 def start_items(cont: dict) -> dict:
     """The :data:`START_ITEMS` of a continuation fingerprint (:func:`continuation`)."""
     packages = cont.get("packages") or {}
-    return {"mujoco": packages.get("mujoco"), "numpy": packages.get("numpy"), "numpy_dispatch": cont.get("numpy_dispatch")}
+    return {
+        "mujoco": packages.get("mujoco"),
+        "numpy": packages.get("numpy"),
+        "numpy_dispatch": cont.get("numpy_dispatch"),
+    }
 
 
 def differences(want: dict, have: dict) -> list[str]:

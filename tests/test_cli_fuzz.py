@@ -39,9 +39,15 @@ def files(tmp_path_factory):
     out = {"bank": bank}
     # a truncated shard, a manifest that is not JSON, a manifest without its shard's arrays
     for name, damage in (
-        ("bank_truncated", lambda p: p.with_suffix(".npz").write_bytes(p.with_suffix(".npz").read_bytes()[:900])),
+        (
+            "bank_truncated",
+            lambda p: p.with_suffix(".npz").write_bytes(p.with_suffix(".npz").read_bytes()[:900]),
+        ),
         ("bank_bad_json", lambda p: p.write_text("{not json")),
-        ("bank_wrong_shape", lambda p: p.write_text(json.dumps(dict(json.loads(p.read_text()), seeds=[0, 1])))),
+        (
+            "bank_wrong_shape",
+            lambda p: p.write_text(json.dumps(dict(json.loads(p.read_text()), seeds=[0, 1]))),
+        ),
         ("bank_not_zip", lambda p: p.with_suffix(".npz").write_bytes(b"PK\x03\x04garbage")),
     ):
         dst = d / name
@@ -117,7 +123,9 @@ BANKS = st.sampled_from(
      "a_file"]
 )  # fmt: skip
 OUTS = st.sampled_from(["fresh", "results_torn", "results_is_dir", "a_file"])
-DEPTHS = st.sampled_from(["depth.png", "colour.png", "zeros.png", "depth3d.npy", "empty.png", "missing", "empty_dir"])
+DEPTHS = st.sampled_from(
+    ["depth.png", "colour.png", "zeros.png", "depth3d.npy", "empty.png", "missing", "empty_dir"]
+)
 INTRINSICS = st.sampled_from(["K.json", "K_negative.json", "K_missing.json", "K_text.json", "K_garbage.json",
                               "K_list.json", "missing"])  # fmt: skip
 CALIBS = st.sampled_from(["calib_garbage.yaml", "calib_empty.json", "missing", "K.json"])
@@ -146,8 +154,8 @@ def episode_args(draw, files, command):
         args += draw(_optional(name, values))
     args += draw(_optional("--starts", BANKS.map(lambda k: str(files[k]))))
     if command == "flatten":
-        args += draw(_optional("--set", st.sampled_from(["coeff_spring=2", "coeff_spring=x", "nope=1", "sigma",
-                                                         "halt_distance=-1", "coeff_spring=nan"])))  # fmt: skip
+        sets = ["coeff_spring=2", "coeff_spring=x", "nope=1", "sigma", "halt_distance=-1", "coeff_spring=nan"]
+        args += draw(_optional("--set", st.sampled_from(sets)))
         args += draw(_optional("--render", INTS))
     if command == "sweep":
         args += ["--param", draw(st.sampled_from(["coeff_spring", "nope"]))]
@@ -170,7 +178,9 @@ def cli_args(draw, files):
     if command == "starts":
         args = ["starts", draw(st.sampled_from(["build", "eat"]))]
         args += draw(_optional("--count", INTS)) + draw(_optional("--seed", INTS))
-        args += draw(_optional("--batch", INTS)) + draw(_optional("--garment", st.sampled_from(["towel", "sock"])))
+        args += draw(_optional("--batch", INTS)) + draw(
+            _optional("--garment", st.sampled_from(["towel", "sock"]))
+        )
         args += ["--resolution", "5", "--out", str(files["empty_dir"] / uuid.uuid4().hex)]
         return args
     if command == "perceive":
@@ -208,7 +218,9 @@ def test_every_generated_command_line_ends_in_one_error_line_or_a_run(files, sen
     if rc in ("reached", 0):
         return
     progress = re.compile(r"\d+%\|")  # tqdm's bars
-    lines = [ln for ln in err.splitlines() if ln.strip() and ": warning: " not in ln and not progress.search(ln)]
+    lines = [
+        ln for ln in err.splitlines() if ln.strip() and ": warning: " not in ln and not progress.search(ln)
+    ]
     assert rc == 2, (argv, rc, err)
     assert all(": error: " in line for line in lines), (argv, err)
     # one line; perceive on several frames names each bad frame on a line of its own
@@ -267,3 +279,31 @@ def test_a_damaged_shard_is_named_when_the_bank_opens(files):
     assert len(StartBank(files["bank"])) == 1
     with zipfile.ZipFile(next(files["bank"].glob("*.npz"))) as z:  # the sound bank is whole
         assert z.testzip() is None
+
+
+def test_a_bank_of_another_start_fingerprint_or_an_old_format_is_refused(files, tmp_path):
+    from envs import EpisodeConfig
+    from envs.episode import open_bank
+    from envs.starts import BankMismatch
+
+    config = EpisodeConfig(resolution=5)
+    assert open_bank(files["bank"], config).seeds == [0]
+    for change, match in (
+        (lambda m: m["fingerprint"]["packages"].update(numpy="1.0.0"), r"numpy 1\.0\.0 -> "),
+        (lambda m: m.update(format=1), "no numerical fingerprint"),
+        # an item a start does not depend on (the perception's XLA) leaves the bank usable
+        (lambda m: m["fingerprint"].update(xla_isa="AVX512"), None),
+    ):
+        bank = tmp_path / f"bank{len(list(tmp_path.iterdir()))}"
+        bank.mkdir()
+        for f in files["bank"].iterdir():
+            (bank / f.name).write_bytes(f.read_bytes())
+        mf = next(bank.glob("shard-*.json"))
+        man = json.loads(mf.read_text())
+        change(man)
+        mf.write_text(json.dumps(man))
+        if match is None:
+            assert open_bank(bank, config).seeds == [0]
+        else:
+            with pytest.raises(BankMismatch, match=match):
+                open_bank(bank, config)

@@ -101,7 +101,9 @@ def test_jaxcloth_check_passes_here_and_fails_naming_the_field_of_an_altered_rec
     path.write_text(json.dumps(altered))
     proc = _check("--cases", "single_wrinkle", "--golden", path)
     assert proc.returncode == 1, proc
-    line = f"DIFFERS single_wrinkle seed {rec['seed']} wrinkle {json.dumps(rec['wrinkle'])}: field 'iterations'"
+    line = (
+        f"DIFFERS single_wrinkle seed {rec['seed']} wrinkle {json.dumps(rec['wrinkle'])}: field 'iterations'"
+    )
     assert line in proc.stdout and "1 of 16 records differ" in proc.stdout, proc.stdout
 
 

@@ -506,6 +506,8 @@ def test_a_ray_run_on_mixed_fingerprints_is_refused_naming_the_node(ray_cluster,
     other["packages"] = dict(other["packages"], numpy="0.0.0")
     monkeypatch.setattr(ray_executor, "continuation", lambda: other)
     with ray_executor.RayExecutor(ray_cluster, replacements=0) as ex:
-        with pytest.raises(FingerprintMismatch, match=r"Ray node 127\.0\.0\.1 .*numpy 0\.0\.0 ->"):
-            run_episodes(CRUMPLED, SEEDS[:1], executor=ex, out_dir=tmp_path / "mixed", batch=1, progress=False)
-    assert not list((tmp_path / "mixed").glob("episodes.jsonl")) or not (tmp_path / "mixed" / "episodes.jsonl").read_text()
+        with pytest.raises(FingerprintMismatch, match=r"Ray node \S+ \(\w+\), actor \d.*numpy 0\.0\.0 -> "):
+            run_episodes(CRUMPLED, SEEDS[:1], executor=ex, out_dir=tmp_path / "mixed", batch=1,
+                         progress=False)  # fmt: skip
+    jsonl = tmp_path / "mixed" / "episodes.jsonl"
+    assert not jsonl.exists() or not jsonl.read_text()  # no episode ran

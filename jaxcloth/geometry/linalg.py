@@ -125,7 +125,9 @@ def solve_small(a: jnp.ndarray, b: jnp.ndarray) -> jnp.ndarray:
         is_k = rows == k
         is_p = rows == piv[..., None]
         row_k, row_p = a[..., k, :], jnp.take_along_axis(a, piv[..., None, None], axis=-2)[..., 0, :]
-        a = jnp.where(is_k[..., None], row_p[..., None, :], jnp.where(is_p[..., None], row_k[..., None, :], a))
+        a = jnp.where(
+            is_k[..., None], row_p[..., None, :], jnp.where(is_p[..., None], row_k[..., None, :], a)
+        )
         bk, bp = b[..., k], jnp.take_along_axis(b, piv[..., None], axis=-1)[..., 0]
         b = jnp.where(is_k, bp[..., None], jnp.where(is_p, bk[..., None], b))
         below = rows > k
@@ -171,6 +173,8 @@ def min_eigenvector3(s: jnp.ndarray, sweeps: int = 6) -> jnp.ndarray:
 def _mm3(a, b):
     """``a @ b`` for ``(..., 3, 3)`` as elementwise products (XLA:CPU's dot on an axis of 3 is
     slow, and this sums in a fixed order)."""
-    return a[..., :, 0, None] * b[..., 0, None, :] + a[..., :, 1, None] * b[..., 1, None, :] + (
-        a[..., :, 2, None] * b[..., 2, None, :]
+    return (
+        a[..., :, 0, None] * b[..., 0, None, :]
+        + a[..., :, 1, None] * b[..., 1, None, :]
+        + (a[..., :, 2, None] * b[..., 2, None, :])
     )

@@ -132,12 +132,13 @@ class StereoCalibration:
             except (json.JSONDecodeError, UnicodeDecodeError) as e:
                 raise ValueError(f"{path}: not a JSON calibration ({e})") from None
             if not isinstance(d, dict):
-                raise ValueError(f"{path}: a JSON calibration is an object of K1, D1, K2, D2, R, T, image_size")
+                raise ValueError(f"{path}: a JSON calibration is an object of K1, D1, K2, D2, R, T, image_size")  # noqa: E501
         else:
             try:
                 fs = cv2.FileStorage(str(path), cv2.FILE_STORAGE_READ)
             except (cv2.error, SystemError) as e:
-                raise ValueError(f"{path}: not an OpenCV YAML/XML calibration ({str(e).strip()[:120]})") from None
+                why = str(e).strip()[:120]
+                raise ValueError(f"{path}: not an OpenCV YAML/XML calibration ({why})") from None
             d = {}
             for k in ("K1", "D1", "K2", "D2", "R", "T", "image_size"):
                 node = fs.getNode(k)
