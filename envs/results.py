@@ -114,10 +114,18 @@ class ResultStore:
 
     def __init__(self, out_dir: str | os.PathLike):
         self.out_dir = Path(out_dir)
+        if self.out_dir.exists() and not self.out_dir.is_dir():
+            raise NotADirectoryError(f"the output folder {self.out_dir} is a file")
+        self.jsonl = self.out_dir / JSONL
+        if self.jsonl.exists() and not self.jsonl.is_file():
+            raise IsADirectoryError(f"{self.jsonl} is not a file: the results folder is damaged")
         self._stack = contextlib.ExitStack()
         self._stack.enter_context(folder_lock(self.out_dir))
-        self.jsonl = self.out_dir / JSONL
-        self._move_torn_lines()
+        try:
+            self._move_torn_lines()
+        except BaseException:
+            self._stack.close()  # a store that failed to open holds no lock
+            raise
         self._csv_checked: set[str] = set()
 
     def __enter__(self):

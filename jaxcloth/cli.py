@@ -695,7 +695,7 @@ def main(argv: list[str] | None = None) -> int:
     warnings.showwarning = one_line
     try:
         return args.func(args)
-    except (InputError, ValueError, FileNotFoundError) as e:
+    except (InputError, ValueError, OSError) as e:  # OSError: a path that is not what it must be
         print(f"jaxcloth {args.command}: error: {e}", file=sys.stderr)
         return 2
     except FolderBusy as e:

@@ -236,6 +236,8 @@ def test_every_generated_command_line_ends_in_one_error_line_or_a_run(files, sen
         (["flatten", "--episodes", "2", "--starts", "{bank_bad_json}"], "shard-00000"),
         (["flatten", "--episodes", "2", "--starts", "{bank_wrong_shape}"], "shard-00000.npz"),
         (["starts", "build", "--count", "0", "--out", "{empty_dir}/b"], "--count"),
+        (["flatten", "--episodes", "2", "--out", "{results_is_dir}"], "episodes.jsonl is not a file"),
+        (["flatten", "--episodes", "2", "--out", "{a_file}"], "a_file.txt is a file"),
         (["perceive", "{depth3d.npy}"], "depth3d.npy"),
         (["perceive", "{depth.png}", "--intrinsics", "{K_garbage.json}"], "K_garbage.json"),
     ],
@@ -248,7 +250,7 @@ def test_named_errors(files, sentinels, argv_tail, where, tmp_path):
             a = a.replace("{" + k + "}", str(v))
         argv.append(a)
     if argv[0] == "flatten":
-        argv += ["--resolution", "5", "--out", str(tmp_path / "out")]
+        argv += ["--resolution", "5"] + ([] if "--out" in argv else ["--out", str(tmp_path / "out")])
     rc, err = _run(argv)
     assert rc == 2 and "Traceback" not in err, err
     assert len(err.strip().splitlines()) == 1 and where in err, err
