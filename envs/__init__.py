@@ -13,6 +13,10 @@ Off-screen rendering uses EGL unless ``MUJOCO_GL`` says otherwise (set before Mu
 
 import os
 
+# isort: off
+import jaxcloth  # noqa: F401 - first: it fixes the numerical libraries' code paths before they load
+# isort: on
+
 os.environ.setdefault("MUJOCO_GL", "egl")
 
 

@@ -48,6 +48,18 @@ from jaxcloth.reproducibility import FingerprintMismatch, continuation, differen
 
 __all__ = ["RayExecutor", "require_ray"]
 
+#: the environment of jaxcloth's pins given to every actor (``OPENCV_CPU_DISABLE`` names the
+#: driver's own AVX-512 targets, so each node sets its own)
+RAY_PINS = (
+    "JAXCLOTH_NATIVE_ISA",
+    "XLA_FLAGS",
+    "NPY_DISABLE_CPU_FEATURES",
+    "ATEN_CPU_CAPABILITY",
+    "MKL_CBWR",
+    "OPENCV_IPP",
+    "LP_NATIVE_VECTOR_WIDTH",
+)
+
 
 def require_ray():
     """Import Ray or raise an ``ImportError`` that says how to install it."""
@@ -226,9 +238,9 @@ class RayExecutor:
                 "OMP_NUM_THREADS": str(cpus_per_actor),
                 "MKL_NUM_THREADS": str(cpus_per_actor),
                 "PYTHONUNBUFFERED": "1",
-                # read when NumPy loads, which in a Ray worker is before jaxcloth (see above)
-                **{k: os.environ[k] for k in ("NPY_DISABLE_CPU_FEATURES", "JAXCLOTH_NATIVE_ISA")
-                   if k in os.environ},  # fmt: skip
+                # the driver's pins: NumPy's is read when NumPy loads, which in a Ray worker is
+                # before jaxcloth (see above); the others so that every node runs the same paths
+                **{k: os.environ[k] for k in RAY_PINS if k in os.environ},
             }
         }
         self._worker_cls = ray.remote(_Worker).options(num_cpus=cpus_per_actor, runtime_env=env)

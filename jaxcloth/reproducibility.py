@@ -18,6 +18,8 @@ torch's CPU kernels       ``ATEN_CPU_CAPABILITY``         ``avx2``
 torch's MKL               ``MKL_CBWR``                    ``AVX2`` (conditional numerical reproducibility)
 OpenCV's dispatch         ``OPENCV_CPU_DISABLE``          the host's AVX-512 targets (only where it has any)
 OpenCV's Intel IPP        ``OPENCV_IPP``                  ``avx2`` (IPP picks its code per CPU)
+Mesa's llvmpipe (the      ``LP_NATIVE_VECTOR_WIDTH``      ``256`` (its JIT would use 512-bit vectors where
+off-screen renderer)                                      it can)
 ========================  ==============================  ===========================================
 
 A knob the caller has already set is left as it is, and so are ``OPENBLAS_CORETYPE`` and
@@ -196,6 +198,7 @@ def pin() -> dict[str, tuple[str | None, str]]:
         _set("ATEN_CPU_CAPABILITY", "avx2", "torch")
         _set("MKL_CBWR", BASELINE, "torch")
         _set("OPENCV_IPP", "avx2", "cv2")
+        _set("LP_NATIVE_VECTOR_WIDTH", "256", "mujoco")
     return dict(_PINNED)
 
 
@@ -303,6 +306,7 @@ def fingerprint() -> dict:
         "mkl_cbwr": os.environ.get("MKL_CBWR"),
         "opencv_dispatch": _opencv_dispatch(flags),
         "opencv_ipp": os.environ.get("OPENCV_IPP", "host"),
+        "llvmpipe_vector_width": os.environ.get("LP_NATIVE_VECTOR_WIDTH", "host"),
         "openblas_core": _openblas_core(),
         "openblas_env": {k: os.environ.get(k) for k in ("OPENBLAS_CORETYPE", "OPENBLAS_L2_SIZE")},
     }
@@ -322,6 +326,7 @@ CONTINUATION_ITEMS = (
     "mkl_cbwr",
     "opencv_dispatch",
     "opencv_ipp",
+    "llvmpipe_vector_width",
 )
 #: the items a simulated start depends on (MuJoCo's physics and NumPy's draws and arithmetic in
 #: the crumpling moves): a bank of starts is refused where these differ
