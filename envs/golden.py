@@ -14,7 +14,7 @@ features and the planner's joint angles. :func:`compare` checks a new run agains
 discrete fields (integers, strings, booleans, None) exactly, floats within :data:`ABS_TOL` +
 :data:`REL_TOL` · |value|; where a record differs it names the first stage whose digest
 differs and the fingerprint items in which the two processes differ (package versions, CPU,
-the pins), which explain it. ``jaxcloth check`` runs both (under two minutes on two cores).
+the pins), which explain it. ``jaxcloth check`` runs both.
 
 The records are the runner's own (:func:`envs.episode.run_episodes`), so they depend on the seed
 and config alone; ``wall_time_s`` is left out.
@@ -32,16 +32,30 @@ import numpy as np
 
 from jaxcloth.reproducibility import continuation, differences, fingerprint
 
-__all__ = ["ABS_TOL", "REL_TOL", "GOLDEN_PATH", "CASES", "compare", "make_golden", "stage_digests"]
+__all__ = [
+    "ABS_TOL",
+    "REL_TOL",
+    "GOLDEN_PATH",
+    "CASES",
+    "STAGES",
+    "compare",
+    "fingerprint_differences",
+    "load",
+    "make_golden",
+    "stage_digests",
+    "write",
+]
 
 #: the committed golden records
 GOLDEN_PATH = Path(__file__).with_name("golden_records.json")
 #: float tolerance: records keep 5 decimals, so one unit in the last place, plus a relative part
-#: for the wall-clock-free large values (steps are integers and compared exactly)
+#: for large values (integers, such as steps, are compared exactly)
 ABS_TOL = 1e-5
 REL_TOL = 1e-6
-#: fields that are not results (time) or that name the run rather than its outcome
+#: fields that are not results: the wall time differs on every run
 SKIP_FIELDS = ("wall_time_s",)
+#: the first iteration's stages whose digests the golden cases keep, in the order they happen
+STAGES = ("start", "frame", "features", "plan")
 FORMAT = 1
 #: the worlds of every golden run: one batch shape, so the cases share their compiled perception
 #: (the runner makes no more worlds than a run has seeds: every run has BATCH seeds)
@@ -58,8 +72,7 @@ REAL_FRAME_SPACING = (0.002, 0.002)
 
 def _flatten(sensor: str):
     """A crumpled 13 × 13 towel, dual arm: three actions with ideal depth, two with the Xtion
-    (whose group also compiles the real frames' perception: ``jaxcloth check`` stays within
-    two minutes on two cores)."""
+    (whose process also compiles the real frames' perception: the check's slower half)."""
     from envs.config import EpisodeConfig
 
     return EpisodeConfig(resolution=13, max_iterations=3 if sensor == "ideal" else 2, sensor=sensor)
@@ -105,7 +118,8 @@ def stage_digests(config, seeds, planner) -> dict:
     """Digests of the first iteration's stages per seed: ``{seed: {"start", "frame",
     "features", "plan"}}`` (the start state, the sensor's depth and validity, every leaf of the
     perception's features, the planner's grasp joint angles and modes). The same code path as
-    the runner's first iteration (:mod:`envs.loop`), one batch of all seeds."""
+    the runner's first iteration (:mod:`envs.loop`), one batch of all seeds (at most
+    :data:`BATCH`)."""
     import jax
 
     from envs.loop import setup
@@ -113,6 +127,8 @@ def stage_digests(config, seeds, planner) -> dict:
     from jaxcloth.geometry import perceive_batch
     from jaxcloth.policy import plan_flattening
 
+    if not 1 <= len(seeds) <= BATCH:
+        raise ValueError(f"stage_digests takes 1 to {BATCH} seeds, got {len(seeds)}")
     task = task_for(config)
     world = setup(task.config, BATCH, 1)
     try:
@@ -132,12 +148,13 @@ def stage_digests(config, seeds, planner) -> dict:
         act = planner.plan(plans, arms=getattr(task.config, "arms", "dual"))
         out = {}
         for i, s in enumerate(seeds):
-            out[str(s)] = {
-                "start": _digest(states[i]),
-                "frame": _digest(np.asarray(frames.depth)[i], np.asarray(frames.valid)[i]),
-                "features": _digest(*(x[i] for x in leaves)),
-                "plan": _digest(np.nan_to_num(act.q_grasp[i], nan=-9.0), act.mode[i]),
-            }
+            digests = (
+                _digest(states[i]),
+                _digest(np.asarray(frames.depth)[i], np.asarray(frames.valid)[i]),
+                _digest(*(x[i] for x in leaves)),
+                _digest(np.nan_to_num(act.q_grasp[i], nan=-9.0), act.mode[i]),
+            )
+            out[str(s)] = dict(zip(STAGES, digests))
         return out
     finally:
         world.close()
@@ -151,7 +168,8 @@ def _episode_records(config, seeds, planner) -> list[dict]:
 
 
 def _real_frames(data: Path | None) -> list[dict] | None:
-    """The perception's report (as ``jaxcloth perceive`` writes it) of each shared real frame."""
+    """The perception's report (``jaxcloth perceive``'s JSON) of each shared real frame, every
+    frame on the grid :data:`REAL_FRAME_SPACING`."""
     if data is None:
         return None
     paths = sorted(Path(data).glob("clopema_ctu/cloD*.png"))
@@ -283,7 +301,7 @@ def compare(golden: dict, new: dict) -> list[str]:
     stage of the first iteration whose digest differs, and the fingerprint items in which the
     two processes differ. A case the new document lacks (no real data here) is not compared."""
     lines = []
-    fp_diff = differences(continuation(golden["fingerprint"]), continuation(new["fingerprint"]))
+    fp_diff = fingerprint_differences(golden, new)
     why = f"; fingerprint: {', '.join(fp_diff)}" if fp_diff else "; the fingerprints agree"
     for case, want in golden["records"].items():
         have = new["records"].get(case)
@@ -307,12 +325,18 @@ def compare(golden: dict, new: dict) -> list[str]:
     return lines
 
 
+def fingerprint_differences(golden: dict, new: dict) -> list[str]:
+    """The items, one line each, in which the processes that made two golden documents differ
+    where a record can depend on them (:func:`~jaxcloth.reproducibility.continuation`)."""
+    return differences(continuation(golden["fingerprint"]), continuation(new["fingerprint"]))
+
+
 def _first_stage(golden, new, case, rec) -> str:
     want = golden.get("stages", {}).get(case, {}).get(str(rec.get("seed")))
     have = new.get("stages", {}).get(case, {}).get(str(rec.get("seed")))
     if not want or not have:
         return ""
-    for stage in ("start", "frame", "features", "plan"):
+    for stage in STAGES:
         if want.get(stage) != have.get(stage):
             return f"; first differing stage of iteration 1: {stage}"
     return "; iteration 1's stages agree to the bit (it parts later)"

@@ -22,8 +22,8 @@
   with the driver's before it takes a job, and refuses to run on a mismatch: a run on mixed
   machines either gives the records any node would give, or stops with a
   :class:`~jaxcloth.reproducibility.FingerprintMismatch` naming the node and the items; the
-  actors get the driver's NumPy pin (``NPY_DISABLE_CPU_FEATURES``) in their environment, since
-  Ray's worker imports NumPy before jaxcloth can pin it;
+  actors get the driver's pins (:data:`RAY_PINS`) in their environment, since Ray's worker
+  imports NumPy before jaxcloth can pin it;
 * **threads**: Ray does not pin an actor's threads, so each actor runs MuJoCo on
   ``cpus_per_actor`` threads (``OMP_NUM_THREADS`` and ``MKL_NUM_THREADS`` likewise); the IK's
   torch runs on one thread everywhere (its batches are small, and a thread count changes float

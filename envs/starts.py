@@ -57,7 +57,7 @@ __all__ = [
 
 #: 2: manifests carry the builder's numerical fingerprint (format 1 banks have none: rebuild them)
 BANK_FORMAT = 2
-#: the arrays of a shard (``held`` is kept for readers of format 1)
+#: the arrays of a shard that a run reads (``held``, the held vertices, is written beside them)
 SHARD_ARRAYS = ("seeds", "states", "steps")
 #: the cell's fields (name prefixes) that place cameras: no part of a start's physics
 CAMERA_CELL_FIELDS = ("stereo_", "xtion_", "top_camera_")

@@ -212,7 +212,7 @@ def _match(args) -> int:
 def _check(args) -> int:
     """Reproduce the golden records here; 0 when every record agrees, 1 when one differs."""
     from envs import golden
-    from jaxcloth.reproducibility import continuation, differences, fingerprint
+    from jaxcloth.reproducibility import fingerprint
 
     cases = [c.strip() for c in args.cases.split(",") if c.strip()] if args.cases else list(golden.CASES)
     unknown = sorted(set(cases) - set(golden.CASES))
@@ -244,7 +244,7 @@ def _check(args) -> int:
     if lines:
         for line in lines:
             print(f"DIFFERS {line}")
-        fp_diff = differences(continuation(want["fingerprint"]), continuation(have["fingerprint"]))
+        fp_diff = golden.fingerprint_differences(want, have)
         print(f"jaxcloth check: {len(lines)} of {n} records differ from {args.golden}"
               + (f" (this process differs in: {'; '.join(fp_diff)})" if fp_diff else ""))  # fmt: skip
         return 1

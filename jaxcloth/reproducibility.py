@@ -112,27 +112,25 @@ class FingerprintMismatch(ValueError):
     package versions (the message names the items)."""
 
 
-def cpu_flags() -> set[str]:
-    """The host CPU's feature flags (Linux ``/proc/cpuinfo``; empty where it cannot be read)."""
+def _cpuinfo(field: str) -> str | None:
+    """The first CPU's ``field`` in Linux's ``/proc/cpuinfo`` (None where it cannot be read)."""
     try:
         with open("/proc/cpuinfo") as f:
             for line in f:
-                if line.startswith("flags"):
-                    return set(line.split(":", 1)[1].split())
-    except OSError:
-        pass
-    return set()
-
-
-def _cpu_model() -> str:
-    try:
-        with open("/proc/cpuinfo") as f:
-            for line in f:
-                if line.startswith("model name"):
+                if line.startswith(field):
                     return line.split(":", 1)[1].strip()
     except OSError:
         pass
-    return platform.processor() or platform.machine()
+    return None
+
+
+def cpu_flags() -> set[str]:
+    """The host CPU's feature flags (Linux ``/proc/cpuinfo``; empty where it cannot be read)."""
+    return set((_cpuinfo("flags") or "").split())
+
+
+def _cpu_model() -> str:
+    return _cpuinfo("model name") or platform.processor() or platform.machine()
 
 
 def _version(name: str) -> str | None:
@@ -283,8 +281,10 @@ def fingerprint() -> dict:
 
     Returns a JSON-serialisable dict: ``python``, ``machine``, ``cpu`` (model), ``cpu_flags``
     (those of :data:`_FLAGS` present), ``packages`` (name -> version), ``pins`` (knob -> value
-    in force or None, and how), ``xla_isa``, ``numpy_dispatch``, ``torch_capability``,
-    ``mkl_cbwr``, ``openblas_core``.
+    in force or None, and how), ``xla_isa`` (the instruction set XLA compiles for), ``xla_ynn``
+    (YNNPACK fusions on), ``xla_flags``, ``numpy_dispatch``, ``torch_capability``, ``mkl_cbwr``,
+    ``opencv_dispatch``, ``opencv_ipp``, ``llvmpipe_vector_width``, ``openblas_core`` (the
+    kernel NumPy's OpenBLAS chose) and ``openblas_env``.
     """
     flags = cpu_flags()
     out = {
@@ -315,11 +315,10 @@ def fingerprint() -> dict:
 
 #: the fingerprint items a record's numbers depend on: where two processes agree on these, the
 #: same seed gives the same record (the CPU model, OpenBLAS's kernel and the pins' bookkeeping
-#: are left out: they only explain a difference in these)
+#: are left out: they only explain a difference in these; ``xla_ynn`` is read off ``xla_flags``)
 CONTINUATION_ITEMS = (
     "packages",
     "xla_isa",
-    "xla_ynn",
     "xla_flags",
     "numpy_dispatch",
     "torch_capability",
