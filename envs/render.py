@@ -38,7 +38,7 @@ import mujoco
 import numpy as np
 
 from envs.sensors import OwnsRenderer, pose_state
-from jaxcloth.io import SHAPE_TYPE_COLOURS, wrinkle_curve
+from jaxcloth.overlay import SHAPE_TYPE_COLOURS, wrinkle_curve
 
 __all__ = [
     "CellCamera",

@@ -102,12 +102,13 @@ def main(argv=None) -> int:
         compiled_count,
         garment_mask,
         grid_spacing,
+        height_map,
         perceive,
         suggest_sigma,
         table_plane,
     )
-    from jaxcloth.geometry.frame import height_map
-    from jaxcloth.io import features_to_json, load_frame
+    from jaxcloth.io import load_frame
+    from jaxcloth.report import features_to_json
 
     paths = [q for q in expand_inputs(args.inputs) if q.suffix.lower() == ".png"]
     if not paths:

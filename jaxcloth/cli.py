@@ -65,8 +65,9 @@ _SEED = _int_at_least(0, 2**62)
 
 
 def _perceive(args) -> int:
+    from jaxcloth.errors import InputError
     from jaxcloth.frames import COLOUR_SUFFIXES, expand_inputs, perceive_file, perceive_files
-    from jaxcloth.io import InputError, overlay_png
+    from jaxcloth.overlay import overlay_png
 
     if args.depth_scale is not None and not (math.isfinite(args.depth_scale) and args.depth_scale > 0):
         raise InputError(
@@ -142,7 +143,7 @@ def _match(args) -> int:
     import cv2
     import numpy as np
 
-    from jaxcloth.io import InputError
+    from jaxcloth.errors import InputError
     from jaxcloth.stereo import MatchParams, StereoCalibration, match, rectify, to_gray
 
     images = []
@@ -685,7 +686,7 @@ def main(argv: list[str] | None = None) -> int:
 
     from envs.results import FolderBusy
     from jaxcloth.compile_cache import enable_compilation_cache
-    from jaxcloth.io import InputError
+    from jaxcloth.errors import InputError
 
     enable_compilation_cache()
 

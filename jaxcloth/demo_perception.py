@@ -117,7 +117,7 @@ def _plot(height, types, crest, contours, path):
     from matplotlib.colors import ListedColormap
 
     from jaxcloth.geometry import SHAPE_TYPES
-    from jaxcloth.io import SHAPE_TYPE_COLOURS
+    from jaxcloth.overlay import SHAPE_TYPE_COLOURS
 
     colours = list(SHAPE_TYPE_COLOURS)
     fig, ax = plt.subplots(1, 2, figsize=(12, 4.8), constrained_layout=True)

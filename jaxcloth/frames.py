@@ -75,7 +75,7 @@ def load_colour(path, shape) -> np.ndarray:
     problem (unreadable file, another size)."""
     import cv2
 
-    from jaxcloth.io import InputError
+    from jaxcloth.errors import InputError
 
     img = cv2.imread(str(path), cv2.IMREAD_COLOR)
     if img is None:
@@ -124,7 +124,8 @@ def perceive_file(path, *, params=None, sigma=None, intrinsics=None, depth_scale
     report, milliseconds.
     """
     from jaxcloth.geometry import PerceptionParams, perceive, suggest_sigma, table_plane
-    from jaxcloth.io import features_to_json, load_frame
+    from jaxcloth.io import load_frame
+    from jaxcloth.report import features_to_json
 
     t0 = time.perf_counter()
     frame, notes = load_frame(path, intrinsics=intrinsics, depth_scale=depth_scale)
@@ -208,8 +209,9 @@ def perceive_files(
     """
     from tqdm.auto import tqdm
 
+    from jaxcloth.errors import InputError
     from jaxcloth.geometry import PerceptionParams
-    from jaxcloth.io import InputError, overlay_png
+    from jaxcloth.overlay import overlay_png
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)

@@ -1,11 +1,12 @@
-"""Reading real depth data and writing perception results.
+"""Reading real depth data: depth images, point clouds and intrinsics into a
+:class:`~jaxcloth.geometry.DepthFrame`.
 
 * depth images: 16-bit PNG (sensor units, millimetres by default), ``.npy`` (metres), ``.ply``
   point clouds (ASCII or binary, ``x y z`` vertex properties, metres) and PCL ``.pcd`` clouds
   (ASCII or binary, organised or not: :mod:`jaxcloth.pcd`);
 * intrinsics: JSON with ``fx``, ``fy``, ``cx``, ``cy`` in pixels (optionally ``width``, ``height``);
-* :func:`features_to_json`: the JSON report of :func:`jaxcloth.geometry.perceive`;
-* :func:`overlay_png`: a picture of shape types, ridges, contours, wrinkles and grasp candidates.
+
+The JSON report of a frame is :mod:`jaxcloth.report`, its picture :mod:`jaxcloth.overlay`.
 
 Bad input raises :class:`InputError` with a one-line message that names the problem.
 """
@@ -20,8 +21,9 @@ from pathlib import Path
 
 import numpy as np
 
+from jaxcloth.errors import InputError
 from jaxcloth.geometry.frame import DepthFrame, intrinsics_matrix
-from jaxcloth.geometry.noise import estimate_noise, suggest_sigma  # re-exported: the CLI's names
+from jaxcloth.pcd import organised_to_frame, read_pcd
 
 __all__ = [
     "InputError",
@@ -30,21 +32,11 @@ __all__ = [
     "read_ply",
     "points_to_frame",
     "load_frame",
-    "estimate_noise",
-    "suggest_sigma",
-    "features_to_json",
-    "overlay_png",
-    "wrinkle_curve",
-    "SHAPE_TYPE_COLOURS",
     "NOMINAL_KINECT",
 ]
 
 #: nominal Kinect-v1-class intrinsics for a 640×480 depth stream (used when none are given)
 NOMINAL_KINECT = {"fx": 575.8, "fy": 575.8}
-
-
-class InputError(ValueError):
-    """A user-facing input problem (missing file, bad format, unusable content)."""
 
 
 def read_intrinsics(path: str | os.PathLike) -> dict:
@@ -243,8 +235,6 @@ def load_frame(
     if path.suffix.lower() in (".ply", ".pcd"):
         shape = None
         if path.suffix.lower() == ".pcd":
-            from jaxcloth.pcd import organised_to_frame, read_pcd
-
             pts, shape = read_pcd(path)
         else:
             pts = read_ply(path)
@@ -282,177 +272,3 @@ def load_frame(
     except (TypeError, ValueError) as e:
         raise InputError(f"{path}: {e}") from None
     return frame, notes
-
-
-def _f(x, nd=6):
-    return round(float(x), nd)
-
-
-def features_to_json(
-    features, *, source: str = "", notes: list[str] | None = None, mask_method: str = "depth"
-) -> dict:
-    """The JSON-ready report of one frame's :class:`~jaxcloth.geometry.Features`.
-
-    ``wrinkles`` are sorted by volume (largest first); directions are the principal axis in the
-    image (x = column right, y = row down) in degrees in [−90, 90); pixel coordinates are
-    ``[x, y]`` on the height-map grid; ``grasp_candidates`` are ranked by flatness priority and
-    ``grasp_by_height`` lists the same candidates' indices by height priority; ``garment`` gives
-    the garment mask's method (``mask_method``), area (m²), bounding box (grid rows and columns,
-    inclusive, −1 if empty), height threshold and noise (m).
-    """
-    import jax
-
-    f = jax.tree.map(np.asarray, features)  # one transfer per array, not one per element
-    hm = f.height_map
-    dy, dx = hm.spacing
-    px = 0.5 * (dx + dy)
-    w = f.wrinkles
-    valid = np.asarray(w.valid)
-    wrinkles = []
-    for i in np.nonzero(valid)[0]:
-        ends = np.asarray(w.endpoints[i])
-        cen = np.asarray(w.centroid[i])
-        wrinkles.append(
-            {
-                "direction_deg": _f(math.degrees(float(w.direction[i])), 3),
-                "length_m": _f(w.length[i]),
-                "width_m": _f(w.width[i]),
-                "height_m": _f(w.height[i]),
-                "volume_m3": _f(w.volume[i], 9),
-                "pull_distance_m": _f(w.pull_distance[i]),
-                "endpoints_px": [[_f(e[1], 2), _f(e[0], 2)] for e in ends],
-                "polynomial": {
-                    "coefficients_px": [_f(c / px, 6) for c in np.asarray(w.polynomial[i])],
-                    "centroid_px": [_f(cen[0] / dx, 3), _f(cen[1] / dy, 3)],
-                    "axis": [_f(a, 6) for a in np.asarray(w.axis[i])],
-                    "u_scale_px": _f(w.u_scale[i] / px, 3),
-                    "form": "p = centroid + (u·u_scale)·axis + v(u)·axis⊥, v(u) = Σ c_k u^k, u ∈ [-1, 1]",
-                    "fit_rmse_px": _f(w.rmse_px[i], 4),
-                },
-                "n_triplets": int(w.n_triplets[i]),
-                "n_ridge_points": int(w.n_points[i]),
-            }
-        )
-    g = f.grasp
-    n = int(g.n_valid)
-    order = np.asarray(g.by_flatness)[:n]
-    rank_h = {int(j): r for r, j in enumerate(np.asarray(g.by_height)[:n])}
-    cands = []
-    for j in order:
-        cands.append(
-            {
-                "point_m": [_f(v) for v in np.asarray(g.point[j])],
-                "normal": [_f(v) for v in np.asarray(g.normal[j])],
-                "rotation_deg": _f(math.degrees(float(g.rotation[j])), 3),
-                "height_m": _f(g.height[j]),
-                "flatness": _f(g.flatness[j]),
-                "height_rank": rank_h[int(j)],
-            }
-        )
-    by_height = sorted(range(len(cands)), key=lambda i: cands[i]["height_rank"])
-    return {
-        "source": source,
-        "notes": notes or [],
-        "grid": {
-            "shape": list(np.asarray(hm.height).shape),
-            "spacing_m": [_f(dy, 7), _f(dx, 7)],
-            "table_plane": [_f(v) for v in np.asarray(hm.plane)],
-            "valid_fraction": _f(np.mean(np.asarray(hm.valid)), 4),
-        },
-        "garment": {
-            "method": mask_method,
-            "area_m2": _f(f.segmentation.area),
-            "bbox_rows_cols": [int(v) for v in f.segmentation.bbox],
-            "threshold_m": _f(f.segmentation.threshold),
-            "noise_m": _f(f.segmentation.noise),
-        },
-        "halt": bool(f.halt),
-        "max_pull_distance_m": _f(f.max_pull),
-        "wrinkles": wrinkles,
-        "grasp_candidates": cands,
-        "grasp_by_height": by_height,
-        "n_triplets": int(np.sum(np.asarray(f.triplets.valid))),
-        "n_ridge_pixels": int(np.sum(np.asarray(f.ridges))),
-    }
-
-
-# one colour per shape type (cup … cap, then plane), in SHAPE_TYPES order
-SHAPE_TYPE_COLOURS = (
-    "#08306b",
-    "#2171b5",
-    "#d62728",
-    "#ff9896",
-    "#bbbbbb",
-    "#ffdd71",
-    "#ffbf00",
-    "#8c564b",
-    "#e377c2",
-    "#f7f7f7",
-)
-
-
-def wrinkle_curve(wrinkles, i: int, spacing, n: int = 40) -> np.ndarray:
-    """``(n, 2)`` grid ``(col, row)`` (fractional cells) of wrinkle ``i``'s fitted polynomial,
-    from one frame's :class:`~jaxcloth.geometry.Wrinkles` and the height map's ``(dy, dx)``."""
-    dy, dx = spacing
-    u = np.linspace(-1, 1, n)
-    c = np.asarray(wrinkles.polynomial[i])
-    v = sum(c[k] * u**k for k in range(c.size))
-    a = np.asarray(wrinkles.axis[i])
-    perp = np.array([-a[1], a[0]])
-    pts = np.asarray(wrinkles.centroid[i]) + (u * float(wrinkles.u_scale[i]))[:, None] * a + v[:, None] * perp
-    return np.stack([pts[:, 0] / dx, pts[:, 1] / dy], -1)
-
-
-def overlay_png(features, path: str | os.PathLike, *, top_candidates: int = 10) -> None:
-    """Write a PNG of the shape types with ridges, contours, numbered wrinkles and grasp picks."""
-    os.environ.setdefault("MPLBACKEND", "Agg")
-    import matplotlib.pyplot as plt
-    from matplotlib.colors import ListedColormap
-
-    from jaxcloth.geometry import SHAPE_TYPES
-
-    f = features
-    types = np.asarray(f.types)
-    colours = list(SHAPE_TYPE_COLOURS)
-    h, w = types.shape
-    fig, ax = plt.subplots(figsize=(min(14, 4 + w / 60), min(10, 1 + h / 60)), constrained_layout=True)
-    ax.imshow(types, cmap=ListedColormap(colours), vmin=-0.5, vmax=9.5, interpolation="nearest")
-    # the table (outside the garment mask) greyed out: nothing there is perceived
-    table = ~np.asarray(f.garment)
-    ax.imshow(
-        np.where(table, 1.0, np.nan), cmap=ListedColormap(["#9a9a9a"]), alpha=0.85, interpolation="nearest"
-    )
-    ys, xs = np.nonzero(np.asarray(f.contours))
-    ax.scatter(xs, ys, s=0.2, c="#1f77b4")
-    ys, xs = np.nonzero(np.asarray(f.ridges))
-    ax.scatter(xs, ys, s=0.4, c="k")
-    wr = f.wrinkles
-    for i in np.nonzero(np.asarray(wr.valid))[0]:
-        cells = wrinkle_curve(wr, i, f.height_map.spacing)
-        ax.plot(cells[:, 0], cells[:, 1], "-", color="#2ca02c" if i else "#e41a1c", lw=2)
-        mid = cells[len(cells) // 2]
-        ax.text(
-            mid[0],
-            mid[1],
-            str(i + 1),
-            color="white",
-            fontsize=9,
-            weight="bold",
-            bbox=dict(boxstyle="round,pad=0.15", fc="#e41a1c" if i == 0 else "#2ca02c", ec="none"),
-        )
-    g = f.grasp
-    n = min(int(g.n_valid), top_candidates)
-    tr = np.asarray(f.triplets.ridge)
-    for r, j in enumerate(np.asarray(g.by_flatness)[:n]):
-        ax.plot(tr[j, 1], tr[j, 0], marker="*", ms=12 if r == 0 else 7, color="#ff00ff", mec="k", mew=0.5)
-    handles = [plt.Rectangle((0, 0), 1, 1, color=c) for c in colours]
-    ax.legend(handles, SHAPE_TYPES, loc="center left", bbox_to_anchor=(1.0, 0.5), fontsize=7)
-    ax.set_title(
-        f"{int(np.sum(np.asarray(wr.valid)))} wrinkles (1 = largest volume), halt={bool(f.halt)}; "
-        "ridges black, contours blue, grasp candidates magenta"
-    )
-    ax.set_xticks([])
-    ax.set_yticks([])
-    fig.savefig(path, dpi=110)
-    plt.close(fig)

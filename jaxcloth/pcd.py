@@ -17,6 +17,8 @@ from pathlib import Path
 
 import numpy as np
 
+from jaxcloth.errors import InputError
+
 __all__ = ["read_pcd", "organised_to_frame"]
 
 _TYPES = {("I", 1): "i1", ("I", 2): "i2", ("I", 4): "i4", ("I", 8): "i8", ("U", 1): "u1", ("U", 2): "u2"}
@@ -24,8 +26,6 @@ _TYPES.update({("U", 4): "u4", ("U", 8): "u8", ("F", 4): "f4", ("F", 8): "f8"})
 
 
 def _error(msg):
-    from jaxcloth.io import InputError
-
     return InputError(msg)
 
 

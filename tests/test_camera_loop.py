@@ -217,7 +217,8 @@ def _write_pcd(path, pts, *, width, height, data="ascii", extra=False):
 
 
 def test_pcd_ascii_binary_organised_and_errors(tmp_path):
-    from jaxcloth.io import InputError, load_frame
+    from jaxcloth.errors import InputError
+    from jaxcloth.io import load_frame
     from jaxcloth.pcd import read_pcd
 
     h, w, fx, cx, cy = 30, 40, 60.0, 19.5, 14.5

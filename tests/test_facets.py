@@ -12,11 +12,11 @@ from jaxcloth.geometry import (
     PerceptionParams,
     crease_kernel,
     crease_sigma,
+    grid_spacing,
     perceive,
     suggest_sigma,
     table_plane,
 )
-from jaxcloth.geometry.pipeline import grid_spacing
 
 SP = 0.0015
 SHAPE = (400, 400)

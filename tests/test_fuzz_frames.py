@@ -6,8 +6,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from jaxcloth.errors import InputError
 from jaxcloth.geometry import PerceptionParams, perceive
-from jaxcloth.io import InputError, load_frame
+from jaxcloth.io import load_frame
 
 pytestmark = pytest.mark.slow
 

@@ -179,9 +179,9 @@ def test_census_costs_are_hamming_distances_of_the_windows():
 
 
 def test_census_candidate_costs_match_a_direct_count_and_mask_the_outside():
+    from jaxcloth.stereo import MatchParams
     from jaxcloth.stereo.costs import census_transform as _census
     from jaxcloth.stereo.costs import cost_model as _cost_model
-    from jaxcloth.stereo.matcher import MatchParams
 
     rng = np.random.default_rng(1)
     left, right = (rng.uniform(0, 9, (10, 13)).astype(np.float32) for _ in range(2))
@@ -298,17 +298,17 @@ def test_vmap_over_pairs_equals_separate_calls():
 
 @pytest.mark.slow  # ~75 s on 2 cores (compiles of every stripe shape); kept out of the default run
 def test_stripes_partition_the_rows_and_match_like_the_whole_image():
-    from jaxcloth.stereo.matcher import _bands
+    from jaxcloth.stereo.matcher import row_bands
 
     for Hn, n, m in ((192, 2, 32), (375, 3, 16), (100, 4, 40), (50, 2, 100)):
-        h, bands = _bands(Hn, MatchParams(stripes=n, stripe_margin=m))
+        h, bands = row_bands(Hn, MatchParams(stripes=n, stripe_margin=m))
         assert [c0 for _, c0, _ in bands][0] == 0 and bands[-1][2] == Hn
         assert all(a[2] == b[1] for a, b in zip(bands, bands[1:]))  # cores tile the rows
         for s0, c0, c1 in bands:  # each band holds its core, with the margin unless at an edge
             assert 0 <= s0 and s0 + h <= Hn and s0 <= c0 and c1 <= s0 + h
             assert c0 - s0 >= min(m, c0) and s0 + h - c1 >= min(m, Hn - c1)
     for levels in (1, 2, 3):  # the default margin: two rows of the coarsest level
-        assert _bands(400, MatchParams(stripes=2, levels=levels))[0] == 200 + 2 * 2 * 2**levels
+        assert row_bands(400, MatchParams(stripes=2, levels=levels))[0] == 200 + 2 * 2 * 2**levels
     left, right, d = _pair(FIELDS["slanted plane"][0])
     p = MatchParams(max_disparity=32, levels=3, stripes=2)
     r = match(left, right, p)

@@ -7,15 +7,9 @@ heights in metres positive towards the camera, spacing in metres per pixel; batc
 
 from jaxcloth.geometry.curvature import SurfaceCurvatures, surface_curvatures
 from jaxcloth.geometry.filters import fill_invalid, gaussian_derivatives, gaussian_kernels
-from jaxcloth.geometry.frame import (
-    DepthFrame,
-    HeightMap,
-    back_project,
-    default_grid_spacing,
-    fit_table_plane,
-    height_map,
-    intrinsics_matrix,
-)
+from jaxcloth.geometry.frame import DepthFrame, HeightMap, back_project, intrinsics_matrix
+from jaxcloth.geometry.plane import fit_table_plane, table_plane
+from jaxcloth.geometry.resample import default_grid_spacing, grid_spacing, height_map
 from jaxcloth.geometry.shape_index import (
     SHAPE_TYPES,
     curvedness,
@@ -74,12 +68,10 @@ from jaxcloth.geometry.pipeline import (  # noqa: E402
     PerceptionParams,
     Wrinkles,
     compiled_count,
-    grid_spacing,
     perceive,
     perceive_batch,
     sigma_ladder,
     spacing_ladder,
-    table_plane,
 )
 from jaxcloth.geometry.triplets import Triplets, cross_section_length, match_triplets  # noqa: E402
 

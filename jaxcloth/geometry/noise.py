@@ -17,8 +17,10 @@ import numpy as np
 
 from jaxcloth.compile_cache import persistent_jit
 from jaxcloth.geometry.filters import gaussian_derivatives
-from jaxcloth.geometry.frame import DepthFrame, height_map
+from jaxcloth.geometry.frame import DepthFrame
 from jaxcloth.geometry.garment import height_noise
+from jaxcloth.geometry.plane import table_plane
+from jaxcloth.geometry.resample import grid_spacing, height_map
 
 __all__ = [
     "estimate_noise",
@@ -171,7 +173,6 @@ def estimate_noise(frame: DepthFrame, *, plane=None, spacing=None) -> tuple[floa
     """Height noise (m) of a concrete frame and the grid spacing ``(dy, dx)`` (m) it was
     measured on: :func:`noise_kernel` on the plane and spacing :func:`perceive` uses (the
     fitted table plane and the ladder spacing unless given)."""
-    from jaxcloth.geometry.pipeline import grid_spacing, table_plane
 
     if frame.depth.ndim != 2:
         raise ValueError(f"estimate_noise takes one frame (H, W), got depth {frame.depth.shape}")
@@ -214,7 +215,6 @@ def suggest_sigma(
     ``plane``: the ``(4,)`` table plane (default: fitted, :func:`~jaxcloth.geometry.table_plane`;
     pass the one :func:`~jaxcloth.geometry.perceive` will use to fit it once). Noise and creases
     come from one jitted call on one height map (:func:`auto_sigma`)."""
-    from jaxcloth.geometry.pipeline import grid_spacing, table_plane
 
     if frame.depth.ndim != 2:
         raise ValueError(f"suggest_sigma takes one frame (H, W), got depth {frame.depth.shape}")

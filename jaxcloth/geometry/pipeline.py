@@ -30,13 +30,15 @@ from jaxcloth._xla import compute_once
 from jaxcloth.compile_cache import persistent_jit
 from jaxcloth.geometry.curvature import surface_curvatures
 from jaxcloth.geometry.filters import box_sum
-from jaxcloth.geometry.frame import DepthFrame, HeightMap, default_grid_spacing, fit_table_plane, height_map
+from jaxcloth.geometry.frame import DepthFrame, HeightMap
 from jaxcloth.geometry.garment import GarmentMask, garment_mask, height_noise, mask_extent
 from jaxcloth.geometry.grasp import GraspCandidates, grasp_candidates
 from jaxcloth.geometry.image_mask import image_mask_on_grid
 from jaxcloth.geometry.noise import auto_sigma
 from jaxcloth.geometry.params import PerceptionParams, prepare, sigma_ladder, spacing_ladder
+from jaxcloth.geometry.plane import table_plane
 from jaxcloth.geometry.quantify import Wrinkles, quantify_wrinkles
+from jaxcloth.geometry.resample import grid_spacing, height_map
 from jaxcloth.geometry.shape_index import shape_types
 from jaxcloth.geometry.topology import laplacian, ridges, zero_crossings
 from jaxcloth.geometry.triplets import Triplets, match_triplets
@@ -54,8 +56,6 @@ __all__ = [
     "perceive_batch",
     "sigma_ladder",
     "spacing_ladder",
-    "table_plane",
-    "grid_spacing",
     "compiled_count",
 ]
 
@@ -314,22 +314,6 @@ def _height_map(frame: DepthFrame, params: PerceptionParams, spacing, plane=None
 @persistent_jit(static_argnames=("spacing",))
 def _perceive_jit(frame: DepthFrame, params: PerceptionParams, spacing, plane, garment=None) -> Features:
     return _perceive_heights(_height_map(frame, params, spacing, plane), params, garment, frame)
-
-
-def table_plane(frame: DepthFrame, params: PerceptionParams | None = None) -> jnp.ndarray:
-    """The ``(4,)`` world table plane :func:`perceive` uses for a single concrete frame:
-    ``params.plane`` if given, else :func:`fit_table_plane` (jit-compiled once per frame shape)."""
-    params = PerceptionParams() if params is None else params
-    if params.plane is not None:
-        return jnp.asarray(params.plane, jnp.float32)
-    return fit_table_plane(frame, inlier_threshold=np.float32(params.plane_threshold))
-
-
-def grid_spacing(frame: DepthFrame, plane) -> tuple[float, float]:
-    """The static grid spacing ``(dy, dx)`` (m) :func:`perceive` uses for a concrete frame and
-    its table plane: :func:`~jaxcloth.geometry.default_grid_spacing` moved up to
-    :func:`spacing_ladder`."""
-    return tuple(spacing_ladder(s) for s in default_grid_spacing(frame, plane))
 
 
 def perceive(

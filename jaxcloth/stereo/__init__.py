@@ -11,7 +11,8 @@ from jaxcloth.stereo.calibration import (
     hand_eye,
     rectify,
 )
-from jaxcloth.stereo.matcher import Disparity, MatchParams, match, to_gray
+from jaxcloth.stereo.match_params import MatchParams
+from jaxcloth.stereo.matcher import Disparity, match, to_gray
 from jaxcloth.stereo.segmentation import TableModel, segment
 from jaxcloth.stereo.triangulate import depth_from_disparity, points_from_disparity, triangulate
 

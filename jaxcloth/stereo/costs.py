@@ -21,7 +21,7 @@ from jax import lax
 from jaxcloth.geometry.filters import box_sum
 
 if TYPE_CHECKING:
-    from jaxcloth.stereo.matcher import MatchParams
+    from jaxcloth.stereo.match_params import MatchParams
 
 __all__ = [
     "census_transform",

@@ -34,22 +34,10 @@ mode), which run on the caller's threads (``executor``) when ``match`` is called
 Convention (the CLI's and the data's): left pixel ``(x, y)`` matches right pixel
 ``(x − d, y − d_y)``; ``d`` is channel 0, ``d_y`` channel 1 of :attr:`Disparity.field`.
 
-Census with SGM is the default because it measured best on the benchmark's 8 primary pairs
-(``experiments/bench_stereo.py``, mean bad-2.0, each method given the pairs as stored, in
-colour): 5.5 % with these defaults (9.3 Mpix/s on two cores) and 6.25 % with
-``lr_check=False, occlusion_check=True, stripes=2`` (13.2 Mpix/s), against OpenCV's StereoSGBM
-on the same colour pairs 6.4 % (HH, 2.9 Mpix/s) and 6.3 % (3WAY, 8.0 Mpix/s): 1.15× and 1.64×
-the throughput of 3WAY, in one run (1.20× and 1.73× in a second). StereoSGBM on the grey images
-is faster and less accurate (3WAY: 7.6 %, 12.2 Mpix/s; the two settings above are 0.76× and
-1.08× of it, 0.70× and 1.01× in the second run). Measured earlier on the grey images: 5.4 % with
-``radius=2`` (0.75× the speed, before the last speed-ups), 4.8 % with ``radius=2, sgm_from=0``
-(a third of the speed, likewise), 8.1 % and 10.3 % for ZNCC (windows 5 and 7) with the same
-smoothing, and 11.2 % for the ZNCC search without SGM that this module had before. The VM's
-speed drifts from day to day; the ratios are what carries over.
-
-Census SGM runs in exact int16 arithmetic where the costs and penalties allow it (the
-defaults do: :func:`jaxcloth.stereo.sgm.int16_scale`), which made the default setting 1.26× and the fast one
-1.09× faster (geometric means over the 8 pairs, the float32 paths in the same run).
+Census with SGM is the default: it measured the most accurate of the costs and smoothings
+tried on the benchmark's primary pairs (``experiments/bench_stereo.py``; the figures, against
+OpenCV's StereoSGBM, are in the README). Census SGM runs in exact int16 arithmetic where the
+costs and penalties allow it (:func:`jaxcloth.stereo.sgm.int16_scale`).
 
 Every size is static (``MatchParams`` is hashable): ``match`` jits once per image size and
 ``jax.vmap`` runs it over a batch of pairs.
@@ -73,99 +61,11 @@ import numpy as np
 from jaxcloth._xla import compute_once
 from jaxcloth.geometry.filters import box_sum
 from jaxcloth.stereo.costs import cost_model, cost_volume
+from jaxcloth.stereo.match_params import MatchParams
 from jaxcloth.stereo.pyramid import median_filter, pyramid_down, upsample_field
 from jaxcloth.stereo.sgm import int16_scale, sgm
 
-__all__ = ["MatchParams", "Disparity", "match", "to_gray"]
-
-_COSTS = ("census", "zncc")
-
-
-@dataclasses.dataclass(frozen=True)
-class MatchParams:
-    """Matcher settings (pixels of the full-resolution image; all static).
-
-    Attributes:
-      max_disparity: largest horizontal disparity searched, px.
-      min_disparity: smallest, px (negative for verged heads).
-      max_vertical: vertical disparity searched either way, px (0 for rectified pairs).
-      levels: pyramid halvings (the coarsest level is 1 / 2^levels of the image).
-      cost: ``"census"`` (Hamming distance of census transforms) or ``"zncc"`` (1 − ZNCC).
-      window: census window side, or ZNCC window side, px at every level (odd; census ≤ 9).
-      aggregate: box over which census costs are averaged, px (odd; 1: none).
-      zncc_weight: ZNCC cost scale, ``zncc_weight · (1 − ZNCC)`` (cost units of ``P1``/``P2``).
-      P1: SGM penalty for a 1-px disparity step between neighbours (census: bits).
-      P2: SGM penalty for a larger step (a discontinuity).
-      sgm_from: the finest level whose costs SGM smooths (0: every level; slower, more accurate).
-      radius: horizontal residual searched at each finer level, px of that level.
-      radius_y: vertical residual searched at each finer level (0 when ``max_vertical`` is 0).
-      median: median filter side between levels and after the finest (1: none; 3 or 5).
-      min_texture: smallest standard deviation of the left image over a ``window`` box (image
-        units) of a valid match: on a flat patch every candidate costs the same.
-      lr_tolerance: largest left-right disagreement of a valid match, px.
-      lr_check: run the left-right check (a second search, from the right image).
-      occlusion_check: reject a match whose right pixel is also the match of a larger
-        disparity (the uniqueness constraint: it is occluded), within ``lr_tolerance``; no
-        second search, so about half the work of the left-right check.
-      stripes: match ``stripes`` bands of rows independently (each with ``stripe_margin`` rows
-        of context either side; on two threads when called eagerly, like StereoSGBM's 3WAY
-        mode), and join them. SGM's vertical paths end at a band's edge, inside the margin.
-      stripe_margin: rows of context either side of a band, px; None: ``2 · 2^levels`` (two
-        rows of the coarsest level). The margin is matched twice (by both bands), so it costs
-        time; wider margins did not change ``experiments/bench_stereo.py``'s accuracy.
-      refine: Gauss-Newton steps on the images after the finest level's sub-pixel fit (0: none):
-        each moves ``d`` by ``Σ (R_d − L) ∂R_d/∂x / Σ (∂R_d/∂x)²`` over a ``window`` box (``R_d``:
-        the right image sampled at ``x − d``, linearly), at most half a pixel. The cost fit
-        alone locks sub-pixel disparities towards whole pixels (depth in terraces); the
-        images' own gradients do not.
-    """
-
-    max_disparity: int = 64
-    min_disparity: int = 0
-    max_vertical: int = 0
-    levels: int = 2
-    cost: str = "census"
-    window: int = 7
-    aggregate: int = 3
-    zncc_weight: float = 14.0
-    P1: float = 1.1
-    P2: float = 13.0
-    sgm_from: int = 1
-    radius: int = 1
-    radius_y: int = 1
-    median: int = 3
-    min_texture: float = 1.0
-    lr_tolerance: float = 1.0
-    lr_check: bool = True
-    occlusion_check: bool = False
-    stripes: int = 1
-    stripe_margin: int | None = None
-    refine: int = 0
-
-    def __post_init__(self):
-        if self.max_disparity <= self.min_disparity:
-            raise ValueError(
-                f"max_disparity ({self.max_disparity}) must exceed min_disparity ({self.min_disparity})"
-            )
-        if self.cost not in _COSTS:
-            raise ValueError(f"cost must be one of {_COSTS}, got {self.cost!r}")
-        if self.window < 3 or self.window % 2 == 0 or (self.cost == "census" and self.window > 9):
-            raise ValueError(f"window must be odd, >= 3 (and <= 9 for census), got {self.window}")
-        if self.aggregate < 1 or self.aggregate % 2 == 0:
-            raise ValueError(f"aggregate must be odd and >= 1, got {self.aggregate}")
-        if self.levels < 0 or self.radius < 1 or self.radius_y < 0 or self.max_vertical < 0:
-            raise ValueError("levels >= 0, radius >= 1, radius_y >= 0 and max_vertical >= 0 are required")
-        if self.median not in (1, 3, 5):
-            raise ValueError(f"median must be 1, 3 or 5, got {self.median}")
-        if not (0 <= self.P1 <= self.P2):
-            raise ValueError(f"0 <= P1 <= P2 is required, got P1={self.P1}, P2={self.P2}")
-        if self.refine < 0:
-            raise ValueError(f"refine >= 0 is required, got {self.refine}")
-        if self.stripes < 1 or (self.stripe_margin is not None and self.stripe_margin < 0):
-            raise ValueError(
-                f"stripes >= 1 and stripe_margin >= 0 are required, got {self.stripes}, {self.stripe_margin}"
-            )
-
+__all__ = ["Disparity", "match", "to_gray", "row_bands"]
 
 @jax.tree_util.register_dataclass
 @dataclasses.dataclass(frozen=True)
@@ -350,7 +250,7 @@ def _check(left, dx, dy, cost, back, params: MatchParams) -> Disparity:
     return Disparity(jnp.where(valid, dx, nan), jnp.where(valid, dy, nan), cost, valid)
 
 
-def _bands(H: int, p: MatchParams):
+def row_bands(H: int, p: MatchParams):
     """The row bands of ``p.stripes``: their height and ``(start, core_start, core_end)`` each
     (one band: the whole image)."""
     if p.stripes == 1:
@@ -368,7 +268,7 @@ def _join(parts, bands):
 
 
 def _check_size(shape, p: MatchParams):
-    h, _ = _bands(shape[0], p)
+    h, _ = row_bands(shape[0], p)
     min_side = max(p.window, p.aggregate, 5) * 2**p.levels
     if min(h, shape[1]) < min_side:
         what = f"bands of {h} rows" if p.stripes > 1 else f"image {tuple(shape)}"
@@ -381,7 +281,7 @@ def _check_size(shape, p: MatchParams):
 @functools.partial(jax.jit, static_argnames=("params",))
 def _match(left, right, params: MatchParams) -> Disparity:
     _check_size(left.shape, params)
-    h, bands = _bands(left.shape[0], params)
+    h, bands = row_bands(left.shape[0], params)
 
     def search(fn):  # each search its own XLA computation (fused, XLA:CPU ran the pair 3x slower)
         run = compute_once(functools.partial(fn, p=params))
@@ -408,7 +308,7 @@ _back_jit = jax.jit(_back, static_argnames=("p",))
 def _finish(left, forward, back, params: MatchParams) -> Disparity:
     """Join the bands' results and check them, in one computation: ``forward`` holds one
     ``(dx, dy, cost)`` per band, ``back`` one ``(dx, dy)`` per band (or is None)."""
-    _, bands = _bands(left.shape[0], params)
+    _, bands = row_bands(left.shape[0], params)
 
     def joined(parts):
         return parts[0] if len(bands) == 1 else tuple(_join(list(p), bands) for p in zip(*parts))
@@ -449,7 +349,7 @@ def match(
     if not (np.all(np.isfinite(left)) and np.all(np.isfinite(right))):
         raise ValueError("images contain NaN or inf")
     _check_size(left.shape, params)
-    h, bands = _bands(left.shape[0], params)
+    h, bands = row_bands(left.shape[0], params)
     searches = [_one_way_jit] + ([_back_jit] if params.lr_check else [])
     tasks = [(fn, s0) for fn in searches for s0, _, _ in bands]
 

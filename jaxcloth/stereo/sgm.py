@@ -16,7 +16,7 @@ import numpy as np
 from jax import lax
 
 if TYPE_CHECKING:
-    from jaxcloth.stereo.matcher import MatchParams
+    from jaxcloth.stereo.match_params import MatchParams
 
 __all__ = ["sgm_paths", "sgm", "int16_scale"]
 
