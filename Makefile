@@ -49,7 +49,7 @@ lock:
 	rm -rf build/lock-venv
 
 demo: $(STAMP)
-	$(PY) -m jaxcloth.demo
+	$(PY) -m envs.commands.demo
 
 test: $(TEST_STAMP)
 	$(PY) -m pytest -n 2 --dist loadfile -q

@@ -20,12 +20,14 @@ from collections.abc import Callable
 
 from envs.scene import TABLE_CONTACTS
 
-__all__ = ["EpisodeConfig", "GraspConfig", "SENSORS", "STARTS", "config_id"]
+__all__ = ["EpisodeConfig", "GraspConfig", "SENSORS", "STARTS", "ARMS", "config_id"]
 
 #: the simulated sensors (:mod:`envs.sensors`, :mod:`envs.stereo_sensor`)
 SENSORS = ("ideal", "xtion", "stereo")
 #: the named start states (:mod:`envs.starts`)
 STARTS = ("crumpled", "single_wrinkle", "flat")
+#: the arm set-ups: both arms (Algorithm 2, single-arm fallback) or one
+ARMS = ("dual", "single")
 
 
 def _check_scene(cfg) -> None:
@@ -176,7 +178,7 @@ class EpisodeConfig(_SceneFields):
 
     def __post_init__(self):
         _check_scene(self)
-        if self.arms not in ("dual", "single"):
+        if self.arms not in ARMS:
             raise ValueError(f"arms must be 'dual' or 'single', got {self.arms!r}")
         if self.sweep is not None:
             from jaxcloth.geometry import PerceptionParams

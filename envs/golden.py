@@ -175,8 +175,8 @@ def _real_frames(data: Path | None) -> list[dict] | None:
     paths = sorted(Path(data).glob("clopema_ctu/cloD*.png"))
     if not paths:
         return None
-    from jaxcloth.frames import perceive_file
     from jaxcloth.geometry import PerceptionParams
+    from jaxcloth.perceive_files import perceive_file
 
     # one grid spacing for every frame (the spacing is a static size: one compiled perception;
     # by default the frames' own spacings, 2.0 and 2.2 mm, would compile it twice)

@@ -30,6 +30,8 @@ import warnings
 from collections.abc import Iterable, Iterator
 from pathlib import Path
 
+from jaxcloth.errors import OutputBusy
+
 __all__ = [
     "ResultStore",
     "Records",
@@ -51,7 +53,7 @@ class TornRecords(UserWarning):
     them); their episodes run again."""
 
 
-class FolderBusy(RuntimeError):
+class FolderBusy(OutputBusy):
     """Another process holds the output folder's lock."""
 
 

@@ -19,45 +19,33 @@ os.environ.setdefault("MUJOCO_GL", "egl")  # before MuJoCo is imported
 import numpy as np  # noqa: E402
 
 from envs import EpisodeConfig, summarize  # noqa: E402
+from envs.commands.options import add_episode_options  # noqa: E402
 from envs.episode import run_episodes  # noqa: E402
+from jaxcloth.cli.options import Parser  # noqa: E402
 
 
 def parser(doc: str, episodes: int, out: str) -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(description=doc.splitlines()[0])
-    p.add_argument("--episodes", type=int, default=episodes, help=f"episodes per condition ({episodes})")
-    p.add_argument("--seed", type=int, default=0, help="first seed (seeds S, S+1, ...)")
-    p.add_argument("--threads", type=int, default=None, help="MuJoCo threads (default: all CPUs)")
-    p.add_argument("--batch", type=int, default=16, help="worlds simulated together (per worker)")
-    p.add_argument(
-        "--workers", type=int, default=1, help="processes sharing the episodes (threads split between them)"
-    )
-    p.add_argument(
-        "--ray", default=None, metavar="ADDRESS", help="run on a Ray cluster (host:port or 'local')"
-    )
-    p.add_argument(
-        "--starts",
-        default=None,
-        metavar="BANK[,BANK...]",
-        help="banks of starts (jaxcloth starts build): each condition starts from the bank built for its "
-        "scene and start (a condition without one simulates its starts, and says so)",
-    )
-    p.add_argument("--out", type=Path, default=Path(out), help="output folder (resumes there)")
-    p.add_argument(
-        "--render",
-        type=int,
-        default=0,
-        metavar="N",
-        help="render the first N episodes of each condition: OUT/renders/<condition>/<seed>/ "
-        "(contact sheet, video; the records are the same)",
-    )
-    p.add_argument("--max-iterations", type=int, default=30, help="iteration cap")
-    p.add_argument("--resolution", type=int, default=25, help="garment vertices per side")
+    """An experiment's arguments: the episode options of ``jaxcloth flatten`` (one table,
+    :data:`envs.commands.options.EPISODE_OPTIONS`), per condition, resumable in ``out``."""
+    p = Parser(prog=Path(sys.argv[0]).name, description=doc.splitlines()[0])
+    add_episode_options(
+        p,
+        ("episodes", "seed", "threads", "batch", "workers", "ray", "starts", "out", "render",
+         "max_iterations", "resolution"),
+        episodes=dict(default=episodes, help=f"episodes per condition ({episodes})"),
+        starts=dict(metavar="BANK[,BANK...]", help="banks of starts (jaxcloth starts build): each condition "
+                    "starts from the bank built for its scene and start (a condition without one simulates "
+                    "its starts, and says so)"),
+        out=dict(type=Path, default=Path(out), help="output folder (resumes there)"),
+        render=dict(help="render the first N episodes of each condition: OUT/renders/<condition>/<seed>/ "
+                    "(contact sheet, video; the records are the same)"),
+    )  # fmt: skip
     p.add_argument(
         "--coeff-spring",
         type=float,
         default=None,
-        help="Coeff_spring of the pull distance (default: the sim's 2.2, twice the paper's 1.10; "
-        "see envs.registry.perception_params); records carry it",
+        help="Coeff_spring of the pull distance (default: the sim's, see "
+        "envs.registry.perception_params); records carry it",
     )
     return p
 

@@ -41,7 +41,7 @@ DEFAULT = ROOT / ".." / "shared" / "data" / "real" / "clopema_ctu"
 FIRST = """
 import time; t0 = time.perf_counter()
 from jaxcloth.compile_cache import enable_compilation_cache; enable_compilation_cache()
-from jaxcloth.frames import perceive_file
+from jaxcloth.perceive_files import perceive_file
 perceive_file({path!r})
 print(time.perf_counter() - t0)
 """
@@ -95,7 +95,6 @@ def main(argv=None) -> int:
     from jaxcloth.compile_cache import enable_compilation_cache
 
     enable_compilation_cache()
-    from jaxcloth.frames import expand_inputs
     from jaxcloth.geometry import (
         PerceptionParams,
         auto_sigma,
@@ -108,6 +107,7 @@ def main(argv=None) -> int:
         table_plane,
     )
     from jaxcloth.io import load_frame
+    from jaxcloth.perceive_files import expand_inputs
     from jaxcloth.report import features_to_json
 
     paths = [q for q in expand_inputs(args.inputs) if q.suffix.lower() == ".png"]

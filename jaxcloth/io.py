@@ -32,6 +32,7 @@ __all__ = [
     "read_ply",
     "points_to_frame",
     "load_frame",
+    "read_gray_image",
     "NOMINAL_KINECT",
 ]
 
@@ -55,6 +56,25 @@ def read_intrinsics(path: str | os.PathLike) -> dict:
     if not (out["fx"] > 0 and out["fy"] > 0):
         raise InputError(f"intrinsics file {path}: focal lengths must be positive pixels")
     return out
+
+
+def read_gray_image(path: str | os.PathLike) -> np.ndarray:
+    """``(H, W)`` float32 luminance of an image file (PNG, JPEG, ...; grey or colour, any depth):
+    the image a stereo matcher takes. Raises :class:`InputError` naming a missing or unreadable
+    file."""
+    import cv2
+
+    from jaxcloth.stereo import to_gray
+
+    path = Path(path)
+    if not path.exists():
+        raise InputError(f"image not found: {path}")
+    img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    if img is None:
+        raise InputError(f"cannot read {path} as an image")
+    if img.ndim == 3:
+        img = cv2.cvtColor(img[..., :3], cv2.COLOR_BGR2RGB)
+    return to_gray(img)
 
 
 def read_depth_image(path: str | os.PathLike) -> np.ndarray:

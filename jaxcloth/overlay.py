@@ -7,7 +7,7 @@ import os
 
 import numpy as np
 
-__all__ = ["overlay_png", "wrinkle_curve", "SHAPE_TYPE_COLOURS"]
+__all__ = ["overlay_png", "disparity_png", "wrinkle_curve", "SHAPE_TYPE_COLOURS"]
 
 #: one colour per shape type (cup … cap, then plane), in SHAPE_TYPES order
 SHAPE_TYPE_COLOURS = (
@@ -89,3 +89,17 @@ def overlay_png(features, path: str | os.PathLike, *, top_candidates: int = 10) 
     ax.set_yticks([])
     fig.savefig(path, dpi=110)
     plt.close(fig)
+
+
+def disparity_png(disparity, path: str | os.PathLike) -> None:
+    """Write ``(H, W)`` disparity (px, NaN invalid) as a turbo-coloured PNG, its 1st to 99th
+    percentile stretched over the colour map and invalid pixels black."""
+    import cv2
+
+    d = np.asarray(disparity, np.float32)
+    ok = np.isfinite(d)
+    lo, hi = np.percentile(d[ok], [1, 99]) if ok.any() else (0.0, 1.0)
+    u8 = np.clip((np.nan_to_num(d, nan=lo) - lo) / max(hi - lo, 1e-6) * 255, 0, 255).astype(np.uint8)
+    colour = cv2.applyColorMap(u8, cv2.COLORMAP_TURBO)
+    colour[~ok] = 0
+    cv2.imwrite(str(path), colour)

@@ -253,8 +253,8 @@ def test_pcd_ascii_binary_organised_and_errors(tmp_path):
 @pytest.mark.slow
 @pytest.mark.skipif(not (REAL / "flatnfold_sample" / "test_8192.pcd").exists(), reason="no shared real data")
 def test_shared_pcd_is_read_and_perceived():
-    from jaxcloth.frames import perceive_file
     from jaxcloth.pcd import read_pcd
+    from jaxcloth.perceive_files import perceive_file
 
     pts, shape = read_pcd(REAL / "flatnfold_sample" / "test_8192.pcd")
     assert shape is None and pts.shape == (8192, 3)

@@ -48,7 +48,7 @@ def test_masks_between_pixels_and_grid_round_trip():
 
 
 def test_colour_mask_replaces_the_depth_mask():
-    from jaxcloth.frames import colour_garment_mask
+    from jaxcloth.perceive_files import colour_garment_mask
 
     frame, img, truth = _scene(noise=0.0005)
     params = PerceptionParams(sigma=0.006)

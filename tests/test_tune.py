@@ -183,7 +183,8 @@ def test_bad_tuner_arguments_are_refused():
 
 
 def test_set_overrides_a_perception_leaf_and_refuses_unknown_names_and_values(capsys):
-    from jaxcloth.cli import main, parse_settings
+    from envs.commands.options import parse_settings
+    from jaxcloth.cli import main
 
     assert parse_settings(["coeff_spring=2.5", "halt_distance=0.004"]) == (
         ("coeff_spring", 2.5),

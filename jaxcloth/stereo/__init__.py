@@ -14,7 +14,12 @@ from jaxcloth.stereo.calibration import (
 from jaxcloth.stereo.match_params import MatchParams
 from jaxcloth.stereo.matcher import Disparity, match, to_gray
 from jaxcloth.stereo.segmentation import TableModel, segment
-from jaxcloth.stereo.triangulate import depth_from_disparity, points_from_disparity, triangulate
+from jaxcloth.stereo.triangulate import (
+    depth_from_disparity,
+    depth_of_match,
+    points_from_disparity,
+    triangulate,
+)
 
 __all__ = [
     "Disparity",
@@ -25,6 +30,7 @@ __all__ = [
     "calibrate_stereo",
     "chessboard_points",
     "depth_from_disparity",
+    "depth_of_match",
     "find_chessboard",
     "hand_eye",
     "match",

@@ -13,7 +13,7 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-__all__ = ["depth_from_disparity", "points_from_disparity", "triangulate"]
+__all__ = ["depth_from_disparity", "points_from_disparity", "triangulate", "depth_of_match"]
 
 
 def depth_from_disparity(disparity, focal: float, baseline: float, doffs: float = 0.0) -> np.ndarray:
@@ -77,3 +77,20 @@ def triangulate(dx, dy, K1, D1, K2, D2, R, T) -> np.ndarray:
     X[(X[:, 2] <= 0) | (z2 <= 0)] = np.nan
     out[ok] = X.astype(np.float32)
     return out
+
+
+def depth_of_match(field, calib, rectification: dict | None = None) -> np.ndarray:
+    """``(H, W)`` depth Z (m) of the left camera from a 2-D disparity ``field`` ``(H, W, 2)`` (px)
+    and the pair's :class:`~jaxcloth.stereo.StereoCalibration`: by the rectified focal length
+    and baseline when the images were rectified (``rectification``: what
+    :func:`~jaxcloth.stereo.rectify` returned), else triangulated with both channels. NaN where
+    invalid."""
+    field = np.asarray(field, np.float64)
+    if field.ndim != 3 or field.shape[-1] != 2:
+        raise ValueError(f"field must be (H, W, 2) (d, d_y), got shape {field.shape}")
+    if rectification is not None:
+        return depth_from_disparity(field[..., 0], rectification["P1"][0, 0], calib.baseline)
+    points = triangulate(
+        field[..., 0], field[..., 1], calib.K1, calib.D1, calib.K2, calib.D2, calib.R, calib.T
+    )
+    return points[..., 2]

@@ -1,6 +1,7 @@
 """Demo (``make demo``): a small closed-loop flattening evaluation in simulation.
 
-    python -m jaxcloth.demo [--episodes 16] [--seed 0] [--out results/demo] [--max-iterations 12]
+    python -m envs.commands.demo [--episodes 16] [--seed 0] [--out results/demo] [--max-iterations 12]
+    jaxcloth demo (the same)
 
 Crumpled 25 × 25 towels in the CloPeMa cell, dual arm, ideal depth: sense → perceive → plan the
 largest wrinkle's flattening (Algorithm 2, single-arm fallback) → grasp, pull, release, settle,
@@ -13,38 +14,49 @@ iteration), ``episode.mp4`` and ``before_after.png``. The perception-only demo o
 
 from __future__ import annotations
 
-import argparse
+import json
 import os
 import sys
 import time
 from pathlib import Path
 
-os.environ.setdefault("MUJOCO_GL", "egl")
+from envs.commands.options import add_episode_options, episode_config
+from envs.episode import run_episodes, summarize
+from jaxcloth.cli.options import Command, Parser
+
+__all__ = ["DEMO", "main"]
+
+#: the demo's iteration cap: short of the paper's 30, so that it ends in about a minute
+DEMO_MAX_ITERATIONS = 12
+#: episodes rendered by default (the first seeds)
+DEMO_RENDERS = 2
 
 
-def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--episodes", type=int, default=16)
-    parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--out", type=Path, default=Path("results/demo"))
-    parser.add_argument("--max-iterations", type=int, default=12, help="iteration cap (the paper's: 30)")
-    parser.add_argument("--threads", type=int, default=None)
-    parser.add_argument("--render", type=int, default=2, help="episodes rendered (the first seeds)")
-    args = parser.parse_args(argv)
+def _build(p) -> None:
+    add_episode_options(
+        p, ("episodes", "seed", "max_iterations", "batch", "threads", "render", "out"),
+        max_iterations=dict(default=DEMO_MAX_ITERATIONS, help="iteration cap (the paper's: 30)"),
+        render=dict(default=DEMO_RENDERS, help="episodes rendered (the first seeds)"),
+        out=dict(default="results/demo", help="output folder"),
+    )  # fmt: skip
 
+
+def _run(args) -> int:
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    args.out = Path(args.out)
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     import numpy as np
 
-    from envs import EpisodeConfig, run_episodes, summarize
-
-    config = EpisodeConfig(garment="towel", sensor="ideal", arms="dual", max_iterations=args.max_iterations)
+    config = episode_config(args)
     seeds = list(range(args.seed, args.seed + args.episodes))
     t0 = time.perf_counter()
     recs = list(
-        run_episodes(config, seeds, batch=16, threads=args.threads, out_dir=args.out, render=args.render)
+        run_episodes(
+            config, seeds, batch=args.batch, threads=args.threads, out_dir=args.out, render=args.render
+        )
     )
     wall = time.perf_counter() - t0
     print(f"\n{'seed':>4} {'RNI':>4} {'halt':>6} {'coverage':>17} {'dual-arm its':>14} {'max wrinkle':>12}")
@@ -80,8 +92,6 @@ def main(argv: list[str] | None = None) -> int:
         shown = args.out / "renders" / str(seed)
         if not (shown / "render.json").exists():
             continue  # its record came from an earlier run
-        import json
-
         st = json.loads((shown / "render.json").read_text())
         print(
             f"seed {seed} rendered ({st['rows']} sheet rows, {st['frames']} video frames, "
@@ -89,6 +99,16 @@ def main(argv: list[str] | None = None) -> int:
             f"{shown / 'episode.mp4'}, {shown / 'before_after.png'}"
         )
     return 0
+
+
+DEMO = Command("demo", "the demo: closed-loop flattening of crumpled towels, summarised", _build, _run,
+               ("jaxcloth demo", "jaxcloth demo --episodes 4 --render 1 --out results/demo4"))  # fmt: skip
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = Parser(prog="python -m envs.commands.demo", description=DEMO.help)
+    _build(parser)
+    return _run(parser.parse_args(argv))
 
 
 if __name__ == "__main__":
