@@ -69,7 +69,7 @@ experiments: $(TEST_STAMP)
 	$(PY) experiments/benchmark_single_wrinkle.py --out results/paper
 	$(PY) experiments/highly_wrinkled_towel.py --out results/paper --sensors ideal,xtion,stereo
 	$(PY) experiments/garment_types.py --out results/paper
-	$(PY) experiments/grasping.py --out results/paper/grasping
+	$(PY) experiments/grasp_success.py --out results/paper/grasping
 	$(PY) experiments/sweep.py --out results/paper/sweep
 
 lint: $(TEST_STAMP)

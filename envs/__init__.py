@@ -1,12 +1,12 @@
 """MuJoCo cloth scenes of the CloPeMa dual-arm cell and the runner that evaluates the policy in them.
 
 * scenes: :mod:`envs.scene` (the cell and a garment as a flex), :mod:`envs.garments`,
-  :mod:`envs.registry` (named scenes), :mod:`envs.wrinkles` (initial states);
-* simulation and sensing: :mod:`envs.batch` (batched stepping), :mod:`envs.executor` (running
+  :mod:`envs.registry` (named scenes), :mod:`envs.initial_states` (initial states);
+* simulation and sensing: :mod:`envs.batch` (batched stepping), :mod:`envs.actuation` (running
   schedules), :mod:`envs.sensors` and :mod:`envs.stereo_sensor`, :mod:`envs.metrics`;
 * the runner: :mod:`envs.config` (what an episode is), :mod:`envs.tasks` (flattening, grasp
   trials), :mod:`envs.loop`, :mod:`envs.starts` (start cache and bank), :mod:`envs.results`,
-  :mod:`envs.executors` and :mod:`envs.ray_executor`, with :func:`run_episodes` in front.
+  :mod:`envs.local_executors` and :mod:`envs.ray_executor`, with :func:`run_episodes` in front.
 
 Off-screen rendering uses EGL unless ``MUJOCO_GL`` says otherwise (set before MuJoCo is imported).
 """
@@ -20,12 +20,13 @@ import jaxcloth  # noqa: F401 - first: it fixes the numerical libraries' code pa
 os.environ.setdefault("MUJOCO_GL", "egl")
 
 
+from envs.actuation import execute, pull_and_release
 from envs.batch import MjxBatch, NativeBatch, make_simulator
 from envs.config import EpisodeConfig, GraspConfig
 from envs.episode import open_bank, run_episodes, summarize
-from envs.executor import execute, pull_and_release
-from envs.executors import InProcess, LocalPool
 from envs.garments import GARMENTS, GarmentMesh, GarmentSpec, garment, garment_mesh
+from envs.initial_states import flat, highly_wrinkled, single_wrinkle
+from envs.local_executors import InProcess, LocalPool
 from envs.loop import Setup, setup
 from envs.metrics import (
     FLAT_COVERAGE,
@@ -43,7 +44,6 @@ from envs.scene import Scene, SceneConfig, build_scene
 from envs.sensors import IDEAL, DepthSensor, XtionConfig
 from envs.starts import BankMismatch, DamagedBank, StartBank, StartCache, build_bank
 from envs.tasks import FlattenTask, GraspTask, Task, task_for
-from envs.wrinkles import flat, highly_wrinkled, single_wrinkle
 
 __all__ = [
     "GARMENTS",

@@ -164,6 +164,13 @@ class NativeBatch(_Common):
         parts = [self._views[f][ids].reshape(len(ids), -1) for f in self._fields]
         return np.concatenate(parts + [self.held[ids].astype(float)], 1)
 
+    def copy_state_into(self, batch) -> None:
+        """Copy every world's MjData state fields (:attr:`state_fields` but the held vertices)
+        into a ``mujoco.batch.Batch`` of a model with the same layout, so that it steps the same
+        states (a raw replay)."""
+        for f in self._fields:
+            batch.bind(f)[:] = self._views[f]
+
     def set_state(self, states: np.ndarray, ids=None):
         ids = _ids(ids, self.nworld)
         states = np.asarray(states, np.float64).reshape(len(ids), self.state_size)

@@ -7,7 +7,7 @@
 
 :func:`run_episodes` turns a config into its :class:`~envs.tasks.Task`, its seeds (times the swept
 values) into jobs, skips the jobs whose records the output folder already has (a run resumes),
-runs the rest on an executor (:mod:`envs.executors`: this process, local worker processes, or Ray
+runs the rest on an executor (:mod:`envs.local_executors`: this process, local worker processes, or Ray
 actors) and writes every record to the :class:`~envs.results.ResultStore` the moment it arrives.
 It returns the records of all its jobs (:class:`~envs.results.Records`, in job order; read from
 the folder when asked for, so a run of any size keeps none in memory).
@@ -20,7 +20,7 @@ import os
 from pathlib import Path
 
 from envs.config import EpisodeConfig
-from envs.executors import InProcess, LocalPool, check_positive_int
+from envs.local_executors import InProcess, LocalPool, check_positive_int
 from envs.results import Records, ResultStore
 from envs.starts import BankMismatch, StartBank, StartCache
 from envs.tasks import FlattenTask, GraspTask, task_for
@@ -93,11 +93,11 @@ def run_episodes(
         holds start from it, bit-exactly, instead of being simulated (the records are the same);
         one it lacks is simulated and its record says so (``start_from``). A bank of another
         scene or MuJoCo is refused before any work (:class:`~envs.starts.BankMismatch`).
-      workers: local worker processes for this call (:class:`~envs.executors.LocalPool`).
+      workers: local worker processes for this call (:class:`~envs.local_executors.LocalPool`).
       ray: the address of a Ray cluster (``"host:port"``, or ``"local"`` to start one here) to
         run on (:class:`~envs.ray_executor.RayExecutor`, one actor per CPU).
-      executor: an executor kept across calls (an :class:`~envs.executors.InProcess`,
-        :class:`~envs.executors.LocalPool` or :class:`~envs.ray_executor.RayExecutor`), given
+      executor: an executor kept across calls (an :class:`~envs.local_executors.InProcess`,
+        :class:`~envs.local_executors.LocalPool` or :class:`~envs.ray_executor.RayExecutor`), given
         alone (no ``workers``, ``ray``, ``threads``, ``cache``).
       render: render the first ``render`` seeds' episodes (those this call runs) to
         ``out_dir/renders/<seed>/``: a contact sheet and a video each (:mod:`envs.render`;

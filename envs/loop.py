@@ -12,7 +12,7 @@ parameters that :func:`setup` builds from the task's config), refilling slots as
    ``nworld`` frames with the idle slots masked out: one compile for the whole run; with swept
    values, one parameter row per world);
 3. the task decides (:meth:`~envs.tasks.Task.decide`), the schedule is executed
-   (:func:`envs.executor.execute`) with its settle, the task observes the result and any
+   (:func:`envs.actuation.execute`) with its settle, the task observes the result and any
    :class:`~envs.tasks.Aftercare` is done;
 4. the episodes that ended are recorded: ``emit(index, record)`` gets each record at once.
 
@@ -149,7 +149,7 @@ def run_stream(task, jobs: Jobs, world: Setup, planner, emit, cache=None) -> Non
     """
     import jax
 
-    from envs.executor import execute
+    from envs.actuation import execute
     from envs.starts import StartCache
     from jaxcloth.geometry import perceive_batch
 

@@ -1,6 +1,6 @@
 """The runner on a Ray cluster, from a laptop up to many nodes (optional extra: ``jaxcloth[ray]``).
 
-:class:`RayExecutor` has the interface of :mod:`envs.executors`. It starts one worker actor per
+:class:`RayExecutor` has the interface of :mod:`envs.local_executors`. It starts one worker actor per
 ``cpus_per_actor`` CPUs of the cluster and a coordinator actor (no CPU):
 
 * each **worker actor** holds a simulator, a sensor, compiled perception and a planner (kept
@@ -41,7 +41,7 @@ import os
 import time
 import traceback
 
-from envs.executors import _Planners, _Setups, check_positive_int, hand_out
+from envs.local_executors import PlannerCache, SetupCache, check_positive_int, hand_out
 from envs.loop import Jobs, run_stream
 from envs.starts import StartCache
 from jaxcloth.reproducibility import FingerprintMismatch, continuation, differences
@@ -134,7 +134,7 @@ class _Worker:
     def __init__(self, threads: int, keep_starts: bool):
         os.environ.setdefault("MUJOCO_GL", "egl")
         self.threads = threads
-        self.planners, self.setups = _Planners(), _Setups()
+        self.planners, self.setups = PlannerCache(), SetupCache()
         self.cache = StartCache() if keep_starts else None
         self.shards: dict = {}
 

@@ -41,7 +41,7 @@ from pathlib import Path
 import mujoco
 import numpy as np
 
-from envs.wrinkles import flat, highly_wrinkled, single_wrinkle
+from envs.initial_states import flat, highly_wrinkled, single_wrinkle
 from jaxcloth.reproducibility import continuation, differences, start_items
 
 __all__ = [

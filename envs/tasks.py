@@ -118,7 +118,7 @@ class Task:
         raise NotImplementedError
 
     def observe(self, sim, eps: dict, decision: Decision, result: dict | None, grid):
-        """After the decision's schedule ran (``result`` from :func:`envs.executor.execute`, or
+        """After the decision's schedule ran (``result`` from :func:`envs.actuation.execute`, or
         None if nothing acted): ``(worlds that end, Aftercare or None)``."""
         raise NotImplementedError
 

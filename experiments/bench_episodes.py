@@ -18,7 +18,7 @@ perception (excluded: a process pays it once). Parts (``--parts``):
 * ``bank``: the starts of the same seeds are built into a bank (timed apart), then the episodes
   run from it in this process: the same measurement, on the steps after the start. The records
   must equal the ``simulated`` run's.
-* ``pool``: the same seeds from the bank in a warm :class:`~envs.executors.LocalPool` of
+* ``pool``: the same seeds from the bank in a warm :class:`~envs.local_executors.LocalPool` of
   ``--workers`` processes (``--worker-batch`` worlds, ``threads // workers`` MuJoCo threads each);
   its start and compile are timed apart.
 * ``ray``: the same in a warm :class:`~envs.ray_executor.RayExecutor` on a local Ray instance

@@ -18,7 +18,7 @@ Sources and their truth (world frame, metres, radians):
   (:func:`jaxcloth.synthetic.faceted`, rising and falling diagonals) at every 15°, ideal depth,
   the CLI's defaults (issue 24: direction within 5° at any angle).
 * ``towel``: the MuJoCo towel (25 × 25, 2.1 cm facets, rising and falling triangulations) with a
-  wrinkle placed by :func:`envs.wrinkles.single_wrinkle` (3 cm crest, 10 cm footprint) at every
+  wrinkle placed by :func:`envs.initial_states.single_wrinkle` (3 cm crest, 10 cm footprint) at every
   15° and settled, rendered by the episode sensors (``ideal``, ``xtion``, ``stereo``) and perceived
   with the episodes' parameters (:func:`envs.registry.perception_params`). The truth is the
   placement: direction and crest line as placed, width (inflection to inflection) half
@@ -259,8 +259,8 @@ def towel_cases(condition: str, n: int, seed: int, sigma=None):
     import jax
 
     from envs import EpisodeConfig
+    from envs.initial_states import ridge_profile, single_wrinkle
     from envs.loop import setup
-    from envs.wrinkles import ridge_profile, single_wrinkle
     from jaxcloth.geometry import perceive_batch
 
     height, footprint = 0.03, 0.10

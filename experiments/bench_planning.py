@@ -63,7 +63,7 @@ def main(argv=None) -> int:
     ks = planner.offsets()
     rates = []
     for a, arm in enumerate(("r1", "r2")):
-        Pa, _ = planner._poses(pts[:, a], dirs[:, a], pull, dist, ks * planner.params.d_interval)
+        Pa, _ = planner.poses(pts[:, a], dirs[:, a], pull, dist, ks * planner.params.d_interval)
         rates.append(planner.reach([(arm, Pa[:, :, 2])])[0][1].mean())
     ik_rate = float(np.mean(rates))
     print(

@@ -45,8 +45,7 @@ def bench_stepping(resolution, nworld, nstep, threads, chunk=10, rounds=4):
     sim.reset()
     sim.step(5)
     raw = mjb.Batch(scene.model, nsim=nworld, nthread=threads)
-    for f in sim._fields:  # the same state, so both step the same contacts
-        raw.bind(f)[:] = sim._views[f]
+    sim.copy_state_into(raw)  # the same state, so both step the same contacts
     ours, rawr = 0.0, 0.0
     for _ in range(rounds):
         t0 = time.perf_counter()
@@ -71,8 +70,7 @@ def bench_contact(nworld, nstep, threads, rounds=3):
     best = dict.fromkeys(batches, 0.0)
     for _ in range(rounds):
         for c, b in batches.items():
-            for f in sim._fields:
-                b.bind(f)[:] = sim._views[f]
+            sim.copy_state_into(b)
             t0 = time.perf_counter()
             b.step(nstep=nstep)
             best[c] = max(best[c], nworld * nstep / (time.perf_counter() - t0))

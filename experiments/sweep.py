@@ -37,7 +37,7 @@ from envs.sweep import plot_sweep, run_sweep
 GRID = {
     "coeff_spring": [1.1, 1.65, 2.2, 2.75, 3.3],  # paper 1.10; the sim's default 2.2 (envs.registry)
     "halt_distance": [0.003, 0.005, 0.0075, 0.01, 0.015],  # m; paper 0.5 cm
-    # paper 0.5; it selects grasp candidates (the grasping strategy, grasping.py), which the
+    # paper 0.5; it selects grasp candidates (jaxcloth.policy.grasp_strategy), which the
     # flattening heuristic does not use: its rows measure that flattening ignores it
     "mahalanobis_threshold": [0.25, 0.5, 1.0, 2.0, 4.0],
     "min_k_max": [0.5, 1.0, 2.0, 4.0, 8.0],  # 1/m; ridge threshold on k_max (ours 1.0)

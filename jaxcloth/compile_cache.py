@@ -123,12 +123,13 @@ class PersistentJit:
         self._jit = jax.jit(fn, static_argnames=self._static)
         self._signature = inspect.signature(fn)
         self._programs = {}  # memory key -> (jitted exported call, output tree)
+        self._plain = set()  # memory keys of concrete calls the plain jit served
 
     def __call__(self, *args, **kwargs):
         import jax
 
         folder = _export_dir()
-        if folder is None or jax.config.jax_disable_jit:
+        if jax.config.jax_disable_jit:
             return self._jit(*args, **kwargs)
         bound = self._signature.bind(*args, **kwargs)
         bound.apply_defaults()
@@ -139,10 +140,14 @@ class PersistentJit:
             return self._jit(*args, **kwargs)
         avals = tuple((tuple(a.shape), str(a.dtype), bool(a.weak_type)) for a in map(jax.typeof, leaves))
         key = (static, tree, avals)
+        if folder is None:
+            self._plain.add(key)
+            return self._jit(*args, **kwargs)
         program = self._programs.get(key)
         if program is None:
             program = self._programs[key] = self._load_or_export(folder, static, tree, avals, leaves)
         if program is _PLAIN:
+            self._plain.add(key)
             return self._jit(*args, **kwargs)
         call, out_tree = program
         return jax.tree.unflatten(out_tree, call(*leaves))
@@ -186,8 +191,10 @@ class PersistentJit:
         return jax.jit(exported.call), out["tree"]
 
     def cache_size(self) -> int:
-        """Compiled variants this process holds (exported programs and plain-jit ones)."""
-        return sum(p is not _PLAIN for p in self._programs.values()) + self._jit._cache_size()
+        """Compiled variants this process holds for concrete calls: exported programs and the
+        plain jit's (one per static values, tree, shapes and dtypes); calls under a trace
+        compile into their caller's program and do not count."""
+        return sum(p is not _PLAIN for p in self._programs.values()) + len(self._plain)
 
 
 def persistent_jit(fn=None, *, static_argnames=()):

@@ -98,7 +98,7 @@ def files(tmp_path_factory):
 @pytest.fixture
 def sentinels(monkeypatch):
     """The commands' work replaced by :class:`Reached`."""
-    import envs.executors as executors
+    import envs.local_executors as executors
     import envs.starts as starts
     import jaxcloth.geometry as geometry
     import jaxcloth.stereo as stereo

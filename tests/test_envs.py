@@ -304,8 +304,8 @@ def _tool_poses(camera: np.ndarray, forward: np.ndarray, yaws: int = 12) -> np.n
 
 def test_xtion_is_where_an_arm_can_hold_it(towel):
     from envs.scene import xtion_camera_pose
+    from jaxcloth.policy import ArmIK
     from jaxcloth.policy.cell import CELL
-    from jaxcloth.policy.planning import ArmIK
 
     T = xtion_camera_pose(CELL)
     centre = np.array([*CELL.table_centre, CELL.table_top])

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from envs import EpisodeConfig, LocalPool, StartCache, TornRecords, read_records, run_episodes, summarize
-from envs.wrinkles import flat, single_wrinkle
+from envs.initial_states import flat, single_wrinkle
 
 # a small towel and a short cap keep these fast; the loop is the same as the full-size one
 CFG = EpisodeConfig(resolution=13, start="single_wrinkle", wrinkle=(0.3, 0.03, 0.08), max_iterations=2)
@@ -83,7 +83,7 @@ def test_worker_processes_give_the_same_records_and_resume(tmp_path, planner):
 
 
 def test_jobs_are_handed_out_as_whole_seeds_own_seeds_first_at_most_an_even_share():
-    from envs.executors import hand_out
+    from envs.local_executors import hand_out
 
     def groups(seeds, values=1):  # as run_episodes orders them: values × seeds
         out = {}

@@ -13,7 +13,7 @@ from scipy import integrate
 
 from jaxcloth import synthetic
 from jaxcloth.geometry import DepthFrame, PerceptionParams, perceive, perceive_batch
-from jaxcloth.geometry.grasp import central_point_filter, local_normals
+from jaxcloth.geometry.grasp_candidates import central_point_filter, local_normals
 
 SP = 0.002
 SHAPE = (180, 240)

@@ -27,7 +27,7 @@ from jaxcloth.policy import (
     strategy_for_attempt,
 )
 from jaxcloth.policy.cell import MA1400_JOINTS, arm_urdf, mount_transform
-from jaxcloth.policy.planning import _rot_err
+from jaxcloth.policy.ik import rotation_error
 
 SP = 0.002
 
@@ -219,7 +219,7 @@ def test_the_reach_test_keeps_every_reachable_pose_and_is_tight(planner):
         # push each pose's T origin away from the L circle (in its meridian plane, outside the
         # circle's radius) to 2 cm beyond the shell
         local = ik.T_mount_inv @ T
-        circle_r, circle_z, max_dist, tool = ik._reach
+        circle_r, circle_z, max_dist, tool = ik.shell
         t = local[:, :3, 3] - tool * local[:, :3, 2]
         rho = np.hypot(t[:, 0], t[:, 1])
         # tight: random configurations come within 1 cm of the shell
@@ -257,7 +257,7 @@ def test_one_batched_solve_serves_both_arms(planner):
         assert ok[:20].mean() >= 0.9 and not ok[20:].any()
         Tq = planner.ik[arm].fk(q[ok])
         np.testing.assert_allclose(Tq[:, :3, 3], P[ok][:, :3, 3], atol=1.01e-3)
-        assert np.all(_rot_err(Tq[:, :3, :3], P[ok][:, :3, :3]) <= 0.0101)
+        assert np.all(rotation_error(Tq[:, :3, :3], P[ok][:, :3, :3]) <= 0.0101)
         assert np.all((q[ok] >= lim[:, 0] - 1e-6) & (q[ok] <= lim[:, 1] + 1e-6))
 
 
@@ -268,9 +268,9 @@ def test_crossed_arms_are_not_planable(planner):
     dirs = np.zeros((1, 2, 3))
     dirs[..., 1] = -1.0
     pull = np.array([[0.0, 1.0, 0.0]])
-    P, _ = planner._poses(pts[:, 0], dirs[:, 0], pull, np.array([0.05]), np.zeros(1))
+    P, _ = planner.poses(pts[:, 0], dirs[:, 0], pull, np.array([0.05]), np.zeros(1))
     qr, okr = planner.reach([("r1", P[:, :, 2])])[0]
-    P2, _ = planner._poses(pts[:, 1], dirs[:, 1], pull, np.array([0.05]), np.zeros(1))
+    P2, _ = planner.poses(pts[:, 1], dirs[:, 1], pull, np.array([0.05]), np.zeros(1))
     ql, okl = planner.reach([("r2", P2[:, :, 2])])[0]
     assert okr.all() and okl.all()  # each alone is reachable
     assert not planner.collision.path_free(qr[:, 0], ql[:, 0])[0]
@@ -291,8 +291,8 @@ def test_algorithm2_takes_the_least_offset_planable_pair_when_the_ideal_collides
     # brute force: every pair's planability, and the least error among the planable
     ks = planner.offsets()
     ang = ks * planner.params.d_interval
-    Pr, _ = planner._poses(pts[:, 0], dirs[:, 0], pull, dist, ang)
-    Pl, _ = planner._poses(pts[:, 1], dirs[:, 1], pull, dist, ang)
+    Pr, _ = planner.poses(pts[:, 0], dirs[:, 0], pull, dist, ang)
+    Pl, _ = planner.poses(pts[:, 1], dirs[:, 1], pull, dist, ang)
     qr, okr = planner.reach([("r1", Pr[:, :, 2])])[0]
     ql, okl = planner.reach([("r2", Pl[:, :, 2])])[0]
     m = len(ks)

@@ -189,13 +189,13 @@ def test_a_mismatched_bank_is_refused_before_any_work(bank, tmp_path, capsys):
 
 
 def _old_grasp_trials(cfg: GraspConfig, seeds, planner):
-    """The grasp trial loop as experiments/grasping.py ran it before the runner: one batch of
+    """The grasp trial loop as experiments/grasp_success.py ran it before the runner: one batch of
     trials, every shot perceived, planned and executed together, then released and settled."""
     import jax
 
-    from envs.executor import execute
+    from envs.actuation import execute
+    from envs.initial_states import highly_wrinkled
     from envs.loop import setup
-    from envs.wrinkles import highly_wrinkled
     from jaxcloth.geometry import perceive_batch
     from jaxcloth.policy import Schedule, plan_grasp
 

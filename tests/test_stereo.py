@@ -237,7 +237,7 @@ def test_median_filter_equals_scipy(size):
 
 
 def test_compute_once_is_a_barrier_for_integer_only_inputs():
-    from jaxcloth._xla import compute_once
+    from jaxcloth.xla_fusion import compute_once
 
     args = jnp.ones(4, jnp.uint32), jnp.ones(4, jnp.uint32)
     hlo = jax.jit(compute_once(lambda a, b: a ^ b)).lower(*args).as_text()
@@ -492,8 +492,8 @@ def test_segmentation_of_rendered_garments_on_the_table():
     import mujoco
 
     from envs import make_scene, make_simulator
+    from envs.initial_states import single_wrinkle
     from envs.sensors import pose_state
-    from envs.wrinkles import single_wrinkle
 
     scene = make_scene("tshirt", resolution=17)
     sim = make_simulator(scene, 1, nthread=1)
@@ -566,8 +566,8 @@ def test_cli_match_writes_the_disparity_and_refuses_bad_inputs(tmp_path, capsys)
 
 def test_stereo_head_depth_agrees_with_the_ideal_depth():
     from envs import IDEAL, DepthSensor, make_scene, make_simulator
+    from envs.initial_states import single_wrinkle
     from envs.stereo_sensor import StereoHeadSensor
-    from envs.wrinkles import single_wrinkle
 
     scene = make_scene("towel", resolution=17)
     sim = make_simulator(scene, 1, nthread=1)

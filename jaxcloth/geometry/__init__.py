@@ -51,7 +51,7 @@ from jaxcloth.geometry.garment import (  # noqa: E402
     label_components,
     mask_extent,
 )
-from jaxcloth.geometry.grasp import GraspCandidates, grasp_candidates  # noqa: E402
+from jaxcloth.geometry.grasp_candidates import GraspCandidates, grasp_candidates  # noqa: E402
 from jaxcloth.geometry.image_mask import grid_mask_in_image, image_mask_on_grid  # noqa: E402
 from jaxcloth.geometry.noise import (  # noqa: E402
     auto_sigma,

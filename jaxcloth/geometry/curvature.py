@@ -25,9 +25,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxcloth._xla import compute_once
 from jaxcloth.geometry.filters import fill_invalid, gaussian_derivatives, kernel_radius
 from jaxcloth.geometry.smoothing import bspline_surface
+from jaxcloth.xla_fusion import compute_once
 
 __all__ = ["SurfaceCurvatures", "surface_curvatures", "curvatures_from_derivatives", "as_spacing"]
 

@@ -25,7 +25,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxcloth._xla import compute_once
+from jaxcloth.xla_fusion import compute_once
 
 _PAD_MODES = {"reflect": "symmetric", "nearest": "edge", "mirror": "reflect", "wrap": "wrap"}
 
@@ -211,7 +211,7 @@ def gaussian_derivatives(
 
     The input is padded once in both axes and every pass is a 'valid' sum of shifted slices; the
     result equals filtering axis by axis. The outputs are materialised once
-    (:func:`jaxcloth._xla.compute_once`), so consumers never recompute the stencils.
+    (:func:`jaxcloth.xla_fusion.compute_once`), so consumers never recompute the stencils.
 
     Args:
       z: ``(..., H, W)`` float array (subtract any large offset first: the kernels are exact on

@@ -26,13 +26,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxcloth._xla import compute_once
 from jaxcloth.compile_cache import persistent_jit
 from jaxcloth.geometry.curvature import surface_curvatures
 from jaxcloth.geometry.filters import box_sum
 from jaxcloth.geometry.frame import DepthFrame, HeightMap
 from jaxcloth.geometry.garment import GarmentMask, garment_mask, height_noise, mask_extent
-from jaxcloth.geometry.grasp import GraspCandidates, grasp_candidates
+from jaxcloth.geometry.grasp_candidates import GraspCandidates, grasp_candidates
 from jaxcloth.geometry.image_mask import image_mask_on_grid
 from jaxcloth.geometry.noise import auto_sigma
 from jaxcloth.geometry.params import PerceptionParams, prepare, sigma_ladder, spacing_ladder
@@ -47,6 +46,7 @@ from jaxcloth.geometry.wrinkles import (
     poly_slope,
     select_ridge_points,
 )
+from jaxcloth.xla_fusion import compute_once
 
 __all__ = [
     "PerceptionParams",

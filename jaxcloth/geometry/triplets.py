@@ -39,9 +39,9 @@ import dataclasses
 import jax
 import jax.numpy as jnp
 
-from jaxcloth._xla import compute_once
 from jaxcloth.geometry.filters import pair_table
 from jaxcloth.geometry.shape_index import SADDLE_RUT
+from jaxcloth.xla_fusion import compute_once
 
 __all__ = ["Triplets", "match_triplets", "bilinear", "cross_section_length"]
 

@@ -2,9 +2,11 @@
 
 from jaxcloth.policy.actions import FlatteningStep, flattening_step
 from jaxcloth.policy.cell import CELL, HOME, CellSpec, add_cell, arm_urdf, mount_transform
+from jaxcloth.policy.collisions import CollisionChecker
 from jaxcloth.policy.flatten import FlattenParams, FlattenPlan, plan_flattening
-from jaxcloth.policy.grasping import GraspPlan, plan_grasp, ranked_candidates, strategy_for_attempt
-from jaxcloth.policy.planning import ActionPlan, ArmIK, CollisionChecker, Planner, PlannerParams, select_pair
+from jaxcloth.policy.grasp_strategy import GraspPlan, plan_grasp, ranked_candidates, strategy_for_attempt
+from jaxcloth.policy.ik import ArmIK
+from jaxcloth.policy.planning import ActionPlan, Planner, PlannerParams, select_pair
 from jaxcloth.policy.poses import GRIPPER_CLOSED, POSE_NAMES, PoseParams, grasp_poses, seven_poses
 from jaxcloth.policy.schedule import Schedule, flattening_schedule, grasp_schedule
 

@@ -1,21 +1,5 @@
-"""Planability for the dual-arm cell: IK, collision checks, Algorithm 2 and the single-arm fallback.
-
-**IK** (:class:`ArmIK`): pytorch-kinematics ``PseudoInverseIK`` on the arm's chain generated from
-the cell table (:func:`~jaxcloth.policy.cell.arm_urdf`, root at the arm's mount, turntable at 0),
-one torch thread, joint limits enforced, a fixed set of restart configurations (the home pose
-first, then seeded uniform samples: the same problem gives the same answer). Every solution is
-re-checked by forward kinematics in float64: within ``pos_tol`` (1 mm) and ``rot_tol``
-(0.01 rad) and inside the limits, or it is rejected. Both arms are MA1400s with the same chain
-in their mount frames, so the planner solves both arms' poses in one batched call (a left-arm
-pose is moved to the pose that puts the right arm's tool in the same place relative to the
-right mount). That costs less than two calls: at the 1–50 poses per arm of one planning step,
-a call's time grows slowly with its size.
-
-**Collisions** (:class:`CollisionChecker`): MuJoCo's ``mj_collision`` on a capsule/box model of the
-cell built from the same table, both arms movable; arm–arm and arm–world (table, turntable) pairs
-count, an arm never collides with itself (its joint limits keep it apart) and the gripper box
-stops 5 cm short of the fingertip, so that touching the table to grasp is not a collision. Many
-configurations are checked at once on ``mujoco.batch`` threads.
+"""Planability for the dual-arm cell: Algorithm 2 and the single-arm fallback, on the IK of
+:mod:`jaxcloth.policy.ik` and the collision checks of :mod:`jaxcloth.policy.collisions`.
 
 **"Planable"** approximates what MoveIt's planning means on the robot: a pose is planable if IK
 finds a solution and the straight joint-space path from the home pose to it is collision-free at
@@ -37,25 +21,17 @@ from __future__ import annotations
 import dataclasses
 import math
 
-import mujoco
 import numpy as np
 
-from jaxcloth.policy.cell import (
-    CELL,
-    HOME,
-    MA1400_JOINTS,
-    CellSpec,
-    add_cell,
-    arm_urdf,
-    mount_transform,
-    rpy_matrix,
-    tool_chain,
-)
+from jaxcloth.policy.cell import CELL, HOME, CellSpec
+from jaxcloth.policy.collisions import CollisionChecker
+from jaxcloth.policy.ik import ArmIK
 from jaxcloth.policy.poses import PoseParams, seven_poses
 
-__all__ = ["ArmIK", "CollisionChecker", "Planner", "PlannerParams", "ActionPlan", "rotate_z", "select_pair"]
+__all__ = ["Planner", "PlannerParams", "ActionPlan", "rotate_z", "select_pair", "ARMS"]
 
-ARMS = ("r1", "r2")  # right, left
+#: the cell's arms, in the planner's order: right, left
+ARMS = ("r1", "r2")
 
 
 def rotate_z(v: np.ndarray, angle) -> np.ndarray:
@@ -66,12 +42,6 @@ def rotate_z(v: np.ndarray, angle) -> np.ndarray:
     y = s * v[..., 0] + c * v[..., 1]
     z = np.broadcast_to(v[..., 2], x.shape)
     return np.stack([x, y, z], -1)
-
-
-def _rot_err(Ra, Rb):
-    """Angle (rad) between rotation matrices ``(…, 3, 3)``."""
-    tr = np.einsum("...ij,...ij->...", Ra, Rb)
-    return np.arccos(np.clip((tr - 1) / 2, -1.0, 1.0))
 
 
 def select_pair(planable: np.ndarray, ks: np.ndarray, error: str = "offset"):
@@ -100,198 +70,6 @@ def select_pair(planable: np.ndarray, ks: np.ndarray, error: str = "offset"):
     success = np.isfinite(flat[np.arange(n), best])
     i, j = np.unravel_index(best, (m, m))
     return success, i, j
-
-
-def _reach_shell(cell: CellSpec):
-    """``(circle_r, circle_z, max_dist, tool)`` of the MA1400 chain in its mount frame: the L
-    joint's origin sweeps a circle (radius, height) about S; the T joint's origin lies at most
-    ``max_dist`` from the L origin (|L→U| + the largest |U→B| over R's angle + |B→T|); the TCP is
-    ``tool`` m beyond T along the tool axis."""
-    s_, l_, u_, r_, b_, t_ = MA1400_JOINTS
-    circle_r = math.hypot(l_.xyz[0], l_.xyz[1])
-    circle_z = s_.xyz[2] + l_.xyz[2]
-    ang = np.linspace(-math.pi, math.pi, 3601)
-    c, sn = np.cos(ang), np.sin(ang)
-    bx, by, bz = b_.xyz
-    rot_b = np.stack([c * bx - sn * by, sn * bx + c * by, np.full_like(c, bz)], 1)  # Rz(q_R) xyz_B
-    u_to_b = np.linalg.norm(np.asarray(r_.xyz) + rot_b @ rpy_matrix(*r_.rpy).T, axis=1).max()
-    max_dist = float(np.linalg.norm(u_.xyz) + u_to_b + np.linalg.norm(t_.xyz))
-    tool = float(sum(xyz[2] for _, xyz, _ in tool_chain(cell)))
-    return circle_r, circle_z, max_dist, tool
-
-
-#: λ² of the IK's damped least squares where the default's step is exactly singular (m², rad²)
-_FALLBACK_DAMPING = 1e-6
-
-
-class ArmIK:
-    """Batched numerical IK of one arm (see the module docstring).
-
-    Args:
-      arm: ``"r1"`` (right) or ``"r2"`` (left).
-      cell: the cell table.
-      restarts: restart configurations per problem (the home pose and seeded samples).
-      iterations: IK iterations.
-      seed: seed of the restart samples.
-      pos_tol, rot_tol: acceptance, m and rad.
-      limit_refinement: clamped refinement steps after the solve (pytorch-kinematics'
-        ``num_limit_refinement_iterations``, default 10 there), which bring solutions that left
-        the joint limits back inside them.
-
-    The defaults (20 restarts, 2 refinement steps) solve what 10 refinement steps solve, on
-    random configurations and on the planner's own problems, in less time
-    (``experiments/bench_planning.py`` measures it).
-    """
-
-    def __init__(
-        self,
-        arm: str,
-        cell: CellSpec = CELL,
-        *,
-        restarts: int = 20,
-        iterations: int = 30,
-        seed: int = 0,
-        pos_tol: float = 1e-3,
-        rot_tol: float = 1e-2,
-        limit_refinement: int = 2,
-    ):
-        import torch
-
-        torch.set_num_threads(1)
-        import pytorch_kinematics as pk
-
-        self._torch, self._pk = torch, pk
-        self.arm = arm
-        self.T_mount = mount_transform(arm, cell)
-        self.T_mount_inv = np.linalg.inv(self.T_mount)
-        urdf = arm_urdf(arm, cell).encode()
-        self.chain = pk.build_serial_chain_from_urdf(urdf, f"{arm}_tcp").to(dtype=torch.float32)
-        self.chain64 = pk.build_serial_chain_from_urdf(urdf, f"{arm}_tcp").to(dtype=torch.float64)
-        self.limits = np.array([[j.lower, j.upper] for j in MA1400_JOINTS])
-        rng = np.random.default_rng(seed)
-        cfg = self.limits[:, 0] + (self.limits[:, 1] - self.limits[:, 0]) * rng.random((restarts, 6))
-        cfg[0] = HOME
-        self.retry = torch.tensor(cfg, dtype=torch.float32)
-        settings = dict(
-            retry_configs=self.retry,
-            joint_limits=torch.tensor(self.limits, dtype=torch.float32),
-            max_iterations=iterations,
-            early_stopping_any_converged=True,
-            pos_tolerance=pos_tol,
-            rot_tolerance=rot_tol,
-            enforce_joint_limits=True,
-            num_limit_refinement_iterations=limit_refinement,
-        )
-        self.ik = pk.PseudoInverseIK(self.chain, **settings)
-        # pytorch-kinematics' damped least-squares step solves (J Jᵀ + λ² + μ) x = e with LU,
-        # which raises on an exactly singular matrix: a restart that has converged (μ ∝ |e|²
-        # vanishes) at a singular configuration, where the default λ² = 1e-9 is below float32's
-        # resolution. Such a batch is solved again with λ² = 1e-6 (0.1 % of the step length at
-        # the reach's scale); every other solve is unchanged.
-        self.ik_damped = pk.PseudoInverseIK(self.chain, regularlization=_FALLBACK_DAMPING, **settings)
-        self.fallback_solves = 0
-        self.pos_tol, self.rot_tol = pos_tol, rot_tol
-        self._reach = _reach_shell(cell)
-
-    def reachable(self, poses: np.ndarray) -> np.ndarray:
-        """``(N,)`` whether world TCP poses ``(N, 4, 4)`` pass the arm's reach test: the T joint's
-        origin (the TCP moved back along the tool axis by the tool length) lies within the
-        longest L-to-T distance of the circle the L joint's origin sweeps about S. A necessary
-        condition for any IK solution (exact for this chain, 5 mm slack), so :meth:`solve` skips
-        the poses that fail it."""
-        circle_r, circle_z, max_dist, tool = self._reach
-        local = self.T_mount_inv @ np.asarray(poses, float).reshape(-1, 4, 4)
-        t = local[:, :3, 3] - tool * local[:, :3, 2]
-        d = np.hypot(np.hypot(t[:, 0], t[:, 1]) - circle_r, t[:, 2] - circle_z)
-        return d <= max_dist + 5e-3
-
-    def fk(self, q: np.ndarray) -> np.ndarray:
-        """World TCP poses ``(N, 4, 4)`` of joint angles ``(N, 6)`` (float64)."""
-        torch = self._torch
-        T = self.chain64.forward_kinematics(torch.as_tensor(np.asarray(q, float))).get_matrix().numpy()
-        return self.T_mount @ T
-
-    def solve(self, poses: np.ndarray):
-        """IK of world TCP poses ``(N, 4, 4)``.
-
-        Returns:
-          ``(q (N, 6), ok (N,) bool, pos_err (N,) m, rot_err (N,) rad)``; ``q`` is the accepted
-          solution nearest the home pose (NaN where none); poses beyond reach
-          (:meth:`reachable`) get ``pos_err`` inf and ``rot_err`` NaN without an IK run.
-        """
-        poses = np.asarray(poses, float).reshape(-1, 4, 4)
-        n = len(poses)
-        q = np.full((n, 6), np.nan)
-        ok = np.zeros(n, bool)
-        pe, re = np.full(n, np.inf), np.full(n, np.nan)
-        sel = np.nonzero(self.reachable(poses))[0]  # poses beyond reach have no solution
-        if len(sel):
-            q[sel], ok[sel], pe[sel], re[sel] = self._solve(poses[sel])
-        return q, ok, pe, re
-
-    def _solve(self, poses):
-        torch, pk = self._torch, self._pk
-        n = len(poses)
-        local = self.T_mount_inv @ poses
-        target = pk.Transform3d(matrix=torch.tensor(local, dtype=torch.float32))
-        try:
-            sol = self.ik.solve(target)
-        except torch.linalg.LinAlgError:  # an exactly singular step (see __init__)
-            self.fallback_solves += 1
-            sol = self.ik_damped.solve(target)
-        cand = sol.solutions.detach().numpy().astype(float)  # (N, R, 6)
-        conv = sol.converged.detach().numpy()
-        r = cand.shape[1]
-        T = self.fk(cand.reshape(-1, 6)).reshape(n, r, 4, 4)
-        pe = np.linalg.norm(T[..., :3, 3] - poses[:, None, :3, 3], axis=-1)
-        re = _rot_err(T[..., :3, :3], poses[:, None, :3, :3])
-        inside = np.all((cand >= self.limits[:, 0] - 1e-6) & (cand <= self.limits[:, 1] + 1e-6), -1)
-        good = conv & (pe <= self.pos_tol) & (re <= self.rot_tol) & inside
-        dist = np.where(good, np.linalg.norm(cand - HOME, axis=-1), np.inf)
-        best = np.argmin(dist, 1)
-        ok = np.isfinite(dist[np.arange(n), best])
-        q = np.where(ok[:, None], cand[np.arange(n), best], np.nan)
-        return q, ok, pe[np.arange(n), best], re[np.arange(n), best]
-
-
-class CollisionChecker:
-    """Collision checks of both arms' configurations on the cell model (see the module docstring)."""
-
-    def __init__(self, cell: CellSpec = CELL, *, nthread: int = 2, chunk: int = 4096):
-        import mujoco.batch as mjb
-
-        spec = mujoco.MjSpec()
-        add_cell(spec, cell, movable=True, collide=True)
-        self.model = spec.compile()
-        self.chunk = chunk
-        self.batch = mjb.Batch(self.model, nsim=chunk, nthread=nthread)
-        self.qpos = self.batch.bind("qpos")
-        self.ncon = self.batch.bind("ncon")
-        self.data = mujoco.MjData(self.model)
-
-    def in_collision(self, q_right: np.ndarray, q_left: np.ndarray) -> np.ndarray:
-        """``(M,)`` whether the arms at ``q_right`` / ``q_left`` ``(M, 6)`` touch each other or the world."""
-        q = np.concatenate([np.asarray(q_right, float), np.asarray(q_left, float)], 1)
-        out = np.zeros(len(q), bool)
-        for s in range(0, len(q), self.chunk):
-            part = q[s : s + self.chunk]
-            ids = np.arange(len(part))
-            qp = self.qpos[ids]
-            qp[:, :12] = part
-            self.qpos[ids] = qp
-            self.batch.forward(ids, stage=mujoco.mjtStage.mjSTAGE_POS)
-            out[s : s + len(part)] = self.ncon[ids].reshape(-1) > 0
-        return out
-
-    def path_free(self, q_right: np.ndarray, q_left: np.ndarray, points: int = 12) -> np.ndarray:
-        """``(M,)`` whether the straight joint paths from home to the given configurations (both
-        arms moving together) are collision-free at ``points`` points."""
-        q_right, q_left = np.asarray(q_right, float), np.asarray(q_left, float)
-        t = np.linspace(0.0, 1.0, points)[:, None, None]
-        qr = HOME + t * (q_right[None] - HOME)
-        ql = HOME + t * (q_left[None] - HOME)
-        hit = self.in_collision(qr.reshape(-1, 6), ql.reshape(-1, 6)).reshape(points, -1)
-        return ~hit.any(0)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -383,7 +161,7 @@ class Planner:
         k = np.abs(k).astype(float)
         return k if self.params.error == "paper" else 1.0 + k
 
-    def _poses(self, points, directions, pull, distance, angles):
+    def poses(self, points, directions, pull, distance, angles):
         """Seven poses for every (world, offset): ``(n, m, 7, 4, 4)``."""
         g = rotate_z(directions[:, None, :], angles[None, :])
         n, m = g.shape[:2]
@@ -483,7 +261,7 @@ class Planner:
         """IK of every (arm, offset), path checks of every pair, and the selection."""
         angles = ks * self.params.d_interval
         n = len(points)
-        per_arm = [self._poses(points[:, a], directions[:, a], pull, distance, angles) for a in (0, 1)]
+        per_arm = [self.poses(points[:, a], directions[:, a], pull, distance, angles) for a in (0, 1)]
         poses, gs = zip(*per_arm)
         qs, oks = zip(*self.reach([(a, P[:, :, 2]) for a, P in enumerate(poses)]))
         pair_ok = oks[0][:, :, None] & oks[1][:, None, :]  # (n, m_r, m_l)
@@ -517,7 +295,7 @@ class Planner:
         for a in range(len(ARMS)):
             sel = np.nonzero(np.asarray(arm_index) == a)[0]
             if len(sel):
-                P, g = self._poses(points[sel], directions[sel], pull[sel], distance[sel], angles)
+                P, g = self.poses(points[sel], directions[sel], pull[sel], distance[sel], angles)
                 requests.append((a, sel, P, g))
         solved = self.reach([(a, P[:, :, 2]) for a, _, P, _ in requests])
         for (a, sel, P, g), (q, ok) in zip(requests, solved):

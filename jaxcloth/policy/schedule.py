@@ -1,7 +1,7 @@
 """Schedules: what a planned action asks of the grippers, as waypoints with timings and events.
 
 A :class:`Schedule` is the interface between the policy, which decides, and whatever executes
-(the simulator in :mod:`envs.executor`, or a robot): for every world and both grippers a list of
+(the simulator in :mod:`envs.actuation`, or a robot): for every world and both grippers a list of
 Cartesian waypoints (metres, world frame), the time each segment takes, and the waypoint after
 which each gripper closes (grasps) and opens (releases).
 

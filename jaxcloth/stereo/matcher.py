@@ -58,12 +58,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxcloth._xla import compute_once
 from jaxcloth.geometry.filters import box_sum
 from jaxcloth.stereo.costs import cost_model, cost_volume
 from jaxcloth.stereo.match_params import MatchParams
 from jaxcloth.stereo.pyramid import median_filter, pyramid_down, upsample_field
 from jaxcloth.stereo.sgm import int16_scale, sgm
+from jaxcloth.xla_fusion import compute_once
 
 __all__ = ["Disparity", "match", "to_gray", "row_bands"]
 

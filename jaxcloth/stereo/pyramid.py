@@ -14,7 +14,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax import lax
 
-from jaxcloth._xla import compute_once
+from jaxcloth.xla_fusion import compute_once
 
 __all__ = ["BINOMIAL", "pyramid_down", "upsample_field", "median_filter"]
 

@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from envs.executor import execute
+from envs.actuation import execute
 from jaxcloth.policy.schedule import Schedule
 
 __all__ = ["flat", "single_wrinkle", "highly_wrinkled", "ridge_profile"]

@@ -3,7 +3,7 @@ crumpled t-shirts, shirts, sweaters, jeans and jackets. Paper (§VI-A, real garm
 success 84.7 % on average (t-shirt 90 %, sweater 93.3 %, jeans 78.3 %, shirt 76.7 %), 1.17 shots
 per successful grasp (t-shirt 1.1, sweater 1.1, jeans 1.27, shirt 1.23).
 
-    python experiments/grasping.py [--episodes 10] [--seed 0] [--threads N] [--out DIR] [--shots 5]
+    python experiments/grasp_success.py [--episodes 10] [--seed 0] [--threads N] [--out DIR] [--shots 5]
         [--garments tshirt,shirt,sweater,jeans,jacket] [--workers W | --ray ADDRESS]
 
 Each trial is a :class:`~envs.config.GraspConfig` episode run by the runner

@@ -3,7 +3,7 @@
 ``compute_once(fn)(*args)`` evaluates ``fn`` as its own XLA computation (the branch of a
 conditional whose predicate XLA cannot fold), so its outputs are materialised once. Without it,
 XLA:CPU fuses stencil producers (sums of shifted slices) into every consumer and recomputes them
-there: a curvature → non-maximum-suppression pipeline ran 3–4× slower. The wrapper is transparent
+there (the README gives what that cost the perception). The wrapper is transparent
 to ``vmap`` (a custom batching rule keeps the predicate unbatched, so the conditional stays a
 conditional) and to autodiff (derivatives are taken through ``fn`` itself).
 """

@@ -37,7 +37,7 @@ import traceback
 from envs.loop import Jobs, run_stream, setup
 from envs.starts import StartCache
 
-__all__ = ["InProcess", "LocalPool", "check_positive_int", "hand_out"]
+__all__ = ["InProcess", "LocalPool", "SetupCache", "PlannerCache", "check_positive_int", "hand_out"]
 
 _KEPT_SETUPS = 4  # setups (scene and batch shapes) an executor or worker keeps
 
@@ -47,7 +47,7 @@ def check_positive_int(name: str, value, alternatives: str = "") -> None:
         raise ValueError(f"{name} must be a positive int{alternatives}, got {value!r}")
 
 
-class _Setups:
+class SetupCache:
     """The setups of one process, by ``config.setup_key()`` and thread count (least recently used
     first). A kept setup serves a call that needs no more worlds than it has and asks for no
     fewer (a short call runs in the worlds of a longer one: no new compile); at most
@@ -72,7 +72,10 @@ class _Setups:
             self._by.popitem()[1].close()
 
 
-class _Planners:
+class PlannerCache:
+    """One :class:`~jaxcloth.policy.Planner` per planner parameters (a planner holds its robot
+    models and IK solver: built once per process)."""
+
     def __init__(self):
         self._by = {}
 
@@ -112,8 +115,8 @@ class InProcess:
             check_positive_int("threads", threads, " or None")
         self.threads = threads
         self._planner = planner
-        self._planners = _Planners()
-        self._setups = _Setups()
+        self._planners = PlannerCache()
+        self._setups = SetupCache()
         self.cache = starts if starts is not None else (StartCache() if keep_starts else None)
 
     def __enter__(self):
@@ -162,7 +165,7 @@ def _pool_worker(rank, tasks, out, threads, keep_starts):
     none left). It puts ``("record", rank, call, index, record)`` as episodes end, then
     ``("done", rank, call, None, kept)`` (``kept``: the starts it keeps) or ``("error", rank,
     call, None, traceback)``. ``None`` (or the parent's death) ends the worker."""
-    planners, setups = _Planners(), _Setups()
+    planners, setups = PlannerCache(), SetupCache()
     cache = StartCache() if keep_starts else None
     parent = os.getppid()
 
