@@ -18,8 +18,8 @@
 
 ``native`` (default) is ``mujoco.batch.Batch``: many simulations of one model on MuJoCo's C thread
 pool, bit-identical at any thread count. ``mjx`` is MJX with ``impl="warp"`` under ``jax.vmap``: on
-a CPU it is 10–15× slower and ignores flex plasticity (DESIGN §3); it exists for GPUs and parity
-tests.
+a CPU it is much slower (``experiments/bench_sim.py``) and ignores flex plasticity (DESIGN §3); it
+exists for GPUs and parity tests.
 """
 
 from __future__ import annotations
@@ -94,9 +94,9 @@ class _Common:
     def settle(self, max_steps: int, ids=None, *, speed: float = 0.05, chunk: int = 10, min_steps: int = 10):
         """Step until the cloth is at rest in each world (max vertex speed below ``speed`` m/s).
 
-        The default 5 cm/s sits above the contact jitter a resting crumpled 25 × 25 towel keeps at
-        a few vertices (1–5 cm/s, measured after pulls; 0.1–0.25 mm a step), which a lower
-        threshold would wait out to the step cap.
+        The default sits above the contact jitter that a few vertices of a resting crumpled towel
+        keep (the README gives the figures), which a lower threshold would wait out to the step
+        cap.
 
         Returns ``(nworld,)`` steps taken in this call (0 for worlds not in ``ids``).
         """

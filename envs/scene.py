@@ -25,10 +25,9 @@ fails them); ``experiments/air_drag.py`` measures it.
 of the flex radius that touches the table, and the flex's own collision is kept for cloth–cloth
 contact only (``contype``/``conaffinity`` bit 2, which the table does not carry). MuJoCo's
 element contact (``"element"``) collides every triangle with the table box and makes 2–4 contacts
-per triangle (on a 25 × 25 towel about 5× the vertex spheres' contacts), so the constraint
-solver does several times the rows and a step costs about 3.5× as much
-(``experiments/bench_sim.py``). Both rest the cloth at the same height (table top + flex
-radius) with the same friction; they differ only where the table's edge passes between two
+per triangle, so the constraint solver does several times the rows of the vertex spheres' and a
+step costs more (``experiments/bench_sim.py`` measures it). Both rest the cloth at the same height
+(table top + flex radius) with the same friction; they differ only where the table's edge passes between two
 vertices (2 cm apart on a 25 × 25 towel), which the vertex spheres let through.
 """
 
@@ -69,8 +68,8 @@ class SceneConfig:
         (:func:`envs.garments.garment_mesh`: "alternate", "rising" or "falling").
       selfcollide: cloth–cloth contact ("none" or "auto"; DESIGN §3: "auto" for crumpled starts).
       table_contact: how the cloth touches the table: "vertex" (a sphere of the flex radius at
-        each vertex, the default) or "element" (MuJoCo's flex-element contact, ~3.5× the cost
-        per step; see the module docstring).
+        each vertex, the default) or "element" (MuJoCo's flex-element contact, costlier per
+        step; see the module docstring).
       plasticity: plastic bending on (keeps wrinkles); off for MJX parity tests.
       timestep, iterations: solver settings (DESIGN §3: 5 ms, 50 CG iterations).
       air_drag: vertex damping per unit mass, 1/s (DESIGN §3 suggests 4; 0 here, see the
@@ -78,14 +77,14 @@ class SceneConfig:
       garment_pos: ``(x, y)`` of the garment's centre on the table, m. Default (None): up to
         0.1 m from the table's centre towards the robot, as far as the garment still lies 2 cm
         inside the table's near edge; the table's far quarter is beyond an MA1400's reach from
-        the cell's mounts (measured with the planner's IK: grasps at y < −1.35 m fail).
+        the cell's mounts (the planner's IK fails there).
       garment_yaw: rotation of the garment on the table, rad.
       camera_size: ``(height, width)`` of the Xtion's and the top camera's images, pixels
         (Xtion: 480 × 640).
       camera_fovy: their vertical field of view, degrees (Xtion Pro: 45°).
-      stereo_scale: the stereo cameras render at the real head's resolution times this (1/2:
+      stereo_scale: the stereo cameras render at the real head's resolution times this (default:
         the smallest scale whose depth beats the Xtion model's on crumpled towels and stays
-        ≥ 0.9 valid, experiments/sensor_depth_quality.py).
+        mostly valid, chosen with experiments/sensor_depth_quality.py).
       texture_seed: seed of the garment's procedural fabric texture.
       cell: the cell table.
     """

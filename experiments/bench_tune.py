@@ -67,7 +67,8 @@ def main(argv=None) -> int:
     import dataclasses
 
     from envs import EpisodeConfig, LocalPool, build_bank, run_episodes
-    from envs.tune import bootstrap_ci, tune_episodes
+    from envs.halving import bootstrap_ci
+    from envs.tune import tune_episodes
 
     config = EpisodeConfig(max_iterations=args.max_iterations)
     row = {"benchmark": "tune", "time": time.strftime("%Y-%m-%dT%H:%M:%S"), "cores": os.cpu_count()}
@@ -136,7 +137,7 @@ def main(argv=None) -> int:
             names = ["coeff_spring", "halt_distance", "min_k_max"]
             ranges = [(0.9, 4.0), (0.003, 0.015), (0.5, 3.0)]
             first = 100_000
-            from envs.tune import halving_plan
+            from envs.halving import halving_plan
 
             _, per_round = halving_plan(8, 2, args.beyond_budget, proposals=args.proposals)
             tuning = range(first, first + sum(per_round))  # more only if a proposal is skipped

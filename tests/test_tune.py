@@ -1,4 +1,5 @@
-"""The tuner (envs.tune): successive halving on a known optimum, --set, and resume after a kill."""
+"""The tuner (envs.halving, envs.tune): successive halving on a known optimum, --set, and resume
+after a kill."""
 
 from __future__ import annotations
 
@@ -7,7 +8,7 @@ import json
 import numpy as np
 import pytest
 
-from envs.tune import draw_candidates, halving_plan, propose, successive_halving
+from envs.halving import draw_candidates, halving_plan, propose, successive_halving
 
 
 def synthetic(optimum, noise_seed=0, bad_above=None):
@@ -97,7 +98,7 @@ def test_proposals_reach_an_optimum_at_the_boxs_edge_that_the_draw_misses():
 
 
 def test_a_proposal_on_a_dropped_candidate_revives_it(monkeypatch):
-    import envs.tune as tune
+    import envs.halving as tune
 
     def evaluate(values, seeds):  # the lowest value is best, the highest worst
         return [
@@ -120,7 +121,7 @@ def test_a_proposal_on_a_dropped_candidate_revives_it(monkeypatch):
 
 
 def test_a_late_entrant_is_ranked_on_the_seeds_it_shares(monkeypatch):
-    import envs.tune as tune
+    import envs.halving as tune
 
     # every setting's true RNI is 5 + a, and the proposal (a = 0) is the best; the drawn
     # candidates got lucky on round 0's seeds (2 actions fewer there), so on all their seeds

@@ -176,8 +176,8 @@ def _check_weights(weights) -> np.ndarray:
 def correlate1d(x: jnp.ndarray, weights: np.ndarray, axis: int, mode: str = "reflect") -> jnp.ndarray:
     """Correlate ``x`` with the odd-length ``weights`` along ``axis`` (-1 or -2).
 
-    A sum of shifted slices of the padded array: on a CPU this beats
-    ``lax.conv_general_dilated`` on single-channel images by an order of magnitude.
+    A sum of shifted slices of the padded array (on a CPU, faster than
+    ``lax.conv_general_dilated`` on single-channel images).
 
     Args:
       x: ``(..., H, W)`` array.

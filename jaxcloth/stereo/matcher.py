@@ -283,7 +283,7 @@ def _match(left, right, params: MatchParams) -> Disparity:
     _check_size(left.shape, params)
     h, bands = row_bands(left.shape[0], params)
 
-    def search(fn):  # each search its own XLA computation (fused, XLA:CPU ran the pair 3x slower)
+    def search(fn):  # each search its own XLA computation: fused, XLA:CPU recomputes the stages
         run = compute_once(functools.partial(fn, p=params))
         if len(bands) == 1:
             return run(left, right)
@@ -335,10 +335,9 @@ def match(
       :class:`Disparity` of the left image.
 
     Called on concrete arrays, the searches (the left-right check's two, times the
-    ``stripes`` bands) run on the executor's threads, each its own computation (one search keeps
-    about 1.5 of this machine's two cores busy: measured 1.5x faster than on one core; the two
-    searches together run 1.1-1.2x faster than one after the other); traced, they are one
-    computation (the bands under ``vmap``). Both give the same numbers.
+    ``stripes`` bands) run on the executor's threads, each its own computation (one search does
+    not keep two cores busy, so two in flight overlap); traced, they are one computation (the
+    bands under ``vmap``). Both give the same numbers.
     """
     params = MatchParams() if params is None else params
     if isinstance(left, jax.core.Tracer) or isinstance(right, jax.core.Tracer):

@@ -74,7 +74,7 @@ def sgm(C, base, P1, P2, shifted, scale=None):
 
     With an integer ``scale`` (:func:`int16_scale`), the costs and penalties times ``scale``
     are integers, and the paths run in exact int16 arithmetic (twice the lanes of float32 in
-    a vector register: 1.8-2.6x faster on the benchmark's larger volumes); the sums are
+    a vector register); the sums are
     returned divided by ``scale``."""
     if scale is not None:
         C = jnp.round(C * np.float32(scale)).astype(jnp.int16)
