@@ -21,10 +21,11 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 
 
 from envs.actuation import execute, pull_and_release
-from envs.batch import MjxBatch, NativeBatch, make_simulator
+from envs.batch import NativeBatch, make_simulator
 from envs.config import EpisodeConfig, GraspConfig
-from envs.episode import open_bank, run_episodes, summarize
+from envs.episode import open_bank, run_episodes, summarize, task_for
 from envs.garments import GARMENTS, GarmentMesh, GarmentSpec, garment, garment_mesh
+from envs.grasp_trials import GraspTask
 from envs.initial_states import flat, highly_wrinkled, single_wrinkle
 from envs.local_executors import InProcess, LocalPool
 from envs.loop import Setup, setup
@@ -38,12 +39,13 @@ from envs.metrics import (
     normalized_improvement,
     truly_flat,
 )
+from envs.mjx_batch import MjxBatch
 from envs.registry import SCENES, default_config, make_scene, perception_params, register
 from envs.results import FolderBusy, Records, ResultStore, TornRecords, read_records
 from envs.scene import Scene, SceneConfig, build_scene
 from envs.sensors import IDEAL, DepthSensor, XtionConfig
 from envs.starts import BankMismatch, DamagedBank, StartBank, StartCache, build_bank
-from envs.tasks import FlattenTask, GraspTask, Task, task_for
+from envs.tasks import FlattenTask, Task
 
 __all__ = [
     "GARMENTS",

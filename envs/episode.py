@@ -19,13 +19,25 @@ import copy
 import os
 from pathlib import Path
 
-from envs.config import EpisodeConfig
+from envs.config import EpisodeConfig, GraspConfig
+from envs.grasp_trials import GraspTask
 from envs.local_executors import InProcess, LocalPool, check_positive_int
 from envs.results import Records, ResultStore
 from envs.starts import BankMismatch, StartBank, StartCache
-from envs.tasks import FlattenTask, GraspTask, task_for
+from envs.tasks import FlattenTask, Task
 
 __all__ = ["run_episodes", "summarize", "open_bank"]
+
+
+def task_for(config) -> Task:
+    """The task of a config: :class:`FlattenTask` or :class:`GraspTask` (a Task passes through)."""
+    if isinstance(config, Task):
+        return config
+    if isinstance(config, EpisodeConfig):
+        return FlattenTask(config)
+    if isinstance(config, GraspConfig):
+        return GraspTask(config)
+    raise TypeError(f"no task runs a {type(config).__name__}: give an EpisodeConfig or a GraspConfig")
 
 
 def summarize(records) -> dict:

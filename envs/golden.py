@@ -122,8 +122,8 @@ def stage_digests(config, seeds, planner) -> dict:
     :data:`BATCH`)."""
     import jax
 
+    from envs.episode import task_for
     from envs.loop import setup
-    from envs.tasks import task_for
     from jaxcloth.geometry import perceive_batch
     from jaxcloth.policy import plan_flattening
 

@@ -14,6 +14,7 @@ from collections.abc import Callable
 
 import numpy as np
 
+from envs.garments import GARMENTS
 from envs.scene import Scene, SceneConfig, build_scene
 
 __all__ = ["SCENES", "register", "default_config", "make_scene", "perception_params"]
@@ -46,7 +47,7 @@ def make_scene(name: str, **overrides) -> Scene:
     return build_scene(dataclasses.replace(default_config(name), **overrides))
 
 
-for _g in ("towel", "tshirt", "shorts", "shirt", "sweater", "jeans", "jacket"):
+for _g in GARMENTS:
     register(_g)(lambda g=_g: SceneConfig(garment=g))
     # crumpled starts need cloth-cloth contact (DESIGN §3)
     register(f"{_g}_crumpled")(lambda g=_g: SceneConfig(garment=g, selfcollide="auto"))
@@ -56,6 +57,23 @@ for _g in ("towel", "tshirt", "shorts", "shirt", "sweater", "jeans", "jacket"):
 def _towel_parity() -> SceneConfig:
     """A small towel without plasticity, for MJX-versus-native parity (MJX ignores plasticity)."""
     return SceneConfig(garment="towel", resolution=7, plasticity=False)
+
+
+#: the smoothing scale of a rendered mesh as a multiple of its vertex spacing: it spans the facets
+FACET_SIGMA = 0.6
+#: the sensors with noise (:mod:`envs.sensors`, :mod:`envs.stereo_sensor`)
+NOISY_SENSORS = ("xtion", "stereo")
+#: m: the least smoothing scale of a noisy sensor (the noise rule of
+#: :func:`jaxcloth.geometry.suggest_sigma` on the Xtion model's and the head's depth)
+NOISY_SENSOR_SIGMA = 0.015
+#: twice the paper's Coeff_spring (1.10): the contours bound half a cosine profile's excess length
+SIM_COEFF_SPRING = 2.2
+#: m: the stereo head's resampling tolerance (its depth moves by millimetres between pixels)
+STEREO_RESAMPLE_TOLERANCE = 0.01
+#: cells: the paper's 16 × 16 Laplace template, the contour window's least width
+CONTOUR_WINDOW_MIN = 16
+#: the contour window's width in smoothing scales (its Gaussian σ half the smoothing σ)
+CONTOUR_WINDOW_SIGMAS = 4
 
 
 def perception_params(scene: Scene, sensor: str = "ideal", **overrides):
@@ -84,15 +102,15 @@ def perception_params(scene: Scene, sensor: str = "ideal", **overrides):
     """
     from jaxcloth.geometry import PerceptionParams
 
-    sigma = 0.6 * scene.mesh.spacing
-    if sensor in ("xtion", "stereo"):
-        sigma = max(sigma, 0.015)
-    kw = dict(sigma=round(sigma, 4), plane=(0.0, 0.0, 1.0, -scene.table_z), coeff_spring=2.2)
+    sigma = FACET_SIGMA * scene.mesh.spacing
+    if sensor in NOISY_SENSORS:
+        sigma = max(sigma, NOISY_SENSOR_SIGMA)
+    kw = dict(sigma=round(sigma, 4), plane=(0.0, 0.0, 1.0, -scene.table_z), coeff_spring=SIM_COEFF_SPRING)
     if sensor == "stereo":
-        kw["resample_tolerance"] = 0.01
+        kw["resample_tolerance"] = STEREO_RESAMPLE_TOLERANCE
     spacing = overrides.get("spacing")
     if spacing is not None:
         cell = float(np.min(np.atleast_1d(spacing)))
-        kw["contour_window"] = max(16, int(round(4 * sigma / cell)))
+        kw["contour_window"] = max(CONTOUR_WINDOW_MIN, int(round(CONTOUR_WINDOW_SIGMAS * sigma / cell)))
     kw.update(overrides)
     return PerceptionParams(**kw)

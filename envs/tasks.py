@@ -15,8 +15,8 @@ sensing, the batched perception call, executing schedules, records and resume). 
   :meth:`Task.summarize` over records.
 
 :class:`FlattenTask` is the paper's flattening loop (its five experiments configure it);
-:class:`GraspTask` its grasp trials. A task's episode depends only on its seed and config, so a
-record does not depend on the batch, the slot, the executor or where its start came from.
+:class:`~envs.grasp_trials.GraspTask` its grasp trials. A task's episode depends only on its seed and
+config, so a record does not depend on the batch, the slot, the executor or where its start came from.
 """
 
 from __future__ import annotations
@@ -26,11 +26,15 @@ import math
 
 import numpy as np
 
-from envs.config import EpisodeConfig, GraspConfig
+from envs.config import EpisodeConfig
 from envs.metrics import coverage, iou_with_flat, max_wrinkle_height, normalized_improvement, truly_flat
 from envs.starts import simulate_starts
 
-__all__ = ["Task", "FlattenTask", "GraspTask", "Decision", "Aftercare", "Episode", "task_for"]
+__all__ = ["Task", "FlattenTask", "Decision", "Aftercare", "Episode", "COVERAGE_FLAT"]
+
+#: the coverage that counts as flat in the learning literature (Seita et al. 2020; REFERENCE §5):
+#: ``actions_to_092`` is the first action that reaches it
+COVERAGE_FLAT = 0.92
 
 
 class Episode:
@@ -256,7 +260,8 @@ class FlattenTask(Task):
         v = sim.vertices([w])
         hist = ep.cov
         c0 = getattr(ep, "c0", math.nan)
-        to92 = next((k + 1 for k, c in enumerate(hist) if c >= 0.92), 0 if c0 >= 0.92 else None)
+        target = COVERAGE_FLAT
+        to92 = next((k + 1 for k, c in enumerate(hist) if c >= target), 0 if c0 >= target else None)
         failed = ep.reason == "failed"
         rec = self._head(ep)
         if cfg.sweep:
@@ -316,140 +321,3 @@ class FlattenTask(Task):
             "failed": int(sum(r["halt_reason"] == "failed" for r in records)),
             "failed_no_action": int(sum(r.get("fail_reason", "").startswith("no planable") for r in records)),
         }
-
-
-# ---------------------------------------------------------------------------------- grasping
-class GraspTask(Task):
-    """Grasp trials (:class:`~envs.config.GraspConfig`; the protocol is in its docstring).
-
-    Every iteration is one shot of every running trial: the policy picks a candidate with the
-    shot's strategy (:func:`~jaxcloth.policy.plan_grasp`, skipping those already tried); a trial
-    with none planable spends the shot without acting. The trial ends at its first success, after
-    ``shots`` shots, or when its simulation goes unstable.
-    """
-
-    name = "grasp"
-    csv_name = "grasping.csv"
-    schema = (
-        "task",
-        "seed",
-        "experiment",
-        "garment",
-        "sensor",
-        "start",
-        "table_contact",
-        "max_shots",
-        "perception",
-        "config_id",
-        "resolution",
-        "start_from",
-        "success",
-        "single_shot",
-        "shots",
-        "strategies",
-        "failed",
-        "fail_reason",
-        "steps",
-        "wall_time_s",
-    )
-
-    def __init__(self, config: GraspConfig):
-        if not isinstance(config, GraspConfig):
-            raise TypeError(f"GraspTask needs a GraspConfig, got {type(config).__name__}")
-        super().__init__(config)
-
-    def begin(self, eps, sim, worlds, grid):
-        for ep in eps:
-            ep.success = False
-            ep.tried, ep.strategies = [], []
-
-    def decide(self, features, eps, planner):
-        import jax
-
-        from jaxcloth.policy import grasp_schedule, plan_grasp
-
-        cfg = self.config
-        grasp = jax.tree.map(np.asarray, features.grasp)
-        rows, poses, arm = [], [], []
-        for w, ep in eps.items():
-            g = plan_grasp(planner, jax.tree.map(lambda x, w=w: x[w], grasp), ep.it, exclude=ep.tried)
-            ep.strategies.append(g.strategy)
-            if g.ok:
-                ep.tried.append(g.candidate)
-                rows.append(w)
-                poses.append(g.poses)
-                arm.append(g.arm)
-        rows = np.array(rows, int)
-        sched = grasp_schedule(
-            np.array(poses).reshape(-1, 2, 4, 4), np.array(arm, int), lift=cfg.lift, hold_steps=cfg.hang_steps
-        )
-        return Decision(
-            ended={}, worlds=rows, schedule=sched, grasp_radius=cfg.grip_radius, info=np.array(arm)
-        )
-
-    def observe(self, sim, eps, decision, result, grid):
-        cfg = self.config
-        rows, arm = decision.worlds, decision.info
-        back = []
-        if len(rows):
-            v = sim.vertices(rows)
-            for r, w in enumerate(rows):
-                held = result["grasped"][r, arm[r]]
-                lifted = (
-                    held and v[r, result["grasp_vertex"][r, arm[r]], 2] >= sim.scene.table_z + cfg.lift - 0.05
-                )
-                if held and lifted and not sim.failed[w]:
-                    eps[int(w)].success = True
-                else:
-                    back.append(int(w))
-        ended = []
-        for w, ep in eps.items():
-            ep.it += 1  # a shot, taken or not (no planable candidate)
-            if ep.success or sim.failed[w] or ep.it >= cfg.shots:
-                ended.append(w)
-        back = np.array(back, int)
-        care = Aftercare(release=back, settle=back, settle_steps=cfg.settle_steps) if len(back) else None
-        return ended, care
-
-    def record(self, ep, sim, w, grid):
-        rec = self._head(ep)
-        success = bool(getattr(ep, "success", False))
-        rec |= {
-            "resolution": self.config.resolution,
-            "start_from": ep.start_from,
-            "success": success,
-            "single_shot": bool(success and ep.it == 1),
-            "shots": int(ep.it),
-            "strategies": list(getattr(ep, "strategies", [])),
-            "failed": bool(sim.failed[w]),
-            "fail_reason": sim.fail_reason[w],
-            "steps": int(sim.steps[w]),
-            "wall_time_s": round(ep.wall, 3),
-        }
-        return rec
-
-    @staticmethod
-    def summarize(records) -> dict:
-        """Single-shot success, shots per successful grasp, success within the shots."""
-        records = list(records)
-        if not records:
-            return {}
-        succ = [r["shots"] for r in records if r["success"]]
-        return {
-            "trials": len(records),
-            "single_shot_success": float(np.mean([r["single_shot"] for r in records])),
-            "shots_per_success": float(np.mean(succ)) if succ else math.nan,
-            "success_within_shots": float(np.mean([r["success"] for r in records])),
-            "failed": int(sum(r["failed"] for r in records)),
-        }
-
-
-def task_for(config) -> Task:
-    """The task of a config: :class:`FlattenTask` or :class:`GraspTask` (a Task passes through)."""
-    if isinstance(config, Task):
-        return config
-    if isinstance(config, EpisodeConfig):
-        return FlattenTask(config)
-    if isinstance(config, GraspConfig):
-        return GraspTask(config)
-    raise TypeError(f"no task runs a {type(config).__name__}: give an EpisodeConfig or a GraspConfig")
