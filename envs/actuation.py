@@ -23,7 +23,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from jaxcloth.policy.schedule import Schedule
+from jaxcloth.policy.schedule import Schedule, pull_schedule
 
 __all__ = ["execute", "pull_and_release", "min_jerk", "nearest_vertex"]
 
@@ -134,7 +134,8 @@ def pull_and_release(
     settle_steps: int = 200,
     settle_speed: float = 0.05,
 ) -> dict:
-    """Grasp, lift, pull along the table, lower, release and settle.
+    """Grasp, lift, pull along the table, lower, release and settle: :func:`execute` of
+    :func:`~jaxcloth.policy.schedule.pull_schedule`.
 
     Args:
       sim: a simulator.
@@ -142,34 +143,13 @@ def pull_and_release(
       pulls: ``(n, 2, 3)`` pull vector per gripper (its xy is used), m.
       ids: worlds.
       lift: height above the grasp point during the pull, m.
-      speed: pull speed, m/s (a world's pull takes its longer gripper's ``|pull| / speed``, at
-        least 0.1 s).
+      speed: pull speed, m/s (see :func:`~jaxcloth.policy.schedule.pull_schedule`).
       lift_time: seconds to lift and to lower.
       grasp_radius, settle_steps, settle_speed: see :func:`execute` and ``sim.settle``.
     """
-    grasp_points = np.asarray(grasp_points, float)
-    pulls = np.asarray(pulls, float).copy()
-    pulls[..., 2] = 0.0
-    up = grasp_points + np.array([0, 0, lift])
-    moved = up + pulls
-    down = moved - np.array([0, 0, lift])
-    wp = np.stack([grasp_points, up, moved, down], 2)  # (n, 2, 4, 3)
-    dist = np.nan_to_num(np.linalg.norm(pulls[..., :2], axis=-1), nan=0.0).max(axis=1)  # (n,)
-    durations = np.stack(
-        [
-            np.zeros_like(dist),
-            np.full_like(dist, lift_time),
-            np.maximum(0.1, dist / speed),
-            np.full_like(dist, lift_time),
-        ],
-        1,
-    )
-    idle = np.isnan(grasp_points[..., 0])
-    grasp_at = np.where(idle, -1, 0)
-    release_at = np.where(idle, -1, 3)
     return execute(
         sim,
-        Schedule(wp, durations, grasp_at, release_at),
+        pull_schedule(grasp_points, pulls, lift=lift, speed=speed, lift_time=lift_time),
         ids,
         grasp_radius=grasp_radius,
         settle_steps=settle_steps,

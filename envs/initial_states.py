@@ -18,7 +18,7 @@ from __future__ import annotations
 import numpy as np
 
 from envs.actuation import execute
-from jaxcloth.policy.schedule import Schedule
+from jaxcloth.policy.schedule import carry_schedule
 
 __all__ = ["flat", "single_wrinkle", "highly_wrinkled", "ridge_profile"]
 
@@ -118,14 +118,13 @@ def highly_wrinkled(
         verts = sim.vertices(ids)
         vi = np.array([r.integers(nv) for r in rngs])
         grab = verts[np.arange(n), vi]
-        wp = np.full((n, 2, 3, 3), np.nan)
         if move < drops:  # lift, carry, (drop = release in the air)
             lift = np.array([r.uniform(0.08, 0.18) for r in rngs])
             carry = np.array([r.normal(0.0, 0.05, 2) for r in rngs])
             up = grab + np.c_[np.zeros((n, 2)), lift]
             over = up + np.c_[carry, np.zeros(n)]
             over[:, :2] = centre + np.clip(over[:, :2] - centre, -0.25, 0.25)
-            wp[:, 0] = np.stack([grab, up, over], 1)
+            wp = np.stack([grab, up, over], 1)
             durations = np.array([0.0, 0.6, 0.4])
         else:  # pinch and push along the table towards the garment's centre (plus noise)
             to_c = centre - grab[:, :2]
@@ -136,11 +135,15 @@ def highly_wrinkled(
             low = grab.copy()
             low[:, 2] = sc.rest_z + 0.01
             end = low + np.c_[dirn * dist[:, None], np.zeros(n)]
-            wp[:, 0] = np.stack([grab, low, end], 1)
+            wp = np.stack([grab, low, end], 1)
             durations = np.array([0.0, 0.05, 0.3])
-        sched = Schedule(
-            wp, durations, grasp_at=np.tile([0, -1], (n, 1)), release_at=np.tile([2, -1], (n, 1))
+        res = execute(
+            sim,
+            carry_schedule(wp, durations),
+            ids,
+            grasp_radius=1.0,
+            settle_steps=settle_steps,
+            settle_speed=settle_speed,
         )
-        res = execute(sim, sched, ids, grasp_radius=1.0, settle_steps=settle_steps, settle_speed=settle_speed)
         steps += res["steps"]
     return steps

@@ -1,4 +1,5 @@
-"""Shared test helpers: closed-form surfaces (REFERENCE §3), tolerances, jit/vmap checks."""
+"""Shared test helpers: closed-form surfaces (REFERENCE §3), tolerances, and the jit/vmap check
+(:func:`check_jit_vmap`: a kernel gives the same results called as is, jitted and vmapped)."""
 
 from __future__ import annotations
 
@@ -68,6 +69,43 @@ def cylinder(shape, spacing, radius, axis_angle=0.0):
     x, y = grid(shape, spacing)
     across = -np.sin(axis_angle) * x + np.cos(axis_angle) * y
     return np.sqrt(np.maximum(radius**2 - across**2, 0.0)) - radius
+
+
+def assert_tree_close(got, want, *, rtol=1e-5, atol=1e-6):
+    """Two pytrees of arrays agree: the same structure, floats to ``rtol``/``atol``, the rest
+    exactly."""
+    import jax
+
+    g, gt = jax.tree.flatten(got)
+    w, wt = jax.tree.flatten(want)
+    assert gt == wt, (gt, wt)
+    for i, (a, b) in enumerate(zip(g, w)):
+        a, b = np.asarray(a), np.asarray(b)
+        assert a.shape == b.shape and a.dtype == b.dtype, (i, a.shape, b.shape, a.dtype, b.dtype)
+        if np.issubdtype(a.dtype, np.floating):
+            np.testing.assert_allclose(a, b, rtol=rtol, atol=atol, err_msg=f"leaf {i}")
+        else:
+            np.testing.assert_array_equal(a, b, err_msg=f"leaf {i}")
+
+
+def check_jit_vmap(fn, items, *, rtol=1e-5, atol=1e-6):
+    """``fn`` (arrays in, a pytree of arrays out; static arguments bound) gives the same results
+    three ways on each argument tuple of ``items`` (equal shapes, at least two): called as is,
+    under ``jax.jit``, and under ``jax.vmap`` over the items stacked on a leading axis. Returns
+    the plain results, for the caller's reference checks."""
+    import jax
+    import jax.numpy as jnp
+
+    assert len(items) >= 2, "a batch needs at least two items"
+    plain = [fn(*args) for args in items]
+    jitted = jax.jit(fn)
+    for args, want in zip(items, plain):
+        assert_tree_close(jitted(*args), want, rtol=rtol, atol=atol)
+    stacked = jax.tree.map(lambda *xs: jnp.stack(xs), *items)
+    batched = jax.vmap(fn)(*stacked)
+    for i, want in enumerate(plain):
+        assert_tree_close(jax.tree.map(lambda x, i=i: x[i], batched), want, rtol=rtol, atol=atol)
+    return plain
 
 
 @pytest.fixture

@@ -42,16 +42,28 @@ def _depth(rng, shape):
     return z.astype(rng.choice([np.float32, np.float64])), "npy", kind
 
 
-def _check(features):
+def _check(features, params):
+    """What any result must satisfy: finite, non-negative wrinkle measures, directions in
+    [−π/2, π/2), the halt the pull distances imply, unit normals of valid grasp candidates."""
     w = features.wrinkles
     valid = np.asarray(w.valid)
-    for name in ("length", "width", "height", "volume", "pull_distance", "direction"):
+    assert valid.dtype == bool
+    for name in ("length", "width", "height", "volume", "pull_distance"):
         a = np.asarray(getattr(w, name))[valid]
-        assert np.all(np.isfinite(a)), name
-    assert np.isfinite(float(features.max_pull)) and bool(features.halt) in (True, False)
-    g = np.asarray(features.grasp.valid) if hasattr(features.grasp, "valid") else None
-    if g is not None:
-        assert g.dtype == bool
+        assert np.all(np.isfinite(a)) and np.all(a >= 0), (name, a)
+    d = np.asarray(w.direction)[valid]
+    assert np.all((d >= -np.pi / 2 - 1e-6) & (d < np.pi / 2 + 1e-6)), d
+    pulls = np.asarray(w.pull_distance)[valid]
+    max_pull = float(features.max_pull)
+    assert max_pull == pytest.approx(float(pulls.max()) if pulls.size else 0.0, abs=1e-9)
+    assert np.asarray(features.halt).dtype == bool
+    assert bool(features.halt) == (max_pull < float(params.halt_distance))
+    g = features.grasp
+    gv = np.asarray(g.valid)
+    assert gv.dtype == bool
+    norms = np.linalg.norm(np.asarray(g.normal)[gv], axis=-1)
+    np.testing.assert_allclose(norms, 1.0, atol=1e-4)
+    assert np.all(np.isfinite(np.asarray(g.height)[gv]))
 
 
 def test_1000_generated_frames_give_a_clear_error_or_a_valid_result(tmp_path):
@@ -81,7 +93,7 @@ def test_1000_generated_frames_give_a_clear_error_or_a_valid_result(tmp_path):
             assert msg and "\n" not in msg.strip() and len(msg) < 400, msg
             outcomes["error"] += 1
             continue
-        _check(f)
+        _check(f, params)
         outcomes["result"] += 1
         if i % 100 == 99:
             print(i + 1, outcomes, flush=True)
@@ -96,9 +108,7 @@ def test_a_4000_by_3000_frame(tmp_path):
     np.save(path, z.astype(np.float32))
     frame, _ = load_frame(path)
     assert frame.shape == (3000, 4000)
-    try:
-        f = perceive(frame, PerceptionParams(sigma=0.002))
-    except ValueError as e:
-        assert str(e)
-    else:
-        _check(f)
+    params = PerceptionParams(sigma=0.002)
+    f = perceive(frame, params)  # a large frame is perceived, not refused
+    _check(f, params)
+    assert int(np.sum(np.asarray(f.wrinkles.valid))) >= 1  # the fold across the middle

@@ -24,7 +24,18 @@ import numpy as np
 
 from jaxcloth.policy.poses import GRIPPER_CLOSED, POSE_NAMES
 
-__all__ = ["Schedule", "flattening_schedule", "grasp_schedule", "gripper_events"]
+__all__ = [
+    "Schedule",
+    "flattening_schedule",
+    "grasp_schedule",
+    "carry_schedule",
+    "pull_schedule",
+    "gripper_events",
+    "MIN_PULL_TIME",
+]
+
+#: s: the shortest a pull segment takes: a pull of (nearly) zero length still lasts this long
+MIN_PULL_TIME = 0.1
 
 
 @dataclasses.dataclass
@@ -88,7 +99,7 @@ def flattening_schedule(poses: np.ndarray, used: np.ndarray, *, speed: float, li
     """The schedule of flattening actions planned as seven poses per arm (module docstring).
 
     The gripper appears at the grasping pose and closes there; the segments it moves closed (the
-    pull, grasping → pulling) take ``max(0.1 s, |pull| / speed)``, the longer arm's pull of the
+    pull, grasping → pulling) take ``max(MIN_PULL_TIME, |pull| / speed)``, the longer arm's pull of the
     world setting both arms' time (the arms move together); the segment at whose end it opens
     (lowering the edge onto the table) takes ``lift_time``; once open it jumps to free-garment.
     Each world has its own durations: its pull does not wait for another world's.
@@ -114,12 +125,61 @@ def flattening_schedule(poses: np.ndarray, used: np.ndarray, *, speed: float, li
         a, b = seq[j - 1], seq[j]
         if closed[a] and closed[b]:  # a move with the edge held: the pull
             seg = np.nan_to_num(np.linalg.norm(wp[:, :, j] - wp[:, :, j - 1], axis=-1)).max(axis=1)
-            durations[:, j] = np.maximum(0.1, seg / speed)
+            durations[:, j] = np.maximum(MIN_PULL_TIME, seg / speed)
         elif closed[a] and b == release:  # the edge put down
             durations[:, j] = lift_time
     grasp_at = np.where(used, 0, -1)
     release_at = np.where(used, release - grasp, -1)
     return Schedule(wp, durations, grasp_at, release_at)
+
+
+def pull_schedule(
+    grasp_points: np.ndarray, pulls: np.ndarray, *, lift: float, speed: float, lift_time: float
+) -> Schedule:
+    """The schedule of a straight pull along the table: grasp at the grasp point, lift by ``lift``
+    m in ``lift_time`` s, pull by the pull's xy in ``max(MIN_PULL_TIME, |pull| / speed)`` (the
+    world's longer gripper's pull setting both grippers' time), lower in ``lift_time`` and release.
+
+    Args:
+      grasp_points: ``(n, 2, 3)`` grasp point per gripper, m; a NaN row: that gripper idles.
+      pulls: ``(n, 2, 3)`` pull vector per gripper, m (its z is ignored).
+      lift: m; speed: m/s; lift_time: s.
+    """
+    grasp_points = np.asarray(grasp_points, float)
+    pulls = np.asarray(pulls, float).copy()
+    if grasp_points.ndim != 3 or grasp_points.shape[1:] != (2, 3) or pulls.shape != grasp_points.shape:
+        raise ValueError(f"grasp_points and pulls must be (n, 2, 3), got {grasp_points.shape}, {pulls.shape}")
+    pulls[..., 2] = 0.0
+    up = grasp_points + np.array([0, 0, lift])
+    moved = up + pulls
+    down = moved - np.array([0, 0, lift])
+    wp = np.stack([grasp_points, up, moved, down], 2)  # (n, 2, 4, 3)
+    dist = np.nan_to_num(np.linalg.norm(pulls[..., :2], axis=-1), nan=0.0).max(axis=1)  # (n,)
+    durations = np.stack(
+        [np.zeros_like(dist), np.full_like(dist, lift_time), np.maximum(MIN_PULL_TIME, dist / speed),
+         np.full_like(dist, lift_time)],
+        1,
+    )  # fmt: skip
+    idle = np.isnan(grasp_points[..., 0])
+    return Schedule(wp, durations, np.where(idle, -1, 0), np.where(idle, -1, 3))
+
+
+def carry_schedule(waypoints: np.ndarray, durations: np.ndarray) -> Schedule:
+    """One gripper (the right, r1) grasps at the first waypoint, moves through the others and
+    releases at the last; the other idles (a pick-and-place, or a drop when the last waypoint is
+    in the air).
+
+    Args:
+      waypoints: ``(n, K, 3)`` per world, m.
+      durations: ``(K,)`` or ``(n, K)`` s per segment (the first is the move to the first waypoint).
+    """
+    waypoints = np.asarray(waypoints, float)
+    if waypoints.ndim != 3 or waypoints.shape[-1] != 3 or waypoints.shape[1] < 2:
+        raise ValueError(f"waypoints must be (n, K >= 2, 3), got {waypoints.shape}")
+    n, k = waypoints.shape[:2]
+    wp = np.full((n, 2, k, 3), np.nan)
+    wp[:, 0] = waypoints
+    return Schedule(wp, np.asarray(durations, float), np.tile([0, -1], (n, 1)), np.tile([k - 1, -1], (n, 1)))
 
 
 def grasp_schedule(
