@@ -19,14 +19,14 @@ os.environ.setdefault("MUJOCO_GL", "egl")  # before MuJoCo is imported
 import numpy as np  # noqa: E402
 
 from envs import EpisodeConfig, summarize  # noqa: E402
-from envs.commands.options import add_episode_options  # noqa: E402
+from envs.commands.episode_options import add_episode_options  # noqa: E402
 from envs.episode import run_episodes  # noqa: E402
 from jaxcloth.cli.options import Parser  # noqa: E402
 
 
 def parser(doc: str, episodes: int, out: str) -> argparse.ArgumentParser:
     """An experiment's arguments: the episode options of ``jaxcloth flatten`` (one table,
-    :data:`envs.commands.options.EPISODE_OPTIONS`), per condition, resumable in ``out``."""
+    :data:`envs.commands.episode_options.EPISODE_OPTIONS`), per condition, resumable in ``out``."""
     p = Parser(prog=Path(sys.argv[0]).name, description=doc.splitlines()[0])
     add_episode_options(
         p,

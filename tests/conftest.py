@@ -90,22 +90,21 @@ def assert_tree_close(got, want, *, rtol=1e-5, atol=1e-6):
 
 def check_jit_vmap(fn, items, *, rtol=1e-5, atol=1e-6):
     """``fn`` (arrays in, a pytree of arrays out; static arguments bound) gives the same results
-    three ways on each argument tuple of ``items`` (equal shapes, at least two): called as is,
-    under ``jax.jit``, and under ``jax.vmap`` over the items stacked on a leading axis. Returns
-    the plain results, for the caller's reference checks."""
+    three ways: under ``jax.jit`` on each argument tuple of ``items`` (equal shapes, at least
+    two), called as is (op by op) on the first, and under ``jax.vmap`` over the items stacked on
+    a leading axis (jitted). Returns the jitted results, for the caller's reference checks."""
     import jax
     import jax.numpy as jnp
 
     assert len(items) >= 2, "a batch needs at least two items"
-    plain = [fn(*args) for args in items]
     jitted = jax.jit(fn)
-    for args, want in zip(items, plain):
-        assert_tree_close(jitted(*args), want, rtol=rtol, atol=atol)
+    results = [jitted(*args) for args in items]
+    assert_tree_close(fn(*items[0]), results[0], rtol=rtol, atol=atol)
     stacked = jax.tree.map(lambda *xs: jnp.stack(xs), *items)
-    batched = jax.vmap(fn)(*stacked)
-    for i, want in enumerate(plain):
+    batched = jax.jit(jax.vmap(fn))(*stacked)
+    for i, want in enumerate(results):
         assert_tree_close(jax.tree.map(lambda x, i=i: x[i], batched), want, rtol=rtol, atol=atol)
-    return plain
+    return results
 
 
 @pytest.fixture

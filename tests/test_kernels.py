@@ -27,7 +27,7 @@ from jaxcloth.geometry.wrinkles import group_wrinkles
 
 SPACING = (0.0015, 0.001)  # (dy, dx), m: anisotropic on purpose
 SHAPE = (45, 97)  # odd, not square
-PARAMS = PerceptionParams()
+PARAMS = PerceptionParams(max_segments=16, max_wrinkles=8)  # small slot counts: quick compiles
 
 
 # ----------------------------------------------------------------------------- laplacian
@@ -238,7 +238,7 @@ def test_group_wrinkles_finds_each_straight_crest_under_jit_vmap():
     for segments in LINE_SETS:
         mask, tangent = _lines(SHAPE, segments)
         items.append((jnp.asarray(mask), jnp.asarray(tangent)))
-    got = check_jit_vmap(lambda m, t: _group(m, t, 256), items, rtol=1e-4, atol=1e-6)
+    got = check_jit_vmap(lambda m, t: _group(m, t, 128), items, rtol=1e-4, atol=1e-6)
     for segments, (m, _), (pts, groups) in zip(LINE_SETS, items, got):
         rc = np.asarray(pts.rc)[np.asarray(pts.valid)]
         lab = np.asarray(groups.label)[np.asarray(pts.valid)]

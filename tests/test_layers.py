@@ -257,6 +257,17 @@ def test_no_private_name_from_another_module(graph):
     assert not bad, "private names taken from other modules:\n" + "\n".join(sorted(bad))
 
 
+def test_no_two_modules_share_a_name(graph):
+    """In the packages (``jaxcloth``, ``envs``) a module's file name says which one it is."""
+    modules, _, _ = graph
+    seen: dict[str, str] = {}
+    for mod, path in modules.items():
+        if mod.split(".")[0] in ("jaxcloth", "envs") and path.name not in ("__init__.py", "__main__.py"):
+            assert path.stem not in seen, f"{mod} and {seen[path.stem]} share the name {path.stem}"
+            seen[path.stem] = mod
+    assert len(seen) > 60
+
+
 def test_the_checks_catch_what_they_guard(tmp_path):
     """The analysis on a made-up project: an upward import, a circle and a taken private."""
     files = {

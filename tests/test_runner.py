@@ -279,6 +279,7 @@ def test_flattening_removes_a_placed_wrinkle_in_one_action(planner):
     # a single placed wrinkle (3 cm high, its placement jittered per seed): perception sees it,
     # pulls it out and halts, as in the paper's benchmark (RNI 1); over a set of placements
     one = run_episodes(dataclasses.replace(SINGLE, max_iterations=3), [3, 4, 5, 6], **kw)
+    assert sorted(r["seed"] for r in one) == [3, 4, 5, 6]
     for r in one:
         assert r["halt_reason"] == "flat" and r["rni"] >= 1, r  # the wrinkle is seen, and removed
         assert r["max_wrinkle_height"][0] < 0.6 * SINGLE.wrinkle[1], r  # the first action lowers it
@@ -311,6 +312,7 @@ def test_flattening_raises_the_coverage_of_crumpled_towels(crumpled_set):
     """Properties of any start: a well-formed record, and over the set, actions that flatten.
     Which seeds halt at once (a start perceived as flat) is the chaotic outcome the golden
     records pin; here only the set's behaviour is asserted."""
+    assert sorted(r["seed"] for r in crumpled_set) == list(range(8))
     for r in crumpled_set:
         _check_true_flatness(r)
         assert r["halt_reason"] in ("flat", "cap"), r

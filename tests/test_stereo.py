@@ -376,9 +376,12 @@ def test_triangulation_rectified_and_unrectified_agree_with_the_geometry():
             dy[r_, c] = r_ - p2[1] / p2[2]
             keep.append((r_, c, i))
     P = triangulate(dx, dy, K, np.zeros(5), K, np.zeros(5), R, T)
+    assert len(keep) >= 40  # most of the 50 points land on a pixel of their own
     for r_, c, i in keep:
         np.testing.assert_allclose(P[r_, c], X[i], atol=1e-6)
-    assert np.isnan(P[0, 1]).all() or (0, 1) in [(k[0], k[1]) for k in keep]
+    kept = np.zeros((H, W), bool)
+    kept[[k[0] for k in keep], [k[1] for k in keep]] = True
+    assert np.isnan(P[~kept]).all()  # every pixel without a disparity is NaN
 
 
 def _render_board(K, rvec, tvec, pattern, square, size):

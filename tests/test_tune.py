@@ -184,7 +184,7 @@ def test_bad_tuner_arguments_are_refused():
 
 
 def test_set_overrides_a_perception_leaf_and_refuses_unknown_names_and_values(capsys):
-    from envs.commands.options import parse_settings
+    from envs.commands.episode_options import parse_settings
     from jaxcloth.cli import main
 
     assert parse_settings(["coeff_spring=2.5", "halt_distance=0.004"]) == (

@@ -20,7 +20,7 @@ import sys
 import time
 from pathlib import Path
 
-from envs.commands.options import add_episode_options, episode_config
+from envs.commands.episode_options import add_episode_options, episode_config
 from envs.episode import run_episodes, summarize
 from jaxcloth.cli.options import Command, Parser
 

@@ -14,8 +14,8 @@
     jaxcloth check [--golden FILE] [--data DIR] [--cases A,B] [--write FILE]
     jaxcloth demo [--episodes 16] [--render 2] [--out DIR]
 
-``perceive`` and ``match`` are this package's (:mod:`jaxcloth.cli.perceive`,
-:mod:`jaxcloth.cli.match`) and load neither MuJoCo nor torch. The simulation's commands are
+``perceive`` and ``match`` are this package's (:mod:`jaxcloth.cli.perceive_command`,
+:mod:`jaxcloth.cli.match_command`) and load neither MuJoCo nor torch. The simulation's commands are
 found through the ``jaxcloth.commands`` entry-point group, which the ``envs`` package registers
 (pyproject.toml; :mod:`envs.commands`): each entry is a :class:`~jaxcloth.cli.options.Command`,
 loaded only when it runs (or for ``--help``). So the ``jaxcloth`` package never imports ``envs``.
@@ -35,9 +35,9 @@ import sys
 import warnings
 from importlib.metadata import entry_points
 
-from jaxcloth.cli.match import MATCH
+from jaxcloth.cli.match_command import MATCH
 from jaxcloth.cli.options import Command, Parser, examples
-from jaxcloth.cli.perceive import PERCEIVE
+from jaxcloth.cli.perceive_command import PERCEIVE
 from jaxcloth.errors import InputError, OutputBusy
 
 __all__ = ["main", "commands", "ENTRY_POINT_GROUP"]

@@ -6,7 +6,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from envs.commands.options import RUN, add_episode_options, episode_config, executor_args
+from envs.commands.episode_options import RUN, add_episode_options, episode_config, executor_args
 from envs.episode import run_episodes, summarize
 from envs.loop import setup
 from envs.sweep import parse_values, plot_sweep, run_sweep

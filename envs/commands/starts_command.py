@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import argparse
 
-from envs.commands.options import SCENE, add_episode_options
+from envs.commands.episode_options import SCENE, add_episode_options
 from envs.config import EpisodeConfig
 from envs.starts import build_bank
 from jaxcloth.cli.options import COUNT, Command, Parser, examples
