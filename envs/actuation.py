@@ -127,13 +127,9 @@ def pull_and_release(
     pulls: np.ndarray,
     ids=None,
     *,
-    lift: float = 0.03,
-    speed: float = 0.5,
-    lift_time: float = 0.1,
-    grasp_radius: float = 0.03,
-    settle_steps: int = 200,
-    settle_speed: float = 0.05,
-) -> dict:
+    lift: float = 0.03, speed: float = 0.5, lift_time: float = 0.1,
+    grasp_radius: float = 0.03, settle_steps: int = 200, settle_speed: float = 0.05,
+) -> dict:  # fmt: skip
     """Grasp, lift, pull along the table, lower, release and settle: :func:`execute` of
     :func:`~jaxcloth.policy.schedule.pull_schedule`.
 

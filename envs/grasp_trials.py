@@ -26,6 +26,7 @@ class GraspTask(Task):
     """
 
     name = "grasp"
+    config_type = GraspConfig
     csv_name = "grasping.csv"
     schema = (
         "task",
@@ -49,11 +50,6 @@ class GraspTask(Task):
         "steps",
         "wall_time_s",
     )
-
-    def __init__(self, config: GraspConfig):
-        if not isinstance(config, GraspConfig):
-            raise TypeError(f"GraspTask needs a GraspConfig, got {type(config).__name__}")
-        super().__init__(config)
 
     def begin(self, eps, sim, worlds, grid):
         for ep in eps:

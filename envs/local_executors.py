@@ -37,7 +37,8 @@ import traceback
 from envs.loop import Jobs, run_stream, setup
 from envs.starts import StartCache
 
-__all__ = ["InProcess", "LocalPool", "SetupCache", "PlannerCache", "check_positive_int", "hand_out"]
+__all__ = ["InProcess", "LocalPool", "PoolExecutor", "SetupCache", "PlannerCache", "check_positive_int",
+           "hand_out"]  # fmt: skip
 
 _KEPT_SETUPS = 4  # setups (scene and batch shapes) an executor or worker keeps
 
@@ -91,6 +92,29 @@ def _with_start(job, bank):
     """``(index, seed, value, start)``: the job with its start from ``bank`` (None if missing)."""
     index, seed, value = job[:3]
     return (index, seed, value, bank.start(seed) if bank is not None else None)
+
+
+class PoolExecutor:
+    """What the executors with workers share (:class:`LocalPool`, :class:`~envs.ray_executor.
+    RayExecutor`): a closed one refuses calls, and each call that has jobs is numbered."""
+
+    _calls = 0
+    _closed = False
+
+    def _begin_call(self, jobs) -> list:
+        """The call's jobs as a list (empty: nothing to do); a non-empty call is counted."""
+        if self._closed:
+            raise RuntimeError(f"this {type(self).__name__} is closed")
+        jobs = list(jobs)
+        if jobs:
+            self._calls += 1
+        return jobs
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
 
 
 class InProcess:
@@ -202,7 +226,7 @@ def _pool_worker(rank, tasks, out, threads, keep_starts):
         setups.close()
 
 
-class LocalPool:
+class LocalPool(PoolExecutor):
     """Worker processes on this machine that stay up for several runs (module docstring).
 
     Args:
@@ -240,12 +264,6 @@ class LocalPool:
         self.starts_kept = [0] * workers  # starts each worker keeps (after its last call)
         self._home: dict[int, int] = {}  # the worker that last ran each seed
 
-    def __enter__(self):
-        return self
-
-    def __exit__(self, *exc):
-        self.close()
-
     def close(self, timeout: float = 10.0) -> None:
         """End the workers (those that do not end within ``timeout`` s are terminated)."""
         if self._closed:
@@ -262,12 +280,9 @@ class LocalPool:
                 proc.join()
 
     def run(self, task, jobs, *, batch: int, planner_params, emit, starts=None) -> None:
-        if self._closed:
-            raise RuntimeError("this LocalPool is closed")
-        jobs = list(jobs)
+        jobs = self._begin_call(jobs)
         if not jobs:
             return
-        self._calls += 1
         call = self._calls
         groups: dict[int, list] = {}
         for job in jobs:

@@ -41,7 +41,7 @@ import os
 import time
 import traceback
 
-from envs.local_executors import PlannerCache, SetupCache, check_positive_int, hand_out
+from envs.local_executors import PlannerCache, PoolExecutor, SetupCache, check_positive_int, hand_out
 from envs.loop import Jobs, run_stream
 from envs.starts import StartCache
 from jaxcloth.reproducibility import FingerprintMismatch, continuation, differences
@@ -187,7 +187,7 @@ class _Worker:
         return rank
 
 
-class RayExecutor:
+class RayExecutor(PoolExecutor):
     """Runs the loop on Ray actors (module docstring).
 
     Args:
@@ -256,12 +256,6 @@ class RayExecutor:
     def _new_actor(self):
         return self._worker_cls.remote(self.cpus_per_actor, self.keep_starts)
 
-    def __enter__(self):
-        return self
-
-    def __exit__(self, *exc):
-        self.close()
-
     def held(self) -> dict[int, int]:
         """Unfinished jobs each worker actor holds in the current run (rank → count)."""
         return dict(self._ray.get(self._board.holding.remote()))
@@ -310,12 +304,9 @@ class RayExecutor:
 
     def run(self, task, jobs, *, batch: int, planner_params, emit, starts=None) -> None:
         ray = self._ray
-        if self._closed:
-            raise RuntimeError("this RayExecutor is closed")
-        jobs = list(jobs)
+        jobs = self._begin_call(jobs)
         if not jobs:
             return
-        self._calls += 1
         call = self._calls
         board = self._board
         ray.get(board.start.remote(call, self._put_starts(jobs, starts), len(self.actors)))

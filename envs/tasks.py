@@ -100,7 +100,14 @@ class Task:
     #: an :class:`envs.render.EpisodeRenders` that the loop shows chosen episodes to, or None
     watch = None
 
+    #: the config class this task runs (None: any)
+    config_type: type | None = None
+
     def __init__(self, config):
+        if self.config_type is not None and not isinstance(config, self.config_type):
+            raise TypeError(
+                f"{type(self).__name__} needs a {self.config_type.__name__}, got {type(config).__name__}"
+            )
         self.config = config
 
     def key(self) -> dict:
@@ -155,6 +162,7 @@ class FlattenTask(Task):
     """
 
     name = "flatten"
+    config_type = EpisodeConfig
     csv_name = "episodes.csv"
     schema = (
         "task",
@@ -191,11 +199,6 @@ class FlattenTask(Task):
         "wall_time_s",
         "fail_reason",
     )
-
-    def __init__(self, config: EpisodeConfig):
-        if not isinstance(config, EpisodeConfig):
-            raise TypeError(f"FlattenTask needs an EpisodeConfig, got {type(config).__name__}")
-        super().__init__(config)
 
     def begin(self, eps, sim, worlds, grid):
         v = sim.vertices(worlds)

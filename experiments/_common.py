@@ -19,7 +19,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")  # before MuJoCo is imported
 import numpy as np  # noqa: E402
 
 from envs import EpisodeConfig, summarize  # noqa: E402
-from envs.commands.episode_options import add_episode_options  # noqa: E402
+from envs.commands.episode_options import add_episode_options, executor_args  # noqa: E402
 from envs.episode import run_episodes  # noqa: E402
 from jaxcloth.cli.options import Parser  # noqa: E402
 
@@ -57,21 +57,18 @@ def executor(args) -> dict:
     """``run_episodes`` arguments for the script's executor: with ``--workers`` > 1 or ``--ray``,
     one executor started at the script's first condition and kept for the others (its workers
     keep their compiled perception), closed at exit; else this process with ``--threads``."""
-    workers = getattr(args, "workers", 1)
-    ray = getattr(args, "ray", None)
-    if workers <= 1 and ray is None:
+    chosen = executor_args(args)  # one of --workers and --ray, as the CLI checks it
+    if chosen["workers"] <= 1 and chosen["ray"] is None:
         return {"threads": args.threads}
     if not _EXECUTOR:
-        if ray is not None:
-            if workers > 1:
-                raise SystemExit("error: give --workers or --ray, not both")
+        if chosen["ray"] is not None:
             from envs.ray_executor import RayExecutor
 
-            _EXECUTOR.append(RayExecutor(ray, threads=args.threads))
+            _EXECUTOR.append(RayExecutor(chosen["ray"], threads=args.threads))
         else:
             from envs import LocalPool
 
-            _EXECUTOR.append(LocalPool(workers, threads=args.threads))
+            _EXECUTOR.append(LocalPool(chosen["workers"], threads=args.threads))
         atexit.register(_EXECUTOR[0].close)
     return {"executor": _EXECUTOR[0]}
 

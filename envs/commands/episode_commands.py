@@ -21,15 +21,9 @@ def _run_flatten(args) -> int:
     config = episode_config(args)
     seeds = range(args.seed, args.seed + args.episodes)
     recs = run_episodes(
-        config,
-        seeds,
-        batch=args.batch,
-        threads=args.threads,
-        out_dir=args.out,
-        starts=args.starts,
-        render=args.render,
-        **executor_args(args),
-    )
+        config, seeds, batch=args.batch, threads=args.threads, out_dir=args.out, starts=args.starts,
+        render=args.render, **executor_args(args),
+    )  # fmt: skip
     s = summarize(recs)
     print(
         f"{s['episodes']} episodes ({args.garment}, {args.arms} arm, {args.sensor}): "

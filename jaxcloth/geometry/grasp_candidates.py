@@ -228,15 +228,7 @@ def grasp_candidates(
     hgt = triplets.ridge_xyz @ height_map.normal + height_map.plane[3]
     flat = jnp.where(triplets.width > 0, triplets.height / jnp.maximum(triplets.width, 1e-12), 0.0)
     return GraspCandidates(
-        valid=keep,
-        point=triplets.ridge_xyz,
-        normal=normal,
-        rotation=rot,
-        axis_world=axis_w,
-        height=hgt,
-        flatness=flat,
-        mahalanobis=dist,
-        by_height=_ranking(hgt, keep),
-        by_flatness=_ranking(flat, keep),
+        valid=keep, point=triplets.ridge_xyz, normal=normal, rotation=rot, axis_world=axis_w, height=hgt,
+        flatness=flat, mahalanobis=dist, by_height=_ranking(hgt, keep), by_flatness=_ranking(flat, keep),
         n_valid=jnp.sum(keep).astype(jnp.int32),
-    )
+    )  # fmt: skip

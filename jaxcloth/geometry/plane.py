@@ -33,14 +33,9 @@ def orient_plane(plane: jnp.ndarray, cam_centre: jnp.ndarray) -> jnp.ndarray:
 
 @persistent_jit(static_argnames=("n_hypotheses", "n_samples", "seed", "refine_iterations"))
 def fit_table_plane(
-    frame: DepthFrame,
-    *,
-    inlier_threshold: float = 0.01,
-    n_hypotheses: int = 256,
-    n_samples: int = 2048,
-    seed: int = 0,
-    refine_iterations: int = 3,
-) -> jnp.ndarray:
+    frame: DepthFrame, *, inlier_threshold: float = 0.01, n_hypotheses: int = 256, n_samples: int = 2048,
+    seed: int = 0, refine_iterations: int = 3,
+) -> jnp.ndarray:  # fmt: skip
     """Fit the table plane to a single frame robustly (RANSAC, then least squares on inliers).
 
     Args:
