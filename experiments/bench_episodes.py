@@ -29,9 +29,11 @@ perception (excluded: a process pays it once). Parts (``--parts``):
   at once: the driver's cost per record and its resident memory over the run (sampled every
   1,000 records), then reading them all back (:class:`~envs.results.Records`, streamed).
 
-The raw rate is measured again after each executor run (the VM's speed drifts by up to ~25 %
-within a run); each run's fraction of the bound uses the rate measured nearest it. One JSON row
-is appended to ``--json``.
+The raw rate is measured again after each executor run (the VM's speed drifts within a run);
+each run's fraction of the bound uses the rate measured nearest it. Each part prints its line and
+appends its JSON row to ``--json`` as soon as it ends (the rows of one run share ``time``), so a
+part that fails loses none of the earlier parts' figures. The ``ray`` part starts a Ray instance
+of its own (``address="local"``), also where a cluster is already running on the machine.
 """
 
 from __future__ import annotations
@@ -183,6 +185,17 @@ def main(argv=None) -> int:
     local = dict(batch=args.batch, threads=args.threads, planner=planner)
     lines = []
 
+    def say(line: str) -> None:
+        lines.append(line)
+        print(line, flush=True)
+
+    def done(part: str) -> None:
+        """The part's row, appended as soon as it ends (with the run's head)."""
+        head = {
+            k: row[k] for k in ("benchmark", "time", "machine", "episodes", "batch", "warmup_s") if k in row
+        }
+        append_row(args.json, {**head, "part": part, part: row[part]})
+
     t0 = time.perf_counter()
     run_episodes(dataclasses.replace(config, max_iterations=1), range(args.batch), progress=False, **local)
     row["warmup_s"] = time.perf_counter() - t0
@@ -206,11 +219,12 @@ def main(argv=None) -> int:
             "failed": int(sum(r["halt_reason"] == "failed" for r in recs)),
         }
         row[name] = out
-        lines.append(
+        say(
             f"{name:>9}: {n} episodes in {wall:.0f} s -> {out['episodes_per_hour']:.0f} episodes/hour; "
             f"{out['world_steps_per_episode']:.0f} world-steps/episode; raw {rate:.0f} world-steps/s -> "
             f"physics bound {bound:.0f}/h; {100 * out['fraction_of_bound']:.0f} % of the bound"
         )
+        done(name)
         return recs, rate
 
     base = None
@@ -222,7 +236,9 @@ def main(argv=None) -> int:
         bank = build_bank(config, seeds, tmp / "bank", batch=args.batch, threads=args.threads, progress=False)
         row["bank_build_s"] = time.perf_counter() - t0
         row["bank_mb"] = sum(f.stat().st_size for f in bank.path.iterdir()) / 2**20
-        lines.append(f"bank of {n} starts built in {row['bank_build_s']:.0f} s ({row['bank_mb']:.1f} MB)")
+        say(f"bank of {n} starts built in {row['bank_build_s']:.0f} s ({row['bank_mb']:.1f} MB)")
+        row["bank_build"] = {"seconds": row["bank_build_s"], "mb": row["bank_mb"]}
+        done("bank_build")
     banked, rate = None, None
     if "bank" in parts:
         banked, rate = in_process("bank", starts=bank)
@@ -257,7 +273,7 @@ def main(argv=None) -> int:
             steps = row["bank"]["world_steps_per_episode"] * n
             out["fraction_of_bound"] = out["episodes_per_hour"] / (n * 3600.0 / (steps / after))
         row[name] = out
-        lines.append(
+        say(
             f"{name:>9}: {args.workers} x {args.worker_batch} worlds (started in {start_s:.0f} s): "
             f"{n} episodes "
             f"in {wall:.0f} s -> {out['episodes_per_hour']:.0f} episodes/hour"
@@ -269,6 +285,8 @@ def main(argv=None) -> int:
             + f"; driver {1e3 * cpu / n:.1f} ms CPU per record; records "
             + ("identical" if out.get("same_records") else f"DIFFERENT {out.get('differing_seeds')}")
         )
+        if name != "ray":  # the ray row waits for its ratio to the pool, just below
+            done(name)
 
     row_samples = []
     if "bank" in parts:  # the replay after each executor run uses the bank run's states
@@ -287,6 +305,7 @@ def main(argv=None) -> int:
         from envs.ray_executor import RayExecutor
 
         ray.init(
+            address="local",  # an instance of its own, even beside a running cluster
             num_cpus=args.workers,
             include_dashboard=False,
             logging_level=logging.WARNING,
@@ -299,7 +318,8 @@ def main(argv=None) -> int:
             ray.shutdown()
         if "pool" in row:
             row["ray"]["against_pool"] = row["ray"]["episodes_per_hour"] / row["pool"]["episodes_per_hour"]
-            lines.append(f"      ray / pool episodes per hour: {row['ray']['against_pool']:.2f}")
+            say(f"      ray / pool episodes per hour: {row['ray']['against_pool']:.2f}")
+        done("ray")
     if "driver" in parts:
         one = (ref or base or [None])[0]
         if one is None:
@@ -336,13 +356,13 @@ def main(argv=None) -> int:
             "read_back": count,
             "jsonl_mb": (tmp / "driver" / "episodes.jsonl").stat().st_size / 2**20,
         }
-        lines.append(
+        say(
             f"   driver: {m} records: {1e3 * wall / m:.2f} ms per record ({1e3 * cpu / m:.2f} ms CPU); "
             f"resident memory {rss0:.0f} MB at the start, {min(mem):.0f}-{max(mem):.0f} MB over the run; "
             f"read back in {read_s:.1f} s"
         )
-    print("\n".join(lines))
-    append_row(args.json, row)
+        done("driver")
+    print("\nsummary\n" + "\n".join(lines))
     return 0
 
 
