@@ -2,7 +2,7 @@
 without a bank of starts, on a local pool and on Ray, and the driver's cost per record.
 
     python experiments/bench_episodes.py [--episodes 32] [--batch 16] [--threads N] [--seed S]
-        [--parts simulated,bank,pool,ray,driver] [--workers 2] [--worker-batch 8]
+        [--parts simulated,bank,profile,pool,ray,driver] [--workers 2] [--worker-batch 8]
         [--driver-records 10000] [--json FILE]
 
 Crumpled 25 × 25 towel episodes (dual arm, ideal depth, cap 30), after a warm-up that compiles
@@ -18,6 +18,10 @@ perception (excluded: a process pays it once). Parts (``--parts``):
 * ``bank``: the starts of the same seeds are built into a bank (timed apart), then the episodes
   run from it in this process: the same measurement, on the steps after the start. The records
   must equal the ``simulated`` run's.
+* ``profile``: the same seeds from the bank in this process again, with every stage of the loop
+  timed (exclusive wall time: render, sensor model, perception, decision, IK and collision,
+  execution, settle, the MuJoCo steps, start restore, observing, the record and the results
+  store; what is left is the loop and the driver): per episode, per action and per world-step.
 * ``pool``: the same seeds from the bank in a warm :class:`~envs.local_executors.LocalPool` of
   ``--workers`` processes (``--worker-batch`` worlds, ``threads // workers`` MuJoCo threads each);
   its start and compile are timed apart.
@@ -53,7 +57,7 @@ from pathlib import Path
 os.environ.setdefault("MUJOCO_GL", "egl")
 
 import numpy as np  # noqa: E402
-from _bench import append_row  # noqa: E402
+from _bench import StageProfile, append_row  # noqa: E402
 
 
 class StepRecorder:
@@ -146,13 +150,61 @@ def timed_run(config, seeds, recorder=None, **kw):
         envs.batch.NativeBatch.step = plain
 
 
+def stage_profile(config, seeds, bank, local: dict, out_dir: Path) -> tuple[list[str], dict]:
+    """The runner's time by stage on ``seeds`` from ``bank`` in this process, writing its records
+    to ``out_dir`` as a real run does: per episode, per action, per world-step."""
+    import envs.actuation
+    import envs.batch
+    import envs.results
+    import envs.sensors
+    import envs.tasks
+    import jaxcloth.geometry
+    from envs import run_episodes
+    from jaxcloth.policy import Planner
+
+    counter = StepRecorder(every=1 << 60)  # counts world-steps (keeps the first call's states only)
+    plain = envs.batch.NativeBatch.step
+    envs.batch.NativeBatch.step = counter.wrap(plain)
+    prof = StageProfile()
+    for owner, name, stage in (
+        (envs.batch.NativeBatch, "step", "physics (MuJoCo steps)"),
+        (envs.batch.NativeBatch, "settle", "settle (its loop)"),
+        (envs.batch.NativeBatch, "set_state", "start restore"),
+        (envs.tasks.FlattenTask, "simulate_starts", "start simulation"),
+        (envs.sensors.DepthSensor, "render_depth", "render"),
+        (envs.sensors.DepthSensor, "render_silhouette", "render"),
+        (envs.sensors.DepthSensor, "frames", "sensor model"),
+        (envs.tasks.FlattenTask, "decide", "decision"),
+        (Planner, "plan", "IK and collision"),
+        (envs.actuation, "execute", "execution (its loop)"),
+        (envs.tasks.FlattenTask, "observe", "observe (metrics)"),
+        (envs.tasks.FlattenTask, "record", "record"),
+        (envs.results.ResultStore, "write", "results store"),
+    ):
+        prof.wrap(owner, name, stage)
+    prof.wrap(jaxcloth.geometry, "perceive_batch", "perception", block=True)
+    try:
+        t0 = time.perf_counter()
+        recs = list(run_episodes(config, seeds, progress=False, starts=bank, out_dir=out_dir, **local))
+        wall = time.perf_counter() - t0
+    finally:
+        prof.restore()
+        envs.batch.NativeBatch.step = plain
+    actions = sum(int(r["iterations"]) for r in recs)
+    lines, table = prof.table(wall, len(recs), actions, counter.world_steps)
+    head = (f"  {len(recs)} episodes, {actions} actions, {counter.world_steps} world-steps in {wall:.0f} s "
+            f"({1e3 * wall / max(actions, 1):.0f} ms an action)")  # fmt: skip
+    return [head, *lines], {"wall_s": wall, "episodes": len(recs), "actions": actions,
+                            "world_steps": counter.world_steps, "stages": table}  # fmt: skip
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--episodes", type=int, default=32)
     p.add_argument("--batch", type=int, default=16)
     p.add_argument("--threads", type=int, default=os.cpu_count())
     p.add_argument("--seed", type=int, default=10_000)
-    p.add_argument("--parts", default="simulated,bank,pool,ray,driver")
+    p.add_argument("--parts", default="simulated,bank,profile,pool,ray,driver")
     p.add_argument("--sample-every", type=int, default=10, help="save the states of every N-th step call")
     p.add_argument("--workers", type=int, default=2, help="local worker processes, and Ray actors")
     p.add_argument("--worker-batch", type=int, default=8, help="worlds per worker process or actor")
@@ -160,7 +212,7 @@ def main(argv=None) -> int:
     p.add_argument("--json", type=Path, default=Path("results/bench_episodes.jsonl"))
     args = p.parse_args(argv)
     parts = set(args.parts.split(","))
-    unknown = parts - {"simulated", "bank", "pool", "ray", "driver"}
+    unknown = parts - {"simulated", "bank", "profile", "pool", "ray", "driver"}
     if unknown:
         p.error(f"unknown parts {sorted(unknown)}")
 
@@ -231,7 +283,7 @@ def main(argv=None) -> int:
     if "simulated" in parts:
         base, _ = in_process("simulated")
     bank = None
-    if parts & {"bank", "pool", "ray"}:
+    if parts & {"bank", "profile", "pool", "ray"}:
         t0 = time.perf_counter()
         bank = build_bank(config, seeds, tmp / "bank", batch=args.batch, threads=args.threads, progress=False)
         row["bank_build_s"] = time.perf_counter() - t0
@@ -287,6 +339,13 @@ def main(argv=None) -> int:
         )
         if name != "ray":  # the ray row waits for its ratio to the pool, just below
             done(name)
+
+    if "profile" in parts:
+        say("  profile: the same episodes from the bank, in this process, every stage timed:")
+        prof_lines, row["profile"] = stage_profile(config, seeds, bank, local, tmp / "profile")
+        for line in prof_lines:
+            say(line)
+        done("profile")
 
     row_samples = []
     if "bank" in parts:  # the replay after each executor run uses the bank run's states
