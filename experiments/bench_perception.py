@@ -6,7 +6,8 @@ Input: 480×640 synthetic wrinkled garments (1.5 mm pixels, 12 seeded wrinkles e
 above by a depth camera. Two benchmarks, each against ``experiments/reference_numpy.py`` (the same
 stages written with NumPy/SciPy/skimage, one frame at a time) in the same run:
 
-* low/mid level: surface_curvatures + shape_types + ridges + wrinkle_contours on height maps;
+* low/mid level: surface_curvatures + shape_types + ridges + wrinkle_contours on height maps
+  (vmapped; for batches, also looped over the frames with ``lax.map`` one, two or four at a time);
 * full: ``perceive`` (height map with a fitted table plane → wrinkles, triplets, pull distance,
   grasp candidates) on depth frames.
 
@@ -180,6 +181,12 @@ def main(argv=None) -> int:
             }
         )
         print(f"  jaxcloth batch {b:3d}:               {ms:8.1f} ms/frame   speedup x{ref_ms / ms:5.1f}")
+        if b > 1:  # the same kernels looped over the frames in one compiled call, chunk by chunk
+            for chunk in (1, 2, 4):
+                looped = jax.jit(lambda x, c=chunk: jax.lax.map(kernels, x, batch_size=c)).lower(x).compile()
+                tl = time_call(looped, x, repeats=args.repeats)
+                rows[-1][f"lax_map_chunk{chunk}_ms_per_frame"] = 1e3 * tl / b
+                print(f"    lax.map, {chunk} frame(s) at a time:  {1e3 * tl / b:8.1f} ms/frame")
 
     # the two implementations must agree on what they found
     types, crest, cont = (np.asarray(a[0]) for a in jax.jit(jax.vmap(kernels))(jnp.asarray(heights[:1])))
