@@ -91,6 +91,32 @@ def test_sigma_bound_follows_the_ladder_and_refuses_a_larger_sigma():
         perceive(frame, dataclasses.replace(p, sigma=jnp.float32(0.02)))
 
 
+def test_a_new_kernel_bound_says_it_recompiles_once():
+    """A sweep over sigma without a bound compiles at each ladder step, and says so once per new
+    program (RecompileWarning); with the largest sigma as the bound it compiles once, silently."""
+    import warnings
+
+    from jaxcloth.geometry import RecompileWarning
+
+    wr = synthetic.Wrinkle(angle=0.3, height=0.012, width=0.05, length=0.14)
+    z = synthetic.wrinkled_surface((37, 53), SP, [wr], garment=(0.2, 0.14))  # a shape of its own
+    frame = synthetic.top_down_frame(z, SP)
+    small = dict(spacing=SP, max_triplets=64, max_segments=8, max_wrinkles=2)
+
+    def warned(**params) -> list[str]:
+        with warnings.catch_warnings(record=True) as got:
+            warnings.simplefilter("always", RecompileWarning)
+            perceive(frame, PerceptionParams(**small, **params))
+        return [str(w.message) for w in got if issubclass(w.category, RecompileWarning)]
+
+    assert warned(sigma=0.008) == []  # the first program for this shape
+    (msg,) = warned(sigma=0.009)  # the 11.3 mm step: another program
+    assert "another program" in msg and "sigma_max" in msg and "37 x 53" in msg and "\n" not in msg
+    assert warned(sigma=0.010) == []  # the same step: no new program
+    assert len(warned(sigma=0.009, sigma_max=0.016)) == 1  # a third bound, said once
+    assert warned(sigma=0.012, sigma_max=0.016) == [] and warned(sigma=0.004, sigma_max=0.016) == []
+
+
 def test_sigma_auto_is_suggest_sigma_inside_the_perception():
     from jaxcloth.geometry import AUTO_SIGMA_MAX, suggest_sigma
     from jaxcloth.geometry.noise import CREASE_SIGMA_MAX

@@ -62,7 +62,7 @@ from jaxcloth.geometry.noise import (  # noqa: E402
     sigma_for_noise,
     suggest_sigma,
 )
-from jaxcloth.geometry.params import AUTO_SIGMA_MAX  # noqa: E402
+from jaxcloth.geometry.params import AUTO_SIGMA_MAX, RecompileWarning  # noqa: E402
 from jaxcloth.geometry.pipeline import (  # noqa: E402
     Features,
     PerceptionParams,
@@ -106,4 +106,5 @@ __all__ += [
     "suggest_sigma",
     "auto_sigma",
     "AUTO_SIGMA_MAX",
+    "RecompileWarning",
 ]

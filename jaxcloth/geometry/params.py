@@ -11,12 +11,14 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import warnings
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-__all__ = ["PerceptionParams", "prepare", "sigma_ladder", "spacing_ladder", "SPACING_STEPS", "AUTO_SIGMA_MAX"]
+__all__ = ["PerceptionParams", "prepare", "sigma_ladder", "spacing_ladder", "SPACING_STEPS", "AUTO_SIGMA_MAX",
+           "RecompileWarning", "warn_new_bound"]  # fmt: skip
 
 
 def _static(default, doc=""):
@@ -373,3 +375,32 @@ def prepare(params: PerceptionParams, spacing) -> PerceptionParams:
         d = float(np.min(np.atleast_1d(spacing)))
         params = dataclasses.replace(params, knot_spacing=max(2.0, 2.0 * sigma / d))
     return params
+
+
+class RecompileWarning(UserWarning):
+    """A perception call compiles another program where one could have served: the frames'
+    shape and grid spacing already have a compiled perception, with another kernel bound."""
+
+
+#: the kernel bounds ``sigma_max`` (m) each ``(frame shape, grid spacing)`` was perceived with
+_BOUNDS: dict[tuple, set] = {}
+
+
+def warn_new_bound(shape, spacing, sigma_max: float) -> None:
+    """Warn (:class:`RecompileWarning`, once per new bound) when frames of ``shape`` on a grid of
+    ``spacing`` (m) that were perceived with another ``sigma_max`` now need one more: a new
+    compiled program (tens of seconds on a CPU). A sweep over sigma that gives
+    ``PerceptionParams(sigma_max=...)`` its largest sigma compiles once."""
+    key = (tuple(int(n) for n in shape), spacing)
+    seen = _BOUNDS.setdefault(key, set())
+    if sigma_max in seen:
+        return
+    if seen:
+        warnings.warn(
+            f"perceive compiles another program for {key[0][0]} x {key[0][1]} frames: kernels for sigma up "
+            f"to {sigma_max:g} m (this process also has {', '.join(f'{b:g}' for b in sorted(seen))} m); "
+            "give PerceptionParams(sigma_max=...) the largest sigma you will use to share one",
+            RecompileWarning,
+            stacklevel=3,
+        )
+    seen.add(sigma_max)

@@ -34,7 +34,7 @@ from jaxcloth.geometry.garment import GarmentMask, garment_mask, height_noise, m
 from jaxcloth.geometry.grasp_candidates import GraspCandidates, grasp_candidates
 from jaxcloth.geometry.image_mask import image_mask_on_grid
 from jaxcloth.geometry.noise import auto_sigma
-from jaxcloth.geometry.params import PerceptionParams, prepare, sigma_ladder, spacing_ladder
+from jaxcloth.geometry.params import PerceptionParams, prepare, sigma_ladder, spacing_ladder, warn_new_bound
 from jaxcloth.geometry.plane import table_plane
 from jaxcloth.geometry.quantify import Wrinkles, quantify_wrinkles
 from jaxcloth.geometry.resample import grid_spacing, height_map
@@ -363,7 +363,10 @@ def perceive(
         spacing = grid_spacing(frame, plane)
     else:
         spacing = params.spacing if np.isscalar(params.spacing) else tuple(float(s) for s in params.spacing)
-    return _perceive_jit(frame, prepare(params, spacing), spacing, plane, garment)
+    params = prepare(params, spacing)
+    if not traced:
+        warn_new_bound(frame.depth.shape, spacing, params.sigma_max)
+    return _perceive_jit(frame, params, spacing, plane, garment)
 
 
 @persistent_jit(static_argnames=("spacing", "per_frame"))
