@@ -15,7 +15,8 @@ are shifted by the same offset, so the grasped cloth moves exactly as planned re
 it was taken (a pull of ``d`` moves it by ``d``). Without the shift the gripper would first drag
 the vertex back to the planned grasp point and the pull would lose that offset.
 
-``pull_and_release`` builds and runs the basic flattening move: grasp, lift, pull along the
+``pull_and_release`` runs the basic flattening move (its schedule is the policy's
+:func:`~jaxcloth.policy.schedule.pull_schedule`): grasp, lift, pull along the
 table, lower, release, settle.
 """
 

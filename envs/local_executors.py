@@ -259,8 +259,6 @@ class LocalPool(PoolExecutor):
         ]
         for proc in self._procs:
             proc.start()
-        self._calls = 0
-        self._closed = False
         self.starts_kept = [0] * workers  # starts each worker keeps (after its last call)
         self._home: dict[int, int] = {}  # the worker that last ran each seed
 

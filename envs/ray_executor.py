@@ -248,8 +248,6 @@ class RayExecutor(PoolExecutor):
         self.actors = {r: self._new_actor() for r in range(self.n_actors)}
         self._pids: dict[int, int] = {}
         self._next_rank = self.n_actors
-        self._calls = 0
-        self._closed = False
         self.restarted = 0  # replacement actors started over this executor's life
         self.requeued = 0  # jobs of dead actors handed out again
 

@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import collections
 import json
+import time
 from pathlib import Path
 
 
@@ -25,16 +27,12 @@ class StageProfile:
     """
 
     def __init__(self):
-        import collections
-
         self.seconds = collections.defaultdict(float)
         self.calls = collections.defaultdict(int)
         self._open: list[float] = []  # per open call: the time its nested wrapped calls took
         self._undo: list = []
 
     def wrap(self, owner, name: str, stage: str, *, block: bool = False) -> None:
-        import time
-
         inner = getattr(owner, name)
 
         def timed(*args, **kwargs):

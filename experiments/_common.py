@@ -57,7 +57,10 @@ def executor(args) -> dict:
     """``run_episodes`` arguments for the script's executor: with ``--workers`` > 1 or ``--ray``,
     one executor started at the script's first condition and kept for the others (its workers
     keep their compiled perception), closed at exit; else this process with ``--threads``."""
-    chosen = executor_args(args)  # one of --workers and --ray, as the CLI checks it
+    try:
+        chosen = executor_args(args)  # one of --workers and --ray, as the CLI checks it
+    except ValueError as e:
+        raise SystemExit(f"error: {e}") from None
     if chosen["workers"] <= 1 and chosen["ray"] is None:
         return {"threads": args.threads}
     if not _EXECUTOR:

@@ -276,26 +276,28 @@ def main(argv=None) -> int:
             f"{out['world_steps_per_episode']:.0f} world-steps/episode; raw {rate:.0f} world-steps/s -> "
             f"physics bound {bound:.0f}/h; {100 * out['fraction_of_bound']:.0f} % of the bound"
         )
-        done(name)
         return recs, rate
 
     base = None
     if "simulated" in parts:
         base, _ = in_process("simulated")
+        done("simulated")
     bank = None
     if parts & {"bank", "profile", "pool", "ray"}:
         t0 = time.perf_counter()
         bank = build_bank(config, seeds, tmp / "bank", batch=args.batch, threads=args.threads, progress=False)
-        row["bank_build_s"] = time.perf_counter() - t0
-        row["bank_mb"] = sum(f.stat().st_size for f in bank.path.iterdir()) / 2**20
-        say(f"bank of {n} starts built in {row['bank_build_s']:.0f} s ({row['bank_mb']:.1f} MB)")
-        row["bank_build"] = {"seconds": row["bank_build_s"], "mb": row["bank_mb"]}
+        built = row["bank_build"] = {
+            "seconds": time.perf_counter() - t0,
+            "mb": sum(f.stat().st_size for f in bank.path.iterdir()) / 2**20,
+        }
+        say(f"bank of {n} starts built in {built['seconds']:.0f} s ({built['mb']:.1f} MB)")
         done("bank_build")
     banked, rate = None, None
     if "bank" in parts:
         banked, rate = in_process("bank", starts=bank)
         if base is not None:
             row["bank"]["same_records_as_simulated"] = strip(banked) == strip(base)
+        done("bank")
     ref = banked or base
 
     def executor_run(name, make):
@@ -337,8 +339,6 @@ def main(argv=None) -> int:
             + f"; driver {1e3 * cpu / n:.1f} ms CPU per record; records "
             + ("identical" if out.get("same_records") else f"DIFFERENT {out.get('differing_seeds')}")
         )
-        if name != "ray":  # the ray row waits for its ratio to the pool, just below
-            done(name)
 
     if "profile" in parts:
         say("  profile: the same episodes from the bank, in this process, every stage timed:")
@@ -356,6 +356,7 @@ def main(argv=None) -> int:
         row_samples.append(rec.samples)
     if "pool" in parts:
         executor_run("pool", lambda: LocalPool(args.workers, threads=args.threads))
+        done("pool")
     if "ray" in parts:
         import logging
 

@@ -111,9 +111,9 @@ def check_jit_vmap(fn, items, *, rtol=1e-5, atol=1e-6):
 def release_compiled_programs():
     """After each test module, drop the programs JAX holds compiled (later modules load theirs
     again from the compilation cache). Each loaded XLA:CPU executable maps memory regions of its
-    own, and a test process that keeps every program of half the suite (the op-by-op calls of
-    :func:`check_jit_vmap` among them) went past Linux's ``vm.max_map_count`` (65,530 here):
-    XLA then crashed loading one more program."""
+    own: a process that kept every program of the suite (the op-by-op calls of
+    :func:`check_jit_vmap` among them) could pass Linux's ``vm.max_map_count``, where XLA fails
+    to load one more."""
     yield
     import gc
 

@@ -15,7 +15,6 @@ iteration), ``episode.mp4`` and ``before_after.png``. The perception-only demo o
 from __future__ import annotations
 
 import json
-import os
 import sys
 import time
 from pathlib import Path
@@ -42,7 +41,6 @@ def _build(p) -> None:
 
 
 def _run(args) -> int:
-    os.environ.setdefault("MUJOCO_GL", "egl")
     args.out = Path(args.out)
     import matplotlib
 

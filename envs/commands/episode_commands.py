@@ -79,8 +79,6 @@ def _run_tune(args) -> int:
         if not (dlo <= lo < hi <= dhi):
             raise ValueError(f"--ranges {n}: {a}:{b} must have low < high inside [{dlo:g}, {dhi:g}]")
         ranges.append((lo, hi))
-    if args.budget < 1:
-        raise ValueError(f"--budget must be >= 1, got {args.budget}")
     config = episode_config(args)
     baseline = None
     if args.baseline == "sim":

@@ -10,7 +10,7 @@ from pathlib import Path
 
 from jaxcloth.cli.options import Command, Option, add_options
 from jaxcloth.errors import InputError
-from jaxcloth.geometry.params import AUTO_SIGMA_MAX
+from jaxcloth.geometry.params import AUTO_SIGMA_MAX, PerceptionParams
 
 __all__ = ["PERCEIVE", "PERCEPTION_OPTIONS"]
 
@@ -44,9 +44,8 @@ def _build(parser) -> None:
     add_options(parser, PERCEPTION_OPTIONS, PERCEPTION_OPTIONS)
 
 
-def _metres(name: str, value: float | None) -> None:
-    from jaxcloth.geometry import PerceptionParams
-
+def _check_sigma(name: str, value: float | None) -> None:
+    """A ``--sigma``-like option in PerceptionParams' range of sigma, metres."""
     lo, hi = PerceptionParams.leaf_range("sigma")
     if value is not None and not lo <= value <= hi:
         raise InputError(f"--{name} {value!r} is outside [{lo}, {hi}] m (metres)")
@@ -66,8 +65,8 @@ def _run(args) -> int:
         raise InputError(
             f"--depth-scale must be a positive number of metres per unit, got {args.depth_scale}"
         )
-    _metres("sigma", args.sigma)
-    _metres("sigma-max", args.sigma_max)
+    _check_sigma("sigma", args.sigma)
+    _check_sigma("sigma-max", args.sigma_max)
     paths = expand_inputs(args.depth)
     if not paths:
         raise InputError(f"no depth files in {' '.join(args.depth)} ({', '.join(DEPTH_SUFFIXES)})")
@@ -75,8 +74,6 @@ def _run(args) -> int:
     rgb = expand_inputs(args.rgb or [], COLOUR_SUFFIXES)
     params = None
     if args.sigma_max is not None:
-        from jaxcloth.geometry import PerceptionParams
-
         params = PerceptionParams(sigma_auto=True, sigma_max=args.sigma_max)
     if len(paths) > 1:
         if args.json:
