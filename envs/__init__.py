@@ -24,21 +24,20 @@ from envs.actuation import execute, pull_and_release
 from envs.batch import NativeBatch, make_simulator
 from envs.config import EpisodeConfig, GraspConfig
 from envs.episode import open_bank, run_episodes, summarize, task_for
+from envs.flatness import (
+    FLAT_EXCESS_LENGTH,
+    FLAT_FOLD_DEFICIT,
+    action_effects,
+    flatness_measures,
+    shape_deficit,
+    truly_flat,
+)
 from envs.garments import GARMENTS, GarmentMesh, GarmentSpec, garment, garment_mesh
 from envs.grasp_trials import GraspTask
 from envs.initial_states import flat, highly_wrinkled, single_wrinkle
 from envs.local_executors import InProcess, LocalPool
 from envs.loop import Setup, setup
-from envs.metrics import (
-    FLAT_COVERAGE,
-    FLAT_HEIGHT_TOLERANCE,
-    CoverageGrid,
-    coverage,
-    iou_with_flat,
-    max_wrinkle_height,
-    normalized_improvement,
-    truly_flat,
-)
+from envs.metrics import CoverageGrid, coverage, iou_with_flat, max_wrinkle_height, normalized_improvement
 from envs.mjx_batch import MjxBatch
 from envs.registry import SCENES, default_config, make_scene, perception_params, register
 from envs.results import FolderBusy, Records, ResultStore, TornRecords, read_records
@@ -90,8 +89,11 @@ __all__ = [
     "make_simulator",
     "max_wrinkle_height",
     "truly_flat",
-    "FLAT_COVERAGE",
-    "FLAT_HEIGHT_TOLERANCE",
+    "flatness_measures",
+    "shape_deficit",
+    "action_effects",
+    "FLAT_EXCESS_LENGTH",
+    "FLAT_FOLD_DEFICIT",
     "normalized_improvement",
     "open_bank",
     "perception_params",

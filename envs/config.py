@@ -25,7 +25,7 @@ __all__ = ["EpisodeConfig", "GraspConfig", "SENSORS", "STARTS", "ARMS", "config_
 #: the simulated sensors (:mod:`envs.sensors`, :mod:`envs.stereo_sensor`)
 SENSORS = ("ideal", "xtion", "stereo")
 #: the named start states (:mod:`envs.starts`)
-STARTS = ("crumpled", "single_wrinkle", "flat")
+STARTS = ("wrinkled", "crumpled", "single_wrinkle", "flat")
 #: the arm set-ups: both arms (Algorithm 2, single-arm fallback) or one
 ARMS = ("dual", "single")
 
@@ -38,9 +38,7 @@ def _check_scene(cfg) -> None:
     if cfg.sensor not in SENSORS:
         raise ValueError(f"sensor must be 'ideal', 'xtion' or 'stereo', got {cfg.sensor!r}")
     if not callable(cfg.start) and cfg.start not in STARTS:
-        raise ValueError(
-            f"start must be 'crumpled', 'single_wrinkle', 'flat' or a callable, got {cfg.start!r}"
-        )
+        raise ValueError(f"start must be one of {', '.join(STARTS)} or a callable, got {cfg.start!r}")
     if cfg.table_contact not in TABLE_CONTACTS:
         raise ValueError(f"table_contact must be one of {TABLE_CONTACTS}, got {cfg.table_contact!r}")
     if isinstance(cfg.resolution, bool) or not isinstance(cfg.resolution, int) or cfg.resolution < 3:
@@ -89,8 +87,9 @@ class _SceneFields:
 
     @property
     def scene_name(self) -> str:
-        """The registered scene: crumpled starts need the garment's self-colliding variant."""
-        return f"{self.garment}_crumpled" if self.start == "crumpled" else self.garment
+        """The registered scene: wrinkled and crumpled starts need the garment's self-colliding
+        variant."""
+        return f"{self.garment}_crumpled" if self.start in ("wrinkled", "crumpled") else self.garment
 
     def scene_config(self):
         """The :class:`~envs.scene.SceneConfig` of this config: the registered scene
@@ -130,7 +129,9 @@ class EpisodeConfig(_SceneFields):
       garment: registered garment.
       sensor: ``"ideal"``, ``"xtion"`` or ``"stereo"``.
       arms: ``"dual"`` (Algorithm 2, single-arm fallback) or ``"single"``.
-      start: ``"crumpled"`` (pinch-and-push), ``"single_wrinkle"``, ``"flat"``, or a callable
+      start: ``"wrinkled"`` (the paper's randomly wrinkled, spread garment: pinch-and-push moves,
+        any that folds the cloth drawn again; :func:`envs.initial_states.highly_wrinkled`),
+        ``"crumpled"`` (the same moves, folds kept), ``"single_wrinkle"``, ``"flat"``, or a callable
         ``start(sim, seeds (n,), ids (n,))`` that sets the initial states (recorded under its
         ``__name__``; a callable start is never taken from a bank of starts).
       wrinkle: ``(angle, height, width)`` of a single-wrinkle start (rad, m, m).
@@ -161,7 +162,7 @@ class EpisodeConfig(_SceneFields):
     garment: str = "towel"
     sensor: str = "ideal"
     arms: str = "dual"
-    start: str | Callable = "crumpled"
+    start: str | Callable = "wrinkled"
     wrinkle: tuple[float, float, float] = (0.0, 0.03, 0.08)
     wrinkle_jitter: bool = True
     max_iterations: int = 30

@@ -35,7 +35,12 @@ candidates it competes with.
   same seeds (mean final coverage ≥ the baseline's − ``coverage_tolerance``, 0.005). A candidate
   that misses the coverage ranks after every one that meets it (by its shortfall);
 * ``"rni_any"``: the mean RNI, whatever the coverage;
-* ``"coverage"``: the mean final coverage, negated (most coverage first).
+* ``"coverage"``: the mean final coverage, negated (most coverage first);
+* ``"true_flat_actions"``: the mean number of actions until the cloth was first truly flat
+  (:mod:`envs.flatness`), an episode that never was counting as its iteration cap;
+* ``"true_deficit@K"`` (any ``K`` ≥ 0, e.g. ``"true_deficit@6"``): the mean wrinkle + fold
+  deficit after ``K`` actions (an episode that ended sooner keeps its final cloth). Neither truth
+  objective depends on when perception halts.
 """
 
 from __future__ import annotations
@@ -45,8 +50,8 @@ from collections.abc import Callable
 
 import numpy as np
 
-__all__ = ["OBJECTIVES", "draw_candidates", "halving_plan", "successive_halving", "propose", "bootstrap_ci",
-           "PROPOSAL_RESOLUTION"]  # fmt: skip
+__all__ = ["OBJECTIVES", "objective_values", "draw_candidates", "halving_plan", "successive_halving",
+           "propose", "bootstrap_ci", "PROPOSAL_RESOLUTION"]  # fmt: skip
 
 
 def _rni(m):
@@ -59,7 +64,25 @@ OBJECTIVES: dict[str, tuple[Callable, bool]] = {
     "rni": (_rni, True),
     "rni_any": (_rni, False),
     "coverage": (lambda m: -np.asarray(m["final_coverage"], float), False),
+    "true_flat_actions": (lambda m: np.asarray(m["true_flat_actions"], float), False),
 }
+
+
+def objective_values(name: str) -> tuple[Callable, bool]:
+    """The per-seed values and coverage constraint of the objective ``name`` (module docstring):
+    a key of :data:`OBJECTIVES` or ``"true_deficit@K"``. The per-seed metrics have ``rni``,
+    ``final_coverage``, ``true_flat_actions`` and ``shape_deficits`` ``(seeds, K_max + 1)``, the
+    wrinkle + fold deficit after 0, 1, … actions."""
+    if name in OBJECTIVES:
+        return OBJECTIVES[name]
+    head, _, k = str(name).partition("@")
+    if head == "true_deficit" and k.isdigit():
+        return (
+            lambda m, k=int(k): np.asarray(m["shape_deficits"], float)[
+                :, min(k, np.shape(m["shape_deficits"])[1] - 1)
+            ]
+        ), False
+    raise ValueError(f"objective must be one of {sorted(OBJECTIVES)} or true_deficit@K, got {name!r}")
 
 
 def draw_candidates(ranges, n: int, seed: int, method: str = "sobol") -> np.ndarray:
@@ -182,7 +205,7 @@ def successive_halving(
       budget: episodes to spend in all (the baseline's included).
       baseline: the reference values (one per name); the objective's coverage constraint and
         the reported difference are against it.
-      objective: a key of :data:`OBJECTIVES`.
+      objective: a key of :data:`OBJECTIVES` or ``"true_deficit@K"`` (:func:`objective_values`).
       candidates, eta: points drawn, and the survivors' fraction ``1/eta`` per round.
       seed: seed of the draw and of the bootstrap; first_seed: the episodes use seeds
         ``first_seed, first_seed + 1, …`` (round by round).
@@ -202,15 +225,13 @@ def successive_halving(
       (candidate − baseline) over every seed they ran, its 95 % bootstrap interval, and the
       episodes used.
     """
-    if objective not in OBJECTIVES:
-        raise ValueError(f"objective must be one of {sorted(OBJECTIVES)}, got {objective!r}")
     names = list(names)
     ranges = np.asarray(ranges, float).reshape(-1, 2)
     if len(ranges) != len(names):
         raise ValueError(f"{len(names)} names but {len(ranges)} ranges")
     if baseline is None or len(baseline) != len(names):
         raise ValueError("give the baseline's values, one per name")
-    per_seed, constrained = OBJECTIVES[objective]
+    per_seed, constrained = objective_values(objective)
     survivors, seeds_per_round = halving_plan(candidates, eta, budget, proposals)
     lo_, span = ranges[:, 0], ranges[:, 1] - ranges[:, 0]
     points = [tuple(float(x) for x in p) for p in draw_candidates(ranges, candidates, seed, method)]

@@ -9,8 +9,11 @@
 * :func:`highly_wrinkled`: random pinch-and-push moves (grasp a vertex, push it 4–10 cm along
   the table towards the middle, in a random direction): wrinkles in many directions, as in the
   paper's randomly wrinkled towels (coverage about 0.7); lift-and-drop moves (grasp, lift, carry,
-  drop) can be added but fold the cloth over itself, which no flattening pull undoes. Use a scene
-  with self-collision (``selfcollide="auto"``). Every random choice comes from the given seeds.
+  drop) can be added but fold the cloth over itself, which no flattening pull undoes. Pushes
+  fold it too, now and then (a third of 5-push towels, ``experiments/true_flatness.py``); with
+  ``max_fold`` a push that folds it is undone and drawn again, so the garment stays spread and
+  randomly wrinkled (the ``"wrinkled"`` start). Use a scene with self-collision
+  (``selfcollide="auto"``). Every random choice comes from the given seeds.
 """
 
 from __future__ import annotations
@@ -90,6 +93,8 @@ def highly_wrinkled(
     pushes: int = 5,
     settle_steps: int = 200,
     settle_speed: float = 0.05,
+    max_fold: float | None = None,
+    redraws: int = 8,
 ):
     """Crumple the garment by random lift-and-drop and pinch-and-push moves.
 
@@ -101,9 +106,15 @@ def highly_wrinkled(
       settle_steps: the most settling steps after each move (DESIGN §3: 150–330 per drop;
         the next move starts from a cloth that is nearly at rest).
       settle_speed: at-rest vertex speed, m/s.
+      max_fold: if given, a push that leaves the cloth with a fold deficit
+        (:func:`envs.flatness.flatness_measures`) above this is undone and drawn again from the
+        world's own generator, up to ``redraws`` times; a push still folding then is undone and
+        left out. The garment stays spread, its wrinkles random: the paper's "randomly wrinkled"
+        start.
+      redraws: the most redraws of one push.
 
     Returns:
-      ``(n,)`` steps taken per world.
+      ``(n,)`` steps taken per world (undone pushes included).
     """
     ids = np.arange(sim.nworld) if ids is None else np.asarray(ids, int)
     n = len(ids)
@@ -111,39 +122,61 @@ def highly_wrinkled(
     rngs = [np.random.default_rng(int(s)) for s in seeds]
     sim.reset(ids)
     steps = np.zeros(n, np.int64)
-    sc = sim.scene
-    nv = sc.nvert
-    centre = sc.flat_positions[:, :2].mean(0)
+    grid = None
+    if max_fold is not None:
+        from envs.flatness import flatness_measures
+        from envs.metrics import CoverageGrid
+
+        grid = CoverageGrid(sim.scene)
     for move in range(drops + pushes):
-        verts = sim.vertices(ids)
-        vi = np.array([r.integers(nv) for r in rngs])
-        grab = verts[np.arange(n), vi]
-        if move < drops:  # lift, carry, (drop = release in the air)
-            lift = np.array([r.uniform(0.08, 0.18) for r in rngs])
-            carry = np.array([r.normal(0.0, 0.05, 2) for r in rngs])
-            up = grab + np.c_[np.zeros((n, 2)), lift]
-            over = up + np.c_[carry, np.zeros(n)]
-            over[:, :2] = centre + np.clip(over[:, :2] - centre, -0.25, 0.25)
-            wp = np.stack([grab, up, over], 1)
-            durations = np.array([0.0, 0.6, 0.4])
-        else:  # pinch and push along the table towards the garment's centre (plus noise)
-            to_c = centre - grab[:, :2]
-            dist = np.array([r.uniform(0.04, 0.10) for r in rngs])
-            dirn = to_c / np.maximum(np.linalg.norm(to_c, axis=1, keepdims=True), 1e-6)
-            dirn = dirn + np.array([r.normal(0, 0.3, 2) for r in rngs])
-            dirn /= np.linalg.norm(dirn, axis=1, keepdims=True)
-            low = grab.copy()
-            low[:, 2] = sc.rest_z + 0.01
-            end = low + np.c_[dirn * dist[:, None], np.zeros(n)]
-            wp = np.stack([grab, low, end], 1)
-            durations = np.array([0.0, 0.05, 0.3])
-        res = execute(
-            sim,
-            carry_schedule(wp, durations),
-            ids,
-            grasp_radius=1.0,
-            settle_steps=settle_steps,
-            settle_speed=settle_speed,
-        )
-        steps += res["steps"]
+        drop = move < drops
+        rows = np.arange(n)  # the worlds (rows of ids) this move is still drawn for
+        for _ in range(redraws + 1):
+            checked = grid is not None and not drop
+            saved = sim.get_state(ids[rows]) if checked else None
+            wp, durations = _move(sim, ids[rows], [rngs[i] for i in rows], drop)
+            res = execute(
+                sim,
+                carry_schedule(wp, durations),
+                ids[rows],
+                grasp_radius=1.0,
+                settle_steps=settle_steps,
+                settle_speed=settle_speed,
+            )
+            steps[rows] += res["steps"]
+            if not checked:
+                break
+            folded = flatness_measures(grid, sim.vertices(ids[rows]))["fold_deficit"] > max_fold
+            if not folded.any():
+                break
+            sim.set_state(saved[folded], ids[rows][folded])  # undone: this push is not drawn
+            rows = rows[folded]
     return steps
+
+
+def _move(sim, ids, rngs, drop: bool):
+    """One random move per world of ``ids`` (each drawing from its generator in ``rngs``): the
+    ``(waypoints (n, 3, 3), durations (3,))`` of a lift-and-drop or a pinch-and-push."""
+    n = len(ids)
+    sc = sim.scene
+    centre = sc.flat_positions[:, :2].mean(0)
+    verts = sim.vertices(ids)
+    vi = np.array([r.integers(sc.nvert) for r in rngs])
+    grab = verts[np.arange(n), vi]
+    if drop:  # lift, carry, (drop = release in the air)
+        lift = np.array([r.uniform(0.08, 0.18) for r in rngs])
+        carry = np.array([r.normal(0.0, 0.05, 2) for r in rngs])
+        up = grab + np.c_[np.zeros((n, 2)), lift]
+        over = up + np.c_[carry, np.zeros(n)]
+        over[:, :2] = centre + np.clip(over[:, :2] - centre, -0.25, 0.25)
+        return np.stack([grab, up, over], 1), np.array([0.0, 0.6, 0.4])
+    # pinch and push along the table towards the garment's centre (plus noise)
+    to_c = centre - grab[:, :2]
+    dist = np.array([r.uniform(0.04, 0.10) for r in rngs])
+    dirn = to_c / np.maximum(np.linalg.norm(to_c, axis=1, keepdims=True), 1e-6)
+    dirn = dirn + np.array([r.normal(0, 0.3, 2) for r in rngs])
+    dirn /= np.linalg.norm(dirn, axis=1, keepdims=True)
+    low = grab.copy()
+    low[:, 2] = sc.rest_z + 0.01
+    end = low + np.c_[dirn * dist[:, None], np.zeros(n)]
+    return np.stack([grab, low, end], 1), np.array([0.0, 0.05, 0.3])

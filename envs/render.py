@@ -20,7 +20,8 @@ sweep):
 * ``episode.mp4``: the cell camera through the whole episode, one frame at the start, after
   every waypoint a gripper moves to and after every settle (a few frames per action), and one
   of the final state, at ``fps``;
-* ``before_after.png``: the cell camera's first and last frames side by side;
+* ``before_after.png``: the cell camera's first and last frames side by side; ``final.png`` the
+  last alone;
 * ``render.json``: the rows, the frames and the seconds spent rendering the episode.
 
 The renders read the simulator's state and change nothing in it, so the records are the same
@@ -335,6 +336,7 @@ class EpisodeRenders:
         cv2.imwrite(str(folder / "sheet.png"), contact_sheet(rows, labels))
         write_video(got.frames, folder / "episode.mp4", self.fps)
         first, final = got.frames[0][..., ::-1], got.frames[-1][..., ::-1]
+        cv2.imwrite(str(folder / "final.png"), final)
         cv2.imwrite(
             str(folder / "before_after.png"),
             contact_sheet(

@@ -41,6 +41,8 @@ from pathlib import Path
 import mujoco
 import numpy as np
 
+from envs.config import STARTS
+from envs.flatness import FLAT_FOLD_DEFICIT
 from envs.initial_states import flat, highly_wrinkled, single_wrinkle
 from jaxcloth.reproducibility import continuation, differences, start_items
 
@@ -109,13 +111,15 @@ def simulate_starts(config, sim, slots, seeds) -> None:
         config.start(sim, np.asarray(seeds), slots)
     elif config.start == "crumpled":
         highly_wrinkled(sim, seeds=seeds, ids=slots)
+    elif config.start == "wrinkled":
+        highly_wrinkled(sim, seeds=seeds, ids=slots, max_fold=FLAT_FOLD_DEFICIT)
     elif config.start == "single_wrinkle":
         a, h, w, c = wrinkle_draws(config, seeds, sim.scene)
         single_wrinkle(sim, a, h, w, ids=slots, center=c)
     elif config.start == "flat":
         flat(sim, slots)
     else:
-        raise ValueError(f"start must be 'crumpled', 'single_wrinkle' or 'flat', got {config.start!r}")
+        raise ValueError(f"start must be one of {', '.join(STARTS)}, got {config.start!r}")
 
 
 class StartCache:

@@ -27,7 +27,15 @@ import math
 import numpy as np
 
 from envs.config import EpisodeConfig
-from envs.metrics import coverage, iou_with_flat, max_wrinkle_height, normalized_improvement, truly_flat
+from envs.flatness import (
+    FLAT_FOLD_DEFICIT,
+    MEASURES,
+    action_effects,
+    flatness_measures,
+    shape_deficit,
+    truly_flat,
+)
+from envs.metrics import coverage, iou_with_flat, max_wrinkle_height, normalized_improvement
 from envs.starts import simulate_starts
 
 __all__ = ["Task", "FlattenTask", "Decision", "Aftercare", "Episode", "COVERAGE_FLAT"]
@@ -154,11 +162,20 @@ class FlattenTask(Task):
     wrinkle, its other side, then the next ones; none planable: ``failed``, the state would never
     change again), which is executed with a settle. The episode also ends ``failed`` when its
     simulation goes unstable. RNI, the paper's "required number of iterations", is the number of
-    flattening actions executed until the halt. Coverage, normalized improvement and the true
-    max wrinkle height (from the vertices) are taken after every action. ``rni_true`` is the
-    number of actions until the simulator's own flatness (:func:`~envs.metrics.truly_flat`)
-    first held, whatever perception decided: empty if it never did; a ``flat`` halt before it is
-    a ``premature_halt``. It compares sensors without depending on their own halting decisions.
+    flattening actions executed until the halt.
+
+    After every action the record takes, from the simulator's mesh: coverage, normalized
+    improvement, the highest vertex (``max_wrinkle_height``) and the true flatness measures of
+    :mod:`envs.flatness`, the ``wrinkle_deficit``, ``fold_deficit``, ``strain_deficit`` and
+    ``max_excess_length`` (lists aligned with ``coverage``: the value after action 1, 2, …; the
+    start's in ``initial_*``, the end's in ``final_*``), and
+    each action's effect on the wrinkle + fold deficit (``action_effects``: ``"flatter"``,
+    ``"unchanged"`` or ``"worse"``). ``rni_true`` is the number of actions until the cloth was
+    first truly flat (:func:`envs.flatness.truly_flat`; 0 for a flat start), whatever perception
+    decided, empty if it never was; ``final_truly_flat`` whether it is at the end; a ``flat``
+    halt on cloth that is not truly flat is a ``premature_halt``. ``folded_start``: the start's
+    fold deficit is above :data:`~envs.flatness.FLAT_FOLD_DEFICIT`. These compare sensors and
+    settings without depending on their own halting decisions.
     """
 
     name = "flatten"
@@ -192,7 +209,22 @@ class FlattenTask(Task):
         "final_iou",
         "final_max_wrinkle_height",
         "max_wrinkle_height",
+        "initial_wrinkle_deficit",
+        "initial_fold_deficit",
+        "initial_strain_deficit",
+        "initial_max_excess_length",
+        "final_wrinkle_deficit",
+        "final_fold_deficit",
+        "final_strain_deficit",
+        "final_max_excess_length",
+        "wrinkle_deficit",
+        "fold_deficit",
+        "strain_deficit",
+        "max_excess_length",
+        "action_effects",
+        "folded_start",
         "rni_true",
+        "final_truly_flat",
         "premature_halt",
         "actions_to_092",
         "steps",
@@ -203,11 +235,14 @@ class FlattenTask(Task):
     def begin(self, eps, sim, worlds, grid):
         v = sim.vertices(worlds)
         c0 = coverage(grid, v)
-        flat0 = truly_flat(sim.scene, v, c0)
-        for ep, c, f in zip(eps, c0, flat0):
+        d0 = flatness_measures(grid, v, c0)
+        flat0 = truly_flat(d0)
+        for i, (ep, c, f) in enumerate(zip(eps, c0, flat0)):
             ep.c0 = float(c)
-            ep.cov, ep.ni, ep.dual, ep.height = [], [], [], []
-            ep.true_flat = 0 if f else None  # actions until the simulator's flatness first held
+            ep.cov, ep.ni, ep.dual, ep.height, ep.effects = [], [], [], [], []
+            ep.d0 = {k: round(float(d0[k][i]), 5) for k in MEASURES}
+            ep.deficits = {k: [] for k in MEASURES}
+            ep.true_flat = 0 if f else None  # actions until the cloth was first truly flat
 
     def decide(self, features, eps, planner):
         from jaxcloth.policy import flattening_step
@@ -242,14 +277,19 @@ class FlattenTask(Task):
             v = sim.vertices(rows)
             cov = coverage(grid, v)
             height = max_wrinkle_height(sim.scene, v)
-            flat_now = truly_flat(sim.scene, v, cov)
-            for w, d, c, h, f in zip(rows, decision.info.dual_success, cov, height, flat_now):
+            deficits = flatness_measures(grid, v, cov)
+            flat_now = truly_flat(deficits)
+            for i, (w, d, c, h, f) in enumerate(zip(rows, decision.info.dual_success, cov, height, flat_now)):
                 ep = eps[int(w)]
                 ep.it += 1
                 if d:
                     ep.dual.append(ep.it)
                 ep.cov.append(round(float(c), 5))
                 ep.height.append(round(float(h), 5))
+                before = shape_deficit(_last_deficits(ep))
+                for k in MEASURES:
+                    ep.deficits[k].append(round(float(deficits[k][i]), 5))
+                ep.effects.append(str(action_effects(before, shape_deficit(_last_deficits(ep)))))
                 if f and ep.true_flat is None:
                     ep.true_flat = ep.it
                 ep.ni.append(round(float(normalized_improvement(c, ep.c0)), 5))
@@ -266,6 +306,9 @@ class FlattenTask(Task):
         target = COVERAGE_FLAT
         to92 = next((k + 1 for k, c in enumerate(hist) if c >= target), 0 if c0 >= target else None)
         failed = ep.reason == "failed"
+        d0 = getattr(ep, "d0", {})
+        last = _last_deficits(ep) if d0 else {k: math.nan for k in MEASURES}
+        flat_end = bool(truly_flat(last)) if d0 else False
         rec = self._head(ep)
         if cfg.sweep:
             rec["sweep_value"] = list(ep.value) if isinstance(ep.value, tuple) else ep.value
@@ -285,8 +328,14 @@ class FlattenTask(Task):
             "final_iou": round(float(iou_with_flat(grid, v)[0]), 5),
             "final_max_wrinkle_height": round(float(max_wrinkle_height(sim.scene, v)[0]), 5),
             "max_wrinkle_height": list(getattr(ep, "height", [])),
+            **{f"initial_{k}": d0.get(k, math.nan) for k in MEASURES},
+            **{f"final_{k}": last[k] for k in MEASURES},
+            **{k: list(getattr(ep, "deficits", {}).get(k, [])) for k in MEASURES},
+            "action_effects": list(getattr(ep, "effects", [])),
+            "folded_start": bool(d0.get("fold_deficit", math.nan) > FLAT_FOLD_DEFICIT),
             "rni_true": getattr(ep, "true_flat", None),
-            "premature_halt": ep.reason == "flat" and getattr(ep, "true_flat", None) is None,
+            "final_truly_flat": flat_end,
+            "premature_halt": ep.reason == "flat" and not flat_end,
             "actions_to_092": to92,
             "steps": int(sim.steps[w]),
             "wall_time_s": round(ep.wall, 3),
@@ -296,9 +345,13 @@ class FlattenTask(Task):
 
     @staticmethod
     def summarize(records) -> dict:
-        """Means over records: RNI (flat episodes, and all), ``rni_true`` (episodes the
-        simulator saw flat; ``truly_flat`` their fraction), the premature-halt rate (of the
-        episodes perception halted as flat), coverage, dual-arm success, failures."""
+        """Means over records: RNI (flat episodes, and all); the truth (:mod:`envs.flatness`):
+        ``rni_true`` (over the episodes that were ever truly flat; ``truly_flat`` their share,
+        ``truly_flat_within_12`` the share within 12 actions), ``final_truly_flat``, the final
+        deficits, the premature-halt rate (of the episodes perception halted as flat), the
+        shares of actions that made the cloth flatter, left it unchanged or made it worse, the
+        share of folded starts and of starts perception halted on at once; coverage, dual-arm
+        success, failures."""
         records = list(records)
         if not records:
             return {}
@@ -307,7 +360,16 @@ class FlattenTask(Task):
         dual = [r["dual_arm_success_rate"] for r in records if r["dual_arm_success_rate"] is not None]
         true = [r["rni_true"] for r in records if r.get("rni_true") is not None]
         premature = [bool(r.get("premature_halt")) for r in records if r["halt_reason"] == "flat"]
-        height = [r["final_max_wrinkle_height"] for r in records if r["halt_reason"] != "failed"]
+        done = [r for r in records if r["halt_reason"] != "failed"]
+        effects = [e for r in records for e in r.get("action_effects", [])]
+
+        def mean(key, rows=done):
+            x = [r[key] for r in rows if r.get(key) is not None]
+            return float(np.mean(x)) if x else math.nan
+
+        def share(what):
+            return float(np.mean([e == what for e in effects])) if effects else math.nan
+
         return {
             "episodes": len(records),
             "rni_mean": float(rni.mean()),
@@ -316,11 +378,26 @@ class FlattenTask(Task):
             "halted_flat": float(flat_.mean()),
             "rni_true_mean": float(np.mean(true)) if true else math.nan,
             "truly_flat": len(true) / len(records),
+            "truly_flat_within_12": sum(t <= 12 for t in true) / len(records),
+            "final_truly_flat": float(np.mean([bool(r.get("final_truly_flat")) for r in records])),
             "premature_halt_rate": float(np.mean(premature)) if premature else math.nan,
-            "final_max_wrinkle_height": float(np.mean(height)) if height else math.nan,
+            "final_wrinkle_deficit": mean("final_wrinkle_deficit"),
+            "final_fold_deficit": mean("final_fold_deficit"),
+            "final_max_excess_length": mean("final_max_excess_length"),
+            "final_max_wrinkle_height": mean("final_max_wrinkle_height"),
+            "actions_flatter": share("flatter"),
+            "actions_unchanged": share("unchanged"),
+            "actions_worse": share("worse"),
+            "folded_starts": mean("folded_start", records),
+            "halted_at_once": float(np.mean([r["rni"] == 0 and r["halt_reason"] == "flat" for r in records])),
             "final_coverage": float(np.mean([r["final_coverage"] for r in records])),
             "initial_coverage": float(np.mean([r["initial_coverage"] for r in records])),
             "dual_arm_success_rate": float(np.mean(dual)) if dual else math.nan,
             "failed": int(sum(r["halt_reason"] == "failed" for r in records)),
             "failed_no_action": int(sum(r.get("fail_reason", "").startswith("no planable") for r in records)),
         }
+
+
+def _last_deficits(ep: Episode) -> dict:
+    """The episode's deficits now: after its last action, or its start's."""
+    return {k: (ep.deficits[k][-1] if ep.deficits[k] else ep.d0[k]) for k in MEASURES}

@@ -21,7 +21,7 @@ import numpy as np
 
 from envs.halving import successive_halving
 
-__all__ = ["tune_episodes", "plot_tune"]
+__all__ = ["tune_episodes", "plot_tune", "truth_metrics"]
 
 
 def tune_episodes(
@@ -72,7 +72,7 @@ def tune_episodes(
             rs = sorted(by[tuple(round(float(x), 9) for x in v)], key=lambda r: r["seed"])
             if [r["seed"] for r in rs] != list(seeds):
                 raise RuntimeError(f"missing episodes for {v}")
-            metrics.append({k: np.array([r[k] for r in rs], float) for k in ("rni", "final_coverage")})
+            metrics.append(truth_metrics(rs))
         return metrics
 
     def write(result):
@@ -86,6 +86,27 @@ def tune_episodes(
     )  # fmt: skip
     plot_tune(result, out / "tune.png")
     return result
+
+
+def truth_metrics(records) -> dict[str, np.ndarray]:
+    """The per-seed metrics of :func:`envs.halving.objective_values` from flattening records (one
+    per seed): ``rni``, ``final_coverage``, ``true_flat_actions`` (``rni_true``, or the cap when
+    the cloth was never truly flat) and ``shape_deficits`` ``(seeds, cap + 1)``, the wrinkle + fold
+    deficit after 0, 1, … actions, an episode that ended sooner keeping its final value."""
+    cap = max(int(r["max_iterations"]) for r in records)
+    deficits = np.empty((len(records), cap + 1))
+    for i, r in enumerate(records):
+        d = [r["initial_wrinkle_deficit"] + r["initial_fold_deficit"]]
+        d += [w + f for w, f in zip(r["wrinkle_deficit"], r["fold_deficit"])]
+        deficits[i] = (d + [d[-1]] * (cap + 1))[: cap + 1]
+    return {
+        "rni": np.array([r["rni"] for r in records], float),
+        "final_coverage": np.array([r["final_coverage"] for r in records], float),
+        "true_flat_actions": np.array(
+            [r["max_iterations"] if r["rni_true"] is None else r["rni_true"] for r in records], float
+        ),
+        "shape_deficits": deficits,
+    }
 
 
 def plot_tune(result: dict, path) -> None:

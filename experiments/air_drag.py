@@ -10,7 +10,7 @@ their starts are simulated, since a bank of starts holds one drag):
   against free fall's ``√(2h/g)`` (drag ``c`` on a vertex of mass ``m`` is the force ``−c·m·v``,
   so it slows a fall by the terminal speed ``g/c``; 4 s⁻¹ gives 2.5 m/s);
 * **single wrinkle** (3 cm × 8 cm, dual arm, ideal depth) and **crumpled** towels (dual arm,
-  ideal depth): RNI, ``rni_true`` (actions until the simulator's own flatness), final coverage,
+  ideal depth): RNI, ``rni_true`` (actions until the cloth is truly flat, envs.flatness), final coverage,
   final true max wrinkle height, unstable episodes, simulation steps, wall time.
 
 Writes DIR/air_drag.txt and DIR/<drag>/<start>/episodes.jsonl (resumes).
@@ -102,7 +102,7 @@ def main(argv=None) -> int:
         registry.SCENES.update(original)
     text = print_table(
         "Air drag (dual arm, ideal depth)",
-        ["air_drag 1/s", "start", "episodes", "RNI", "rni_true (flat by sim)", "final coverage",
+        ["air_drag 1/s", "start", "episodes", "RNI", "rni_true (truly flat)", "final coverage",
          "final true max height mm", "failed", "steps/episode", "wall s (resumed: less)"],
         rows,
     )  # fmt: skip

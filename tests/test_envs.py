@@ -9,7 +9,6 @@ import numpy as np
 import pytest
 
 from envs import (
-    FLAT_HEIGHT_TOLERANCE,
     GARMENTS,
     IDEAL,
     SCENES,
@@ -27,7 +26,6 @@ from envs import (
     perception_params,
     pull_and_release,
     single_wrinkle,
-    truly_flat,
 )
 from jaxcloth.geometry import perceive
 
@@ -69,21 +67,15 @@ def test_flat_towel_coverage(towel):
     grid = CoverageGrid(towel)
     np.testing.assert_allclose(coverage(grid, sim.vertices()), 1.0, atol=0.01)
     np.testing.assert_allclose(iou_with_flat(grid, sim.vertices()), 1.0, atol=0.01)
-    # the flat garment's baseline for the simulator's flatness (rni_true): its highest vertex
-    # sits at rest_z (measured: 0.24 mm below it, the flex radius pressed into the table)
+    # the flat garment's highest vertex sits at rest_z (measured: 0.24 mm below it, the flex
+    # radius pressed into the table)
     np.testing.assert_allclose(max_wrinkle_height(towel, sim.vertices()), 0.0, atol=3e-4)
-    cov = coverage(grid, sim.vertices())
-    assert truly_flat(towel, sim.vertices(), cov).all()
-    bump = sim.vertices()[:1].copy()
-    bump[0, len(bump[0]) // 2, 2] += FLAT_HEIGHT_TOLERANCE + 0.001
-    assert not truly_flat(towel, bump, cov[:1]).any()
     # a towel folded in half covers half its area
     v = sim.vertices()[:1].copy()
     x = v[0, :, 0]
     mid = np.median(x)
     v[0, x > mid, 0] = 2 * mid - v[0, x > mid, 0]
-    assert coverage(grid, v)[0] == pytest.approx(0.5, abs=0.03)
-    assert not truly_flat(towel, v, coverage(grid, v)).any()
+    assert coverage(grid, v)[0] == pytest.approx(0.5, abs=0.01)
     np.testing.assert_allclose(normalized_improvement([0.9, 0.5], [0.5, 0.5]), [0.8, 0.0])
 
 

@@ -289,17 +289,32 @@ def test_flattening_removes_a_placed_wrinkle_in_one_action(planner):
 
 
 def _check_true_flatness(r):
-    """A record's simulator-flatness fields agree with its per-action heights and coverage."""
-    from envs import FLAT_COVERAGE, FLAT_HEIGHT_TOLERANCE
+    """A record's truth fields (envs.flatness) agree with its per-action measures."""
+    from envs import shape_deficit, truly_flat
+    from envs.flatness import DEFICITS, EFFECT_TOLERANCE, FLAT_FOLD_DEFICIT, MEASURES
 
     h, c = r["max_wrinkle_height"], r["coverage"]
-    assert len(h) == len(c) == r["iterations"]
-    if r["iterations"]:
+    n = r["iterations"]
+    assert len(h) == len(c) == len(r["action_effects"]) == n
+    assert all(len(r[k]) == n for k in MEASURES)
+    if n:
         assert h[-1] == pytest.approx(r["final_max_wrinkle_height"], abs=1e-5)
-    flat_at = [k + 1 for k in range(len(h)) if h[k] <= FLAT_HEIGHT_TOLERANCE and c[k] >= FLAT_COVERAGE]
-    if r["rni_true"] != 0:
-        assert r["rni_true"] == (flat_at[0] if flat_at else None)
-    assert r["premature_halt"] == (r["halt_reason"] == "flat" and r["rni_true"] is None)
+    # the deficits sum to 1 - coverage, at the start and after every action
+    assert sum(r[f"initial_{k}"] for k in DEFICITS) == pytest.approx(1 - r["initial_coverage"], abs=5e-5)
+    for i in range(n):
+        assert sum(r[k][i] for k in DEFICITS) == pytest.approx(1 - c[i], abs=5e-5)
+        assert r["wrinkle_deficit"][i] >= 0 and r["fold_deficit"][i] >= 0
+    states = [{k: r[f"initial_{k}"] for k in MEASURES}] + [{k: r[k][i] for k in MEASURES} for i in range(n)]
+    assert states[-1] == {k: r[f"final_{k}"] for k in MEASURES}
+    flat_at = [i for i, d in enumerate(states) if truly_flat(d)]
+    assert r["rni_true"] == (flat_at[0] if flat_at else None)
+    assert r["final_truly_flat"] == bool(truly_flat(states[-1]))
+    assert r["premature_halt"] == (r["halt_reason"] == "flat" and not r["final_truly_flat"])
+    assert r["folded_start"] == (r["initial_fold_deficit"] > FLAT_FOLD_DEFICIT)
+    for i, e in enumerate(r["action_effects"]):
+        change = shape_deficit(states[i + 1]) - shape_deficit(states[i])
+        tol = EFFECT_TOLERANCE
+        assert e == ("flatter" if change < -tol else "worse" if change > tol else "unchanged"), (i, change)
 
 
 @pytest.fixture(scope="module")

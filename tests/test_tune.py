@@ -256,3 +256,35 @@ def test_a_killed_tune_resumes_without_rerunning_episodes(tmp_path, monkeypatch)
     )
     keys = ("rni", "halt_reason", "final_coverage", "coverage", "steps")
     assert {k: again[0][k] for k in keys} == {k: r0[k] for k in keys}
+
+
+def _record(rni, rni_true, deficits, cap=10):
+    """A flattening record's truth fields: ``deficits`` the wrinkle + fold deficit at the start
+    and after each action (split 3:1 between the two)."""
+    return {"rni": rni, "final_coverage": 1 - deficits[-1], "max_iterations": cap, "rni_true": rni_true,
+            "initial_wrinkle_deficit": 0.75 * deficits[0], "initial_fold_deficit": 0.25 * deficits[0],
+            "wrinkle_deficit": [0.75 * d for d in deficits[1:]],
+            "fold_deficit": [0.25 * d for d in deficits[1:]]}  # fmt: skip
+
+
+def test_the_truth_objectives_read_the_cloth_not_the_halt():
+    from envs.halving import objective_values
+    from envs.tune import truth_metrics
+
+    # an early halt on cloth never truly flat, and a longer episode that flattened it at action 4
+    early = _record(2, None, [0.2, 0.1, 0.08])
+    long = _record(5, 4, [0.2, 0.1, 0.05, 0.02, 0.004, 0.004])
+    m = truth_metrics([early, long])
+    np.testing.assert_allclose(m["true_flat_actions"], [10, 4])  # never flat: the cap
+    assert m["shape_deficits"].shape == (2, 11)
+    np.testing.assert_allclose(m["shape_deficits"][0, :4], [0.2, 0.1, 0.08, 0.08])  # the final kept
+    np.testing.assert_allclose(m["shape_deficits"][1, 4:7], 0.004)
+    values, constrained = objective_values("true_deficit@3")
+    np.testing.assert_allclose(values(m), [0.08, 0.02])
+    assert not constrained
+    np.testing.assert_allclose(objective_values("true_deficit@99")[0](m), [0.08, 0.004])  # past the cap
+    np.testing.assert_allclose(objective_values("true_flat_actions")[0](m), [10, 4])
+    np.testing.assert_allclose(objective_values("rni")[0](m), [2, 5])  # RNI prefers the early halt
+    for bad in ("true_deficit@", "true_deficit@-1", "deficit@3", "bogus"):
+        with pytest.raises(ValueError, match="objective must be one of"):
+            objective_values(bad)

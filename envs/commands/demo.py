@@ -20,6 +20,7 @@ import time
 from pathlib import Path
 
 from envs.commands.episode_options import add_episode_options, episode_config
+from envs.commands.summaries import truth_text
 from envs.episode import run_episodes, summarize
 from jaxcloth.cli.options import Command, Parser
 
@@ -57,12 +58,17 @@ def _run(args) -> int:
         )
     )
     wall = time.perf_counter() - t0
-    print(f"\n{'seed':>4} {'RNI':>4} {'halt':>6} {'coverage':>17} {'dual-arm its':>14} {'max wrinkle':>12}")
+    print(
+        f"\n{'seed':>4} {'RNI':>4} {'halt':>6} {'coverage':>17} {'dual-arm its':>14} {'max wrinkle':>12} "
+        f"{'wrinkle/fold deficit':>21} {'truly flat at':>13}"
+    )
     for r in recs:
         dual = f"{len(r['dual_arm_iterations'])}/{r['iterations']}"
+        at = "never" if r["rni_true"] is None else str(r["rni_true"])
         print(
             f"{r['seed']:4d} {r['rni']:4d} {r['halt_reason']:>6} {r['initial_coverage']:7.3f} -> "
-            f"{r['final_coverage']:.3f} {dual:>14} {1e3 * r['final_max_wrinkle_height']:9.1f} mm"
+            f"{r['final_coverage']:.3f} {dual:>14} {1e3 * r['final_max_wrinkle_height']:9.1f} mm "
+            f"{r['final_wrinkle_deficit']:10.4f}/{r['final_fold_deficit']:.4f} {at:>13}"
         )
     s = summarize(recs)
     print(
@@ -73,6 +79,7 @@ def _run(args) -> int:
         f"dual-arm planning success {100 * s['dual_arm_success_rate']:.1f} % (paper 65.9 %), "
         f"failed {s['failed']}; {wall:.0f} s"
     )
+    print(f"by the cloth: {truth_text(s)}")
     fig, (a, b) = plt.subplots(1, 2, figsize=(10, 4))
     for r in recs:
         cov = [r["initial_coverage"]] + r["coverage"]

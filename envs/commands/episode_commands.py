@@ -7,7 +7,9 @@ import argparse
 from pathlib import Path
 
 from envs.commands.episode_options import RUN, add_episode_options, episode_config, executor_args
+from envs.commands.summaries import truth_text
 from envs.episode import run_episodes, summarize
+from envs.halving import objective_values
 from envs.loop import setup
 from envs.sweep import parse_values, plot_sweep, run_sweep
 from envs.tune import tune_episodes
@@ -32,6 +34,7 @@ def _run_flatten(args) -> int:
         f"dual-arm success {100 * s['dual_arm_success_rate']:.1f} %, failed {s['failed']}"
         f" -> {Path(args.out) / 'episodes.jsonl'}"
     )
+    print(f"by the cloth: {truth_text(s)}")
     if args.render:
         print(f"renders (contact sheet and video per episode) -> {Path(args.out) / 'renders'}")
     return 0
@@ -66,6 +69,7 @@ def _run_sweep(args) -> int:
 
 
 def _run_tune(args) -> int:
+    objective_values(args.objective)  # an unknown objective is refused before any work
     names = [n.strip() for n in args.params.split(",") if n.strip()]
     parts = [r.split(":") for r in args.ranges.split(",")]
     if any(len(p) != 2 for p in parts) or len(parts) != len(names):
@@ -126,7 +130,9 @@ def _build_tune(p) -> None:
     p.add_argument("--params", required=True, help="comma-separated PerceptionParams leaves")
     p.add_argument("--ranges", required=True, help="LOW:HIGH per parameter, comma-separated")
     p.add_argument("--budget", type=COUNT, required=True, help="episodes in all (the baseline's included)")
-    p.add_argument("--objective", default="rni", help="rni (at the baseline's coverage), rni_any or coverage")
+    p.add_argument("--objective", default="rni", help="rni (at the baseline's coverage), rni_any, coverage, "
+                   "true_flat_actions (actions until truly flat, the cap if never) or true_deficit@K "
+                   "(wrinkle + fold deficit after K actions)")  # fmt: skip
     p.add_argument("--candidates", type=int_at_least(1, 10_000), default=8,
                    help="points drawn (scrambled Sobol)")  # fmt: skip
     p.add_argument("--eta", type=int_at_least(2, 100), default=2,

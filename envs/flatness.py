@@ -1,0 +1,156 @@
+"""The cloth's true flatness from the simulator's mesh: what is wrong with it, as area deficits.
+
+One minus coverage (:func:`envs.metrics.coverage`, the union of the triangles' top-down
+projections over the garment's flat area ``A``) splits into three deficits, each a fraction of
+``A``, that say what is wrong with the cloth. With ``a_i`` the area of mesh triangle ``i`` now and
+``p_i`` the area of its projection onto the table plane:
+
+* **wrinkle deficit** ``Σ (a_i − p_i) / A`` ≥ 0: cloth tilted out of the table plane (wrinkles,
+  ridges, cloth hanging over the table's edge). A triangle tilted by ``θ`` loses
+  ``a_i (1 − cos θ)``; a ridge that runs across the garment and holds an excess length ``e``
+  across it loses ``e / L`` of a garment ``L`` long across the ridge (a 5 mm pull, the paper's
+  halting distance, on a 0.5 m towel: 0.01);
+* **fold deficit** ``(Σ p_i − U) / A`` ≥ 0 (``U`` the covered area): layers over each other. A
+  flap folded flat over the rest of the garment counts its own area once;
+* **strain deficit** ``(A − Σ a_i) / A``: cloth missing from its footprint because the mesh itself
+  shrank (in-plane compression of the flex; negative where it is stretched).
+
+Their sum is ``1 − coverage`` exactly (the three telescope). The areas ``a_i``, ``p_i`` are
+exact; the overlap ``Σ p_i − U`` is counted on the coverage grid's cells
+(:func:`envs.metrics.overlap_area`), so the fold deficit's raster error lies only along the
+edges of overlapping layers: it is 0 on a garment lying flat.
+
+A fourth measure is the paper's own halting criterion put on the true surface: the
+**largest excess length** ``max_excess_length`` (m), over the mesh's straight lines (the rows and
+columns of its grid, each run of cloth on its own), of the line's length in 3-D less the length
+of its projection: the pull that would still be needed to lay that line flat. A ridge across the
+lines with excess ``e`` gives ``e``; one at 45° to them ``e / √2`` on both.
+
+**Truly flat** (:func:`truly_flat`): the largest excess length at most
+:data:`FLAT_EXCESS_LENGTH`, 5 mm (the paper's halting distance, which it took from garments a
+person had flattened, measured here on the cloth instead of on a sensor's depth), and the fold
+deficit at most :data:`FLAT_FOLD_DEFICIT`, 0.001 (a corner about 2 cm on a side folded over,
+2.5 cm² of a towel; at the default 25-vertex resolution one mesh triangle is 0.0009 of the
+garment, so the smallest fold the mesh can hold passes and any larger does not). The
+data behind them (``experiments/true_flatness.py``): garments laid flat and settled, and dropped
+flat from 2–5 cm, have excess lengths under 1 mm and no fold; the final states of flattening
+episodes, ranked on a contact sheet (``experiments/figures/true_flatness_sheet.png``), show a
+visible fold or curled edge where the fold deficit passes 0.001.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from envs.metrics import overlap_area, triangle_areas
+
+__all__ = [
+    "DEFICITS",
+    "MEASURES",
+    "FLAT_EXCESS_LENGTH",
+    "FLAT_FOLD_DEFICIT",
+    "mesh_lines",
+    "flatness_measures",
+    "truly_flat",
+    "shape_deficit",
+    "action_effects",
+    "EFFECT_TOLERANCE",
+]
+
+#: the deficits' names, as the records' fields carry them
+DEFICITS = ("wrinkle_deficit", "fold_deficit", "strain_deficit")
+#: every measure of :func:`flatness_measures`
+MEASURES = DEFICITS + ("max_excess_length",)
+#: truly flat: the largest excess length at most this, m (module docstring)
+FLAT_EXCESS_LENGTH = 0.005
+#: ... and the fold deficit at most this
+FLAT_FOLD_DEFICIT = 0.001
+#: an action changes the cloth's flatness when its wrinkle + fold deficit moves by more than this:
+#: one mesh triangle's share of the garment at the default resolution (a resting garment's
+#: deficits move by under 1e-5 in a second more of rest; ``experiments/true_flatness.py``)
+EFFECT_TOLERANCE = 0.001
+
+
+def mesh_lines(mesh) -> tuple[np.ndarray, np.ndarray]:
+    """The straight lines of a garment's mesh (a :class:`~envs.garments.GarmentMesh`): its rows
+    and columns of grid edges, each unbroken run of cloth one line.
+
+    Returns:
+      ``(edges (E, 2), lines (L, E))``: the row and column edges as vertex pairs, and each
+      line's indicator over them (float).
+    """
+    tri = mesh.triangles
+    e = np.unique(np.sort(np.concatenate([tri[:, [0, 1]], tri[:, [1, 2]], tri[:, [2, 0]]]), axis=1), axis=0)
+    p = mesh.vertices[:, :2] / mesh.spacing  # grid units
+    d = p[e[:, 1]] - p[e[:, 0]]
+    keys, pos = [], []
+    for axis in (0, 1):  # rows (edges along x), then columns (along y)
+        along = (np.abs(d[:, 1 - axis]) < 1e-6) & (np.abs(d[:, axis]) > 0.5)
+        idx = np.flatnonzero(along)
+        lo = np.minimum(p[e[idx, 0], axis], p[e[idx, 1], axis])
+        keys.append(np.c_[np.full(len(idx), axis), np.round(p[e[idx, 0], 1 - axis]), idx])
+        pos.append(lo)
+    k, lo = np.concatenate(keys), np.concatenate(pos)
+    order = np.lexsort((lo, k[:, 1], k[:, 0]))
+    k, lo = k[order], lo[order]
+    # a new line where the row/column changes or the run of edges breaks
+    new = np.r_[True, (np.diff(k[:, 0]) != 0) | (np.diff(k[:, 1]) != 0) | (np.diff(lo) > 1.5)]
+    line = np.cumsum(new) - 1
+    edges = e[k[:, 2].astype(int)]
+    lines = np.zeros((line[-1] + 1, len(edges)))
+    lines[line, np.arange(len(edges))] = 1.0
+    return edges, lines
+
+
+def flatness_measures(grid, vertices: np.ndarray, cover: np.ndarray | None = None) -> dict[str, np.ndarray]:
+    """The worlds' deficits, each ``(n,)`` as a fraction of the flat area, and their largest
+    excess length ``(n,)`` m (module docstring).
+
+    Args:
+      grid: the scene's :class:`~envs.metrics.CoverageGrid`.
+      vertices: ``(n, V, 3)`` the worlds' cloth vertices, m.
+      cover: ``(n,)`` their coverage if already computed (:func:`envs.metrics.coverage`).
+
+    Returns:
+      ``{"wrinkle_deficit", "fold_deficit", "strain_deficit", "max_excess_length"}``
+      (:data:`MEASURES`), each ``(n,)``; the three deficits sum to ``1 − coverage``.
+    """
+    a, p = triangle_areas(vertices, grid.triangles)
+    flat = grid.flat_area
+    fold = (
+        p.sum(1) / flat - np.asarray(cover, float)
+        if cover is not None
+        else overlap_area(grid, vertices) / flat
+    )
+    edges, lines = mesh_lines(grid.scene.mesh)
+    v = np.asarray(vertices, float)
+    step = v[:, edges[:, 1]] - v[:, edges[:, 0]]  # (n, E, 3)
+    excess = np.linalg.norm(step, axis=-1) - np.linalg.norm(step[..., :2], axis=-1)
+    return {
+        "wrinkle_deficit": (a - p).sum(1) / flat,
+        "fold_deficit": fold,
+        "strain_deficit": 1.0 - a.sum(1) / flat,
+        "max_excess_length": (excess @ lines.T).max(1),
+    }
+
+
+def truly_flat(measures: dict) -> np.ndarray:
+    """``(n,)`` bool: flat by the cloth (module docstring), from :func:`flatness_measures`'
+    result (or any mapping with its ``max_excess_length`` and ``fold_deficit``)."""
+    e = np.asarray(measures["max_excess_length"], float)
+    f = np.asarray(measures["fold_deficit"], float)
+    return (e <= FLAT_EXCESS_LENGTH) & (f <= FLAT_FOLD_DEFICIT)
+
+
+def shape_deficit(deficits: dict) -> np.ndarray:
+    """The wrinkle + fold deficit (what flattening removes; the strain deficit is the flex's
+    own), from :func:`flatness_measures`' result or one world's values."""
+    return np.asarray(deficits["wrinkle_deficit"], float) + np.asarray(deficits["fold_deficit"], float)
+
+
+def action_effects(before: np.ndarray, after: np.ndarray, tolerance: float = EFFECT_TOLERANCE) -> np.ndarray:
+    """``(k,)`` str, each ``"flatter"``, ``"unchanged"`` or ``"worse"``: what each action did to
+    the cloth's wrinkle + fold deficit, from ``before`` to ``after`` (each ``(k,)``), judged
+    against ``tolerance``."""
+    d = np.asarray(after, float) - np.asarray(before, float)
+    return np.where(d < -tolerance, "flatter", np.where(d > tolerance, "worse", "unchanged"))
