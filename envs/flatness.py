@@ -21,10 +21,12 @@ exact; the overlap ``Σ p_i − U`` is counted on the coverage grid's cells
 edges of overlapping layers: it is 0 on a garment lying flat.
 
 A fourth measure is the paper's own halting criterion put on the true surface: the
-**largest excess length** ``max_excess_length`` (m), over the mesh's straight lines (the rows and
-columns of its grid, each run of cloth on its own), of the line's length in 3-D less the length
-of its projection: the pull that would still be needed to lay that line flat. A ridge across the
-lines with excess ``e`` gives ``e``; one at 45° to them ``e / √2`` on both.
+**largest excess length** ``max_excess_length`` (m), the pull the largest wrinkle still needs.
+Along the mesh's straight lines (the rows and columns of its grid), a wrinkle is a run of raised
+cloth between two points where the cloth lies on the table (within :data:`CONTACT_HEIGHT`); its
+excess length is the run's length in 3-D less the length of its projection, what a pull across
+it must remove. A ridge across the lines with excess ``e`` gives ``e``; one at 45° to them
+``e / √2`` on both.
 
 **Truly flat** (:func:`truly_flat`): the largest excess length at most
 :data:`FLAT_EXCESS_LENGTH`, 5 mm (the paper's halting distance, which it took from garments a
@@ -49,7 +51,9 @@ __all__ = [
     "MEASURES",
     "FLAT_EXCESS_LENGTH",
     "FLAT_FOLD_DEFICIT",
+    "CONTACT_HEIGHT",
     "mesh_lines",
+    "excess_lengths",
     "flatness_measures",
     "truly_flat",
     "shape_deficit",
@@ -65,6 +69,9 @@ MEASURES = DEFICITS + ("max_excess_length",)
 FLAT_EXCESS_LENGTH = 0.005
 #: ... and the fold deficit at most this
 FLAT_FOLD_DEFICIT = 0.001
+#: a vertex at most this above the resting cloth lies on the table: it ends a wrinkle's run, m
+#: (a garment lying flat rests within 0.3 mm of it)
+CONTACT_HEIGHT = 0.001
 #: an action changes the cloth's flatness when its wrinkle + fold deficit moves by more than this:
 #: one mesh triangle's share of the garment at the default resolution (a resting garment's
 #: deficits move by under 1e-5 in a second more of rest; ``experiments/true_flatness.py``)
@@ -76,30 +83,42 @@ def mesh_lines(mesh) -> tuple[np.ndarray, np.ndarray]:
     and columns of grid edges, each unbroken run of cloth one line.
 
     Returns:
-      ``(edges (E, 2), lines (L, E))``: the row and column edges as vertex pairs, and each
-      line's indicator over them (float).
+      ``(edges (E, 2), line (E,))``: the row and column edges as vertex pairs, each from its
+      lower end to its higher (in x for a row, y for a column), in order along their lines; and
+      each edge's line, ascending.
     """
     tri = mesh.triangles
     e = np.unique(np.sort(np.concatenate([tri[:, [0, 1]], tri[:, [1, 2]], tri[:, [2, 0]]]), axis=1), axis=0)
     p = mesh.vertices[:, :2] / mesh.spacing  # grid units
     d = p[e[:, 1]] - p[e[:, 0]]
-    keys, pos = [], []
+    parts = []
     for axis in (0, 1):  # rows (edges along x), then columns (along y)
-        along = (np.abs(d[:, 1 - axis]) < 1e-6) & (np.abs(d[:, axis]) > 0.5)
-        idx = np.flatnonzero(along)
-        lo = np.minimum(p[e[idx, 0], axis], p[e[idx, 1], axis])
-        keys.append(np.c_[np.full(len(idx), axis), np.round(p[e[idx, 0], 1 - axis]), idx])
-        pos.append(lo)
-    k, lo = np.concatenate(keys), np.concatenate(pos)
-    order = np.lexsort((lo, k[:, 1], k[:, 0]))
-    k, lo = k[order], lo[order]
-    # a new line where the row/column changes or the run of edges breaks
-    new = np.r_[True, (np.diff(k[:, 0]) != 0) | (np.diff(k[:, 1]) != 0) | (np.diff(lo) > 1.5)]
-    line = np.cumsum(new) - 1
-    edges = e[k[:, 2].astype(int)]
-    lines = np.zeros((line[-1] + 1, len(edges)))
-    lines[line, np.arange(len(edges))] = 1.0
-    return edges, lines
+        idx = np.flatnonzero((np.abs(d[:, 1 - axis]) < 1e-6) & (np.abs(d[:, axis]) > 0.5))
+        pair = np.where((d[idx, axis] > 0)[:, None], e[idx], e[idx][:, ::-1])  # lower end first
+        key = np.round(2 * p[pair[:, 0], 1 - axis])  # grid coordinates may be half-integers
+        parts.append((np.full(len(idx), axis), key, p[pair[:, 0], axis], pair))
+    axis, key, lo, pair = (np.concatenate(x) for x in zip(*parts))
+    order = np.lexsort((lo, key, axis))
+    axis, key, lo, pair = axis[order], key[order], lo[order], pair[order]
+    # a new line where the row or column changes or the run of edges breaks
+    new = np.r_[True, (np.diff(axis) != 0) | (np.diff(key) != 0) | (np.diff(lo) > 1.5)]
+    return pair, np.cumsum(new) - 1
+
+
+def excess_lengths(scene, vertices: np.ndarray) -> np.ndarray:
+    """``(n,)`` m: each world's largest excess length (module docstring) of the cloth ``vertices``
+    ``(n, V, 3)`` m of ``scene``'s garment."""
+    edges, line = mesh_lines(scene.mesh)
+    v = np.asarray(vertices, float)
+    n, ne = len(v), len(edges)
+    step = v[:, edges[:, 1]] - v[:, edges[:, 0]]  # (n, E, 3)
+    excess = np.linalg.norm(step, axis=-1) - np.linalg.norm(step[..., :2], axis=-1)
+    # a wrinkle's run starts at a line's start or where the cloth before it lies on the table
+    on_table = v[:, edges[:, 0], 2] - scene.rest_z <= CONTACT_HEIGHT
+    start = on_table | np.r_[True, np.diff(line) != 0][None]
+    run = np.cumsum(start, axis=1) - 1 + (np.arange(n) * ne)[:, None]  # (n, E), distinct per world
+    per_run = np.bincount(run.ravel(), weights=excess.ravel(), minlength=n * ne).reshape(n, ne)
+    return per_run.max(1)
 
 
 def flatness_measures(grid, vertices: np.ndarray, cover: np.ndarray | None = None) -> dict[str, np.ndarray]:
@@ -122,15 +141,11 @@ def flatness_measures(grid, vertices: np.ndarray, cover: np.ndarray | None = Non
         if cover is not None
         else overlap_area(grid, vertices) / flat
     )
-    edges, lines = mesh_lines(grid.scene.mesh)
-    v = np.asarray(vertices, float)
-    step = v[:, edges[:, 1]] - v[:, edges[:, 0]]  # (n, E, 3)
-    excess = np.linalg.norm(step, axis=-1) - np.linalg.norm(step[..., :2], axis=-1)
     return {
         "wrinkle_deficit": (a - p).sum(1) / flat,
         "fold_deficit": fold,
         "strain_deficit": 1.0 - a.sum(1) / flat,
-        "max_excess_length": (excess @ lines.T).max(1),
+        "max_excess_length": excess_lengths(grid.scene, vertices),
     }
 
 

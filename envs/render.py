@@ -21,7 +21,7 @@ sweep):
   every waypoint a gripper moves to and after every settle (a few frames per action), and one
   of the final state, at ``fps``;
 * ``before_after.png``: the cell camera's first and last frames side by side; ``final.png`` the
-  last alone;
+  last alone, and ``final_vertices.npy`` the final cloth mesh's vertices ``(V, 3)`` m;
 * ``render.json``: the rows, the frames and the seconds spent rendering the episode.
 
 The renders read the simulator's state and change nothing in it, so the records are the same
@@ -337,6 +337,7 @@ class EpisodeRenders:
         write_video(got.frames, folder / "episode.mp4", self.fps)
         first, final = got.frames[0][..., ::-1], got.frames[-1][..., ::-1]
         cv2.imwrite(str(folder / "final.png"), final)
+        np.save(folder / "final_vertices.npy", sim.vertices([w])[0])
         cv2.imwrite(
             str(folder / "before_after.png"),
             contact_sheet(

@@ -169,8 +169,9 @@ class FlattenTask(Task):
     :mod:`envs.flatness`, the ``wrinkle_deficit``, ``fold_deficit``, ``strain_deficit`` and
     ``max_excess_length`` (lists aligned with ``coverage``: the value after action 1, 2, …; the
     start's in ``initial_*``, the end's in ``final_*``), and
-    each action's effect on the wrinkle + fold deficit (``action_effects``: ``"flatter"``,
-    ``"unchanged"`` or ``"worse"``). ``rni_true`` is the number of actions until the cloth was
+    each action's change in the wrinkle + fold deficit (``deficit_change``) and its effect
+    (``action_effects``: ``"flatter"``, ``"unchanged"`` or ``"worse"``, by
+    :data:`~envs.flatness.EFFECT_TOLERANCE`). ``rni_true`` is the number of actions until the cloth was
     first truly flat (:func:`envs.flatness.truly_flat`; 0 for a flat start), whatever perception
     decided, empty if it never was; ``final_truly_flat`` whether it is at the end; a ``flat``
     halt on cloth that is not truly flat is a ``premature_halt``. ``folded_start``: the start's
@@ -221,6 +222,7 @@ class FlattenTask(Task):
         "fold_deficit",
         "strain_deficit",
         "max_excess_length",
+        "deficit_change",
         "action_effects",
         "folded_start",
         "rni_true",
@@ -239,7 +241,7 @@ class FlattenTask(Task):
         flat0 = truly_flat(d0)
         for i, (ep, c, f) in enumerate(zip(eps, c0, flat0)):
             ep.c0 = float(c)
-            ep.cov, ep.ni, ep.dual, ep.height, ep.effects = [], [], [], [], []
+            ep.cov, ep.ni, ep.dual, ep.height, ep.effects, ep.changes = [], [], [], [], [], []
             ep.d0 = {k: round(float(d0[k][i]), 5) for k in MEASURES}
             ep.deficits = {k: [] for k in MEASURES}
             ep.true_flat = 0 if f else None  # actions until the cloth was first truly flat
@@ -289,7 +291,9 @@ class FlattenTask(Task):
                 before = shape_deficit(_last_deficits(ep))
                 for k in MEASURES:
                     ep.deficits[k].append(round(float(deficits[k][i]), 5))
-                ep.effects.append(str(action_effects(before, shape_deficit(_last_deficits(ep)))))
+                after = shape_deficit(_last_deficits(ep))
+                ep.changes.append(round(float(after - before), 5))
+                ep.effects.append(str(action_effects(before, after)))
                 if f and ep.true_flat is None:
                     ep.true_flat = ep.it
                 ep.ni.append(round(float(normalized_improvement(c, ep.c0)), 5))
@@ -331,6 +335,7 @@ class FlattenTask(Task):
             **{f"initial_{k}": d0.get(k, math.nan) for k in MEASURES},
             **{f"final_{k}": last[k] for k in MEASURES},
             **{k: list(getattr(ep, "deficits", {}).get(k, [])) for k in MEASURES},
+            "deficit_change": list(getattr(ep, "changes", [])),
             "action_effects": list(getattr(ep, "effects", [])),
             "folded_start": bool(d0.get("fold_deficit", math.nan) > FLAT_FOLD_DEFICIT),
             "rni_true": getattr(ep, "true_flat", None),

@@ -81,7 +81,8 @@ def laid_and_dropped(drops: int, seed: int, threads: int) -> tuple[list[dict], l
 
 
 def final_states(args) -> list[dict]:
-    """The episodes' final deficits, one per record, with the path of the final render."""
+    """The episodes' final measures, one per record, measured again on the final mesh that the
+    renders keep (and checked against the record), with the paths of the renders."""
     from envs.episode import run_episodes
 
     cfg = EpisodeConfig(garment="towel", sensor="ideal", arms="dual")  # the default, wrinkled start
@@ -96,36 +97,76 @@ def final_states(args) -> list[dict]:
         render_dir=renders,
         **executor(args),
     )
+    scene = make_scene(cfg.scene_name)
+    grid = CoverageGrid(scene)
     out = []
     for r in sorted(recs, key=lambda r: r["seed"]):
+        folder = renders / str(r["seed"])
+        path = folder / "final_vertices.npy"
+        if not path.exists():
+            raise SystemExit(f"error: {path} is missing: rerun into a new --out")
+        v = np.load(path)
+        m = {k: float(x[0]) for k, x in flatness_measures(grid, v[None]).items()}
+        for k in MEASURES:
+            if abs(m[k] - r[f"final_{k}"]) > 1e-5:
+                raise SystemExit(f"error: seed {r['seed']}: its record's final_{k} is not its final mesh's")
         out.append(
             {
                 "seed": r["seed"],
                 "actions": r["rni"],
                 "halt_reason": r["halt_reason"],
-                **{k: r[f"final_{k}"] for k in MEASURES},
+                **m,
                 "final_coverage": r["final_coverage"],
                 "max_wrinkle_height": r["final_max_wrinkle_height"],
-                "render": str(renders / str(r["seed"]) / "final.png"),
+                "render": str(folder / "final.png"),
+                "vertices": str(path),
             }
         )
     return out
 
 
+def height_map(scene, vertices: np.ndarray, size: tuple[int, int], top_mm: float = 20.0) -> np.ndarray:
+    """``(H, W, 3)`` uint8 BGR: the cloth's height above the resting cloth, mm, seen from above
+    (the mesh's triangles coloured by their vertices' heights, 0 to ``top_mm``)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    h, w = size
+    fig = plt.figure(figsize=(w / 100, h / 100), dpi=100)
+    ax = fig.add_axes([0, 0, 1, 1])
+    z = 1e3 * (vertices[:, 2] - scene.rest_z)
+    ax.tripcolor(vertices[:, 0], vertices[:, 1], scene.mesh.triangles, z, shading="gouraud",
+                 cmap="viridis", vmin=0.0, vmax=top_mm)  # fmt: skip
+    c = scene.flat_positions[:, :2].mean(0)
+    ax.set_xlim(c[0] - 0.33, c[0] + 0.33)
+    ax.set_ylim(c[1] - 0.25, c[1] + 0.25)
+    ax.set_axis_off()
+    fig.canvas.draw()
+    img = np.asarray(fig.canvas.buffer_rgba())[..., :3][..., ::-1].copy()
+    plt.close(fig)
+    return img
+
+
 def sheet(finals: list[dict], path: Path, columns: int = 6) -> None:
-    """The final states' renders ranked by wrinkle + fold deficit, flattest first."""
+    """The final states ranked by wrinkle + fold deficit, flattest first: each the cell camera's
+    view above the height map of the cloth (0–20 mm)."""
     import cv2
 
     from envs.render import contact_sheet
 
+    scene = make_scene(EpisodeConfig().scene_name)
     ranked = sorted(finals, key=lambda f: shape_deficit(f))
     panels = []
     for n, f in enumerate(ranked):
         img = cv2.imread(f["render"])
         if img is None:
-            raise SystemExit(f"error: no render at {f['render']}; rerun with the same --out")
+            raise SystemExit(f"error: no render at {f['render']}; rerun into a new --out")
         img = img[20:-20, 30:-30].copy()
         ok = bool(truly_flat(f))
+        heights = height_map(scene, np.load(f["vertices"]), img.shape[:2])
+        img = np.concatenate([img, heights], 0)
         colour = (0, 140, 0) if ok else (0, 0, 200)
         cv2.rectangle(img, (0, 0), (img.shape[1] - 1, img.shape[0] - 1), colour, 3)
         for line, text in enumerate(
@@ -145,8 +186,9 @@ def sheet(finals: list[dict], path: Path, columns: int = 6) -> None:
         row = panels[i : i + columns]
         rows.append(row + [blank] * (columns - len(row)))
         labels.append(
-            f"ranks {i + 1}-{i + len(row)} by wrinkle + fold deficit (truly flat, green frame: "
-            f"largest excess length <= {1e3 * FLAT_EXCESS_LENGTH:g} mm, fold deficit <= {FLAT_FOLD_DEFICIT})"
+            f"ranks {i + 1}-{i + len(row)} by wrinkle + fold deficit, each view above its height map "
+            f"(0-20 mm); truly flat (green): largest excess length <= {1e3 * FLAT_EXCESS_LENGTH:g} mm, "
+            f"fold <= {FLAT_FOLD_DEFICIT}"
         )
     path.parent.mkdir(parents=True, exist_ok=True)
     cv2.imwrite(str(path), contact_sheet(rows, labels))

@@ -157,29 +157,35 @@ def test_bad_vertices_are_refused():
 def test_the_mesh_lines_are_its_rows_and_columns(garment):
     scene, _ = garment
     m = scene.mesh
-    edges, lines = mesh_lines(m)
-    assert np.all(lines.sum(0) == 1)  # every row or column edge on one line
+    edges, line = mesh_lines(m)
+    assert np.all(np.diff(line) >= 0) and len(np.unique(line)) == line[-1] + 1
     d = m.vertices[edges[:, 1], :2] - m.vertices[edges[:, 0], :2]
-    np.testing.assert_allclose(np.abs(d).max(1), m.spacing, rtol=1e-9)  # grid edges, no diagonals
+    np.testing.assert_allclose(d.max(1), m.spacing, rtol=1e-9)  # grid edges from the lower end
     np.testing.assert_allclose(np.abs(d).min(1), 0.0, atol=1e-12)
+    same = np.diff(line) == 0
+    assert np.all(edges[1:, 0][same] == edges[:-1, 1][same])  # each line one unbroken run
     if m.grid_shape is not None:  # a full rectangle: one line per row and per column
-        assert len(lines) == sum(m.grid_shape)
+        assert line[-1] + 1 == sum(m.grid_shape)
 
 
 @pytest.mark.parametrize("tilt", [0.05, 0.3, 0.8])
-def test_the_largest_excess_length_of_a_tilt_and_a_tent(tilt):
-    """A towel tilted about the y axis: every row is L(1 − cos θ) too long in 3-D, no column is;
-    a tent of half-width a and height h over a column of vertices: 2(√(a² + h²) − a)."""
+def test_the_largest_excess_length_of_a_tilt_and_of_tents(tilt):
+    """A towel tilted about the y axis, clear of the table: every row is L(1 − cos θ) too long
+    in 3-D, no column is. Tents of half-width a and height h over columns of vertices, on cloth
+    lying on the table: each is a wrinkle of excess 2(√(a² + h²) − a), the largest counts."""
     scene = make_scene("towel")
     grid = CoverageGrid(scene)
     p = scene.flat_positions
     side = np.ptp(p[:, 0])
-    v = _rotated(p, math.pi / 2, tilt)[None]
-    got = flatness_measures(grid, v)["max_excess_length"][0]
+    v = _rotated(p, math.pi / 2, tilt)
+    v[:, 2] += scene.rest_z + 0.002 - v[:, 2].min()
+    got = flatness_measures(grid, v[None])["max_excess_length"][0]
     assert got == pytest.approx(side * (1 - math.cos(tilt)), rel=1e-9)
-    c, a, h = np.median(p[:, 0]), 3 * scene.mesh.spacing, 0.01 + 0.02 * tilt
+    s = scene.mesh.spacing
+    x0, a, h = p[:, 0].min(), 3 * s, 0.01 + 0.02 * tilt
     q = p.copy()
-    q[:, 2] += h * np.clip(1 - np.abs(p[:, 0] - c) / a, 0, None)
+    for centre, height in ((x0 + 5 * s, h), (x0 + 16 * s, 0.6 * h)):  # two wrinkles on every row
+        q[:, 2] += height * np.clip(1 - np.abs(p[:, 0] - centre) / a, 0, None)
     m = flatness_measures(grid, q[None])
     assert m["max_excess_length"][0] == pytest.approx(2 * (math.hypot(a, h) - a), rel=1e-9)
     assert m["fold_deficit"][0] == 0.0

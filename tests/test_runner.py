@@ -313,6 +313,7 @@ def _check_true_flatness(r):
     assert r["folded_start"] == (r["initial_fold_deficit"] > FLAT_FOLD_DEFICIT)
     for i, e in enumerate(r["action_effects"]):
         change = shape_deficit(states[i + 1]) - shape_deficit(states[i])
+        assert r["deficit_change"][i] == pytest.approx(change, abs=2e-5)
         tol = EFFECT_TOLERANCE
         assert e == ("flatter" if change < -tol else "worse" if change > tol else "unchanged"), (i, change)
 
