@@ -3,7 +3,8 @@
 :func:`make_golden` runs a small fixed set of cases and returns their records with the
 fingerprint of the process that made them (:func:`jaxcloth.reproducibility.fingerprint`):
 
-* ``flatten_ideal``, ``flatten_xtion``: crumpled 13 × 13 towels, dual arm, ideal and Xtion depth;
+* ``flatten_ideal``, ``flatten_xtion``: wrinkled 13 × 13 towels (the default start), dual arm,
+  ideal and Xtion depth;
 * ``grasp``: grasp trials on crumpled towels;
 * ``single_wrinkle``: the single-wrinkle benchmark's task at four angles in −45..45°;
 * ``real_frames``: the perception's report on the shared real Kinect frames (where the data is).
@@ -71,7 +72,7 @@ REAL_FRAME_SPACING = (0.002, 0.002)
 
 
 def _flatten(sensor: str):
-    """A crumpled 13 × 13 towel, dual arm: three actions with ideal depth, two with the Xtion
+    """A wrinkled 13 × 13 towel, dual arm: three actions with ideal depth, two with the Xtion
     (whose process also compiles the real frames' perception: the check's slower half)."""
     from envs.config import EpisodeConfig
 

@@ -31,7 +31,7 @@ def parser(doc: str, episodes: int, out: str) -> argparse.ArgumentParser:
     add_episode_options(
         p,
         ("episodes", "seed", "threads", "batch", "workers", "ray", "starts", "out", "render",
-         "max_iterations", "resolution"),
+         "max_iterations", "resolution", "start"),
         episodes=dict(default=episodes, help=f"episodes per condition ({episodes})"),
         starts=dict(metavar="BANK[,BANK...]", help="banks of starts (jaxcloth starts build): each condition "
                     "starts from the bank built for its scene and start (a condition without one simulates "

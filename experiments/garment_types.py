@@ -1,6 +1,6 @@
 """The paper's garment-type experiment: dual-arm flattening of towels, t-shirts and shorts from
-crumpled starts. Paper (Table: RNI for different types of garments, stereo head): towel 4.7,
-t-shirt 8.9, shorts 6.3.
+wrinkled starts (the default; ``--start crumpled`` keeps the pushes that fold the cloth). Paper
+(Table: RNI for different types of garments, stereo head): towel 4.7, t-shirt 8.9, shorts 6.3.
 
     python experiments/garment_types.py [--episodes 10] [--seed 0] [--threads N] [--out DIR]
         [--sensor ideal]
@@ -37,7 +37,7 @@ def main(argv=None) -> int:
             garment=g,
             sensor=args.sensor,
             arms="dual",
-            start="crumpled",
+            start=args.start,
             resolution=args.resolution,
             max_iterations=args.max_iterations,
         )

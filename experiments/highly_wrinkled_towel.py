@@ -6,7 +6,10 @@ stereo head dual 4.7 (65.9 % dual-arm success) / single 8.6; Xtion dual 9.5 (46.
         [--sensors stereo,xtion,ideal]
 
 The conditions are the paper's two sensors (the simulated stereo head, matched by
-:mod:`jaxcloth.stereo`, and the Xtion model) and ideal depth. Writes DIR/episodes.jsonl
+:mod:`jaxcloth.stereo`, and the Xtion model) and ideal depth, on the paper's spread, randomly
+wrinkled towel (the default ``wrinkled`` start). The table gives RNI beside the truth
+(:mod:`envs.flatness`): actions until truly flat, premature halts, final deficits and what the
+actions did. Writes DIR/episodes.jsonl
 (resumes), DIR/highly_wrinkled_towel.txt, DIR/highly_wrinkled.png.
 """
 
@@ -45,7 +48,7 @@ def main(argv=None) -> int:
                 garment="towel",
                 sensor=sensor,
                 arms=arms,
-                start="crumpled",
+                start=args.start,
                 resolution=args.resolution,
                 max_iterations=args.max_iterations,
             )
@@ -61,7 +64,7 @@ def main(argv=None) -> int:
     if args.render:
         from envs.render import sensor_sheet
 
-        base = EpisodeConfig(garment="towel", start="crumpled", resolution=args.resolution)
+        base = EpisodeConfig(garment="towel", start=args.start, resolution=args.resolution)
         sheet = sensor_sheet(base, args.seed, args.out / "renders" / f"sensors_{args.seed}.png")
         print(f"the three sensors on seed {args.seed}'s start: {sheet}")
     args.out.mkdir(parents=True, exist_ok=True)
