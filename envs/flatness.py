@@ -26,7 +26,9 @@ Along the mesh's straight lines (the rows and columns of its grid), a wrinkle is
 cloth between two points where the cloth lies on the table (within :data:`CONTACT_HEIGHT`); its
 excess length is the run's length in 3-D less the length of its projection, what a pull across
 it must remove. A ridge across the lines with excess ``e`` gives ``e``; one at 45° to them
-``e / √2`` on both.
+``e / √2`` on both. ``max_inner_excess_length`` is the same over the wrinkles that do not reach
+the garment's outline (a raised or curled edge is not among them): the paper's heuristic pulls
+wrinkles, and its perception drops ridges on the outline (``PerceptionParams.edge_margin``).
 
 **Truly flat** (:func:`truly_flat`): the largest excess length at most
 :data:`FLAT_EXCESS_LENGTH`, 5 mm (the paper's halting distance, which it took from garments a
@@ -64,7 +66,7 @@ __all__ = [
 #: the deficits' names, as the records' fields carry them
 DEFICITS = ("wrinkle_deficit", "fold_deficit", "strain_deficit")
 #: every measure of :func:`flatness_measures`
-MEASURES = DEFICITS + ("max_excess_length",)
+MEASURES = DEFICITS + ("max_excess_length", "max_inner_excess_length")
 #: truly flat: the largest excess length at most this, m (module docstring)
 FLAT_EXCESS_LENGTH = 0.005
 #: ... and the fold deficit at most this
@@ -105,9 +107,10 @@ def mesh_lines(mesh) -> tuple[np.ndarray, np.ndarray]:
     return pair, np.cumsum(new) - 1
 
 
-def excess_lengths(scene, vertices: np.ndarray) -> np.ndarray:
-    """``(n,)`` m: each world's largest excess length (module docstring) of the cloth ``vertices``
-    ``(n, V, 3)`` m of ``scene``'s garment."""
+def excess_lengths(scene, vertices: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``(largest, inner)``, each ``(n,)`` m: each world's largest excess length (module
+    docstring) of the cloth ``vertices`` ``(n, V, 3)`` m of ``scene``'s garment, over all its
+    wrinkles and over those that do not reach the garment's outline."""
     edges, line = mesh_lines(scene.mesh)
     v = np.asarray(vertices, float)
     n, ne = len(v), len(edges)
@@ -118,7 +121,10 @@ def excess_lengths(scene, vertices: np.ndarray) -> np.ndarray:
     start = on_table | np.r_[True, np.diff(line) != 0][None]
     run = np.cumsum(start, axis=1) - 1 + (np.arange(n) * ne)[:, None]  # (n, E), distinct per world
     per_run = np.bincount(run.ravel(), weights=excess.ravel(), minlength=n * ne).reshape(n, ne)
-    return per_run.max(1)
+    rim = scene.mesh.boundary[edges].any(1)  # (E,) edges with an end on the outline
+    at_rim = np.bincount(run.ravel(), weights=np.broadcast_to(rim, (n, ne)).ravel(), minlength=n * ne)
+    inner = np.where(at_rim.reshape(n, ne) > 0, 0.0, per_run)
+    return per_run.max(1), inner.max(1)
 
 
 def flatness_measures(grid, vertices: np.ndarray, cover: np.ndarray | None = None) -> dict[str, np.ndarray]:
@@ -131,10 +137,12 @@ def flatness_measures(grid, vertices: np.ndarray, cover: np.ndarray | None = Non
       cover: ``(n,)`` their coverage if already computed (:func:`envs.metrics.coverage`).
 
     Returns:
-      ``{"wrinkle_deficit", "fold_deficit", "strain_deficit", "max_excess_length"}``
-      (:data:`MEASURES`), each ``(n,)``; the three deficits sum to ``1 − coverage``.
+      ``{"wrinkle_deficit", "fold_deficit", "strain_deficit", "max_excess_length",
+      "max_inner_excess_length"}`` (:data:`MEASURES`), each ``(n,)``; the three deficits sum
+      to ``1 − coverage``.
     """
     a, p = triangle_areas(vertices, grid.triangles)
+    largest, inner = excess_lengths(grid.scene, vertices)
     flat = grid.flat_area
     fold = (
         p.sum(1) / flat - np.asarray(cover, float)
@@ -145,7 +153,8 @@ def flatness_measures(grid, vertices: np.ndarray, cover: np.ndarray | None = Non
         "wrinkle_deficit": (a - p).sum(1) / flat,
         "fold_deficit": fold,
         "strain_deficit": 1.0 - a.sum(1) / flat,
-        "max_excess_length": excess_lengths(grid.scene, vertices),
+        "max_excess_length": largest,
+        "max_inner_excess_length": inner,
     }
 
 

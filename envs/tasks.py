@@ -166,16 +166,16 @@ class FlattenTask(Task):
 
     After every action the record takes, from the simulator's mesh: coverage, normalized
     improvement, the highest vertex (``max_wrinkle_height``) and the true flatness measures of
-    :mod:`envs.flatness`, the ``wrinkle_deficit``, ``fold_deficit``, ``strain_deficit`` and
-    ``max_excess_length`` (lists aligned with ``coverage``: the value after action 1, 2, …; the
-    start's in ``initial_*``, the end's in ``final_*``), and
-    each action's change in the wrinkle + fold deficit (``deficit_change``) and its effect
-    (``action_effects``: ``"flatter"``, ``"unchanged"`` or ``"worse"``, by
-    :data:`~envs.flatness.EFFECT_TOLERANCE`). ``rni_true`` is the number of actions until the cloth was
-    first truly flat (:func:`envs.flatness.truly_flat`; 0 for a flat start), whatever perception
-    decided, empty if it never was; ``final_truly_flat`` whether it is at the end; a ``flat``
-    halt on cloth that is not truly flat is a ``premature_halt``. ``folded_start``: the start's
-    fold deficit is above :data:`~envs.flatness.FLAT_FOLD_DEFICIT`. These compare sensors and
+    :mod:`envs.flatness` (:data:`~envs.flatness.MEASURES`: ``wrinkle_deficit``, ``fold_deficit``,
+    ``strain_deficit``, ``max_excess_length``, ``max_inner_excess_length``; lists aligned with
+    ``coverage``, the value after action 1, 2, …; the start's in ``initial_*``, the end's in
+    ``final_*``), and each action's change in the wrinkle + fold deficit (``deficit_change``)
+    and its effect (``action_effects``: ``"flatter"``, ``"unchanged"`` or ``"worse"``, by
+    :data:`~envs.flatness.EFFECT_TOLERANCE`). ``rni_true`` is the number of actions until the
+    cloth was first truly flat (:func:`envs.flatness.truly_flat`; 0 for a flat start), whatever
+    perception decided, empty if it never was; ``final_truly_flat`` whether it is at the end; a
+    ``flat`` halt on cloth that is not truly flat is a ``premature_halt``. ``folded_start``: the
+    start's fold deficit is above :data:`~envs.flatness.FLAT_FOLD_DEFICIT`. These compare sensors and
     settings without depending on their own halting decisions.
     """
 
@@ -214,14 +214,17 @@ class FlattenTask(Task):
         "initial_fold_deficit",
         "initial_strain_deficit",
         "initial_max_excess_length",
+        "initial_max_inner_excess_length",
         "final_wrinkle_deficit",
         "final_fold_deficit",
         "final_strain_deficit",
         "final_max_excess_length",
+        "final_max_inner_excess_length",
         "wrinkle_deficit",
         "fold_deficit",
         "strain_deficit",
         "max_excess_length",
+        "max_inner_excess_length",
         "deficit_change",
         "action_effects",
         "folded_start",
@@ -372,6 +375,9 @@ class FlattenTask(Task):
             x = [r[key] for r in rows if r.get(key) is not None]
             return float(np.mean(x)) if x else math.nan
 
+        def mean_of(x):
+            return float(np.mean(x)) if len(x) else math.nan
+
         def share(what):
             return float(np.mean([e == what for e in effects])) if effects else math.nan
 
@@ -389,6 +395,10 @@ class FlattenTask(Task):
             "final_wrinkle_deficit": mean("final_wrinkle_deficit"),
             "final_fold_deficit": mean("final_fold_deficit"),
             "final_max_excess_length": mean("final_max_excess_length"),
+            "final_max_inner_excess_length": mean("final_max_inner_excess_length"),
+            "final_largest_at_edge": mean_of(
+                [r["final_max_inner_excess_length"] < r["final_max_excess_length"] for r in done]
+            ),
             "final_max_wrinkle_height": mean("final_max_wrinkle_height"),
             "actions_flatter": share("flatter"),
             "actions_unchanged": share("unchanged"),

@@ -161,6 +161,9 @@ def summary_row(label: str, recs: list[dict], paper_rni=None, paper_dual=None) -
         fmt(s.get("final_truly_flat"), ".0f", pct=True),
         fmt(s.get("premature_halt_rate"), ".0f", pct=True),
         f"{fmt(s.get('final_wrinkle_deficit'), '.4f')} / {fmt(s.get('final_fold_deficit'), '.4f')}",
+        f"{fmt(1e3 * s.get('final_max_excess_length', math.nan), '.1f')} / "
+        f"{fmt(1e3 * s.get('final_max_inner_excess_length', math.nan), '.1f')} "
+        f"({fmt(s.get('final_largest_at_edge'), '.0f', pct=True)})",
         " / ".join(
             fmt(s.get(k), ".0f", pct=True) for k in ("actions_flatter", "actions_unchanged", "actions_worse")
         ),
@@ -183,6 +186,7 @@ SUMMARY_HEADER = [
     "truly flat at end",
     "premature halts",
     "final wrinkle / fold deficit",
+    "largest wrinkle / inside mm (at edge)",
     "actions flatter / same / worse",
     "final true max height mm",
     "coverage start → end",

@@ -187,5 +187,15 @@ def test_the_largest_excess_length_of_a_tilt_and_of_tents(tilt):
     for centre, height in ((x0 + 5 * s, h), (x0 + 16 * s, 0.6 * h)):  # two wrinkles on every row
         q[:, 2] += height * np.clip(1 - np.abs(p[:, 0] - centre) / a, 0, None)
     m = flatness_measures(grid, q[None])
-    assert m["max_excess_length"][0] == pytest.approx(2 * (math.hypot(a, h) - a), rel=1e-9)
+    tent = 2 * (math.hypot(a, h) - a)
+    assert m["max_excess_length"][0] == pytest.approx(tent, rel=1e-9)
+    assert m["max_inner_excess_length"][0] == pytest.approx(tent, rel=1e-9)
     assert m["fold_deficit"][0] == 0.0
+    # an edge raised on a ramp 2 spacings wide (down to the table where the first tent starts):
+    # a wrinkle that reaches the outline, larger than the tents, which the inner measure leaves out
+    ramp = np.clip(1 - (p[:, 0] - x0) / (2 * s), 0, None)
+    q[:, 2] += 4 * h * ramp
+    m = flatness_measures(grid, q[None])
+    assert m["max_excess_length"][0] == pytest.approx(math.hypot(2 * s, 4 * h) - 2 * s, rel=1e-9)
+    assert m["max_excess_length"][0] > tent
+    assert m["max_inner_excess_length"][0] == pytest.approx(tent, rel=1e-9)
