@@ -7,10 +7,12 @@ loop, each judged by the cloth (:mod:`envs.flatness`).
 Ideal depth, dual arm, the default wrinkled start (one bank of starts for every variant with
 ``--starts``), capped at ``--max-iterations`` actions:
 
-* **paper**: the defaults;
+* **defaults**: the sim's defaults (Coeff_spring 2.2, halting at 5 mm);
 * **no halt**: perception never halts (halting distance 0): does acting on go on flattening?
 * **longer settle**: up to 3 s of settling after each action, until the cloth moves under 1 cm/s
   (the default: 0.75 s, 5 cm/s): is the release and settle cut short?
+* **longer pulls**: Coeff_spring 5.9 (the truth-tuned value, ``experiments/tune_truth.py``;
+  the sim's default is 2.2): are the pulls too short?
 
 For each: the share of actions that made the cloth flatter, left it or made it worse; truly flat
 within the cap and at the end; the final largest wrinkle, inside the outline and of all, and how
@@ -32,12 +34,16 @@ from _common import fmt, parser, print_table, run
 
 from envs.episode import EpisodeConfig, summarize
 
+#: Coeff_spring of the longer pulls: the truth-tuned value (experiments/tune_truth.py), 2.7 × the sim's
+LONG_PULLS = 5.9
+
 
 def variants(base: EpisodeConfig) -> dict[str, EpisodeConfig]:
     return {
-        "paper": base,
+        "defaults": base,
         "no halt": dataclasses.replace(base, perception=(("halt_distance", 0.0),)),
         "longer settle": dataclasses.replace(base, settle_steps=600, settle_speed=0.01),
+        "longer pulls": dataclasses.replace(base, perception=(("coeff_spring", LONG_PULLS),)),
     }
 
 
