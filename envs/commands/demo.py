@@ -3,7 +3,7 @@
     python -m envs.commands.demo [--episodes 16] [--seed 0] [--out results/demo] [--max-iterations 12]
     jaxcloth demo (the same)
 
-Crumpled 25 × 25 towels in the CloPeMa cell, dual arm, ideal depth: sense → perceive → plan the
+Wrinkled 25 × 25 towels (the default start) in the CloPeMa cell, dual arm, ideal depth: sense → perceive → plan the
 largest wrinkle's flattening (Algorithm 2, single-arm fallback) → grasp, pull, release, settle,
 until perception halts or the cap. Prints the per-episode results and their summary, writes
 ``OUT/episodes.jsonl`` (a rerun resumes) and ``OUT/flattening.png``, and renders the first
@@ -89,7 +89,7 @@ def _run(args) -> int:
     a.set_ylabel("episodes")
     b.set_xlabel("iteration")
     b.set_ylabel("coverage")
-    fig.suptitle("jaxcloth demo: flattening crumpled towels (dual arm, ideal depth)")
+    fig.suptitle("jaxcloth demo: flattening wrinkled towels (dual arm, ideal depth)")
     fig.tight_layout()
     fig.savefig(args.out / "flattening.png", dpi=120)
     print(f"wrote {args.out / 'episodes.jsonl'} and {args.out / 'flattening.png'}")
@@ -106,7 +106,7 @@ def _run(args) -> int:
     return 0
 
 
-DEMO = Command("demo", "the demo: closed-loop flattening of crumpled towels, summarised", _build, _run,
+DEMO = Command("demo", "the demo: closed-loop flattening of wrinkled towels, summarised", _build, _run,
                ("jaxcloth demo", "jaxcloth demo --episodes 4 --render 1 --out results/demo4"))  # fmt: skip
 
 
