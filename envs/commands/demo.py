@@ -3,12 +3,13 @@
     python -m envs.commands.demo [--episodes 16] [--seed 0] [--out results/demo] [--max-iterations 12]
     jaxcloth demo (the same)
 
-Wrinkled 25 × 25 towels (the default start) in the CloPeMa cell, dual arm, ideal depth: sense → perceive → plan the
-largest wrinkle's flattening (Algorithm 2, single-arm fallback) → grasp, pull, release, settle,
-until perception halts or the cap. Prints the per-episode results and their summary, writes
-``OUT/episodes.jsonl`` (a rerun resumes) and ``OUT/flattening.png``, and renders the first
-``--render`` episodes (:mod:`envs.render`): ``OUT/renders/<seed>/sheet.png`` (one row per
-iteration), ``episode.mp4`` and ``before_after.png``. The perception-only demo on a depth map is
+Wrinkled 25 × 25 towels (the default start) in the CloPeMa cell, dual arm, ideal depth: sense →
+perceive → plan the largest wrinkle's flattening (Algorithm 2, single-arm fallback) → grasp, pull,
+release, settle, until perception halts or the cap. Prints the per-episode results and their
+summary (RNI beside the truth of :mod:`envs.flatness`), writes ``OUT/episodes.jsonl`` (a rerun
+resumes) and ``OUT/flattening.png``, and renders the first ``--render`` episodes
+(:mod:`envs.render`): ``OUT/renders/<seed>/sheet.png`` (one row per iteration), ``episode.mp4``
+and ``before_after.png``. The perception-only demo on a depth map is
 ``python -m jaxcloth.demo_perception``.
 """
 
