@@ -146,6 +146,14 @@ def print_table(title: str, header: list[str], rows: list[list[str]]) -> str:
     return text
 
 
+def save_table(path: Path, title: str, header: list[str], rows: list[list[str]]) -> str:
+    """:func:`print_table`, and the table written to ``path`` (its folder made)."""
+    text = print_table(title, header, rows)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(text + "\n")
+    return text
+
+
 def summary_row(label: str, recs: list[dict], paper_rni=None, paper_dual=None) -> list[str]:
     s = summarize(recs)
     return [

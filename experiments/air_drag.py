@@ -27,7 +27,7 @@ import sys
 import time
 
 import numpy as np
-from _common import fmt, parser, print_table
+from _common import fmt, parser, save_table
 
 from envs import EpisodeConfig, registry, run_episodes, summarize
 from envs.scene import build_scene
@@ -100,14 +100,13 @@ def main(argv=None) -> int:
                 )
     finally:
         registry.SCENES.update(original)
-    text = print_table(
+    save_table(
+        args.out / "air_drag.txt",
         "Air drag (dual arm, ideal depth)",
         ["air_drag 1/s", "start", "episodes", "RNI", "rni_true (truly flat)", "final coverage",
          "final true max height mm", "failed", "steps/episode", "wall s (resumed: less)"],
         rows,
     )  # fmt: skip
-    args.out.mkdir(parents=True, exist_ok=True)
-    (args.out / "air_drag.txt").write_text(text + "\n")
     return 0
 
 

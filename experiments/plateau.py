@@ -30,7 +30,7 @@ import dataclasses
 import json
 import sys
 
-from _common import fmt, parser, print_table, run
+from _common import fmt, parser, run, save_table
 
 from envs.episode import EpisodeConfig, summarize
 
@@ -69,14 +69,13 @@ def main(argv=None) -> int:
             f"{1e3 * s['final_max_excess_length']:.1f} / {1e3 * s['final_max_inner_excess_length']:.1f}",
             fmt(s["final_largest_at_edge"], ".0f", pct=True), f"{s['final_wrinkle_deficit']:.4f}",
         ])  # fmt: skip
-    text = print_table(
+    save_table(
+        args.out / "plateau.txt",
         f"Plateau (wrinkled towels, ideal depth, dual arm, cap {args.max_iterations})",
         ["variant", "episodes", "RNI", "actions flatter / same / worse", "truly flat (ever)", "at the end",
          "premature halts", "largest wrinkle / inside mm", "largest at edge", "final wrinkle deficit"],
         rows,
     )  # fmt: skip
-    args.out.mkdir(parents=True, exist_ok=True)
-    (args.out / "plateau.txt").write_text(text + "\n")
     (args.out / "plateau.json").write_text(json.dumps(out, indent=1))
     return 0
 
