@@ -437,3 +437,25 @@ def test_xtion_incidence_lateral_noise_and_projector_shadow():
     moved = sensor_model(z, XtionConfig(shadow=False, edge_dropout=0.0), np.random.default_rng(2), K)[0]
     edge = (moved[:, 99:102] < 0.95).mean(0)
     assert 0.05 < edge[0] < 0.5 and 0.5 < edge[1] < 0.95
+
+
+def test_a_wrinkled_start_is_spread_and_the_same_in_any_batch():
+    """The ``wrinkled`` start redraws the pushes that fold the cloth: every start stays under the
+    fold threshold, is still wrinkled, and a seed's start does not depend on its batch (the
+    redraws run on subsets of the worlds)."""
+    from envs import flatness_measures, highly_wrinkled
+    from envs.flatness import FLAT_FOLD_DEFICIT
+
+    scene = make_scene("towel_crumpled", resolution=13)
+    grid = CoverageGrid(scene)
+    sim = make_simulator(scene, 3, nthread=1)
+    highly_wrinkled(sim, seeds=[3, 4, 5], max_fold=FLAT_FOLD_DEFICIT)
+    m = flatness_measures(grid, sim.vertices())
+    assert np.all(m["fold_deficit"] <= FLAT_FOLD_DEFICIT), m["fold_deficit"]
+    assert np.all(m["wrinkle_deficit"] > 0.01), m["wrinkle_deficit"]
+    alone = make_simulator(scene, 1, nthread=1)
+    highly_wrinkled(alone, seeds=[5], max_fold=FLAT_FOLD_DEFICIT)
+    np.testing.assert_array_equal(alone.vertices()[0], sim.vertices()[2])
+    # the same moves without redraws fold seeds 3 and 5 (fold deficit 0.049, 0.017)
+    highly_wrinkled(sim, seeds=[3, 4, 5])
+    assert (flatness_measures(grid, sim.vertices())["fold_deficit"] > FLAT_FOLD_DEFICIT).sum() >= 1
