@@ -40,7 +40,9 @@ def parse_values(text: str) -> list[float]:
 
 
 def sweep_table(records: list[dict], param: str) -> dict:
-    """Per value: episodes, mean ± s.e. RNI, mean final coverage, fraction halted flat; and the best."""
+    """Per value: episodes, mean ± s.e. RNI, mean final coverage, fraction halted flat, and the
+    truth (:mod:`envs.flatness`): the fraction truly flat at the end and the mean final largest
+    wrinkle (m); and the best."""
     rows = []
     recs = [r for r in records if r.get("sweep_param") == param]
     for v in sorted({r["sweep_value"] for r in recs}):
@@ -57,6 +59,10 @@ def sweep_table(records: list[dict], param: str) -> dict:
                 "final_coverage": float(cov.mean()),
                 "coverage_se": float(cov.std(ddof=1) / math.sqrt(n)) if n > 1 else math.nan,
                 "halted_flat": float(np.mean([r["halt_reason"] == "flat" for r in sel])),
+                "final_truly_flat": float(np.mean([bool(r.get("final_truly_flat")) for r in sel])),
+                "final_max_excess_length": float(
+                    np.mean([r.get("final_max_excess_length", math.nan) for r in sel])
+                ),
                 "failed": int(sum(r["halt_reason"] == "failed" for r in sel)),
             }
         )

@@ -224,6 +224,8 @@ def test_sweep_values_and_table():
             "rni": rni,
             "final_coverage": c,
             "halt_reason": "flat",
+            "final_truly_flat": c > 0.905,
+            "final_max_excess_length": 0.1 - c / 10,
         }
         for v, rni, c in [
             (1.0, 3, 0.90),
@@ -237,6 +239,8 @@ def test_sweep_values_and_table():
     t = sweep_table(recs, "coeff_spring")
     assert [r["value"] for r in t["rows"]] == [1.0, 1.5, 2.0]
     assert t["rows"][0]["rni_mean"] == 4.0 and t["rows"][0]["final_coverage"] == pytest.approx(0.91)
+    assert [r["final_truly_flat"] for r in t["rows"]] == [0.5, 1.0, 0.0]
+    assert t["rows"][0]["final_max_excess_length"] == pytest.approx(0.1 - 0.091)
     # 1.0 and 1.5 tie on coverage within a standard error; 1.5 needs fewer iterations
     assert t["best"] == 1.5
 

@@ -58,11 +58,15 @@ def _run_sweep(args) -> int:
         **executor_args(args),
     )
     plot_sweep([t], Path(args.out) / f"sweep_{args.param}.png")
-    print(f"{'value':>10} {'episodes':>8} {'RNI':>12} {'coverage':>16} {'flat':>6}")
+    print(
+        f"{'value':>10} {'episodes':>8} {'RNI':>12} {'coverage':>16} {'flat':>6} {'truly flat':>10} "
+        f"{'largest wrinkle':>15}"
+    )
     for r in t["rows"]:
         print(
             f"{r['value']:10.4g} {r['episodes']:8d} {r['rni_mean']:6.2f} ± {r['rni_se']:.2f} "
-            f"{r['final_coverage']:8.3f} ± {r['coverage_se']:.3f} {100 * r['halted_flat']:5.0f}%"
+            f"{r['final_coverage']:8.3f} ± {r['coverage_se']:.3f} {100 * r['halted_flat']:5.0f}% "
+            f"{100 * r['final_truly_flat']:9.0f}% {1e3 * r['final_max_excess_length']:12.1f} mm"
         )
     print(f"best {args.param} = {t['best']}")
     return 0
