@@ -71,6 +71,9 @@ experiments: $(TEST_STAMP)
 	$(PY) experiments/garment_types.py --out results/paper
 	$(PY) experiments/grasp_success.py --out results/paper/grasping
 	$(PY) experiments/sweep.py --out results/paper/sweep
+	$(PY) experiments/true_flatness.py --out results/true_flatness
+	$(PY) experiments/plateau.py --out results/plateau
+	$(PY) experiments/tune_truth.py --out results/tune_truth
 
 lint: $(TEST_STAMP)
 	$(PY) -m pip install --quiet ruff
