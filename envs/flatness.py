@@ -35,11 +35,9 @@ wrinkles, and its perception drops ridges on the outline (``PerceptionParams.edg
 person had flattened, measured here on the cloth instead of on a sensor's depth), and the fold
 deficit at most :data:`FLAT_FOLD_DEFICIT`, 0.001 (a corner about 2 cm on a side folded over,
 2.5 cm² of a towel; at the default 25-vertex resolution one mesh triangle is 0.0009 of the
-garment, so the smallest fold the mesh can hold passes and any larger does not). The
-data behind them (``experiments/true_flatness.py``): garments laid flat and settled, and dropped
-flat from 2–5 cm, have excess lengths under 1 mm and no fold; the final states of flattening
-episodes, ranked on a contact sheet (``experiments/figures/true_flatness_sheet.png``), show a
-visible fold or curled edge where the fold deficit passes 0.001.
+garment, so the smallest fold the mesh can hold passes and any larger does not).
+``experiments/true_flatness.py`` measures garments laid and dropped flat and the final states of
+flattening episodes against them, and ranks the latter on a contact sheet.
 """
 
 from __future__ import annotations
@@ -75,8 +73,8 @@ FLAT_FOLD_DEFICIT = 0.001
 #: (a garment lying flat rests within 0.3 mm of it)
 CONTACT_HEIGHT = 0.001
 #: an action changes the cloth's flatness when its wrinkle + fold deficit moves by more than this:
-#: one mesh triangle's share of the garment at the default resolution (a resting garment's
-#: deficits move by under 1e-5 in a second more of rest; ``experiments/true_flatness.py``)
+#: one mesh triangle's share of the garment at the default resolution (``experiments/true_flatness.py``
+#: measures how little a resting garment's deficits move)
 EFFECT_TOLERANCE = 0.001
 
 

@@ -77,11 +77,12 @@ def objective_values(name: str) -> tuple[Callable, bool]:
         return OBJECTIVES[name]
     head, _, k = str(name).partition("@")
     if head == "true_deficit" and k.isdigit():
-        return (
-            lambda m, k=int(k): np.asarray(m["shape_deficits"], float)[
-                :, min(k, np.shape(m["shape_deficits"])[1] - 1)
-            ]
-        ), False
+
+        def after_k(m, k=int(k)):
+            d = np.asarray(m["shape_deficits"], float)
+            return d[:, min(k, d.shape[1] - 1)]
+
+        return after_k, False
     raise ValueError(f"objective must be one of {sorted(OBJECTIVES)} or true_deficit@K, got {name!r}")
 
 

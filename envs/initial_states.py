@@ -10,7 +10,7 @@
   the table towards the middle, in a random direction): wrinkles in many directions, as in the
   paper's randomly wrinkled towels (coverage about 0.7); lift-and-drop moves (grasp, lift, carry,
   drop) can be added but fold the cloth over itself, which no flattening pull undoes. Pushes
-  fold it too, now and then (a third of 5-push towels, ``experiments/true_flatness.py``); with
+  fold it too, now and then (the README gives the share); with
   ``max_fold`` a push that folds it is undone and drawn again, so the garment stays spread and
   randomly wrinkled (the ``"wrinkled"`` start). Use a scene with self-collision
   (``selfcollide="auto"``). Every random choice comes from the given seeds.

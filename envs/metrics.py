@@ -32,8 +32,7 @@ class CoverageGrid:
     rule (a centre on an edge two triangles share belongs to exactly one of them), so the mesh's
     triangles partition the cells they cover and :meth:`layers` counts the layers of cloth over
     each cell exactly where the cloth lies in one layer. Sampling at the centres is unbiased:
-    the covered area of a garment lying flat is its area to within half a cell along its outline
-    (0.2 % of a t-shirt at 1.25 mm cells).
+    the covered area of a garment lying flat is its area to within half a cell along its outline.
     """
 
     def __init__(self, scene, cell: float = 0.00125, margin: float = 0.6):

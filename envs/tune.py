@@ -19,6 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
+from envs.flatness import shape_deficit
 from envs.halving import successive_halving
 
 __all__ = ["tune_episodes", "plot_tune", "truth_metrics"]
@@ -96,8 +97,8 @@ def truth_metrics(records) -> dict[str, np.ndarray]:
     cap = max(int(r["max_iterations"]) for r in records)
     deficits = np.empty((len(records), cap + 1))
     for i, r in enumerate(records):
-        d = [r["initial_wrinkle_deficit"] + r["initial_fold_deficit"]]
-        d += [w + f for w, f in zip(r["wrinkle_deficit"], r["fold_deficit"])]
+        start = {k: r[f"initial_{k}"] for k in ("wrinkle_deficit", "fold_deficit")}
+        d = [float(shape_deficit(start))] + list(shape_deficit(r))
         deficits[i] = (d + [d[-1]] * (cap + 1))[: cap + 1]
     return {
         "rni": np.array([r["rni"] for r in records], float),

@@ -17,7 +17,7 @@ import jaxcloth  # noqa: F401 - first: it fixes the numerical libraries' code pa
 import json
 import sys
 
-from _common import SUMMARY_HEADER, parser, plot_conditions, print_table, run, summary_row
+from _common import SUMMARY_HEADER, parser, plot_conditions, run, save_table, summary_row
 
 from envs.episode import EpisodeConfig, summarize
 
@@ -44,11 +44,12 @@ def main(argv=None) -> int:
         recs = run(cfg, args, planner)
         groups[g] = recs
         rows.append(summary_row(g, recs, paper_rni=paper))
-    text = print_table(
-        f"Garment types (dual arm, {args.sensor} depth; paper: stereo head)", SUMMARY_HEADER, rows
+    save_table(
+        args.out / "garment_types.txt",
+        f"Garment types (dual arm, {args.sensor} depth; paper: stereo head)",
+        SUMMARY_HEADER,
+        rows,
     )
-    args.out.mkdir(parents=True, exist_ok=True)
-    (args.out / "garment_types.txt").write_text(text + "\n")
     (args.out / "garment_types.json").write_text(
         json.dumps({k: summarize(v) for k, v in groups.items()} | {"paper": PAPER}, indent=2)
     )

@@ -22,7 +22,7 @@ import jaxcloth  # noqa: F401 - first: it fixes the numerical libraries' code pa
 import json
 import sys
 
-from _common import SUMMARY_HEADER, parser, plot_conditions, print_table, run, summary_row
+from _common import SUMMARY_HEADER, parser, plot_conditions, run, save_table, summary_row
 
 from envs.episode import EpisodeConfig, summarize
 
@@ -60,15 +60,16 @@ def main(argv=None) -> int:
                     f"{arms} arm, {sensor}", recs, paper_rni=rni, paper_dual=dual if arms == "dual" else None
                 )
             )
-    text = print_table("Highly wrinkled towel (paper: stereo head / Xtion)", SUMMARY_HEADER, rows)
+    save_table(
+        args.out / "highly_wrinkled_towel.txt", "Highly wrinkled towel (paper: stereo head / Xtion)",
+        SUMMARY_HEADER, rows,
+    )  # fmt: skip
     if args.render:
         from envs.render import sensor_sheet
 
         base = EpisodeConfig(garment="towel", start=args.start, resolution=args.resolution)
         sheet = sensor_sheet(base, args.seed, args.out / "renders" / f"sensors_{args.seed}.png")
         print(f"the three sensors on seed {args.seed}'s start: {sheet}")
-    args.out.mkdir(parents=True, exist_ok=True)
-    (args.out / "highly_wrinkled_towel.txt").write_text(text + "\n")
     (args.out / "highly_wrinkled_towel.json").write_text(
         json.dumps(
             {k: summarize(v) for k, v in groups.items()}

@@ -27,6 +27,7 @@ import jaxcloth  # noqa: F401 - first: it fixes the numerical libraries' code pa
 
 import json
 import math
+import shutil
 import sys
 from pathlib import Path
 
@@ -239,7 +240,8 @@ def main(argv=None) -> int:
     )
     sheet(finals, args.out / "true_flatness_sheet.png")
     if args.figure is not None:
-        sheet(finals, args.figure)
+        args.figure.parent.mkdir(parents=True, exist_ok=True)
+        shutil.copyfile(args.out / "true_flatness_sheet.png", args.figure)
     print(f"contact sheet: {args.out / 'true_flatness_sheet.png'}", file=sys.stderr)
     return 0
 
