@@ -31,7 +31,7 @@ def parser(doc: str, episodes: int, out: str) -> argparse.ArgumentParser:
     add_episode_options(
         p,
         ("episodes", "seed", "threads", "batch", "workers", "ray", "starts", "out", "render",
-         "max_iterations", "resolution", "start"),
+         "max_iterations", "resolution", "start", "params"),
         episodes=dict(default=episodes, help=f"episodes per condition ({episodes})"),
         starts=dict(metavar="BANK[,BANK...]", help="banks of starts (jaxcloth starts build): each condition "
                     "starts from the bank built for its scene and start (a condition without one simulates "
@@ -39,6 +39,9 @@ def parser(doc: str, episodes: int, out: str) -> argparse.ArgumentParser:
         out=dict(type=Path, default=Path(out), help="output folder (resumes there)"),
         render=dict(help="render the first N episodes of each condition: OUT/renders/<condition>/<seed>/ "
                     "(contact sheet, video; the records are the same)"),
+        params=dict(metavar="PARAMS.json[,...]", help="perception parameter files (jaxcloth calibrate): each "
+                    "condition takes the one calibrated for its sensor (a condition without one keeps the "
+                    "defaults, and says so)"),
     )  # fmt: skip
     p.add_argument(
         "--coeff-spring",
@@ -101,9 +104,33 @@ def bank_for(config, paths: str | None):
     return None
 
 
+def params_for(sensor: str, paths: str | None) -> tuple:
+    """``((name, value), ...)`` of the first of the comma-separated parameter files ``paths``
+    calibrated for ``sensor`` (or for no sensor in particular); ``()`` (with a note on stderr)
+    when none is. A bad file ends the script with its one-line error."""
+    if not paths:
+        return ()
+    from jaxcloth.errors import InputError
+    from jaxcloth.params_file import read_params_file
+
+    for path in paths.split(","):
+        try:
+            values, made_for = read_params_file(path)
+        except InputError as e:
+            raise SystemExit(f"error: --params {e}") from None
+        if made_for in (None, sensor):
+            return tuple(values.items())
+    print(f"note: no parameter file in {paths} was calibrated for {sensor}: its defaults are used",
+          file=sys.stderr)  # fmt: skip
+    return ()
+
+
 def run(config: EpisodeConfig, args, planner=None, seeds=None) -> list[dict]:
     """Run (or resume) one condition; returns all its records for these seeds."""
     seeds = list(range(args.seed, args.seed + args.episodes)) if seeds is None else list(seeds)
+    params = params_for(config.sensor, getattr(args, "params", None))
+    if params:
+        config = dataclasses.replace(config, perception=tuple(config.perception) + params)
     if getattr(args, "coeff_spring", None) is not None:
         config = dataclasses.replace(
             config, perception=tuple(config.perception) + (("coeff_spring", float(args.coeff_spring)),)

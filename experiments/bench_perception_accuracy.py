@@ -20,16 +20,21 @@ Sources and their truth (world frame, metres, radians):
 * ``towel``: the MuJoCo towel (25 × 25, 2.1 cm facets, rising and falling triangulations) with a
   wrinkle placed by :func:`envs.initial_states.single_wrinkle` (3 cm crest, 10 cm footprint) at every
   15° and settled, rendered by the episode sensors (``ideal``, ``xtion``, ``stereo``) and perceived
-  with the episodes' parameters (:func:`envs.registry.perception_params`). The truth is the
+  with the episodes' parameters (:func:`envs.registry.perception_params`, or ``--params``
+  files, each used for the sensor it was calibrated for). The truth is the
   placement: direction and crest line as placed, width (inflection to inflection) half
-  the footprint, height half the crest height the settled vertices keep, and the excess length
-  ``G − E`` of the placed profile between its inflection lines.
+  the footprint, height half the crest height the settled vertices keep, the excess length
+  ``G − E`` of the placed profile between its inflection lines, and the true excess length
+  across the settled crest from the mesh (:func:`envs.frame_truth.cross_excess`), what a pull
+  must remove.
 
 A found wrinkle matches a true one when its centroid lies within max(true width, 2 cm) of the
 true crest segment and its direction within 15°; each truth takes its nearest match, other
 found wrinkles count against precision. Per condition: recall, precision, median and 90th
 percentile direction error (matched), median and 90th percentile absolute height and width
-errors (mm) and relative pull error ``|pull / coeff_spring − (G − E)| / (G − E)``. Targets
+errors (mm), the relative pull error ``pull50`` = ``|pull − e| / e`` against the true excess
+``e`` (towel only) and the relative length error ``ge50`` = ``|pull / coeff_spring − (G − E)| /
+(G − E)`` against the placed profile (:mod:`envs.perception_scores`). Targets
 (issue 24): recall ≥ 0.95 with median direction error ≤ 3° on ideal depth; recall ≥ 0.85 on
 the Xtion model. One JSON row per run is appended to ``--json``.
 """
@@ -51,96 +56,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 import numpy as np  # noqa: E402
 from _bench import append_row  # noqa: E402
 
-MATCH_ANGLE = 15.0  # degrees
-MATCH_DISTANCE = 0.02  # m, at least
-
-
-def _angle_error(a, b):
-    """Unsigned difference of two line directions, degrees in [0, 90]."""
-    d = np.abs((np.rad2deg(a) - np.rad2deg(b) + 90.0) % 180.0 - 90.0)
-    return d
-
-
-def _point_segment(p, a, b):
-    d = b - a
-    t = np.clip(np.dot(p - a, d) / max(np.dot(d, d), 1e-18), 0.0, 1.0)
-    return float(np.linalg.norm(p - a - t * d))
-
-
-def found_wrinkles(features, coeff_spring: float) -> list[dict]:
-    """The valid wrinkles of one frame's features in world coordinates: centroid ``(x, y)``,
-    direction (rad), height, width (m) and ``G − E`` (m)."""
-    w = features.wrinkles
-    hm = features.height_map
-    dy, dx = hm.spacing
-    out = []
-    for k in np.flatnonzero(np.asarray(w.valid)):
-        cx, cy = (float(v) for v in np.asarray(w.centroid[k]))
-        p = np.asarray(hm.to_world(cy / dy, cx / dx))
-        ax = np.asarray(w.axis[k])
-        vec = ax[0] * np.asarray(hm.u_axis) + ax[1] * np.asarray(hm.v_axis)
-        out.append(
-            dict(
-                xy=p[:2],
-                direction=float(np.arctan2(vec[1], vec[0])),
-                height=float(w.height[k]),
-                width=float(w.width[k]),
-                excess=float(w.pull_distance[k]) / coeff_spring,
-            )
-        )
-    return out
-
-
-def match(truth: list[dict], found: list[dict]) -> list[tuple[dict, dict | None]]:
-    """Each true wrinkle with its nearest matching found one (or None); see the module docstring."""
-    pairs, used = [], set()
-    for t in truth:
-        best, best_d = None, np.inf
-        for i, f in enumerate(found):
-            if i in used:
-                continue
-            d = _point_segment(f["xy"], *t["ends"])
-            if (
-                d <= max(t["width"], MATCH_DISTANCE)
-                and _angle_error(f["direction"], t["direction"]) <= MATCH_ANGLE
-            ):
-                if d < best_d:
-                    best, best_d = i, d
-        if best is not None:
-            used.add(best)
-        pairs.append((t, None if best is None else found[best]))
-    return pairs
-
-
-def summarise(cases: list[tuple[list[dict], list[dict]]]) -> dict:
-    """Recall, precision and error statistics over ``(truth, found)`` cases."""
-    n_true = sum(len(t) for t, _ in cases)
-    n_found = sum(len(f) for _, f in cases)
-    m = [(t, f) for tr, fo in cases for t, f in match(tr, fo) if f is not None]
-    dir_err = np.array([_angle_error(f["direction"], t["direction"]) for t, f in m])
-    h_err = np.array([abs(f["height"] - t["height"]) * 1e3 for t, f in m])
-    w_err = np.array([abs(f["width"] - t["width"]) * 1e3 for t, f in m])
-    p_err = np.array([abs(f["excess"] - t["excess"]) / t["excess"] for t, f in m])
-
-    def q(a, p):
-        return float(np.percentile(a, p)) if len(a) else None
-
-    return dict(
-        truths=n_true,
-        found=n_found,
-        matched=len(m),
-        recall=len(m) / max(n_true, 1),
-        precision=len(m) / max(n_found, 1),
-        direction_deg_median=q(dir_err, 50),
-        direction_deg_p90=q(dir_err, 90),
-        height_mm_median=q(h_err, 50),
-        height_mm_p90=q(h_err, 90),
-        width_mm_median=q(w_err, 50),
-        width_mm_p90=q(w_err, 90),
-        pull_rel_median=q(p_err, 50),
-        pull_rel_p90=q(p_err, 90),
-    )
-
+from envs.perception_scores import found_wrinkles, summarise  # noqa: E402
 
 # --------------------------------------------------------------------------- sources
 
@@ -253,14 +169,17 @@ def faceted_cases(condition: str, n: int, seed: int, sigma=None):
     return cases, sigmas
 
 
-def towel_cases(condition: str, n: int, seed: int, sigma=None):
+def towel_cases(condition: str, n: int, seed: int, sigma=None, params_file=None):
     import dataclasses
 
     import jax
 
     from envs import EpisodeConfig
-    from envs.initial_states import ridge_profile, single_wrinkle
+    from envs.calibrate import frame_truths, placed_truth
+    from envs.calibration_data import placed_at
+    from envs.initial_states import ridge_profile
     from envs.loop import setup
+    from envs.registry import perception_params
     from jaxcloth.geometry import perceive_batch
 
     height, footprint = 0.03, 0.10
@@ -275,27 +194,22 @@ def towel_cases(condition: str, n: int, seed: int, sigma=None):
             len(angles),
             scene_config=dataclasses.replace(config.scene_config(), mesh_diagonal=diagonal),
         )
-        sim, scene = world.sim, world.sim.scene
-        params = world.params if sigma is None else world.params.replace(sigma=sigma)
-        centre = scene.flat_positions[:, :2].mean(0)
-        single_wrinkle(sim, angles, height, footprint)
-        crest = sim.vertices()[..., 2].max(-1) - scene.rest_z
-        frames = world.sensor.frames(sim, keys=np.arange(len(angles)) + 100 * seed, frame_index=0)
-        feats = perceive_batch(frames, params)
-        for i, a in enumerate(angles):
+        params = world.params
+        if params_file is not None:
+            params = params.replace(**params_file)
+        if sigma is not None:
+            params = params.replace(sigma=sigma)
+        data = placed_at(world, angles, height, footprint, key_base=100 * seed)
+        feats = perceive_batch(data.frames, params)
+        scene = world.sim.scene
+        truth = frame_truths(data, params, scene, float(perception_params(scene, "ideal").sigma))
+        for i in range(len(angles)):
             f = jax.tree.map(lambda x, i=i: x[i], feats)
-            d = np.array([np.cos(a), np.sin(a)])
-            truth = dict(
-                ends=np.stack([centre - 0.2 * d, centre + 0.2 * d]),
-                direction=float(a),
-                height=float(crest[i]) / 2,
-                width=footprint / 4 * 2,
-                excess=float(excess),
-            )
-            cases.append(([truth], found_wrinkles(f, float(params.coeff_spring))))
+            t = placed_truth(data, truth, i, width=footprint / 4 * 2, excess=float(excess))
+            t["height"] = float(data.vertices[i][:, 2].max() - scene.rest_z) / 2
+            cases.append(([t], found_wrinkles(f, float(params.coeff_spring))))
             sigmas.append(float(params.sigma))
-        if hasattr(world.sensor, "close"):
-            world.sensor.close()
+        world.close()
     return cases, sigmas
 
 
@@ -314,18 +228,25 @@ def main(argv=None) -> int:
     p.add_argument("--cases", type=int, default=24, help="synthetic garments per condition")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--sigma", type=float, default=None, help="smoothing sigma (m) instead of the defaults")
+    p.add_argument("--params", default=None, metavar="PARAMS.json[,...]",
+                   help="towel source: parameter files (jaxcloth calibrate), each used for its sensor")
     p.add_argument("--json", type=Path, default=Path("results/bench_perception_accuracy.jsonl"))
     args = p.parse_args(argv)
 
     row = {"benchmark": "perception_accuracy", "time": time.strftime("%Y-%m-%dT%H:%M:%S"), "seed": args.seed}
     head = f"{'source':10s} {'condition':9s} {'truth':>5s} {'recall':>6s} {'prec':>5s}"
     head += f" {'dir50':>6s} {'dir90':>6s}"
-    head += f" {'h50mm':>6s} {'w50mm':>6s} {'pull50':>6s} {'sigma mm':>9s}"
+    head += f" {'h50mm':>6s} {'w50mm':>6s} {'pull50':>6s} {'ge50':>6s} {'sigma mm':>9s}"
     lines = [head]
     for source in args.sources.split(","):
         for cond in args.conditions.split(","):
             t0 = time.perf_counter()
-            got = SOURCES[source](cond, args.cases, args.seed, args.sigma)
+            extra = {}
+            if source == "towel" and args.params:
+                from _common import params_for
+
+                extra["params_file"] = dict(params_for(cond, args.params)) or None
+            got = SOURCES[source](cond, args.cases, args.seed, args.sigma, **extra)
             if got is None:
                 continue
             cases, sigmas = got
@@ -340,6 +261,7 @@ def main(argv=None) -> int:
             line = f"{source:10s} {cond:9s} {s['truths']:5d} {s['recall']:6.2f} {s['precision']:5.2f}"
             line += f" {fmt(s['direction_deg_median'], 1, '6.1f')} {fmt(s['direction_deg_p90'], 1, '6.1f')}"
             line += f" {fmt(s['height_mm_median'])} {fmt(s['width_mm_median'])} {fmt(s['pull_rel_median'])}"
+            line += f" {fmt(s['ge_rel_median'])}"
             line += f" {s['sigma_m'][0] * 1e3:4.1f}-{s['sigma_m'][1] * 1e3:4.1f}"
             print(line, flush=True)
             lines.append(line)

@@ -3,7 +3,7 @@ planning success. Paper (Table: RNI in highly wrinkled experiments, 10 towels pe
 stereo head dual 4.7 (65.9 % dual-arm success) / single 8.6; Xtion dual 9.5 (46.3 %) / single 13.1.
 
     python experiments/highly_wrinkled_towel.py [--episodes 10] [--seed 0] [--threads N] [--out DIR]
-        [--sensors stereo,xtion,ideal]
+        [--sensors stereo,xtion,ideal] [--arms dual,single] [--params PARAMS.json,...]
 
 The conditions are the paper's two sensors (the simulated stereo head, matched by
 :mod:`jaxcloth.stereo`, and the Xtion model) and ideal depth, on the paper's spread, randomly
@@ -37,13 +37,14 @@ PAPER = {  # (sensor, arms): (RNI, dual-arm success)
 def main(argv=None) -> int:
     p = parser(__doc__, episodes=10, out="results/highly_wrinkled")
     p.add_argument("--sensors", default="stereo,xtion,ideal", help="comma-separated: stereo, xtion, ideal")
+    p.add_argument("--arms", default="dual,single", help="comma-separated: dual, single")
     args = p.parse_args(argv)
     from jaxcloth.policy import Planner
 
     planner = Planner()
     groups, rows = {}, []
     for sensor in args.sensors.split(","):
-        for arms in ("dual", "single"):
+        for arms in args.arms.split(","):
             cfg = EpisodeConfig(
                 garment="towel",
                 sensor=sensor,

@@ -13,8 +13,8 @@ from envs.episode import run_episodes
 from envs.scene import TABLE_CONTACTS
 from jaxcloth.cli.options import SEED, Option, add_options, int_at_least
 
-__all__ = ["EPISODE_OPTIONS", "SCENE", "RUN", "add_episode_options", "parse_settings", "episode_config",
-           "executor_args"]  # fmt: skip
+__all__ = ["EPISODE_OPTIONS", "SCENE", "RUN", "add_episode_options", "parse_settings", "params_file_settings",
+           "episode_config", "executor_args"]  # fmt: skip
 
 _CONFIG = {f.name: f.default for f in dataclasses.fields(EpisodeConfig)}
 _RUN = {k: p.default for k, p in inspect.signature(run_episodes).parameters.items()}
@@ -58,6 +58,10 @@ EPISODE_OPTIONS = {
         action="append", default=[], metavar="NAME=VALUE",
         help="override a perception parameter (a PerceptionParams array leaf, e.g. coeff_spring=2.5; "
         "repeatable): check a tuned setting on fresh seeds")),
+    "params": Option(("--params",), dict(
+        default=None, metavar="PARAMS.json",
+        help="perception parameters from a file (jaxcloth calibrate writes them; a file calibrated for "
+        "another sensor is refused); --set overrides single values")),
     "render": Option(("--render",), dict(
         type=int_at_least(0), default=0, metavar="N",
         help="render the first N episodes run: OUT/renders/<seed>/sheet.png (one row per iteration: "
@@ -70,7 +74,7 @@ EPISODE_OPTIONS = {
 SCENE = ("garment", "start", "resolution", "table_contact")
 #: the options of a run of episodes
 RUN = ("episodes", *SCENE, "arms", "sensor", "seed", "max_iterations", "batch", "threads", "starts",
-       "workers", "ray")  # fmt: skip
+       "workers", "ray", "params")  # fmt: skip
 
 
 def add_episode_options(parser, names=RUN, **changes) -> None:
@@ -102,12 +106,28 @@ def parse_settings(items) -> tuple:
     return tuple(out.items())
 
 
+def params_file_settings(path, sensor: str | None) -> tuple:
+    """``((name, value), ...)`` of a ``--params`` file (:func:`jaxcloth.params_file.read_params_file`;
+    ``InputError`` names the problem), refused when it was calibrated for a sensor other than
+    ``sensor``; ``()`` without a file."""
+    if path is None:
+        return ()
+    from jaxcloth.errors import InputError
+    from jaxcloth.params_file import read_params_file
+
+    values, made_for = read_params_file(path)
+    if sensor is not None and made_for is not None and made_for != sensor:
+        raise InputError(f"--params {path} was calibrated for the {made_for} sensor, this run uses {sensor}")
+    return tuple(values.items())
+
+
 def episode_config(args, **extra) -> EpisodeConfig:
     """The :class:`~envs.config.EpisodeConfig` of parsed episode options (the scene's, the arms',
     the sensor's, the cap's and ``--set``'s; options not parsed keep the config's defaults)."""
-    settings = parse_settings(getattr(args, "set", None))
+    settings = dict(params_file_settings(getattr(args, "params", None), getattr(args, "sensor", None)))
+    settings.update(parse_settings(getattr(args, "set", None)))
     if settings:
-        extra["perception"] = settings
+        extra["perception"] = tuple(settings.items())
     given = {k: getattr(args, k) for k in (*SCENE, "arms", "sensor", "max_iterations") if hasattr(args, k)}
     return EpisodeConfig(**given, **extra)
 

@@ -31,6 +31,10 @@ PERCEPTION_OPTIONS = {
         type=float, default=None,
         help=f"the largest automatic sigma, metres: it sizes the compiled kernels (default "
         f"{AUTO_SIGMA_MAX:g}; a noisier sensor may need more)")),
+    "params": Option(("--params",), dict(
+        default=None, metavar="PARAMS.json",
+        help="perception parameters from a file (jaxcloth calibrate writes them); a sigma in it is used "
+        "as given (--sigma overrides it)")),
     "rgb": Option(("--rgb",), dict(
         nargs="+", default=None, metavar="COLOUR",
         help="colour images registered to the depth (the same pixels), matched by file stem; files, "
@@ -72,14 +76,22 @@ def _run(args) -> int:
         raise InputError(f"no depth files in {' '.join(args.depth)} ({', '.join(DEPTH_SUFFIXES)})")
     out = Path(args.out)
     rgb = expand_inputs(args.rgb or [], COLOUR_SUFFIXES)
-    params = None
+    params, sigma = None, args.sigma
+    if args.params is not None:
+        from jaxcloth.params_file import read_params_file
+
+        values, _ = read_params_file(args.params)
+        if sigma is None:
+            sigma = values.get("sigma")
+        values.pop("sigma", None)
+        params = PerceptionParams(**values)
     if args.sigma_max is not None:
-        params = PerceptionParams(sigma_auto=True, sigma_max=args.sigma_max)
+        params = (params or PerceptionParams()).replace(sigma_auto=True, sigma_max=args.sigma_max)
     if len(paths) > 1:
         if args.json:
             raise InputError("--json names one file: with several inputs the reports go to OUT/<stem>/")
         rows = perceive_files(
-            paths, out, sigma=args.sigma, intrinsics=args.intrinsics, depth_scale=args.depth_scale, rgb=rgb,
+            paths, out, sigma=sigma, intrinsics=args.intrinsics, depth_scale=args.depth_scale, rgb=rgb,
             params=params,
         )  # fmt: skip
         bad = [r for r in rows if r["status"] != "ok"]
@@ -93,7 +105,7 @@ def _run(args) -> int:
     if len(rgb) > 1:
         raise InputError(f"one depth file takes one --rgb image, got {len(rgb)}")
     features, report, notes, _, _ = perceive_file(
-        paths[0], params=params, sigma=args.sigma, intrinsics=args.intrinsics, depth_scale=args.depth_scale,
+        paths[0], params=params, sigma=sigma, intrinsics=args.intrinsics, depth_scale=args.depth_scale,
         rgb=rgb[0] if rgb else None,
     )  # fmt: skip
     out.mkdir(parents=True, exist_ok=True)

@@ -47,6 +47,7 @@ __all__ = [
 from jaxcloth.geometry.garment import (  # noqa: E402
     GarmentMask,
     garment_mask,
+    garment_threshold,
     height_noise,
     label_components,
     mask_extent,
@@ -79,6 +80,7 @@ __all__ += [
     "Features",
     "GarmentMask",
     "garment_mask",
+    "garment_threshold",
     "height_noise",
     "label_components",
     "mask_extent",

@@ -35,6 +35,7 @@ __all__ = [
     "kernel_radius",
     "correlate1d",
     "gaussian_derivatives",
+    "gaussian_derivatives_banded",
     "box_sum",
     "fill_invalid",
     "pair_table",
@@ -262,6 +263,39 @@ def gaussian_derivatives(
         return tuple(_traced_correlate(rows[oy], kx[ox], -1, ox % 2) for ox, oy in orders)
 
     return compute_once(traced_passes)(z, jnp.asarray(sy), jnp.asarray(sx))
+
+
+def gaussian_derivatives_banded(z: jnp.ndarray, sigma, radius, *, mode: str = "reflect") -> tuple:
+    """:func:`gaussian_derivatives` with a traced ``sigma`` (pixels, a scalar or ``(sigma_y,
+    sigma_x)``), the same kernels (:func:`gaussian_kernels_traced` on the static ``radius``),
+    applied as banded matrices: ``Ky @ pad(z) @ Kxᵀ``. Two matrix products per output instead of
+    a shifted slice per tap, so its gradient in ``sigma`` compiles in seconds and runs in
+    milliseconds for a few hundred pixels a side (the taps' form takes minutes to compile under
+    ``jax.grad``). ``z`` is ``(H, W)``.
+
+    Returns:
+      ``(f, fx, fy, fxx, fxy, fyy)``, each ``(H, W)``: per pixel (squared) derivatives, the
+      default ``orders`` of :func:`gaussian_derivatives`.
+    """
+    pad_mode = _check_mode(mode)
+    if np.ndim(sigma) == 0:
+        sy = sx = sigma
+    else:
+        sy, sx = sigma[0], sigma[1]
+    ry, rx = (int(radius), int(radius)) if np.ndim(radius) == 0 else (int(radius[0]), int(radius[1]))
+    h, w = z.shape
+    zp = jnp.pad(z, [(ry, ry), (rx, rx)], mode=pad_mode)
+
+    def band(k, n, r):  # (n, n + 2r): row i holds k at columns i … i + 2r (a 'valid' correlation)
+        d = jnp.arange(n + 2 * r)[None, :] - jnp.arange(n)[:, None]
+        return jnp.where((d >= 0) & (d <= 2 * r), k[jnp.clip(d, 0, 2 * r)], 0.0)
+
+    ky = [band(k, h, ry) for k in gaussian_kernels_traced(jnp.asarray(sy, z.dtype), ry)]
+    kx = [band(k, w, rx) for k in gaussian_kernels_traced(jnp.asarray(sx, z.dtype), rx)]
+    hi = jax.lax.Precision.HIGHEST
+    rows = [jnp.matmul(ky[o], zp, precision=hi) for o in range(3)]
+    orders = ((0, 0), (1, 0), (0, 1), (2, 0), (1, 1), (0, 2))
+    return tuple(jnp.matmul(rows[oy], kx[ox].T, precision=hi) for ox, oy in orders)
 
 
 def box_sum(x: jnp.ndarray, size: int | tuple[int, int]) -> jnp.ndarray:

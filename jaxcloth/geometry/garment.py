@@ -32,7 +32,15 @@ import jax.numpy as jnp
 
 from jaxcloth.geometry.filters import box_sum, gaussian_derivatives
 
-__all__ = ["GarmentMask", "height_noise", "table_level", "garment_mask", "label_components", "mask_extent"]
+__all__ = [
+    "GarmentMask",
+    "height_noise",
+    "table_level",
+    "garment_mask",
+    "garment_threshold",
+    "label_components",
+    "mask_extent",
+]
 
 _BINS = 736  # log-spaced |residual| bins, 1e-7 … 1 m
 _LO, _HI = -7.0, 0.0
@@ -163,6 +171,25 @@ def _coarse_any(m, b):
     return mp.reshape((h + ph) // b, b, (w + pw) // b, b).any(axis=(1, 3))
 
 
+def garment_threshold(
+    height: jnp.ndarray, valid: jnp.ndarray, *, smoothed=None, noise=None, min_height=0.001, noise_factor=3.0
+) -> tuple[jnp.ndarray, jnp.ndarray, jnp.ndarray]:
+    """The first stage of :func:`garment_mask`: ``(tested, level, spread)``, the ``(H, W)``
+    height it tests (m) and the table's level and height spread (scalars, m). The garment is
+    where ``tested > level + max(min_height, noise_factor spread)`` on valid cells, before the
+    morphology. Arguments as :func:`garment_mask`'s (they choose, per cell, whether the raw or
+    the lightly smoothed height is tested)."""
+    if smoothed is None:
+        (smoothed,) = gaussian_derivatives(height, _SMOOTH_PX, orders=((0, 0),))
+    level, spread = table_level(smoothed, valid)
+    margin = jnp.maximum(min_height, noise_factor * spread)
+    # where the raw height is quiet enough for the same threshold, test it instead: smoothing
+    # moves a garment's outline out by about a cell
+    noise = height_noise(height, valid) if noise is None else noise
+    quiet = noise_factor * noise <= margin
+    return jnp.where(quiet, height, smoothed), level, spread
+
+
 def garment_mask(
     height: jnp.ndarray,
     valid: jnp.ndarray,
@@ -198,16 +225,11 @@ def garment_mask(
       :class:`GarmentMask`.
     """
     dy, dx = spacing
-    if smoothed is None:
-        (smoothed,) = gaussian_derivatives(height, _SMOOTH_PX, orders=((0, 0),))
-    level, spread = table_level(smoothed, valid)
-    margin = jnp.maximum(min_height, noise_factor * spread)
-    thr = level + margin
-    # where the raw height is quiet enough for the same threshold, test it instead: smoothing
-    # moves a garment's outline out by about a cell
-    noise = height_noise(height, valid) if noise is None else noise
-    quiet = noise_factor * noise <= margin
-    raw = valid & (jnp.where(quiet, height, smoothed) > thr)
+    tested, level, spread = garment_threshold(
+        height, valid, smoothed=smoothed, noise=noise, min_height=min_height, noise_factor=noise_factor
+    )
+    thr = level + jnp.maximum(min_height, noise_factor * spread)
+    raw = valid & (tested > thr)
     r = max(0, int(round(radius / min(dy, dx))))
     m = raw
     if r > 0:
