@@ -53,16 +53,17 @@ __all__ = [
 
 #: the leaves calibrated, each with its bounds (units: sigma, heights, distances m; curvatures 1/m)
 BOUNDS = dict(
-    sigma=(0.002, 0.0226),
+    sigma=(0.002, 0.016),
     min_k_max=(0.1, 20.0),
     plane_eps=(0.05, 5.0),
     garment_height=(0.0005, 0.01),
     garment_noise_factor=(1.0, 8.0),
-    coeff_spring=(0.5, 6.0),
+    coeff_spring=(0.1, 6.0),
     halt_distance=(0.002, 0.01),
 )
 CALIBRATED = tuple(BOUNDS)
-#: the kernels' static bound for every round (a step of :func:`sigma_ladder`)
+#: the kernels' static bound for every round (a step of :func:`sigma_ladder`; the episodes' own
+#: bound for every sensor, so that the rounds' hard perception reuses their compiled program)
 SIGMA_MAX = sigma_ladder(BOUNDS["sigma"][1])
 
 _TRIPLETS = 64  # triplets per frame in the triplet-height term
@@ -435,7 +436,7 @@ def soft_scores(data, params: PerceptionParams, truth: FrameTruths, feats=None) 
     with :func:`hard_scores`."""
     feats = perceive_batch(data.frames, params) if feats is None else feats
     batch = loss_batch(data, feats, params, truth)
-    loss, terms = calibration_loss(params, batch, truth.loss_spacing)
+    loss, terms = jax.jit(calibration_loss, static_argnums=2)(params, batch, truth.loss_spacing)
     hard_halt = np.asarray(feats.halt, float)
     ge = np.asarray(batch.max_ge)
     p_halt = jax.nn.sigmoid((float(params.halt_distance) - float(params.coeff_spring) * ge) / 0.0005)
@@ -454,14 +455,18 @@ def _soft_crest(batch, params, spacing) -> dict:
     w = np.asarray(batch.crest_w)
     if w.sum() == 0:
         return {}
-    vals = []
-    for i in np.flatnonzero(w.sum(1) > 0):
-        _, k_max, k_min = smoothed_surface(
-            batch.height[i], batch.valid[i], spacing, params.sigma, params.sigma_max
-        )
+
+    @jax.jit
+    def membership(h, valid, rc, step, params):
+        _, k_max, k_min = smoothed_surface(h, valid, spacing, params.sigma, params.sigma_max)
         r = soft_ridge(k_max, k_min, params)
         offs = jnp.arange(-3, 4, dtype=jnp.float32)
-        pts = batch.crest_rc[i][:, None] + offs[None, :, None] * batch.crest_step[i][None, None]
-        m = np.asarray(bilinear(r, pts[..., 0], pts[..., 1]).max(-1))
+        pts = rc[:, None] + offs[None, :, None] * step[None, None]
+        return bilinear(r, pts[..., 0], pts[..., 1]).max(-1)
+
+    vals = []
+    for i in np.flatnonzero(w.sum(1) > 0):
+        args = (batch.height[i], batch.valid[i], batch.crest_rc[i], batch.crest_step[i])
+        m = np.asarray(membership(*args, params))
         vals.append(float((m * w[i]).sum() / w[i].sum()))
     return dict(soft_crest_membership=float(np.mean(vals)))

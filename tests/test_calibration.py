@@ -322,3 +322,38 @@ def test_cli_refuses_a_bad_or_foreign_params_file(tmp_path):
         text=True,
     )
     assert r.returncode == 2 and "cannot read the parameter file" in r.stderr, r.stderr
+
+
+# ----------------------------------------------------------------------------- the command's chain
+
+
+def test_calibrate_on_simulated_frames_lowers_the_loss_and_scores_the_hard_pipeline():
+    from envs import EpisodeConfig
+    from envs.calibrate import BOUNDS, CALIBRATED, calibrate, frame_truths, hard_scores, soft_scores
+    from envs.calibration_data import placed_at
+    from envs.loop import setup
+    from envs.registry import perception_params
+
+    world = setup(EpisodeConfig(sensor="ideal", start="flat"), 2)
+    try:
+        data = placed_at(world, np.deg2rad([20.0, 110.0]), [0.03, 0.02], [0.10, 0.08])
+        scene, p0 = world.sim.scene, world.params
+    finally:
+        world.close()
+    assert data.placed.all() and not data.truly_flat.any()
+    ref = float(perception_params(scene, "ideal").sigma)
+    res = calibrate(data, p0, scene, rounds=1, maxiter=3, reference_sigma=ref)
+    (r,) = res["rounds"]
+    assert r["end_loss"] < r["start_loss"]
+    fitted = res["params"]
+    for n in CALIBRATED:
+        lo, hi = BOUNDS[n]
+        assert lo <= float(getattr(fitted, n)) <= hi
+    truth = frame_truths(data, fitted, scene, ref)
+    # the mesh's truth: the wrinkles stand out of a cloth that covers the true mask
+    assert truth.mask.any(axis=(1, 2)).all() and (truth.height.max(axis=(1, 2)) > 0.015).all()
+    hard = hard_scores(data, fitted, truth)
+    soft = soft_scores(data, fitted, truth)
+    assert 0.0 <= hard["placed_recall"] <= 1.0 and hard["mask_iou"] > 0.9
+    assert abs(soft["soft_mask_iou"] - hard["mask_iou"]) < 0.1  # the soft mask stage against the hard mask
+    assert abs(soft["soft_halts"] - soft["hard_halts"]) <= 0.5

@@ -100,8 +100,9 @@ def _frames(sensor, bank_path, args):
 
 
 def _run(args) -> int:
-    from envs.calibrate import CALIBRATED, calibrate, frame_truths, hard_scores, soft_scores
+    from envs.calibrate import CALIBRATED, FrameTruths, calibrate, hard_scores, soft_scores
     from envs.registry import perception_params
+    from jaxcloth.geometry import perceive_batch
     from jaxcloth.params_file import write_params_file
 
     if args.out.suffix != ".json":
@@ -135,10 +136,12 @@ def _run(args) -> int:
     )
     bar.close()
     fitted = res["params"]
-    truth = frame_truths(test, fitted, scene, reference)
-    before = hard_scores(test, params0, truth)
-    after = hard_scores(test, fitted, truth)
-    soft = soft_scores(test, fitted, truth)
+    feats0 = perceive_batch(test.frames, params0)
+    truth = FrameTruths(test, feats0.height_map, scene, reference)  # the grids: the same for any leaves
+    before = hard_scores(test, params0, truth, feats0)
+    feats1 = perceive_batch(test.frames, fitted)
+    after = hard_scores(test, fitted, truth, feats1)
+    soft = soft_scores(test, fitted, truth, feats1)
     values = {n: float(getattr(fitted, n)) for n in CALIBRATED}
     png = args.out.with_suffix(".png")
     _plot_curve(res["curve"], png, args.sensor)
