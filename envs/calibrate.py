@@ -274,16 +274,16 @@ def loss_batch(data, feats, params: PerceptionParams, truth: FrameTruths) -> Cal
     )
 
 
-def _to_params(base: PerceptionParams, x) -> PerceptionParams:
-    lo = np.array([BOUNDS[n][0] for n in CALIBRATED])
-    hi = np.array([BOUNDS[n][1] for n in CALIBRATED])
+def _to_params(base: PerceptionParams, x, names=CALIBRATED) -> PerceptionParams:
+    lo = np.array([BOUNDS[n][0] for n in names])
+    hi = np.array([BOUNDS[n][1] for n in names])
     vals = lo + jnp.clip(x, 0.0, 1.0) * (hi - lo)
-    return base.replace(**{n: vals[j] for j, n in enumerate(CALIBRATED)}, sigma_max=base.sigma_max)
+    return base.replace(**{n: vals[j] for j, n in enumerate(names)}, sigma_max=base.sigma_max)
 
 
-def _from_params(params: PerceptionParams) -> np.ndarray:
+def _from_params(params: PerceptionParams, names=CALIBRATED) -> np.ndarray:
     out = []
-    for n in CALIBRATED:
+    for n in names:
         lo, hi = BOUNDS[n]
         out.append(np.clip((float(getattr(params, n)) - lo) / (hi - lo), 0.0, 1.0))
     return np.array(out)
@@ -298,6 +298,7 @@ def calibrate(
     maxiter: int = 15,
     reference_sigma: float,
     weights=None,
+    keep=(),
     progress=None,
 ):
     """Fit :data:`CALIBRATED` of ``params`` to ``data`` (module docstring).
@@ -309,6 +310,8 @@ def calibrate(
       rounds: hard-pipeline rounds; maxiter: L-BFGS-B iterations per round.
       reference_sigma: the scale (m) of the truth's curvature (the ideal sensor's sigma).
       weights: terms' weights replacing :data:`jaxcloth.geometry.calibration_loss.WEIGHTS`.
+      keep: names of :data:`CALIBRATED` held at ``params``' values (e.g. ``coeff_spring``, a
+        policy gain as much as a measurement's scale).
       progress: optional callable ``(round, evaluation, loss)`` called after each evaluation.
 
     Returns:
@@ -318,13 +321,17 @@ def calibrate(
     """
     from scipy.optimize import minimize
 
+    unknown = sorted(set(keep) - set(CALIBRATED))
+    if unknown:
+        raise ValueError(f"cannot keep {unknown}: the calibrated parameters are {', '.join(CALIBRATED)}")
+    names = tuple(n for n in CALIBRATED if n not in keep)
     params = params.replace(sigma_max=SIGMA_MAX)
     t0 = time.perf_counter()
     feats = perceive_batch(data.frames, params)
     truth = FrameTruths(data, feats.height_map, scene, reference_sigma)
     spacing = truth.loss_spacing
     curve, summary = [], []
-    x = _from_params(params)
+    x = _from_params(params, names)
     for r in range(rounds):
         if r:
             feats = perceive_batch(data.frames, params)
@@ -333,7 +340,7 @@ def calibrate(
         @jax.jit
         def value_grad(x, batch=batch, base=params):
             def f(x):
-                loss, terms = calibration_loss(_to_params(base, x), batch, spacing, weights=weights)
+                loss, terms = calibration_loss(_to_params(base, x, names), batch, spacing, weights=weights)
                 return loss, terms
 
             (loss, terms), g = jax.value_and_grad(f, has_aux=True)(x)
@@ -357,7 +364,7 @@ def calibrate(
             fun, x, jac=True, method="L-BFGS-B", bounds=[(0.0, 1.0)] * len(x), options=dict(maxiter=maxiter)
         )
         x = np.asarray(res.x)
-        params = _to_params(params, jnp.asarray(x, jnp.float32))
+        params = _to_params(params, jnp.asarray(x, jnp.float32), names)
         params = params.replace(**{n: float(getattr(params, n)) for n in CALIBRATED}, sigma_max=SIGMA_MAX)
         summary.append(
             dict(

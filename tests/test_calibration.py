@@ -357,3 +357,19 @@ def test_calibrate_on_simulated_frames_lowers_the_loss_and_scores_the_hard_pipel
     assert 0.0 <= hard["placed_recall"] <= 1.0 and hard["mask_iou"] > 0.9
     assert abs(soft["soft_mask_iou"] - hard["mask_iou"]) < 0.1  # the soft mask stage against the hard mask
     assert abs(soft["soft_halts"] - soft["hard_halts"]) <= 0.5
+
+
+def test_calibrate_refuses_bad_options_before_any_work(tmp_path):
+    cases = {
+        ("--keep", "nonsense"): "--keep nonsense: not a calibrated parameter",
+        ("--out", str(tmp_path / "p.txt")): "the parameter file is .json",
+        ("--starts", str(tmp_path / "nobank")): "no bank of starts there",
+    }
+    for extra, msg in cases.items():
+        args = {"--sensor": "xtion", "--starts": str(tmp_path), "--out": str(tmp_path / "p.json")}
+        args.update(dict([extra]))
+        argv = [x for kv in args.items() for x in kv]
+        cmd = [sys.executable, "-m", "jaxcloth.cli", "calibrate", *argv]
+        r = subprocess.run(cmd, capture_output=True, text=True)
+        lines = [ln for ln in r.stderr.strip().splitlines() if ln]
+        assert r.returncode == 2 and len(lines) == 1 and msg in lines[0], (extra, r.stderr)

@@ -44,6 +44,13 @@ def _build(p) -> None:
     p.add_argument(
         "--held-out", type=COUNT, default=4, help="bank starts held out, after the training ones (4)"
     )
+    p.add_argument(
+        "--keep",
+        default="",
+        metavar="NAME[,NAME...]",
+        help="parameters held at the sensor's defaults (of sigma, min_k_max, plane_eps, garment_height, "
+        "garment_noise_factor, coeff_spring, halt_distance; e.g. coeff_spring, the pull's gain)",
+    )
     p.add_argument("--rounds", type=int_at_least(1, 20), default=3, help="hard-pipeline rounds (3)")
     p.add_argument(
         "--maxiter", type=int_at_least(1, 1000), default=12, help="L-BFGS-B iterations a round (12)"
@@ -105,6 +112,10 @@ def _run(args) -> int:
     from jaxcloth.geometry import perceive_batch
     from jaxcloth.params_file import write_params_file
 
+    keep = tuple(n.strip() for n in args.keep.split(",") if n.strip())
+    bad = sorted(set(keep) - set(CALIBRATED))
+    if bad:
+        raise InputError(f"--keep {bad[0]}: not a calibrated parameter ({', '.join(CALIBRATED)})")
     if args.out.suffix != ".json":
         raise InputError(f"--out {args.out}: the parameter file is .json")
     if not Path(args.starts).is_dir():
@@ -132,6 +143,7 @@ def _run(args) -> int:
         rounds=args.rounds,
         maxiter=args.maxiter,
         reference_sigma=reference,
+        keep=keep,
         progress=progress,
     )
     bar.close()
@@ -149,6 +161,7 @@ def _run(args) -> int:
         sensor=args.sensor,
         bank=str(args.starts),
         seed=args.seed,
+        kept=list(keep),
         train_frames=train.names,
         held_out_frames=test.names,
         defaults={n: float(getattr(params0, n)) for n in CALIBRATED},
