@@ -43,6 +43,8 @@ __all__ = [
     "BOUNDS",
     "SIGMA_MAX",
     "FrameTruths",
+    "unit_params",
+    "unit_vector",
     "frame_truths",
     "calibrate",
     "loss_batch",
@@ -274,14 +276,17 @@ def loss_batch(data, feats, params: PerceptionParams, truth: FrameTruths) -> Cal
     )
 
 
-def _to_params(base: PerceptionParams, x, names=CALIBRATED) -> PerceptionParams:
+def unit_params(base: PerceptionParams, x, names=CALIBRATED) -> PerceptionParams:
+    """``base`` with ``names`` set from ``x`` in ``[0, 1]`` each (0: the low bound of
+    :data:`BOUNDS`, 1: the high; traced ``x`` stays traced)."""
     lo = np.array([BOUNDS[n][0] for n in names])
     hi = np.array([BOUNDS[n][1] for n in names])
     vals = lo + jnp.clip(x, 0.0, 1.0) * (hi - lo)
     return base.replace(**{n: vals[j] for j, n in enumerate(names)}, sigma_max=base.sigma_max)
 
 
-def _from_params(params: PerceptionParams, names=CALIBRATED) -> np.ndarray:
+def unit_vector(params: PerceptionParams, names=CALIBRATED) -> np.ndarray:
+    """``params``' ``names`` as a point of ``[0, 1]`` each over :data:`BOUNDS` (clipped)."""
     out = []
     for n in names:
         lo, hi = BOUNDS[n]
@@ -331,7 +336,7 @@ def calibrate(
     truth = FrameTruths(data, feats.height_map, scene, reference_sigma)
     spacing = truth.loss_spacing
     curve, summary = [], []
-    x = _from_params(params, names)
+    x = unit_vector(params, names)
     for r in range(rounds):
         if r:
             feats = perceive_batch(data.frames, params)
@@ -340,7 +345,7 @@ def calibrate(
         @jax.jit
         def value_grad(x, batch=batch, base=params):
             def f(x):
-                loss, terms = calibration_loss(_to_params(base, x, names), batch, spacing, weights=weights)
+                loss, terms = calibration_loss(unit_params(base, x, names), batch, spacing, weights=weights)
                 return loss, terms
 
             (loss, terms), g = jax.value_and_grad(f, has_aux=True)(x)
@@ -364,7 +369,7 @@ def calibrate(
             fun, x, jac=True, method="L-BFGS-B", bounds=[(0.0, 1.0)] * len(x), options=dict(maxiter=maxiter)
         )
         x = np.asarray(res.x)
-        params = _to_params(params, jnp.asarray(x, jnp.float32), names)
+        params = unit_params(params, jnp.asarray(x, jnp.float32), names)
         params = params.replace(**{n: float(getattr(params, n)) for n in CALIBRATED}, sigma_max=SIGMA_MAX)
         summary.append(
             dict(
