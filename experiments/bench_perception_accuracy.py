@@ -175,8 +175,9 @@ def towel_cases(condition: str, n: int, seed: int, sigma=None, params_file=None)
     import jax
 
     from envs import EpisodeConfig
-    from envs.calibrate import frame_truths, placed_truth
     from envs.calibration_data import placed_at
+    from envs.calibration_scores import placed_truth
+    from envs.calibration_truth import frame_truths
     from envs.initial_states import ridge_profile
     from envs.loop import setup
     from envs.registry import perception_params

@@ -14,7 +14,7 @@ defaults (one round: the hard pipeline's choices fixed, so both see the same smo
 * **halving**: :func:`envs.halving.successive_halving` (Sobol candidates, paired differences
   from the defaults, response-surface proposals), whose "seeds" are the frames: a candidate is
   judged on one frame's loss per seed, more frames per round, for a budget of as many frame
-  losses as the gradient's evaluations cover frames.
+  losses as the gradient's CPU time buys (a frame's loss timed on the spot).
 
 Both are timed in CPU seconds of this process (``time.process_time``, compiles excluded by a
 warm-up call each), and the best point each found is scored by the whole batch's loss. One
@@ -55,16 +55,9 @@ def main(argv=None) -> int:
     from scipy.optimize import minimize
 
     from envs import EpisodeConfig
-    from envs.calibrate import (
-        BOUNDS,
-        CALIBRATED,
-        SIGMA_MAX,
-        FrameTruths,
-        loss_batch,
-        unit_params,
-        unit_vector,
-    )
+    from envs.calibrate import BOUNDS, CALIBRATED, SIGMA_MAX, unit_params, unit_vector
     from envs.calibration_data import concat, placed_frames, state_frames
+    from envs.calibration_truth import FrameTruths, loss_batch
     from envs.halving import successive_halving
     from envs.loop import setup
     from envs.registry import perception_params
@@ -113,14 +106,22 @@ def main(argv=None) -> int:
     grad_cpu = time.process_time() - t0
     grad_best = float(res.fun)
 
-    # halving over frames, in the unit box
-    evaluations = len(trace) * b
+    # halving over frames, in the unit box, given the gradient's CPU time: as many frame losses
+    # as that buys (a frame's loss timed here, without gradient)
+    t1 = time.process_time()
+    for i in range(b):
+        float(one(jnp.asarray(x0, jnp.float32), frames[i]))
+    per_frame = (time.process_time() - t1) / b
+    evaluations = max(int(grad_cpu / per_frame), 4 * args.candidates)
 
     def evaluate(values, seeds):
         out = []
         for v in values:
             x = jnp.asarray(v, jnp.float32)
-            out.append({"rni": np.array([float(one(x, frames[s % b])) for s in seeds])})
+            loss = np.array([float(one(x, frames[s % b])) for s in seeds])
+            # the objective (rni_any: the per-seed value, unconstrained) reads "rni" only; the
+            # tuner's bookkeeping also wants a coverage per seed, which a loss does not have
+            out.append({"rni": loss, "final_coverage": np.full(len(seeds), np.nan)})
         return out
 
     t0 = time.process_time()

@@ -329,8 +329,10 @@ def test_cli_refuses_a_bad_or_foreign_params_file(tmp_path):
 
 def test_calibrate_on_simulated_frames_lowers_the_loss_and_scores_the_hard_pipeline():
     from envs import EpisodeConfig
-    from envs.calibrate import BOUNDS, CALIBRATED, calibrate, frame_truths, hard_scores, soft_scores
+    from envs.calibrate import BOUNDS, CALIBRATED, calibrate
     from envs.calibration_data import placed_at
+    from envs.calibration_scores import hard_scores, soft_scores
+    from envs.calibration_truth import frame_truths
     from envs.loop import setup
     from envs.registry import perception_params
 

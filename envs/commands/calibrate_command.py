@@ -107,7 +107,9 @@ def _frames(sensor, bank_path, args):
 
 
 def _run(args) -> int:
-    from envs.calibrate import CALIBRATED, FrameTruths, calibrate, hard_scores, soft_scores
+    from envs.calibrate import CALIBRATED, calibrate
+    from envs.calibration_scores import hard_scores, soft_scores
+    from envs.calibration_truth import FrameTruths
     from envs.registry import perception_params
     from jaxcloth.geometry import perceive_batch
     from jaxcloth.params_file import write_params_file

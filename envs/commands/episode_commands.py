@@ -116,11 +116,11 @@ def _run_tune(args) -> int:
 
 
 def _build_flatten(p) -> None:
-    add_episode_options(p, (*RUN, "set", "render", "out"))
+    add_episode_options(p, (*RUN, "set", "params", "render", "out"))
 
 
 def _build_sweep(p) -> None:
-    add_episode_options(p, (*RUN, "out"), episodes=dict(default=8, help="episodes per value"),
+    add_episode_options(p, (*RUN, "params", "out"), episodes=dict(default=8, help="episodes per value"),
                         out=dict(default="results/sweep", help="output folder"))  # fmt: skip
     p.add_argument("--param", required=True, help="PerceptionParams leaf, e.g. coeff_spring")
     p.add_argument("--values", required=True, help="'0.9,1.1,1.3' or start:stop:count")

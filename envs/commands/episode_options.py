@@ -74,7 +74,7 @@ EPISODE_OPTIONS = {
 SCENE = ("garment", "start", "resolution", "table_contact")
 #: the options of a run of episodes
 RUN = ("episodes", *SCENE, "arms", "sensor", "seed", "max_iterations", "batch", "threads", "starts",
-       "workers", "ray", "params")  # fmt: skip
+       "workers", "ray")  # fmt: skip
 
 
 def add_episode_options(parser, names=RUN, **changes) -> None:
