@@ -264,64 +264,39 @@ def test_params_file_round_trip_and_errors(tmp_path):
         read_params_file(tmp_path / "missing.json")
 
 
+def _cli_error(*args) -> str:
+    """The one stderr line of a ``jaxcloth`` command that must exit 2."""
+    r = subprocess.run([sys.executable, "-m", "jaxcloth.cli", *args], capture_output=True, text=True)
+    lines = [ln for ln in r.stderr.strip().splitlines() if ln]
+    assert r.returncode == 2 and len(lines) == 1, (args, r.returncode, r.stderr)
+    return lines[0]
+
+
 def test_cli_refuses_a_bad_or_foreign_params_file(tmp_path):
     f = tmp_path / "p.json"
+    out = ("--episodes", "1", "--out", str(tmp_path / "o"))
     f.write_text(json.dumps({"format": FORMAT, "params": {"halt_distance": -1.0}}))
-    r = subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "jaxcloth.cli",
-            "flatten",
-            "--params",
-            str(f),
-            "--episodes",
-            "1",
-            "--out",
-            str(tmp_path / "o"),
-        ],
-        capture_output=True,
-        text=True,
-    )
-    lines = [ln for ln in r.stderr.strip().splitlines() if ln]
-    assert r.returncode == 2 and len(lines) == 1 and "params.halt_distance" in lines[0], r.stderr
+    assert "params.halt_distance" in _cli_error("flatten", "--params", str(f), *out)
     write_params_file(f, {"sigma": 0.012}, sensor="stereo")
-    r = subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "jaxcloth.cli",
-            "flatten",
-            "--params",
-            str(f),
-            "--sensor",
-            "xtion",
-            "--episodes",
-            "1",
-            "--out",
-            str(tmp_path / "o"),
-        ],
-        capture_output=True,
-        text=True,
+    assert "calibrated for the stereo sensor" in _cli_error(
+        "flatten", "--params", str(f), "--sensor", "xtion", *out
     )
-    lines = [ln for ln in r.stderr.strip().splitlines() if ln]
-    assert r.returncode == 2 and len(lines) == 1 and "calibrated for the stereo sensor" in lines[0], r.stderr
-    r = subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "jaxcloth.cli",
-            "perceive",
-            "x.png",
-            "--params",
-            str(tmp_path / "no.json"),
-            "--out",
-            str(tmp_path / "o"),
-        ],
-        capture_output=True,
-        text=True,
+    missing = str(tmp_path / "no.json")
+    assert "cannot read the parameter file" in _cli_error(
+        "perceive", "x.png", "--params", missing, "--out", out[-1]
     )
-    assert r.returncode == 2 and "cannot read the parameter file" in r.stderr, r.stderr
+
+
+def test_calibrate_refuses_bad_options_before_any_work(tmp_path):
+    cases = {
+        ("--keep", "nonsense"): "--keep nonsense: not a calibrated parameter",
+        ("--out", str(tmp_path / "p.txt")): "the parameter file is .json",
+        ("--starts", str(tmp_path / "nobank")): "no bank of starts there",
+    }
+    for extra, msg in cases.items():
+        args = {"--sensor": "xtion", "--starts": str(tmp_path), "--out": str(tmp_path / "p.json")}
+        args.update(dict([extra]))
+        assert msg in _cli_error("calibrate", *[x for kv in args.items() for x in kv]), extra
 
 
 # ----------------------------------------------------------------------------- the command's chain
@@ -359,19 +334,3 @@ def test_calibrate_on_simulated_frames_lowers_the_loss_and_scores_the_hard_pipel
     assert 0.0 <= hard["placed_recall"] <= 1.0 and hard["mask_iou"] > 0.9
     assert abs(soft["soft_mask_iou"] - hard["mask_iou"]) < 0.1  # the soft mask stage against the hard mask
     assert abs(soft["soft_halts"] - soft["hard_halts"]) <= 0.5
-
-
-def test_calibrate_refuses_bad_options_before_any_work(tmp_path):
-    cases = {
-        ("--keep", "nonsense"): "--keep nonsense: not a calibrated parameter",
-        ("--out", str(tmp_path / "p.txt")): "the parameter file is .json",
-        ("--starts", str(tmp_path / "nobank")): "no bank of starts there",
-    }
-    for extra, msg in cases.items():
-        args = {"--sensor": "xtion", "--starts": str(tmp_path), "--out": str(tmp_path / "p.json")}
-        args.update(dict([extra]))
-        argv = [x for kv in args.items() for x in kv]
-        cmd = [sys.executable, "-m", "jaxcloth.cli", "calibrate", *argv]
-        r = subprocess.run(cmd, capture_output=True, text=True)
-        lines = [ln for ln in r.stderr.strip().splitlines() if ln]
-        assert r.returncode == 2 and len(lines) == 1 and msg in lines[0], (extra, r.stderr)
