@@ -17,7 +17,13 @@ from envs.calibration_truth import MIN_EXCESS, FrameTruths, loss_batch, wrinkle_
 from envs.frame_truth import cross_excess
 from envs.perception_scores import found_wrinkles, summarise
 from jaxcloth.geometry import perceive_batch
-from jaxcloth.geometry.calibration_loss import TERMS, calibration_loss, smoothed_surface, soft_ridge
+from jaxcloth.geometry.calibration_loss import (
+    TEMPERATURES,
+    TERMS,
+    calibration_loss,
+    smoothed_surface,
+    soft_ridge,
+)
 from jaxcloth.geometry.params import PerceptionParams
 
 __all__ = ["placed_truth", "hard_scores", "soft_scores"]
@@ -91,7 +97,9 @@ def soft_scores(data, params: PerceptionParams, truth: FrameTruths, feats=None) 
     loss, terms = jax.jit(calibration_loss, static_argnums=2)(params, batch, truth.loss_spacing)
     hard_halt = np.asarray(feats.halt, float)
     ge = np.asarray(batch.max_ge)
-    p_halt = jax.nn.sigmoid((float(params.halt_distance) - float(params.coeff_spring) * ge) / 0.0005)
+    p_halt = jax.nn.sigmoid(
+        (float(params.halt_distance) - float(params.coeff_spring) * ge) / TEMPERATURES["halt"]
+    )
     return dict(
         loss=float(loss),
         terms={k: float(terms[k]) for k in TERMS},

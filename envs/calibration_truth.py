@@ -35,7 +35,6 @@ _FLAT_DISTANCE = 0.02  # m: "flat" cells lie this far from raised cloth and the 
 MIN_EXCESS = 0.001  # m: detected wrinkles with less true excess are false (no pull truth)
 
 
-
 def _box(mask: np.ndarray, r: int) -> np.ndarray:
     from scipy.ndimage import maximum_filter
 
@@ -104,15 +103,15 @@ class FrameTruths:
             if not data.placed[i]:
                 self.crest.append(None)
                 continue
-            hm = jax.tree.map(lambda x, i=i: x[i], self.hm)
-            rc, across = crest_samples(hm, data.centre[i], data.angle[i], 0.12, _CREST)
+            rc, across = crest_samples(self.frame_hm(i), data.centre[i], data.angle[i], 0.12, _CREST)
             ok = inner[i][
                 np.clip(np.round(rc[:, 0]).astype(int), 0, inner.shape[1] - 1),
                 np.clip(np.round(rc[:, 1]).astype(int), 0, inner.shape[2] - 1),
             ]
             self.crest.append((rc, across, ok))
 
-    def frame_hm(self, i):
+    def frame_hm(self, i: int):
+        """Frame ``i``'s :class:`~jaxcloth.geometry.HeightMap` grid (NumPy leaves)."""
         return jax.tree.map(lambda x: x[i], self.hm)
 
 
@@ -123,7 +122,8 @@ def frame_truths(data, params: PerceptionParams, scene, reference_sigma: float) 
 
 
 def wrinkle_excess(truth: FrameTruths, i: int, feats_i, data) -> tuple[np.ndarray, np.ndarray]:
-    """Each valid wrinkle's true excess (m; NaN: none) at up to 5 of its triplets, and its ``G − E``."""
+    """``(k_valid, excess)``: the indices of frame ``i``'s valid wrinkles in ``feats_i`` and each
+    one's true excess across it (m, the median at up to 5 of its triplets; NaN: no triplet)."""
     w = feats_i.wrinkles
     k_valid = np.flatnonzero(np.asarray(w.valid))
     tw = np.asarray(feats_i.triplet_wrinkle)
@@ -202,7 +202,6 @@ def loss_batch(data, feats, params: PerceptionParams, truth: FrameTruths) -> Cal
         height=jnp.asarray(h_b, jnp.float32),
         valid=jnp.asarray(valid_b),
         tested=jnp.asarray(_sub(tested[crop], f)),
-        noise=jnp.asarray(noise),
         level=jnp.asarray(level),
         spread=jnp.asarray(spread),
         true_height=jnp.asarray(truth.loss_height, jnp.float32),
@@ -221,5 +220,3 @@ def loss_batch(data, feats, params: PerceptionParams, truth: FrameTruths) -> Cal
         truly_flat=jnp.asarray(data.truly_flat, jnp.float32),
         halt_w=jnp.ones(b, jnp.float32),
     )
-
-

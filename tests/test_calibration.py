@@ -73,7 +73,6 @@ def _batch(noise=1e-3, seed=3):
         height=f32(z),
         valid=jnp.ones((b, *SHAPE), bool),
         tested=f32(z),
-        noise=jnp.full(b, noise),
         level=jnp.zeros(b),
         spread=jnp.full(b, noise),
         true_height=f32(z_true),

@@ -80,8 +80,8 @@ class CalibrationBatch:
 
     Attributes:
       height, valid: ``(B, H, W)`` the perception's height map (m, filled) and measured cells.
-      tested, noise, level, spread: the garment threshold's inputs: ``(B, H, W)`` the height it
-        tests (m), and ``(B,)`` the raw noise, the table level and its spread (m).
+      tested, level, spread: the garment threshold's inputs: ``(B, H, W)`` the height it tests
+        (m), and ``(B,)`` the table level and its spread (m).
       true_height: ``(B, H, W)`` the true height above the table, m (0 off the cloth).
       true_mask: ``(B, H, W)`` bool, the true garment.
       true_k_max: ``(B, H, W)`` the true surface's ``k_max`` at the reference scale, 1/m.
@@ -99,7 +99,6 @@ class CalibrationBatch:
     height: jnp.ndarray
     valid: jnp.ndarray
     tested: jnp.ndarray
-    noise: jnp.ndarray
     level: jnp.ndarray
     spread: jnp.ndarray
     true_height: jnp.ndarray

@@ -269,9 +269,8 @@ def gaussian_derivatives_banded(z: jnp.ndarray, sigma, radius, *, mode: str = "r
     """:func:`gaussian_derivatives` with a traced ``sigma`` (pixels, a scalar or ``(sigma_y,
     sigma_x)``), the same kernels (:func:`gaussian_kernels_traced` on the static ``radius``),
     applied as banded matrices: ``Ky @ pad(z) @ Kxᵀ``. Two matrix products per output instead of
-    a shifted slice per tap, so its gradient in ``sigma`` compiles in seconds and runs in
-    milliseconds for a few hundred pixels a side (the taps' form takes minutes to compile under
-    ``jax.grad``). ``z`` is ``(H, W)``.
+    a shifted slice per tap, so its graph under ``jax.grad`` in ``sigma`` stays small whatever
+    the radius (the README gives the compile and run times). ``z`` is ``(H, W)``.
 
     Returns:
       ``(f, fx, fy, fxx, fxy, fyy)``, each ``(H, W)``: per pixel (squared) derivatives, the
