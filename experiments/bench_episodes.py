@@ -19,9 +19,11 @@ perception (excluded: a process pays it once). Parts (``--parts``):
   run from it in this process: the same measurement, on the steps after the start. The records
   must equal the ``simulated`` run's.
 * ``profile``: the same seeds from the bank in this process again, with every stage of the loop
-  timed (exclusive wall time: render, sensor model, perception, decision, IK and collision,
-  execution, settle, the MuJoCo steps, start restore, observing, the record and the results
-  store; what is left is the loop and the driver): per episode, per action and per world-step.
+  timed (exclusive wall time: render, sensor model, perception, decision, IK, collision, the
+  planner's own loop, execution, settle, the MuJoCo steps, start restore, observing, the record
+  and the results store; what is left is the loop and the driver): per episode, per action and
+  per world-step, and the frames perceived (every running world is perceived each iteration,
+  so a frame that halts costs perception but no action).
 * ``pool``: the same seeds from the bank in a warm :class:`~envs.local_executors.LocalPool` of
   ``--workers`` processes (``--worker-batch`` worlds, ``threads // workers`` MuJoCo threads each);
   its start and compile are timed apart.
@@ -32,6 +34,11 @@ perception (excluded: a process pays it once). Parts (``--parts``):
   store, progress bar, resume set) from a stub executor that hands back copies of a real record
   at once: the driver's cost per record and its resident memory over the run (sampled every
   1,000 records), then reading them all back (:class:`~envs.results.Records`, streamed).
+
+At the end, the scale figures (:func:`scale_figures`: computed from the parts that ran, not
+measured beyond this machine): episodes per hour a core from a bank, the driver's records per
+second, the coordinator's CPU per record, and where a 64-core node and a 16-node cluster of them
+would saturate one driver core.
 
 The raw rate is measured again after each executor run (the VM's speed drifts within a run);
 each run's fraction of the bound uses the rate measured nearest it. Each part prints its line and
@@ -160,7 +167,7 @@ def stage_profile(config, seeds, bank, local: dict, out_dir: Path) -> tuple[list
     import envs.tasks
     import jaxcloth.geometry
     from envs import run_episodes
-    from jaxcloth.policy import Planner
+    from jaxcloth.policy import ArmIK, CollisionChecker, Planner
 
     counter = StepRecorder(every=1 << 60)  # counts world-steps (keeps the first call's states only)
     plain = envs.batch.NativeBatch.step
@@ -175,7 +182,9 @@ def stage_profile(config, seeds, bank, local: dict, out_dir: Path) -> tuple[list
         (envs.sensors.DepthSensor, "render_silhouette", "render"),
         (envs.sensors.DepthSensor, "frames", "sensor model"),
         (envs.tasks.FlattenTask, "decide", "decision"),
-        (Planner, "plan", "IK and collision"),
+        (Planner, "plan", "planning (its loop)"),
+        (ArmIK, "solve", "IK"),
+        (CollisionChecker, "path_free", "collision"),
         (envs.actuation, "execute", "execution (its loop)"),
         (envs.tasks.FlattenTask, "observe", "observe (metrics)"),
         (envs.tasks.FlattenTask, "record", "record"),
@@ -183,19 +192,31 @@ def stage_profile(config, seeds, bank, local: dict, out_dir: Path) -> tuple[list
     ):
         prof.wrap(owner, name, stage)
     prof.wrap(jaxcloth.geometry, "perceive_batch", "perception", block=True)
+    perceived = [0]  # frames of running worlds perceived
+    timed_perceive = jaxcloth.geometry.perceive_batch
+
+    def counted(frames, params, *a, active=None, **kw):
+        perceived[0] += int(np.sum(active)) if active is not None else int(np.shape(frames.depth)[0])
+        return timed_perceive(frames, params, *a, active=active, **kw)
+
+    jaxcloth.geometry.perceive_batch = counted
     try:
         t0 = time.perf_counter()
         recs = list(run_episodes(config, seeds, progress=False, starts=bank, out_dir=out_dir, **local))
         wall = time.perf_counter() - t0
     finally:
+        jaxcloth.geometry.perceive_batch = timed_perceive
         prof.restore()
         envs.batch.NativeBatch.step = plain
     actions = sum(int(r["iterations"]) for r in recs)
     lines, table = prof.table(wall, len(recs), actions, counter.world_steps)
-    head = (f"  {len(recs)} episodes, {actions} actions, {counter.world_steps} world-steps in {wall:.0f} s "
-            f"({1e3 * wall / max(actions, 1):.0f} ms an action)")  # fmt: skip
-    return [head, *lines], {"wall_s": wall, "episodes": len(recs), "actions": actions,
-                            "world_steps": counter.world_steps, "stages": table}  # fmt: skip
+    per_frame = 1e3 * prof.seconds["perception"] / max(perceived[0], 1)
+    head = (f"  {len(recs)} episodes, {actions} actions, {perceived[0]} frames perceived, "
+            f"{counter.world_steps} world-steps in {wall:.0f} s ({1e3 * wall / max(actions, 1):.0f} ms an "
+            f"action; perception {per_frame:.1f} ms a frame)")  # fmt: skip
+    return [head, *lines], {"wall_s": wall, "episodes": len(recs), "actions": actions, "frames": perceived[0],
+                            "perception_ms_per_frame": per_frame, "world_steps": counter.world_steps,
+                            "stages": table}  # fmt: skip
 
 
 def main(argv=None) -> int:
@@ -422,8 +443,74 @@ def main(argv=None) -> int:
             f"read back in {read_s:.1f} s"
         )
         done("driver")
+    scale = scale_figures(row, args.workers, args.threads)
+    if scale:
+        row["scale"] = scale
+        for line in scale_lines(scale):
+            say(line)
+        done("scale")
     print("\nsummary\n" + "\n".join(lines))
     return 0
+
+
+#: the machines the scale figures are computed for: (name, cores per node, nodes)
+SCALES = (("a 64-core node", 64, 1), ("a 16-node cluster of 64 cores", 64, 16))
+
+
+def scale_figures(row: dict, workers: int, threads: int) -> dict:
+    """Item 4's scale figures from the parts that ran: episodes per hour per core from a bank
+    (the pool's, else the in-process run's), the driver's limit in records per second (the
+    ``driver`` part), the coordinator's CPU per record (the pool's and Ray's driver), and for
+    each of :data:`SCALES` the episodes per hour its cores would give at this machine's rate
+    a core, against what one driver core can take in (its CPU per record): where it saturates.
+    Computed, not measured, beyond this machine."""
+    out = {}
+    if "pool" in row:
+        out["episodes_per_hour_per_core"] = row["pool"]["episodes_per_hour"] / min(workers, threads)
+    elif "bank" in row:
+        out["episodes_per_hour_per_core"] = row["bank"]["episodes_per_hour"] / threads
+    if "driver" in row:
+        out["driver_records_per_s"] = 1.0 / row["driver"]["wall_s_per_record"]
+    for name in ("pool", "ray"):
+        if name in row:
+            out[f"{name}_driver_cpu_ms_per_record"] = 1e3 * row[name]["driver_cpu_s_per_record"]
+    per_core = out.get("episodes_per_hour_per_core")
+    if per_core is None:
+        return out
+    machines = []
+    for name, cores, nodes in SCALES:
+        coordinator = "ray" if nodes > 1 else "pool"
+        cpu_ms = out.get(f"{coordinator}_driver_cpu_ms_per_record")
+        m = {"machine": name, "cores": cores * nodes, "episodes_per_hour": per_core * cores * nodes,
+             "coordinator": coordinator}  # fmt: skip
+        if cpu_ms:
+            limit = 3.6e6 / cpu_ms  # records an hour one driver core takes in
+            m["coordinator_limit_per_hour"] = limit
+            m["saturates_at_cores"] = limit / per_core
+        machines.append(m)
+    out["machines"] = machines
+    return out
+
+
+def scale_lines(scale: dict) -> list[str]:
+    lines = ["    scale (computed from the parts above: this machine's rate a core, one driver core):"]
+    if "episodes_per_hour_per_core" in scale:
+        lines.append(f"      {scale['episodes_per_hour_per_core']:.0f} episodes/hour a core from a bank")
+    if "driver_records_per_s" in scale:
+        lines.append(f"      driver alone: {scale['driver_records_per_s']:.0f} records/s")
+    for name in ("pool", "ray"):
+        if f"{name}_driver_cpu_ms_per_record" in scale:
+            cpu_ms = scale[f"{name}_driver_cpu_ms_per_record"]
+            lines.append(f"      {name}: the driver spends {cpu_ms:.1f} ms CPU a record")
+    for m in scale.get("machines", []):
+        line = f"      {m['machine']}: {m['episodes_per_hour']:,.0f} episodes/hour"
+        if "saturates_at_cores" in m:
+            sat = m["saturates_at_cores"]
+            verdict = "saturated" if sat < m["cores"] else "below its limit"
+            line += (f"; the {m['coordinator']} driver takes in {m['coordinator_limit_per_hour']:,.0f}/hour, "
+                     f"i.e. {sat:,.0f} cores' worth ({verdict})")  # fmt: skip
+        lines.append(line)
+    return lines
 
 
 if __name__ == "__main__":

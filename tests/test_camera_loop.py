@@ -17,6 +17,7 @@ from scipy import ndimage
 
 from jaxcloth import synthetic
 from jaxcloth.geometry import (
+    DEFAULT_SIGMA_MAX,
     PerceptionParams,
     compiled_count,
     estimate_noise,
@@ -80,11 +81,16 @@ def test_sigma_bound_follows_the_ladder_and_refuses_a_larger_sigma():
     assert spacing_ladder(0.002) == pytest.approx(0.002)
     s = spacing_ladder(0.00183)
     assert 0.00183 <= s <= 0.00183 * 2 ** (1 / 8)
-    p = PerceptionParams(sigma=0.003)
-    assert p.sigma_max == pytest.approx(0.004)  # 3 mm is above the 2.83 mm step
+    # the default bound holds the usual range, 2-16 mm, in one program; a larger sigma climbs
+    for s in (0.002, 0.003, 0.009, 0.0125, 0.016):
+        assert PerceptionParams(sigma=s).sigma_max == DEFAULT_SIGMA_MAX == 0.016
+        assert PerceptionParams().replace(sigma=s).sigma_max == DEFAULT_SIGMA_MAX
+    assert PerceptionParams(sigma=0.017).sigma_max == pytest.approx(0.001 * 2**4.5)
+    assert PerceptionParams.sweep(sigma=[0.002, 0.02]).sigma_max >= 0.02
+    p = PerceptionParams(sigma=0.003, sigma_max=0.004)  # a bound given stays, and climbs the ladder
     assert p.replace(sigma=0.0025).sigma_max == p.sigma_max  # within the bound: same compile
-    assert p.replace(sigma=0.009).sigma_max >= 0.009
-    assert PerceptionParams.sweep(sigma=[0.002, 0.007]).sigma_max >= 0.007
+    assert p.replace(sigma=0.005).sigma_max == pytest.approx(0.001 * 2**2.5)
+    assert PerceptionParams.sweep(p, sigma=[0.002, 0.007]).sigma_max == pytest.approx(0.008)
 
     frame, _ = _tiny()
     with pytest.raises(ValueError, match="exceeds sigma_max"):
@@ -92,8 +98,9 @@ def test_sigma_bound_follows_the_ladder_and_refuses_a_larger_sigma():
 
 
 def test_a_new_kernel_bound_says_it_recompiles_once():
-    """A sweep over sigma without a bound compiles at each ladder step, and says so once per new
-    program (RecompileWarning); with the largest sigma as the bound it compiles once, silently."""
+    """A sweep over sigma within the default bound (2-16 mm) shares one program; a bound that
+    moves (given, or a sigma above 16 mm) compiles again, and says so once per new program
+    (RecompileWarning)."""
     import warnings
 
     from jaxcloth.geometry import RecompileWarning
@@ -110,11 +117,13 @@ def test_a_new_kernel_bound_says_it_recompiles_once():
         return [str(w.message) for w in got if issubclass(w.category, RecompileWarning)]
 
     assert warned(sigma=0.008) == []  # the first program for this shape
-    (msg,) = warned(sigma=0.009)  # the 11.3 mm step: another program
+    for s in (0.002, 0.004, 0.009, 0.011, 0.014, 0.016):  # the usual range: the same program
+        assert warned(sigma=s) == []
+    (msg,) = warned(sigma=0.009, sigma_max=0.008 * 2**0.5)  # a bound of its own: another program
     assert "another program" in msg and "sigma_max" in msg and "37 x 53" in msg and "\n" not in msg
-    assert warned(sigma=0.010) == []  # the same step: no new program
-    assert len(warned(sigma=0.009, sigma_max=0.016)) == 1  # a third bound, said once
-    assert warned(sigma=0.012, sigma_max=0.016) == [] and warned(sigma=0.004, sigma_max=0.016) == []
+    assert warned(sigma=0.010, sigma_max=0.008 * 2**0.5) == []  # the same bound: no new program
+    assert len(warned(sigma=0.02)) == 1  # above 16 mm: the ladder's next step, said once
+    assert warned(sigma=0.022) == [] and warned(sigma=0.004, sigma_max=0.016) == []
 
 
 def test_sigma_auto_is_suggest_sigma_inside_the_perception():

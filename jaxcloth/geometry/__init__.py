@@ -63,7 +63,7 @@ from jaxcloth.geometry.noise import (  # noqa: E402
     sigma_for_noise,
     suggest_sigma,
 )
-from jaxcloth.geometry.params import AUTO_SIGMA_MAX, RecompileWarning  # noqa: E402
+from jaxcloth.geometry.params import AUTO_SIGMA_MAX, DEFAULT_SIGMA_MAX, RecompileWarning  # noqa: E402
 from jaxcloth.geometry.pipeline import (  # noqa: E402
     Features,
     PerceptionParams,
@@ -108,5 +108,6 @@ __all__ += [
     "suggest_sigma",
     "auto_sigma",
     "AUTO_SIGMA_MAX",
+    "DEFAULT_SIGMA_MAX",
     "RecompileWarning",
 ]

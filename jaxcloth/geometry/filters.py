@@ -244,9 +244,14 @@ def gaussian_derivatives(
         kx = gaussian_kernels(float(sx), truncate)
         ry, rx = ky[0].size // 2, kx[0].size // 2
 
-        def passes(z):
+        def row_passes(z):
             zp = jnp.pad(z, [(0, 0)] * (z.ndim - 2) + [(ry, ry), (rx, rx)], mode=pad_mode)
-            rows = {oy: _valid_correlate(zp, ky[oy], -2) for oy in sorted({o[1] for o in orders})}
+            return {oy: _valid_correlate(zp, ky[oy], -2) for oy in sorted({o[1] for o in orders})}
+
+        def passes(z):
+            # materialised: else XLA fuses a small kernel's row pass into every column tap and
+            # computes it 2 rx + 1 times (the traced kernels' passes are not fused so)
+            rows = compute_once(row_passes)(z)
             return tuple(_valid_correlate(rows[oy], kx[ox], -1) for ox, oy in orders)
 
         return compute_once(passes)(z)

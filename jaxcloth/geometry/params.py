@@ -18,7 +18,7 @@ import jax.numpy as jnp
 import numpy as np
 
 __all__ = ["PerceptionParams", "prepare", "sigma_ladder", "spacing_ladder", "SPACING_STEPS", "AUTO_SIGMA_MAX",
-           "RecompileWarning", "warn_new_bound"]  # fmt: skip
+           "DEFAULT_SIGMA_MAX", "RecompileWarning", "warn_new_bound"]  # fmt: skip
 
 
 def _static(default, doc=""):
@@ -83,10 +83,14 @@ class PerceptionParams:
     Static fields (recompile when changed):
       sigma_max: the largest ``sigma`` (m) the compiled kernels hold: it sizes the Gaussian
         windows (``3.5 sigma_max`` per side), so any ``sigma`` up to it runs in the same
-        compiled function. None (the default): the step of a ladder of √2 steps from 1 mm
-        (1, 1.41, 2, 2.83, 4, … mm) that holds ``sigma``, set at construction; a larger
-        ``sigma`` given to :meth:`replace` or :meth:`sweep` moves it up the ladder, and
-        :func:`perceive` refuses a concrete ``sigma`` above it;
+        compiled function. None (the default): :data:`DEFAULT_SIGMA_MAX` (16 mm), so that
+        every ``sigma`` of the usual range (2–16 mm) shares one compiled program; a ``sigma``
+        above it gets the step of a ladder of √2 steps from 1 mm (…, 16, 22.6, 32, … mm) that
+        holds it. Set at construction; a larger ``sigma`` given to :meth:`replace` or
+        :meth:`sweep` moves it up the ladder, and :func:`perceive` refuses a concrete
+        ``sigma`` above it. A smaller bound is faster where ``sigma`` is small (the
+        windows are narrower: ``experiments/bench_sigma_bound.py`` gives the cost), and the
+        windows' extra taps are the Gaussian's tail, so results move slightly with the bound;
       sigma_auto: True: the compiled perception chooses sigma itself, from the height map it
         perceives (:func:`jaxcloth.geometry.auto_sigma`: the noise and crease rules of
         :func:`~jaxcloth.geometry.suggest_sigma`), within ``[sigma, sigma_max]``;
@@ -185,7 +189,7 @@ class PerceptionParams:
         # resolve the kernel bound from a concrete sigma (pytree unflattening passes tracers or
         # placeholders: then the bound is already set, or stays None and perceive says so)
         if self.sigma_max is None:
-            bound = _sigma_bound(self.sigma)
+            bound = _default_bound(self.sigma)
             if self.sigma_auto:
                 bound = AUTO_SIGMA_MAX if bound is None else max(bound, AUTO_SIGMA_MAX)
             if bound is not None:
@@ -268,11 +272,14 @@ _SIGMA_LADDER_BASE = 0.001
 #: the kernels' bound with ``sigma_auto`` (m): the crease rule's ceiling
 #: (:data:`jaxcloth.geometry.noise.CREASE_SIGMA_MAX`), a step of the ladder
 AUTO_SIGMA_MAX = 0.016
+#: the default kernel bound (m) for any ``sigma`` up to it: one compiled program over the usual
+#: range of sigma, 2–16 mm (the ideal sensor's 12.5 mm and the noisy sensors' 15 mm among them)
+DEFAULT_SIGMA_MAX = AUTO_SIGMA_MAX
 
 
 def sigma_ladder(sigma: float) -> float:
     """The smallest step of the ladder ``1 mm × √2^k`` (k ≥ 0) that holds ``sigma`` (m): the
-    default :attr:`PerceptionParams.sigma_max`."""
+    default :attr:`PerceptionParams.sigma_max` of a sigma above :data:`DEFAULT_SIGMA_MAX`."""
     sigma = float(sigma)
     if not (np.isfinite(sigma) and sigma > 0):
         raise ValueError(f"sigma must be a positive number of metres, got {sigma!r}")
@@ -297,8 +304,15 @@ def _sigma_bound(sigma):
     return None if m is None or m <= 0 else sigma_ladder(m)
 
 
+def _default_bound(sigma):
+    """The default kernel bound of a concrete ``sigma``: :data:`DEFAULT_SIGMA_MAX`, or the
+    ladder step above a larger sigma (None for a traced one)."""
+    bound = _sigma_bound(sigma)
+    return None if bound is None else max(bound, DEFAULT_SIGMA_MAX)
+
+
 def _grow_bound(current, sigma):
-    new = _sigma_bound(sigma)
+    new = _default_bound(sigma) if current is None else _sigma_bound(sigma)
     if current is None or (new is not None and new > current):
         return new
     return current
@@ -399,7 +413,8 @@ def warn_new_bound(shape, spacing, sigma_max: float) -> None:
         warnings.warn(
             f"perceive compiles another program for {key[0][0]} x {key[0][1]} frames: kernels for sigma up "
             f"to {sigma_max:g} m (this process also has {', '.join(f'{b:g}' for b in sorted(seen))} m); "
-            "give PerceptionParams(sigma_max=...) the largest sigma you will use to share one",
+            "give PerceptionParams(sigma_max=...) the largest sigma you will use to share one (unset, "
+            f"it is {DEFAULT_SIGMA_MAX:g} m for any sigma up to that)",
             RecompileWarning,
             stacklevel=3,
         )
