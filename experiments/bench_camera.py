@@ -95,6 +95,8 @@ def main(argv=None) -> int:
     from jaxcloth.compile_cache import enable_compilation_cache
 
     enable_compilation_cache()
+    import cv2
+
     from jaxcloth.geometry import (
         PerceptionParams,
         auto_sigma,
@@ -110,7 +112,12 @@ def main(argv=None) -> int:
     from jaxcloth.perceive_files import expand_inputs
     from jaxcloth.report import features_to_json
 
-    paths = [q for q in expand_inputs(args.inputs) if q.suffix.lower() == ".png"]
+    pngs = [q for q in expand_inputs(args.inputs) if q.suffix.lower() == ".png"]
+    # a folder may hold the colour images beside the depth: only single-channel PNGs are depth
+    paths = [q for q in pngs if getattr(cv2.imread(str(q), cv2.IMREAD_UNCHANGED), "ndim", 0) == 2]
+    if len(paths) < len(pngs):
+        other = sorted(set(pngs) - set(paths))
+        print(f"skipping {len(other)} PNGs that are not single-channel depth ({other[0].name}, ...)")
     if not paths:
         print("no 16-bit PNG inputs", file=sys.stderr)
         return 2
