@@ -27,7 +27,7 @@ from jaxcloth.geometry import perceive_batch
 from jaxcloth.geometry.calibration_loss import calibration_loss
 from jaxcloth.geometry.params import PerceptionParams, sigma_ladder
 
-__all__ = ["CALIBRATED", "BOUNDS", "SIGMA_MAX", "unit_params", "unit_vector", "calibrate"]
+__all__ = ["CALIBRATED", "BOUNDS", "SIGMA_MAX", "fitted_names", "unit_params", "unit_vector", "calibrate"]
 
 #: the leaves calibrated, each with its bounds (units: sigma, heights, distances m; curvatures 1/m)
 BOUNDS = dict(
@@ -52,6 +52,16 @@ def _check_bounds():
 
 
 _check_bounds()
+
+
+def fitted_names(keep=()) -> tuple[str, ...]:
+    """The names of :data:`CALIBRATED` that a fit keeping ``keep`` changes; raises
+    ``ValueError`` ("NAME: not a calibrated parameter (…)") for a name that is not one."""
+    unknown = sorted(set(keep) - set(CALIBRATED))
+    if unknown:
+        raise ValueError(f"{unknown[0]}: not a calibrated parameter ({', '.join(CALIBRATED)})")
+    return tuple(n for n in CALIBRATED if n not in keep)
+
 
 def unit_params(base: PerceptionParams, x, names=CALIBRATED) -> PerceptionParams:
     """``base`` with ``names`` set from ``x`` in ``[0, 1]`` each (0: the low bound of
@@ -103,10 +113,7 @@ def calibrate(
     """
     from scipy.optimize import minimize
 
-    unknown = sorted(set(keep) - set(CALIBRATED))
-    if unknown:
-        raise ValueError(f"cannot keep {unknown}: the calibrated parameters are {', '.join(CALIBRATED)}")
-    names = tuple(n for n in CALIBRATED if n not in keep)
+    names = fitted_names(keep)
     params = params.replace(sigma_max=SIGMA_MAX)
     t0 = time.perf_counter()
     feats = perceive_batch(data.frames, params)
@@ -158,4 +165,3 @@ def calibrate(
             )
         )
     return dict(params=params, curve=curve, rounds=summary, truth=truth, seconds=time.perf_counter() - t0)
-

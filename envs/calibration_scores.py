@@ -13,7 +13,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from envs.calibration_truth import MIN_EXCESS, FrameTruths, loss_batch, wrinkle_excess
+from envs.calibration_truth import MIN_EXCESS, FrameTruths, loss_batch, wrinkle_excesses
 from envs.frame_truth import cross_excess
 from envs.perception_scores import found_wrinkles, summarise
 from jaxcloth.geometry import perceive_batch
@@ -51,9 +51,12 @@ def placed_truth(data, truth: FrameTruths, i: int, *, width=None, excess=None) -
     )
 
 
-def hard_scores(data, params: PerceptionParams, truth: FrameTruths, feats=None) -> dict:
-    """The hard pipeline's scores of ``params`` on ``data`` (module docstring)."""
+def hard_scores(data, params: PerceptionParams, truth: FrameTruths, feats=None, excess=None) -> dict:
+    """The hard pipeline's scores of ``params`` on ``data`` (module docstring); ``feats`` its
+    features there and ``excess`` their :func:`~envs.calibration_truth.wrinkle_excesses`, if
+    already computed."""
     feats = perceive_batch(data.frames, params) if feats is None else feats
+    excess = wrinkle_excesses(data, feats, truth) if excess is None else excess
     cases, ious, halts, pull_err = [], [], [], []
     cs = float(params.coeff_spring)
     for i in range(len(data)):
@@ -61,10 +64,10 @@ def hard_scores(data, params: PerceptionParams, truth: FrameTruths, feats=None) 
         g, t = np.asarray(fi.garment), truth.mask[i]
         ious.append((g & t).sum() / max((g | t).sum(), 1))
         halts.append(bool(fi.halt))
-        k_valid, excess = wrinkle_excess(truth, i, fi, data)
+        k_valid, ex = excess[i]
         pulls = np.asarray(fi.wrinkles.pull_distance)[k_valid]
-        ok = np.isfinite(excess) & (excess >= MIN_EXCESS)
-        pull_err += list(np.abs(pulls[ok] - excess[ok]) / excess[ok])
+        ok = np.isfinite(ex) & (ex >= MIN_EXCESS)
+        pull_err += list(np.abs(pulls[ok] - ex[ok]) / ex[ok])
         if data.placed[i]:
             cases.append(([placed_truth(data, truth, i)], found_wrinkles(fi, cs)))
     halts = np.asarray(halts)
@@ -88,12 +91,12 @@ def hard_scores(data, params: PerceptionParams, truth: FrameTruths, feats=None) 
     return out
 
 
-def soft_scores(data, params: PerceptionParams, truth: FrameTruths, feats=None) -> dict:
+def soft_scores(data, params: PerceptionParams, truth: FrameTruths, feats=None, excess=None) -> dict:
     """The loss's soft stages at ``params`` on ``data``: the soft mask's IoU, the soft halt's mean
     and the crest samples' soft ridge membership (mean of the largest across each), to compare
-    with :func:`hard_scores`."""
+    with :func:`hard_scores` (``feats``, ``excess``: as there)."""
     feats = perceive_batch(data.frames, params) if feats is None else feats
-    batch = loss_batch(data, feats, params, truth)
+    batch = loss_batch(data, feats, params, truth, excess)
     loss, terms = jax.jit(calibration_loss, static_argnums=2)(params, batch, truth.loss_spacing)
     hard_halt = np.asarray(feats.halt, float)
     ge = np.asarray(batch.max_ge)

@@ -21,7 +21,8 @@ from jaxcloth.geometry import garment_threshold, height_noise, perceive_batch, s
 from jaxcloth.geometry.calibration_loss import CalibrationBatch
 from jaxcloth.geometry.params import PerceptionParams
 
-__all__ = ["LOSS_CELL", "MIN_EXCESS", "FrameTruths", "frame_truths", "wrinkle_excess", "loss_batch"]
+__all__ = ["LOSS_CELL", "MIN_EXCESS", "FrameTruths", "frame_truths", "wrinkle_excess", "wrinkle_excesses",
+           "loss_batch"]  # fmt: skip
 
 _TRIPLETS = 64  # triplets per frame in the triplet-height term
 _WRINKLES = 8  # wrinkles per frame in the pull term
@@ -143,11 +144,21 @@ def wrinkle_excess(truth: FrameTruths, i: int, feats_i, data) -> tuple[np.ndarra
     return k_valid, np.asarray(out)
 
 
-def loss_batch(data, feats, params: PerceptionParams, truth: FrameTruths) -> CalibrationBatch:
+def wrinkle_excesses(data, feats, truth: FrameTruths) -> list[tuple[np.ndarray, np.ndarray]]:
+    """:func:`wrinkle_excess` of every frame of ``data`` perceived as ``feats`` (the slow part of
+    scoring features against the truth: compute it once per set of features and pass it on)."""
+    return [
+        wrinkle_excess(truth, i, jax.tree.map(lambda x, i=i: x[i], feats), data) for i in range(len(data))
+    ]
+
+
+def loss_batch(data, feats, params: PerceptionParams, truth: FrameTruths, excess=None) -> CalibrationBatch:
     """The fixed inputs of the loss for ``data``'s frames perceived as ``feats`` (the hard
     pipeline at ``params``), cropped to the garments' box, on the loss's grid
-    (``truth.loss_spacing``: blocks of ``truth.factor`` cells, :data:`LOSS_CELL`)."""
+    (``truth.loss_spacing``: blocks of ``truth.factor`` cells, :data:`LOSS_CELL`). ``excess``:
+    :func:`wrinkle_excesses` of ``feats`` if already computed."""
     b = len(data)
+    excess = wrinkle_excesses(data, feats, truth) if excess is None else excess
     rs, cs = truth.rows, truth.cols
     f = truth.factor
     off = np.array([rs.start, cs.start], float) + (f - 1) / 2  # a block's centre, in grid cells
@@ -188,13 +199,13 @@ def loss_batch(data, feats, params: PerceptionParams, truth: FrameTruths) -> Cal
             )
             trip_rc[i, : len(pick)] = (pts - off) / f
             trip_w[i, : len(pick)] = 1.0
-        k_valid, excess = wrinkle_excess(truth, i, fi, data)
+        k_valid, ex = excess[i]
         ge = np.asarray(fi.wrinkles.pull_distance)[k_valid] / cs_now
         if ge.size:
             max_ge[i] = ge.max()
-        good = np.flatnonzero(np.isfinite(excess) & (excess >= MIN_EXCESS))[:_WRINKLES]
+        good = np.flatnonzero(np.isfinite(ex) & (ex >= MIN_EXCESS))[:_WRINKLES]
         w_ge[i, : len(good)] = ge[good]
-        w_ex[i, : len(good)] = excess[good]
+        w_ex[i, : len(good)] = ex[good]
         w_w[i, : len(good)] = 1.0
     crop = (slice(None), rs, cs)
     h_b, valid_b = _block_mean(h[crop], valid[crop], f)

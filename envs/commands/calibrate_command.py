@@ -107,17 +107,18 @@ def _frames(sensor, bank_path, args):
 
 
 def _run(args) -> int:
-    from envs.calibrate import CALIBRATED, calibrate
+    from envs.calibrate import CALIBRATED, calibrate, fitted_names
     from envs.calibration_scores import hard_scores, soft_scores
-    from envs.calibration_truth import FrameTruths
+    from envs.calibration_truth import FrameTruths, wrinkle_excesses
     from envs.registry import perception_params
     from jaxcloth.geometry import perceive_batch
     from jaxcloth.params_file import write_params_file
 
     keep = tuple(n.strip() for n in args.keep.split(",") if n.strip())
-    bad = sorted(set(keep) - set(CALIBRATED))
-    if bad:
-        raise InputError(f"--keep {bad[0]}: not a calibrated parameter ({', '.join(CALIBRATED)})")
+    try:
+        fitted_names(keep)
+    except ValueError as e:
+        raise InputError(f"--keep {e}") from None
     if args.out.suffix != ".json":
         raise InputError(f"--out {args.out}: the parameter file is .json")
     if not Path(args.starts).is_dir():
@@ -154,8 +155,9 @@ def _run(args) -> int:
     truth = FrameTruths(test, feats0.height_map, scene, reference)  # the grids: the same for any leaves
     before = hard_scores(test, params0, truth, feats0)
     feats1 = perceive_batch(test.frames, fitted)
-    after = hard_scores(test, fitted, truth, feats1)
-    soft = soft_scores(test, fitted, truth, feats1)
+    excess1 = wrinkle_excesses(test, feats1, truth)  # the true excess of each wrinkle, once for both
+    after = hard_scores(test, fitted, truth, feats1, excess1)
+    soft = soft_scores(test, fitted, truth, feats1, excess1)
     values = {n: float(getattr(fitted, n)) for n in CALIBRATED}
     png = args.out.with_suffix(".png")
     _plot_curve(res["curve"], png, args.sensor)
