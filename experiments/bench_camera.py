@@ -95,8 +95,7 @@ def main(argv=None) -> int:
     from jaxcloth.compile_cache import enable_compilation_cache
 
     enable_compilation_cache()
-    import cv2
-
+    from jaxcloth.errors import InputError
     from jaxcloth.geometry import (
         PerceptionParams,
         auto_sigma,
@@ -108,16 +107,22 @@ def main(argv=None) -> int:
         suggest_sigma,
         table_plane,
     )
-    from jaxcloth.io import load_frame
+    from jaxcloth.io import load_frame, read_depth_image
     from jaxcloth.perceive_files import expand_inputs
     from jaxcloth.report import features_to_json
 
+    def is_depth(q) -> bool:  # a folder may hold the colour images beside the depth
+        try:
+            read_depth_image(q)
+            return True
+        except InputError:
+            return False
+
     pngs = [q for q in expand_inputs(args.inputs) if q.suffix.lower() == ".png"]
-    # a folder may hold the colour images beside the depth: only single-channel PNGs are depth
-    paths = [q for q in pngs if getattr(cv2.imread(str(q), cv2.IMREAD_UNCHANGED), "ndim", 0) == 2]
+    paths = [q for q in pngs if is_depth(q)]
     if len(paths) < len(pngs):
         other = sorted(set(pngs) - set(paths))
-        print(f"skipping {len(other)} PNGs that are not single-channel depth ({other[0].name}, ...)")
+        print(f"skipping {len(other)} PNGs that are not 16-bit single-channel depth ({other[0].name}, ...)")
     if not paths:
         print("no 16-bit PNG inputs", file=sys.stderr)
         return 2

@@ -458,7 +458,7 @@ SCALES = (("a 64-core node", 64, 1), ("a 16-node cluster of 64 cores", 64, 16))
 
 
 def scale_figures(row: dict, workers: int, threads: int) -> dict:
-    """Item 4's scale figures from the parts that ran: episodes per hour per core from a bank
+    """Scale figures from the parts that ran: episodes per hour per core from a bank
     (the pool's, else the in-process run's), the driver's limit in records per second (the
     ``driver`` part), the coordinator's CPU per record (the pool's and Ray's driver), and for
     each of :data:`SCALES` the episodes per hour its cores would give at this machine's rate

@@ -55,7 +55,7 @@ def main(argv=None) -> int:
     from scipy.optimize import minimize
 
     from envs import EpisodeConfig
-    from envs.calibrate import BOUNDS, CALIBRATED, SIGMA_MAX, unit_params, unit_vector
+    from envs.calibrate import CALIBRATED, SIGMA_MAX, unit_params, unit_vector
     from envs.calibration_data import concat, placed_frames, state_frames
     from envs.calibration_truth import FrameTruths, loss_batch
     from envs.halving import successive_halving
@@ -142,9 +142,8 @@ def main(argv=None) -> int:
     start = float(whole(jnp.asarray(x0, jnp.float32))[0])
 
     def values(x):
-        return {
-            n: float(BOUNDS[n][0] + x[i] * (BOUNDS[n][1] - BOUNDS[n][0])) for i, n in enumerate(CALIBRATED)
-        }
+        fitted = unit_params(params0, jnp.asarray(x, jnp.float32))
+        return {n: float(getattr(fitted, n)) for n in CALIBRATED}
 
     row = dict(
         benchmark="calibrate_vs_halving",
