@@ -88,7 +88,7 @@ def calibrate(
     *,
     rounds: int = 3,
     maxiter: int = 15,
-    reference_sigma: float,
+    reference_sigma: float | None = None,
     weights=None,
     keep=(),
     progress=None,
@@ -100,7 +100,8 @@ def calibrate(
       params: the starting parameters (with the grid's static ``spacing`` and ``shape``).
       scene: the scene whose mesh ``data.vertices`` are.
       rounds: hard-pipeline rounds; maxiter: L-BFGS-B iterations per round.
-      reference_sigma: the scale (m) of the truth's curvature (the ideal sensor's sigma).
+      reference_sigma: a fixed scale (m) for the truth's curvature; None (the default): the
+        truth at the parameters' own sigma.
       weights: terms' weights replacing :data:`jaxcloth.geometry.calibration_loss.WEIGHTS`.
       keep: names of :data:`CALIBRATED` held at ``params``' values (e.g. ``coeff_spring``, a
         policy gain as much as a measurement's scale).

@@ -77,10 +77,11 @@ class FrameTruths:
     ``height``, ``mask`` (true height map and garment, ``(B, H, W)``), ``flat_cells``, ``crest``
     (per placed frame the crest samples, the direction across and which samples lie inside), the
     grids (``hm``, ``spacing``), and the loss's crop (``rows``, ``cols``) and grid (blocks of
-    ``factor`` cells, ``loss_spacing``) with the true height and its curvature at the reference
-    scale on it (``loss_height``, ``loss_k_max``)."""
+    ``factor`` cells, ``loss_spacing``) with the true height on it (``loss_height``) and, with a
+    ``reference_sigma`` (m) given, its curvature at that fixed scale (``loss_k_max``; None: the
+    loss takes the truth's curvature at the perception's own sigma)."""
 
-    def __init__(self, data, height_maps, scene, reference_sigma: float):
+    def __init__(self, data, height_maps, scene, reference_sigma: float | None = None):
         self.hm = jax.tree.map(np.asarray, height_maps)
         self.spacing = tuple(float(s) for s in height_maps.spacing)
         self.height, self.mask = data.truth_maps(height_maps, scene.mesh.triangles)
@@ -90,11 +91,13 @@ class FrameTruths:
         self.loss_spacing = tuple(s * self.factor for s in self.spacing)
         crop = (slice(None), self.rows, self.cols)
         self.loss_height = _block_mean(self.height[crop], np.ones_like(self.mask[crop]), self.factor)[0]
-        k = []
-        for z in self.loss_height:
-            c = surface_curvatures(jnp.asarray(z, jnp.float32), self.loss_spacing, sigma=reference_sigma)
-            k.append(np.asarray(c.k_max))
-        self.loss_k_max = np.stack(k)
+        self.loss_k_max = None
+        if reference_sigma is not None:
+            k = []
+            for z in self.loss_height:
+                c = surface_curvatures(jnp.asarray(z, jnp.float32), self.loss_spacing, sigma=reference_sigma)
+                k.append(np.asarray(c.k_max))
+            self.loss_k_max = np.stack(k)
         r = int(round(_FLAT_DISTANCE / d))
         raised = self.height > data.rest + 0.001
         inner = ~_box(~self.mask, r)
@@ -116,7 +119,7 @@ class FrameTruths:
         return jax.tree.map(lambda x: x[i], self.hm)
 
 
-def frame_truths(data, params: PerceptionParams, scene, reference_sigma: float) -> FrameTruths:
+def frame_truths(data, params: PerceptionParams, scene, reference_sigma: float | None = None) -> FrameTruths:
     """The truth of ``data``'s frames on the grids ``params`` perceives them on."""
     feats = perceive_batch(data.frames, params)
     return FrameTruths(data, feats.height_map, scene, reference_sigma)
@@ -217,7 +220,7 @@ def loss_batch(data, feats, params: PerceptionParams, truth: FrameTruths, excess
         spread=jnp.asarray(spread),
         true_height=jnp.asarray(truth.loss_height, jnp.float32),
         true_mask=jnp.asarray(_sub(truth.mask[crop], f)),
-        true_k_max=jnp.asarray(truth.loss_k_max, jnp.float32),
+        true_k_max=None if truth.loss_k_max is None else jnp.asarray(truth.loss_k_max, jnp.float32),
         flat_cells=jnp.asarray(_sub(truth.flat_cells[crop], f)),
         crest_rc=jnp.asarray(crest_rc),
         crest_step=jnp.asarray(crest_step),

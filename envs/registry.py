@@ -66,6 +66,9 @@ NOISY_SENSORS = ("xtion", "stereo")
 #: m: the least smoothing scale of a noisy sensor (the noise rule of
 #: :func:`jaxcloth.geometry.suggest_sigma` on the Xtion model's and the head's depth)
 NOISY_SENSOR_SIGMA = 0.015
+#: m: the noisy sensors' geodesic smoothing (``PerceptionParams.geodesic_sigma``): their depth's
+#: pixel noise would otherwise read as excess length
+NOISY_SENSOR_GEODESIC_SIGMA = 0.0015
 #: twice the paper's Coeff_spring (1.10): the contours bound half a cosine profile's excess length
 SIM_COEFF_SPRING = 2.2
 #: m: the stereo head's resampling tolerance (its depth moves by millimetres between pixels)
@@ -96,6 +99,11 @@ def perception_params(scene: Scene, sensor: str = "ideal", **overrides):
       paper's value stays the default of :class:`PerceptionParams` (real depth maps, whose noise
       lengthens the measured geodesic); sweep it for other garments or sensors
       (``experiments/sweep.py``; the figures are in the issue notes and the README).
+    * ``geodesic_sigma`` (Xtion, stereo head): 1.5 mm. A noisy height map lengthens every surface
+      path by its noise, so on the raw height these sensors' ``G − E`` across a wrinkle reads
+      well above ideal depth's; on the height smoothed at 1.5 mm, far below a wrinkle's width,
+      they read what ideal depth reads, and one Coeff_spring serves every sensor (the figures:
+      ``experiments/bench_perception_accuracy.py --sources towel``).
     * ``plane``: the table plane is known in simulation and given.
 
     ``overrides`` (any :class:`PerceptionParams` field) win.
@@ -103,9 +111,11 @@ def perception_params(scene: Scene, sensor: str = "ideal", **overrides):
     from jaxcloth.geometry import PerceptionParams
 
     sigma = FACET_SIGMA * scene.mesh.spacing
+    kw = dict(plane=(0.0, 0.0, 1.0, -scene.table_z), coeff_spring=SIM_COEFF_SPRING)
     if sensor in NOISY_SENSORS:
         sigma = max(sigma, NOISY_SENSOR_SIGMA)
-    kw = dict(sigma=round(sigma, 4), plane=(0.0, 0.0, 1.0, -scene.table_z), coeff_spring=SIM_COEFF_SPRING)
+        kw["geodesic_sigma"] = NOISY_SENSOR_GEODESIC_SIGMA
+    kw["sigma"] = round(sigma, 4)
     if sensor == "stereo":
         kw["resample_tolerance"] = STEREO_RESAMPLE_TOLERANCE
     spacing = overrides.get("spacing")

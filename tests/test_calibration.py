@@ -53,7 +53,7 @@ def test_smoothed_surface_is_the_pipelines():
     np.testing.assert_allclose(np.asarray(k2), np.asarray(c.k_min), atol=1e-5 * scale)
 
 
-def _batch(noise=1e-3, seed=3):
+def _batch(noise=1e-3, seed=3, reference=True):
     """One synthetic garment with known truth: a cosine wrinkle on a table-wide garment, white
     height noise; the crest sampled along its line, flat cells away from it."""
     z_true = synthetic.wrinkled_surface(SHAPE, SPACING, [WRINKLE], base=0.002, garment=GARMENT)
@@ -77,7 +77,7 @@ def _batch(noise=1e-3, seed=3):
         spread=jnp.full(b, noise),
         true_height=f32(z_true),
         true_mask=jnp.asarray(mask)[None],
-        true_k_max=f32(ref.k_max),
+        true_k_max=f32(ref.k_max) if reference else None,
         flat_cells=jnp.asarray(flat),
         crest_rc=f32(crest_rc),
         crest_step=f32([d[0], -d[1]]),
@@ -135,8 +135,9 @@ def _wrinkles_found(z, sigma, min_k_max) -> list[float]:
     return [abs(float(np.dot(np.asarray(w.axis[i]), d))) for i in np.flatnonzero(np.asarray(w.valid))]
 
 
-def test_calibration_recovers_the_truths_wrinkle_from_wrong_parameters():
-    batch, z = _batch()
+@pytest.mark.parametrize("reference", [True, False], ids=["fixed-scale-truth", "same-scale-truth"])
+def test_calibration_recovers_the_truths_wrinkle_from_wrong_parameters(reference):
+    batch, z = _batch(reference=reference)
     wrong = np.array([0.0015, 30.0])  # too little smoothing for the noise, a threshold above the crest
     assert WRINKLE.crest_curvature < wrong[1]
     assert _wrinkles_found(z, *wrong) == []  # the hard pipeline misses the wrinkle
@@ -154,8 +155,9 @@ def test_calibration_recovers_the_truths_wrinkle_from_wrong_parameters():
     assert len(found) == 1 and found[0] > 0.99, found
 
 
-def test_gradient_agrees_with_finite_differences_at_the_calibrated_point():
-    batch, _ = _batch()
+@pytest.mark.parametrize("reference", [True, False], ids=["fixed-scale-truth", "same-scale-truth"])
+def test_gradient_agrees_with_finite_differences_at_the_calibrated_point(reference):
+    batch, _ = _batch(reference=reference)
     fitted, res, f = _fit(batch, np.array([0.3, 0.5]), maxiter=15)
     x = (fitted - LO) / (HI - LO)
     x = np.clip(x, 0.05, 0.95)  # inside the box: both sides of a central difference exist
@@ -308,7 +310,6 @@ def test_calibrate_on_simulated_frames_lowers_the_loss_and_scores_the_hard_pipel
     from envs.calibration_scores import hard_scores, soft_scores
     from envs.calibration_truth import frame_truths
     from envs.loop import setup
-    from envs.registry import perception_params
 
     world = setup(EpisodeConfig(sensor="ideal", start="flat"), 2)
     try:
@@ -317,15 +318,14 @@ def test_calibrate_on_simulated_frames_lowers_the_loss_and_scores_the_hard_pipel
     finally:
         world.close()
     assert data.placed.all() and not data.truly_flat.any()
-    ref = float(perception_params(scene, "ideal").sigma)
-    res = calibrate(data, p0, scene, rounds=1, maxiter=3, reference_sigma=ref)
+    res = calibrate(data, p0, scene, rounds=1, maxiter=3)  # the truth's curvature at the fitted sigma
     (r,) = res["rounds"]
     assert r["end_loss"] < r["start_loss"]
     fitted = res["params"]
     for n in CALIBRATED:
         lo, hi = BOUNDS[n]
         assert lo <= float(getattr(fitted, n)) <= hi
-    truth = frame_truths(data, fitted, scene, ref)
+    truth = frame_truths(data, fitted, scene)
     # the mesh's truth: the wrinkles stand out of a cloth that covers the true mask
     assert truth.mask.any(axis=(1, 2)).all() and (truth.height.max(axis=(1, 2)) > 0.015).all()
     hard = hard_scores(data, fitted, truth)

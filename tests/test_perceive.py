@@ -200,6 +200,33 @@ def test_pull_distance_matches_arc_length_minus_chord():
     assert bool(g.halt)
 
 
+@pytest.mark.parametrize("seed", [0, 1])
+def test_geodesic_sigma_removes_the_noise_from_the_pull(seed):
+    """White depth noise (1 mm on a 2 mm grid) lengthens the raw geodesic; on the height smoothed
+    at ``geodesic_sigma`` = 1.5 mm the pull is the closed-form one again."""
+    wr = synthetic.Wrinkle(angle=0.4, height=0.012, width=0.05, length=0.22)
+    a = wr.height * np.pi / wr.width
+    arc, _ = integrate.quad(
+        lambda s: math.sqrt(1 + (a * math.sin(math.pi * s / wr.width)) ** 2), -wr.width / 2, wr.width / 2
+    )
+    expected = (arc - wr.width) * 1.10
+    z = synthetic.wrinkled_surface(SHAPE, SP, [wr], garment=GARMENT)
+    z = z + np.random.default_rng(seed).normal(0.0, 0.001, z.shape) * (z > 0)
+    frame = synthetic.top_down_frame(z, SP)
+    params = PARAMS.replace(sigma=0.008)
+    (raw,) = _found(perceive(frame, params))
+    (smooth,) = _found(perceive(frame, params.replace(geodesic_sigma=0.0015)))
+    assert raw["pull"] > 1.1 * expected
+    assert smooth["pull"] == pytest.approx(expected, rel=0.05)
+    assert smooth["height"] == pytest.approx(raw["height"], rel=1e-6)  # the 3-D points keep the height
+
+
+@pytest.mark.parametrize("bad", [-0.001, float("nan"), 0.5])
+def test_geodesic_sigma_out_of_range_is_refused(bad):
+    with pytest.raises(ValueError, match="geodesic_sigma"):
+        perceive(_frame([])[0], PARAMS.replace(geodesic_sigma=bad))
+
+
 def test_geodesic_matches_scikit_fmm():
     import skfmm
 

@@ -51,10 +51,32 @@ def _build(p) -> None:
         help="parameters held at the sensor's defaults (of sigma, min_k_max, plane_eps, garment_height, "
         "garment_noise_factor, coeff_spring, halt_distance; e.g. coeff_spring, the pull's gain)",
     )
+    p.add_argument(
+        "--reference-sigma",
+        type=_metres,
+        default=None,
+        metavar="M",
+        help="compare the curvature with the truth's at this fixed scale, m (default: at the "
+        "perception's own sigma)",
+    )
     p.add_argument("--rounds", type=int_at_least(1, 20), default=3, help="hard-pipeline rounds (3)")
     p.add_argument(
         "--maxiter", type=int_at_least(1, 1000), default=12, help="L-BFGS-B iterations a round (12)"
     )
+
+
+def _metres(text: str) -> float:
+    """An argparse type: a length in (0, 0.1] m."""
+    import argparse
+    import math
+
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number of metres") from None
+    if not (math.isfinite(value) and 0 < value <= 0.1):
+        raise argparse.ArgumentTypeError(f"must be in (0, 0.1] m (metres, not millimetres?), got {text}")
+    return value
 
 
 def _frames(sensor, bank_path, args):
@@ -110,7 +132,6 @@ def _run(args) -> int:
     from envs.calibrate import CALIBRATED, calibrate, fitted_names
     from envs.calibration_scores import hard_scores, soft_scores
     from envs.calibration_truth import FrameTruths, wrinkle_excesses
-    from envs.registry import perception_params
     from jaxcloth.geometry import perceive_batch
     from jaxcloth.params_file import write_params_file
 
@@ -130,7 +151,7 @@ def _run(args) -> int:
         f"({time.perf_counter() - t0:.0f} s)",
         flush=True,
     )
-    reference = float(perception_params(scene, "ideal").sigma)
+    reference = args.reference_sigma
     from tqdm import tqdm
 
     bar = tqdm(desc="calibrate", unit=" loss", leave=False)

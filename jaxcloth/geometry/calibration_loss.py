@@ -8,13 +8,17 @@ parameters through the stages the gradient reaches:
 * ``height``: the smoothed height (the curvatures' surface at ``sigma``) against the true
   height, squared error summed over the measured cells of the true garment over the true
   height's own (above the garment's lowest cell);
-* ``curvature``: ``k_max`` at ``sigma`` against the true surface's ``k_max`` at the reference
-  scale the batch was built with (relative mean square over the true garment);
+* ``curvature``: ``k_max`` at ``sigma`` against the true surface's ``k_max`` at the same
+  ``sigma`` (or at the fixed reference scale a batch was built with), relative mean square over
+  the true garment: what the sensor's noise does to the curvature at the perception's scale;
+  the scale itself is left to the detection terms (a larger sigma quiets the noise, until the
+  crests it must find fade);
 * ``ridge``: the shape types softened: a cell's soft ridge membership is
   ``σ((S − 3/8)/T_S) σ((5/8 − S)/T_S) σ((C − plane_eps)/T_C) σ((k_max − min_k_max)/T_K)``
   (shape index ``S``, curvedness ``C``; the hard ridge type is ``S`` in ``[3/8, 5/8)`` with
   ``C ≥ plane_eps`` and the ridge threshold ``k_max ≥ min_k_max``); the term is the mean
-  ``−log`` of the largest membership across each placed crest sample (soft detection of the
+  ``−log`` of the largest membership across each placed crest sample (taken in logs, so that a
+  threshold far from the crest still has a gradient; soft detection of the
   placed wrinkles) plus the mean membership over truly flat garment cells (false ridges);
 * ``triplet_height``: the triplets' heights on the smoothed surface (the ridge point less the
   mean of its two contour points, at the hard pipeline's positions) against the same on the true
@@ -54,6 +58,7 @@ __all__ = [
     "WEIGHTS",
     "CalibrationBatch",
     "calibration_loss",
+    "log_soft_ridge",
     "soft_ridge",
     "smoothed_surface",
 ]
@@ -84,7 +89,8 @@ class CalibrationBatch:
         (m), and ``(B,)`` the table level and its spread (m).
       true_height: ``(B, H, W)`` the true height above the table, m (0 off the cloth).
       true_mask: ``(B, H, W)`` bool, the true garment.
-      true_k_max: ``(B, H, W)`` the true surface's ``k_max`` at the reference scale, 1/m.
+      true_k_max: ``(B, H, W)`` the true surface's ``k_max`` at a fixed reference scale, 1/m,
+        or None: the loss smooths ``true_height`` at the parameters' own sigma.
       flat_cells: ``(B, H, W)`` bool, true garment cells far from any wrinkle (false ridges).
       crest_rc: ``(B, C, 2)`` grid ``(row, col)`` on placed crest lines; ``crest_step``
         ``(B, 2)`` one cell across them ``(row, col)``; ``crest_w`` ``(B, C)`` weights (0: none).
@@ -103,7 +109,7 @@ class CalibrationBatch:
     spread: jnp.ndarray
     true_height: jnp.ndarray
     true_mask: jnp.ndarray
-    true_k_max: jnp.ndarray
+    true_k_max: jnp.ndarray | None
     flat_cells: jnp.ndarray
     crest_rc: jnp.ndarray
     crest_step: jnp.ndarray
@@ -121,17 +127,23 @@ class CalibrationBatch:
 def soft_ridge(k_max, k_min, params: PerceptionParams, temperatures=None):
     """Soft ridge membership in ``[0, 1]`` of cells with principal curvatures ``k_max``, ``k_min``
     (1/m; module docstring), under ``params``' ``plane_eps`` and ``min_k_max``."""
+    return jnp.exp(log_soft_ridge(k_max, k_min, params, temperatures))
+
+
+def log_soft_ridge(k_max, k_min, params: PerceptionParams, temperatures=None):
+    """The log of :func:`soft_ridge`, computed as a sum of log-sigmoids: finite, with a gradient,
+    however far a threshold lies from the curvatures (the membership itself underflows)."""
     t = TEMPERATURES if temperatures is None else temperatures
     # the shape index and curvedness with their gradients kept finite where both curvatures are 0
     s = (2 / jnp.pi) * jnp.arctan2(k_max + k_min, k_max - k_min + _TINY)
     c = jnp.sqrt((k_max**2 + k_min**2) / 2 + _TINY**2)
     lo, hi = _RIDGE_S
-    sig = jax.nn.sigmoid
+    ls = jax.nn.log_sigmoid
     return (
-        sig((s - lo) / t["shape_index"])
-        * sig((hi - s) / t["shape_index"])
-        * sig((c - params.plane_eps) / t["curvedness"])
-        * sig((k_max - params.min_k_max) / t["k_max"])
+        ls((s - lo) / t["shape_index"])
+        + ls((hi - s) / t["shape_index"])
+        + ls((c - params.plane_eps) / t["curvedness"])
+        + ls((k_max - params.min_k_max) / t["k_max"])
     )
 
 
@@ -166,15 +178,21 @@ def _frame_terms(params: PerceptionParams, b: CalibrationBatch, spacing, sigma_m
     raised = b.true_height - jnp.min(jnp.where(b.true_mask, b.true_height, jnp.inf))
     h_scale = jnp.maximum(jnp.sum(raised**2 * garment), 1e-12)
     height = jnp.sum((smooth - b.true_height) ** 2 * garment) / h_scale
-    k_scale = jnp.maximum(jnp.sum(b.true_k_max**2 * garment) / n_g, 1e-6)
-    curvature = jnp.sum((k_max - b.true_k_max) ** 2 * garment) / n_g / k_scale
+    if b.true_k_max is None:
+        _, true_k, _ = smoothed_surface(b.true_height, jnp.ones_like(b.valid), spacing, sigma, sigma_max)
+    else:
+        true_k = b.true_k_max
+    k_scale = jnp.maximum(jnp.sum(true_k**2 * garment) / n_g, 1e-6)
+    curvature = jnp.sum((k_max - true_k) ** 2 * garment) / n_g / k_scale
 
-    ridge = soft_ridge(k_max, k_min, params, t)
-    # the largest membership across each crest sample, over ±3 cells
+    log_ridge = log_soft_ridge(k_max, k_min, params, t)
+    ridge = jnp.exp(log_ridge)
+    # the largest membership across each crest sample, over ±3 cells, in logs (a threshold far
+    # above the crest still has a gradient)
     offs = jnp.arange(-3, 4, dtype=jnp.float32)
     pts = b.crest_rc[:, None, :] + offs[None, :, None] * b.crest_step[None, None, :]
-    on_crest = bilinear(ridge, pts[..., 0], pts[..., 1]).max(-1)
-    detect = _wmean(-jnp.log(jnp.clip(on_crest, 1e-6, 1.0)), b.crest_w)
+    on_crest = bilinear(log_ridge, pts[..., 0], pts[..., 1]).max(-1)
+    detect = _wmean(-on_crest, b.crest_w)
     flat = b.flat_cells.astype(jnp.float32)
     false = jnp.sum(ridge * flat) / jnp.maximum(flat.sum(), 1.0)
     ridge_term = jnp.where(b.crest_w.sum() > 0, detect, 0.0) + false

@@ -111,6 +111,11 @@ class PerceptionParams:
       resample_tolerance: a height-map cell whose orthographic resampling still moves by more
         than this after its last iteration is unmeasured, m (ours: 2 mm; see
         :func:`~jaxcloth.geometry.height_map`; noisy depth needs more);
+      geodesic_sigma: the pull distance's geodesic ``G`` runs on the height map smoothed by a
+        Gaussian of this standard deviation, m (0, the default: on the filled height itself). A
+        noisy height map lengthens every surface path by its noise, so ``G − E`` reads its
+        noise as excess length; a scale of a millimetre or two, far below a wrinkle's width,
+        removes it (:func:`envs.registry.perception_params` sets 1.5 mm for the noisy sensors);
       max_triplets, max_segments, max_wrinkles: padded sizes;
       split_depth: Hough splitting rounds (ours: 2); min_wrinkle_points: ridge points per
       wrinkle (ours: 6); min_wrinkle_triplets: averaged triplets a wrinkle needs (ours: 3; the
@@ -160,6 +165,7 @@ class PerceptionParams:
     step_px: float = _static(1.0)
     occlusion_gap: float = _static(0.015)
     resample_tolerance: float = _static(0.002)
+    geodesic_sigma: float = _static(0.0)
     max_triplets: int = _static(2048)
     max_segments: int = _static(96)
     max_wrinkles: int = _static(32)
@@ -381,6 +387,9 @@ def prepare(params: PerceptionParams, spacing) -> PerceptionParams:
                 f"sigma {sigma!r} m exceeds sigma_max {params.sigma_max!r} m: the compiled kernels "
                 "hold at most sigma_max (use params.replace(sigma=...), which raises the bound)"
             )
+    g = params.geodesic_sigma
+    if not (isinstance(g, (int, float)) and np.isfinite(g) and 0.0 <= g <= 0.1):
+        raise ValueError(f"geodesic_sigma must be 0 or a positive number of metres up to 0.1, got {g!r}")
     if params.method == "bspline" and params.knot_spacing is None:
         if params.sigma_auto:
             raise ValueError("method='bspline' with sigma_auto needs a static knot_spacing (pixels)")

@@ -28,7 +28,7 @@ import numpy as np
 
 from jaxcloth.compile_cache import persistent_jit
 from jaxcloth.geometry.curvature import surface_curvatures
-from jaxcloth.geometry.filters import box_sum
+from jaxcloth.geometry.filters import box_sum, gaussian_derivatives
 from jaxcloth.geometry.frame import DepthFrame, HeightMap
 from jaxcloth.geometry.garment import GarmentMask, garment_mask, height_noise, mask_extent
 from jaxcloth.geometry.grasp_candidates import GraspCandidates, grasp_candidates
@@ -230,7 +230,7 @@ def _perceive_heights(hm: HeightMap, params: PerceptionParams, garment_image=Non
     max_steps = int(math.ceil(params.max_half_width / (params.step_px * min(dx, dy))))
     max_gap = int(math.ceil(params.occlusion_gap / (params.step_px * min(dx, dy))))
 
-    def triplets(h, lap, types, valid, ridge_rc, direction, point_valid, hm, descent):
+    def triplets(h, lap, types, valid, ridge_rc, direction, point_valid, hm, descent, path_height):
         return match_triplets(
             h,
             lap,
@@ -245,11 +245,23 @@ def _perceive_heights(hm: HeightMap, params: PerceptionParams, garment_image=Non
             step_px=params.step_px,
             descent_height=descent,
             max_gap=max_gap,
+            path_height=path_height,
         )
 
     # the descent runs on the smoothed surface, across unmeasured cells on the filled height
     descent = jnp.where(valid, curv.height, h)
-    trip = compute_once(triplets)(h, lap, types, valid, ridge_rc, direction, pts.valid, hm, descent)
+    trip = compute_once(triplets)(
+        h,
+        lap,
+        types,
+        valid,
+        ridge_rc,
+        direction,
+        pts.valid,
+        hm,
+        descent,
+        _geodesic_height(h, params.geodesic_sigma, spacing),
+    )
 
     wrinkles, trip_w = quantify_wrinkles(trip, groups, u, params, spacing, gmask.noise)
     max_pull = jnp.max(jnp.where(wrinkles.valid, wrinkles.pull_distance, 0.0))
@@ -278,6 +290,16 @@ def _perceive_heights(hm: HeightMap, params: PerceptionParams, garment_image=Non
         max_pull=max_pull,
         sigma=sigma,
     )
+
+
+def _geodesic_height(h, sigma: float, spacing):
+    """The ``(H, W)`` surface the geodesic runs on: the filled height ``h`` (m) smoothed by a
+    Gaussian of ``sigma`` m (static; ``spacing`` ``(dy, dx)`` m per cell), or None (``h``
+    itself) when ``sigma`` is 0."""
+    if not sigma:
+        return None
+    dy, dx = spacing
+    return gaussian_derivatives(h, (sigma / dy, sigma / dx), orders=((0, 0),))[0]
 
 
 def _subpixel_ridge(k_max, rc, direction_xy, spacing):

@@ -23,7 +23,8 @@ from the three back-projected 3-D points (REFERENCE §2.1, the stable form of He
 ``w = |c2 − c1|``, ``h = |(r − c1) × (c2 − c1)| / |c2 − c1|``.
 
 The **geodesic** ``G`` between the contour points is the exact surface path along the searched
-cross-section (the polyline ``c1 → r → c2`` on the height map, sampled every half pixel with
+cross-section (the polyline ``c1 → r → c2`` on the height map, or on the ``path_height`` given
+for it, sampled every half pixel with
 bilinear heights): across a straight wrinkle it is the true geodesic, the arc length of the
 profile, which an isotropic eikonal solver would also give (REFERENCE §2.6; the tests compare it
 with scikit-fmm). ``E = |c2 − c1|`` is the Euclidean distance. Both are metres.
@@ -192,6 +193,7 @@ def match_triplets(
     path_samples: int = 32,
     descent_height: jnp.ndarray | None = None,
     max_gap: int = 0,
+    path_height: jnp.ndarray | None = None,
 ) -> Triplets:
     """Match the two contour points of each ridge point.
 
@@ -209,9 +211,11 @@ def match_triplets(
       step_px: static step length in pixels.
       path_samples: static samples per half cross-section for the geodesic.
       descent_height: optional ``(H, W)`` surface for the gravity descent test (e.g. the
-        smoothed height); the 3-D points and the geodesic always use ``height``.
+        smoothed height); the 3-D points always use ``height``.
       max_gap: static; the most consecutive steps over unmeasured cells a walk may cross (0:
         none, the strict test).
+      path_height: optional ``(H, W)`` surface for the geodesic (e.g. the height lightly
+        smoothed against the sensor's noise, which lengthens every path), m; default ``height``.
 
     Returns:
       :class:`Triplets`.
@@ -256,7 +260,7 @@ def match_triplets(
             height, start, right, spacing, path_samples
         )
 
-    g = compute_once(geodesic)(height, left, start, right)
+    g = compute_once(geodesic)(height if path_height is None else path_height, left, start, right)
 
     def mask(a):
         return jnp.where(ok, a, 0.0)
