@@ -16,6 +16,7 @@ scores of a result, :mod:`envs.calibration_scores`.
 
 from __future__ import annotations
 
+import functools
 import time
 
 import jax
@@ -81,6 +82,19 @@ def unit_vector(params: PerceptionParams, names=CALIBRATED) -> np.ndarray:
     return np.array(out)
 
 
+@functools.partial(jax.jit, static_argnames=("names", "spacing", "weights"))
+def _value_grad(x, batch, base, names, spacing, weights):
+    """The loss, its terms and its gradient in the unit box ``x`` of ``names``: one compiled
+    program for every round (the batch is an argument of fixed shapes, not a constant)."""
+
+    def f(x):
+        w = None if weights is None else dict(weights)
+        return calibration_loss(unit_params(base, x, names), batch, spacing, weights=w)
+
+    (loss, terms), g = jax.value_and_grad(f, has_aux=True)(x)
+    return loss, terms, g
+
+
 def calibrate(
     data,
     params: PerceptionParams,
@@ -122,22 +136,14 @@ def calibrate(
     spacing = truth.loss_spacing
     curve, summary = [], []
     x = unit_vector(params, names)
+    w_items = None if weights is None else tuple(sorted(weights.items()))
     for r in range(rounds):
         if r:
             feats = perceive_batch(data.frames, params)
         batch = loss_batch(data, feats, params, truth)
 
-        @jax.jit
-        def value_grad(x, batch=batch, base=params):
-            def f(x):
-                loss, terms = calibration_loss(unit_params(base, x, names), batch, spacing, weights=weights)
-                return loss, terms
-
-            (loss, terms), g = jax.value_and_grad(f, has_aux=True)(x)
-            return loss, terms, g
-
-        def fun(x, r=r):
-            loss, terms, g = value_grad(jnp.asarray(x, jnp.float32))
+        def fun(x, r=r, batch=batch, base=params):
+            loss, terms, g = _value_grad(jnp.asarray(x, jnp.float32), batch, base, names, spacing, w_items)
             row = dict(
                 round=r,
                 loss=float(loss),
