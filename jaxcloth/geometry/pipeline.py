@@ -28,7 +28,7 @@ import numpy as np
 
 from jaxcloth.compile_cache import persistent_jit
 from jaxcloth.geometry.curvature import surface_curvatures
-from jaxcloth.geometry.filters import box_sum, gaussian_derivatives
+from jaxcloth.geometry.filters import box_sum
 from jaxcloth.geometry.frame import DepthFrame, HeightMap
 from jaxcloth.geometry.garment import GarmentMask, garment_mask, height_noise, mask_extent
 from jaxcloth.geometry.grasp_candidates import GraspCandidates, grasp_candidates
@@ -40,7 +40,7 @@ from jaxcloth.geometry.quantify import Wrinkles, quantify_wrinkles
 from jaxcloth.geometry.resample import grid_spacing, height_map
 from jaxcloth.geometry.shape_index import shape_types
 from jaxcloth.geometry.topology import laplacian, ridges, zero_crossings
-from jaxcloth.geometry.triplets import Triplets, match_triplets
+from jaxcloth.geometry.triplets import Triplets, geodesic_surface, match_triplets
 from jaxcloth.geometry.wrinkles import (
     group_wrinkles,
     poly_slope,
@@ -250,18 +250,8 @@ def _perceive_heights(hm: HeightMap, params: PerceptionParams, garment_image=Non
 
     # the descent runs on the smoothed surface, across unmeasured cells on the filled height
     descent = jnp.where(valid, curv.height, h)
-    trip = compute_once(triplets)(
-        h,
-        lap,
-        types,
-        valid,
-        ridge_rc,
-        direction,
-        pts.valid,
-        hm,
-        descent,
-        _geodesic_height(h, params.geodesic_sigma, spacing),
-    )
+    path = geodesic_surface(h, params.geodesic_sigma, spacing)
+    trip = compute_once(triplets)(h, lap, types, valid, ridge_rc, direction, pts.valid, hm, descent, path)
 
     wrinkles, trip_w = quantify_wrinkles(trip, groups, u, params, spacing, gmask.noise)
     max_pull = jnp.max(jnp.where(wrinkles.valid, wrinkles.pull_distance, 0.0))
@@ -290,16 +280,6 @@ def _perceive_heights(hm: HeightMap, params: PerceptionParams, garment_image=Non
         max_pull=max_pull,
         sigma=sigma,
     )
-
-
-def _geodesic_height(h, sigma: float, spacing):
-    """The ``(H, W)`` surface the geodesic runs on: the filled height ``h`` (m) smoothed by a
-    Gaussian of ``sigma`` m (static; ``spacing`` ``(dy, dx)`` m per cell), or None (``h``
-    itself) when ``sigma`` is 0."""
-    if not sigma:
-        return None
-    dy, dx = spacing
-    return gaussian_derivatives(h, (sigma / dy, sigma / dx), orders=((0, 0),))[0]
 
 
 def _subpixel_ridge(k_max, rc, direction_xy, spacing):

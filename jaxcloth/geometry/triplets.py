@@ -40,11 +40,11 @@ import dataclasses
 import jax
 import jax.numpy as jnp
 
-from jaxcloth.geometry.filters import pair_table
+from jaxcloth.geometry.filters import gaussian_derivatives, pair_table
 from jaxcloth.geometry.shape_index import SADDLE_RUT
 from jaxcloth.xla_fusion import compute_once
 
-__all__ = ["Triplets", "match_triplets", "bilinear", "cross_section_length"]
+__all__ = ["Triplets", "match_triplets", "bilinear", "cross_section_length", "geodesic_surface"]
 
 
 @jax.tree_util.register_dataclass
@@ -175,6 +175,16 @@ def cross_section_length(height, a, b, spacing, samples: int = 64):
     step2 = (((br - ar) * dy) ** 2 + ((bc - ac) * dx) ** 2) / samples**2  # (..., 1) squared
     d_z = jnp.diff(z, axis=-1)
     return jnp.sum(jnp.sqrt(step2 + d_z**2 + 1e-30), axis=-1)
+
+
+def geodesic_surface(height: jnp.ndarray, sigma: float, spacing) -> jnp.ndarray | None:
+    """The ``(H, W)`` surface for the geodesic (``match_triplets``' ``path_height``): the filled
+    ``height`` (m) smoothed by a Gaussian of ``sigma`` m (static; ``spacing`` ``(dy, dx)`` m per
+    cell), or None (the height itself) when ``sigma`` is 0."""
+    if not sigma:
+        return None
+    dy, dx = spacing
+    return gaussian_derivatives(height, (sigma / dy, sigma / dx), orders=((0, 0),))[0]
 
 
 def match_triplets(
