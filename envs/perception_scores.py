@@ -8,7 +8,8 @@ errors and two pull errors:
 
 * ``pull_rel``: the **pull** against what it must remove, ``|pull − e| / e`` with ``e`` the
   true excess length across the wrinkle (from the mesh: :func:`envs.frame_truth.cross_excess`),
-  where the truth has one (``truth["pull_excess"]``);
+  where the truth has one (``truth["pull_excess"]``), and ``pull_ratio`` its signed form
+  ``pull / e`` (above 1: the pull overshoots);
 * ``ge_rel``: the measured ``G − E`` (the pull over ``coeff_spring``) against the placed
   profile's excess between its inflection lines (``truth["excess"]``), the measure of the
   perception's length alone.
@@ -94,9 +95,8 @@ def summarise(cases: list[tuple[list[dict], list[dict]]]) -> dict:
     h_err = np.array([abs(f["height"] - t["height"]) * 1e3 for t, f in m])
     w_err = np.array([abs(f["width"] - t["width"]) * 1e3 for t, f in m])
     ge_err = np.array([abs(f["excess"] - t["excess"]) / t["excess"] for t, f in m])
-    p_err = np.array(
-        [abs(f["pull"] - t["pull_excess"]) / t["pull_excess"] for t, f in m if "pull_excess" in t]
-    )
+    p_ratio = np.array([f["pull"] / t["pull_excess"] for t, f in m if "pull_excess" in t])
+    p_err = np.abs(p_ratio - 1.0)
 
     def q(a, p):
         return float(np.percentile(a, p)) if len(a) else None
@@ -114,6 +114,7 @@ def summarise(cases: list[tuple[list[dict], list[dict]]]) -> dict:
         width_mm_median=q(w_err, 50),
         width_mm_p90=q(w_err, 90),
         pull_rel_median=q(p_err, 50),
+        pull_ratio_median=q(p_ratio, 50),
         pull_rel_p90=q(p_err, 90),
         ge_rel_median=q(ge_err, 50),
         ge_rel_p90=q(ge_err, 90),

@@ -33,7 +33,7 @@ true crest segment and its direction within 15°; each truth takes its nearest m
 found wrinkles count against precision. Per condition: recall, precision, median and 90th
 percentile direction error (matched), median and 90th percentile absolute height and width
 errors (mm), the relative pull error ``pull50`` = ``|pull − e| / e`` against the true excess
-``e`` (towel only) and the relative length error ``ge50`` = ``|pull / coeff_spring − (G − E)| /
+``e`` (towel only) with the median ratio ``pull/e`` and the relative length error ``ge50`` = ``|pull / coeff_spring − (G − E)| /
 (G − E)`` against the placed profile (:mod:`envs.perception_scores`). Targets
 (issue 24): recall ≥ 0.95 with median direction error ≤ 3° on ideal depth; recall ≥ 0.85 on
 the Xtion model. One JSON row per run is appended to ``--json``.
@@ -229,15 +229,19 @@ def main(argv=None) -> int:
     p.add_argument("--cases", type=int, default=24, help="synthetic garments per condition")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--sigma", type=float, default=None, help="smoothing sigma (m) instead of the defaults")
-    p.add_argument("--params", default=None, metavar="PARAMS.json[,...]",
-                   help="towel source: parameter files (jaxcloth calibrate), each used for its sensor")
+    p.add_argument(
+        "--params",
+        default=None,
+        metavar="PARAMS.json[,...]",
+        help="towel source: parameter files (jaxcloth calibrate), each used for its sensor",
+    )
     p.add_argument("--json", type=Path, default=Path("results/bench_perception_accuracy.jsonl"))
     args = p.parse_args(argv)
 
     row = {"benchmark": "perception_accuracy", "time": time.strftime("%Y-%m-%dT%H:%M:%S"), "seed": args.seed}
     head = f"{'source':10s} {'condition':9s} {'truth':>5s} {'recall':>6s} {'prec':>5s}"
     head += f" {'dir50':>6s} {'dir90':>6s}"
-    head += f" {'h50mm':>6s} {'w50mm':>6s} {'pull50':>6s} {'ge50':>6s} {'sigma mm':>9s}"
+    head += f" {'h50mm':>6s} {'w50mm':>6s} {'pull50':>6s} {'pull/e':>6s} {'ge50':>6s} {'sigma mm':>9s}"
     lines = [head]
     for source in args.sources.split(","):
         for cond in args.conditions.split(","):
@@ -262,7 +266,7 @@ def main(argv=None) -> int:
             line = f"{source:10s} {cond:9s} {s['truths']:5d} {s['recall']:6.2f} {s['precision']:5.2f}"
             line += f" {fmt(s['direction_deg_median'], 1, '6.1f')} {fmt(s['direction_deg_p90'], 1, '6.1f')}"
             line += f" {fmt(s['height_mm_median'])} {fmt(s['width_mm_median'])} {fmt(s['pull_rel_median'])}"
-            line += f" {fmt(s['ge_rel_median'])}"
+            line += f" {fmt(s['pull_ratio_median'])} {fmt(s['ge_rel_median'])}"
             line += f" {s['sigma_m'][0] * 1e3:4.1f}-{s['sigma_m'][1] * 1e3:4.1f}"
             print(line, flush=True)
             lines.append(line)
