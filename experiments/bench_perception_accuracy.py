@@ -33,8 +33,9 @@ true crest segment and its direction within 15°; each truth takes its nearest m
 found wrinkles count against precision. Per condition: recall, precision, median and 90th
 percentile direction error (matched), median and 90th percentile absolute height and width
 errors (mm), the relative pull error ``pull50`` = ``|pull − e| / e`` against the true excess
-``e`` (towel only) with the median ratio ``pull/e`` and the relative length error ``ge50`` = ``|pull / coeff_spring − (G − E)| /
-(G − E)`` against the placed profile (:mod:`envs.perception_scores`). Targets
+``e`` (towel only) with the median ratio ``pull/e``, and the relative length error ``ge50`` =
+``|pull / coeff_spring − (G − E)| / (G − E)`` against the placed profile
+(:mod:`envs.perception_scores`). Targets
 (issue 24): recall ≥ 0.95 with median direction error ≤ 3° on ideal depth; recall ≥ 0.85 on
 the Xtion model. One JSON row per run is appended to ``--json``.
 """

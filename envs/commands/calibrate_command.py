@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import argparse
 import dataclasses
+import math
 import time
 from pathlib import Path
 
@@ -67,9 +69,6 @@ def _build(p) -> None:
 
 def _metres(text: str) -> float:
     """An argparse type: a length in (0, 0.1] m."""
-    import argparse
-    import math
-
     try:
         value = float(text)
     except ValueError:
