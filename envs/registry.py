@@ -17,7 +17,7 @@ import numpy as np
 from envs.garments import GARMENTS
 from envs.scene import Scene, SceneConfig, build_scene
 
-__all__ = ["SCENES", "register", "default_config", "make_scene", "perception_params"]
+__all__ = ["SCENES", "register", "default_config", "make_scene", "perception_params", "occlusion_shadow"]
 
 SCENES: dict[str, Callable[[], SceneConfig]] = {}
 
@@ -73,6 +73,14 @@ NOISY_SENSOR_GEODESIC_SIGMA = 0.0015
 SIM_COEFF_SPRING = 2.2
 #: m: the stereo head's resampling tolerance (its depth moves by millimetres between pixels)
 STEREO_RESAMPLE_TOLERANCE = 0.01
+#: m: the crest height whose occlusion shadow a sensor's triplet walks must cross (the crests of
+#: the wrinkled starts and of the placed wrinkles reach about 3 cm)
+SHADOW_CREST_HEIGHT = 0.03
+#: m: how far a triplet walk may climb to its cross-section's crest where a sensor's shadows
+#: are longer than the default occlusion gap (``PerceptionParams.crest_climb``)
+SHADOW_CREST_CLIMB = 0.003
+#: the cameras each simulated sensor's depth comes from (a stereo point needs both)
+SENSOR_CAMERAS = dict(ideal=("top",), xtion=("xtion",), stereo=("stereo_left", "stereo_right"))
 #: cells: the paper's 16 × 16 Laplace template, the contour window's least width
 CONTOUR_WINDOW_MIN = 16
 #: the contour window's width in smoothing scales (its Gaussian σ half the smoothing σ)
@@ -104,6 +112,13 @@ def perception_params(scene: Scene, sensor: str = "ideal", **overrides):
       well above ideal depth's; on the height smoothed at 1.5 mm, far below a wrinkle's width,
       they read what ideal depth reads, and one Coeff_spring serves every sensor (the figures:
       ``experiments/bench_perception_accuracy.py --sources towel``).
+    * ``occlusion_gap`` and ``crest_climb`` (the stereo head): a crest of
+      :data:`SHADOW_CREST_HEIGHT` hides the cloth behind it over
+      :func:`occlusion_shadow` (its height times the tangent of the sensor's line of sight from
+      the vertical); where that is longer than the default gap (15 mm), the triplet walks may
+      cross it, and may climb :data:`SHADOW_CREST_CLIMB` to the crest (the filled shadow skews
+      the profile, so the curvature's peak lies on the visible flank). The head looks at the
+      table from 49–51° off the vertical, the Xtion and the top camera from at most 22–23°.
     * ``plane``: the table plane is known in simulation and given.
 
     ``overrides`` (any :class:`PerceptionParams` field) win.
@@ -118,9 +133,28 @@ def perception_params(scene: Scene, sensor: str = "ideal", **overrides):
     kw["sigma"] = round(sigma, 4)
     if sensor == "stereo":
         kw["resample_tolerance"] = STEREO_RESAMPLE_TOLERANCE
+    shadow = occlusion_shadow(scene, sensor)
+    if shadow > PerceptionParams().occlusion_gap:
+        kw["occlusion_gap"] = round(shadow, 4)
+        kw["crest_climb"] = SHADOW_CREST_CLIMB
     spacing = overrides.get("spacing")
     if spacing is not None:
         cell = float(np.min(np.atleast_1d(spacing)))
         kw["contour_window"] = max(CONTOUR_WINDOW_MIN, int(round(CONTOUR_WINDOW_SIGMAS * sigma / cell)))
     kw.update(overrides)
     return PerceptionParams(**kw)
+
+
+def occlusion_shadow(scene: Scene, sensor: str, crest: float = SHADOW_CREST_HEIGHT) -> float:
+    """The longest shadow (m, on the table) that a crest ``crest`` m high casts in ``sensor``'s
+    view anywhere on the flat garment's footprint: ``crest · tan θ``, with ``θ`` the largest angle
+    between the vertical and a line of sight from any of the sensor's cameras
+    (:data:`SENSOR_CAMERAS`) to a vertex of the flat garment."""
+    if sensor not in SENSOR_CAMERAS:
+        raise ValueError(f"sensor must be one of {sorted(SENSOR_CAMERAS)}, got {sensor!r}")
+    pts = np.asarray(scene.flat_positions, float)
+    tan = 0.0
+    for name in SENSOR_CAMERAS[sensor]:
+        v = np.asarray(scene.model.cam(name).pos, float)[None] - pts
+        tan = max(tan, float(np.max(np.hypot(v[:, 0], v[:, 1]) / v[:, 2])))
+    return crest * tan

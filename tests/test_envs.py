@@ -27,7 +27,7 @@ from envs import (
     pull_and_release,
     single_wrinkle,
 )
-from jaxcloth.geometry import perceive
+from jaxcloth.geometry import PerceptionParams, perceive
 
 
 @pytest.fixture(scope="module")
@@ -95,6 +95,33 @@ def test_single_wrinkle_survives_settling_and_is_seen_at_its_angle(towel):
     # the camera's image y runs along world -y: a 30° crest (world) is at -30° in the image
     got = math.degrees(float(w.direction[0]))
     assert abs(got - (-30.0)) <= 5.0
+
+
+def test_occlusion_gap_follows_each_sensors_view(towel):
+    """The shadow a 3 cm crest casts, from the cameras' poses as the cell places them (not the
+    compiled model's): the stereo head's oblique view hides more than the default gap, so its
+    walks cross that and climb; the top camera and the Xtion keep the defaults."""
+    from envs.registry import SHADOW_CREST_HEIGHT, occlusion_shadow
+    from envs.scene import stereo_camera_poses, xtion_camera_pose
+
+    pts = towel.flat_positions
+
+    def shadow(centres):
+        v = np.asarray(centres)[:, None, :] - pts[None]
+        return SHADOW_CREST_HEIGHT * float(np.max(np.hypot(v[..., 0], v[..., 1]) / v[..., 2]))
+
+    left, right = stereo_camera_poses()
+    assert occlusion_shadow(towel, "stereo") == pytest.approx(shadow([left[:3, 3], right[:3, 3]]), rel=1e-6)
+    assert occlusion_shadow(towel, "xtion") == pytest.approx(shadow([xtion_camera_pose()[:3, 3]]), rel=1e-6)
+    default = PerceptionParams()
+    stereo = perception_params(towel, "stereo")
+    assert stereo.occlusion_gap == pytest.approx(occlusion_shadow(towel, "stereo"), abs=1e-4)
+    assert stereo.occlusion_gap > default.occlusion_gap and stereo.crest_climb > 0
+    for sensor in ("ideal", "xtion"):
+        p = perception_params(towel, sensor)
+        assert (p.occlusion_gap, p.crest_climb) == (default.occlusion_gap, default.crest_climb)
+    with pytest.raises(ValueError, match="sensor"):
+        occlusion_shadow(towel, "kinect")
 
 
 def test_pull_moves_the_grasped_vertex(towel):

@@ -200,6 +200,32 @@ def test_match_triplets_fails_without_a_contour():
     assert not bool(np.any(np.asarray(triplets_fn(h, lap, rut, valid, rc, direction, ok).valid)))
 
 
+def test_match_triplets_climbs_from_a_flank_to_the_crest():
+    """Ridge points 3 mm beside the crest (as where the curvature peaks on a skewed profile): the
+    strict descent fails on the side up the flank; a climb of at least those steps gives the
+    contours, the width and the geodesic that the crest itself gives; a shorter one still fails."""
+    h, lap, types, valid, rc, direction, ok = _triplet_inputs(CASES[0])
+    _, H, W = CASES[0][0]
+    off = rc + jnp.asarray([0.0, 3.0])  # 3 columns of 1 mm towards +x
+    up = int(round(3.0 / 0.5))  # half-pixel steps up to the crest
+    strict = triplets_fn(h, lap, types, valid, off, direction, ok)
+    assert not bool(np.any(np.asarray(strict.valid)))
+    short = triplets_fn(h, lap, types, valid, off, direction, ok, max_climb=up - 2)
+    assert not bool(np.any(np.asarray(short.valid)))
+    climbed = triplets_fn(h, lap, types, valid, off, direction, ok, max_climb=up + 2)
+    crest = triplets_fn(h, lap, types, valid, rc, direction, ok)
+    assert bool(np.all(np.asarray(climbed.valid)))
+    for name in ("left", "right"):
+        np.testing.assert_allclose(
+            np.asarray(getattr(climbed, name)), np.asarray(getattr(crest, name)), atol=0.02
+        )
+    np.testing.assert_allclose(np.asarray(climbed.width), W / 2, rtol=0.01)
+    np.testing.assert_allclose(np.asarray(climbed.geodesic), arc_length(H, W), rtol=0.005)
+    # the climb does not change a walk that starts on the crest
+    same = triplets_fn(h, lap, types, valid, rc, direction, ok, max_climb=up + 2)
+    np.testing.assert_array_equal(np.asarray(same.left), np.asarray(crest.left))
+
+
 def _lines(shape, segments):
     """A ridge mask of straight segments ``(r0, c0, r1, c1)`` (inclusive) and their tangents."""
     mask = np.zeros(shape, bool)

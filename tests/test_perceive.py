@@ -222,9 +222,10 @@ def test_geodesic_sigma_removes_the_noise_from_the_pull(seed):
 
 
 @pytest.mark.parametrize("bad", [-0.001, float("nan"), 0.5])
-def test_geodesic_sigma_out_of_range_is_refused(bad):
-    with pytest.raises(ValueError, match="geodesic_sigma"):
-        perceive(_frame([])[0], PARAMS.replace(geodesic_sigma=bad))
+@pytest.mark.parametrize("name", ["geodesic_sigma", "crest_climb"])
+def test_static_lengths_out_of_range_are_refused(name, bad):
+    with pytest.raises(ValueError, match=name):
+        perceive(_frame([])[0], PARAMS.replace(**{name: bad}))
 
 
 def test_geodesic_matches_scikit_fmm():

@@ -108,6 +108,11 @@ class PerceptionParams:
       occlusion_gap: the longest run of unmeasured cells (an occlusion shadow behind a steep
       flank, a dropout) a triplet search may cross on the filled height, m (ours: 15 mm; 0:
       none, the paper's strict rule, which loses every wrinkle whose far flank is hidden);
+      crest_climb: the longest rise a triplet search may climb from its ridge point to the
+      cross-section's crest before descending, m (0, the default: every step descends, the
+      paper's rule). The ridge point is where the curvature peaks, beside the highest point on
+      a skewed profile (a flank hidden in an occlusion shadow and filled), and the strict rule
+      then fails on that side at the first step;
       resample_tolerance: a height-map cell whose orthographic resampling still moves by more
         than this after its last iteration is unmeasured, m (ours: 2 mm; see
         :func:`~jaxcloth.geometry.height_map`; noisy depth needs more);
@@ -164,6 +169,7 @@ class PerceptionParams:
     max_half_width: float = _static(0.06)
     step_px: float = _static(1.0)
     occlusion_gap: float = _static(0.015)
+    crest_climb: float = _static(0.0)
     resample_tolerance: float = _static(0.002)
     geodesic_sigma: float = _static(0.0)
     max_triplets: int = _static(2048)
@@ -387,9 +393,10 @@ def prepare(params: PerceptionParams, spacing) -> PerceptionParams:
                 f"sigma {sigma!r} m exceeds sigma_max {params.sigma_max!r} m: the compiled kernels "
                 "hold at most sigma_max (use params.replace(sigma=...), which raises the bound)"
             )
-    g = params.geodesic_sigma
-    if not (isinstance(g, (int, float)) and np.isfinite(g) and 0.0 <= g <= 0.1):
-        raise ValueError(f"geodesic_sigma must be 0 or a positive number of metres up to 0.1, got {g!r}")
+    for name in ("geodesic_sigma", "crest_climb"):
+        g = getattr(params, name)
+        if not (isinstance(g, (int, float)) and np.isfinite(g) and 0.0 <= g <= 0.1):
+            raise ValueError(f"{name} must be 0 or a positive number of metres up to 0.1, got {g!r}")
     if params.method == "bspline" and params.knot_spacing is None:
         if params.sigma_auto:
             raise ValueError("method='bspline' with sigma_auto needs a static knot_spacing (pixels)")

@@ -229,6 +229,7 @@ def _perceive_heights(hm: HeightMap, params: PerceptionParams, garment_image=Non
 
     max_steps = int(math.ceil(params.max_half_width / (params.step_px * min(dx, dy))))
     max_gap = int(math.ceil(params.occlusion_gap / (params.step_px * min(dx, dy))))
+    max_climb = int(math.ceil(params.crest_climb / (params.step_px * min(dx, dy))))
 
     def triplets(h, lap, types, valid, ridge_rc, direction, point_valid, hm, descent, path_height):
         return match_triplets(
@@ -246,6 +247,7 @@ def _perceive_heights(hm: HeightMap, params: PerceptionParams, garment_image=Non
             descent_height=descent,
             max_gap=max_gap,
             path_height=path_height,
+            max_climb=max_climb,
         )
 
     # the descent runs on the smoothed surface, across unmeasured cells on the filled height

@@ -4,7 +4,11 @@ For every ridge point the search walks along the cross direction ``±n`` (the ma
 direction, or the normal of the wrinkle's polynomial once wrinkles are known) in half-pixel steps:
 
 * **gravity descent**: each step must go downhill; where the height rises, or stays level for
-  two pixels, the search fails (no contour on that side);
+  two pixels, the search fails (no contour on that side). A walk may first **climb** to the
+  cross-section's crest, for at most ``max_climb`` steps before its first descent: the ridge
+  point is where the curvature peaks, which on a skewed profile (a flank in an occlusion
+  shadow, a wrinkle leaning over) lies on the flank beside the highest point, and without the
+  climb the walk up that flank fails at its first step;
 * **same ridge region**: the path may not cross into concave surface (shape types cup … saddle
   rut) for more than one pixel before reaching the contour;
 * it stops at the **wrinkle contour**, the first sign change of the Laplacian (the zero crossing
@@ -94,7 +98,7 @@ def bilinear(img: jnp.ndarray, rows: jnp.ndarray, cols: jnp.ndarray, table=None)
     return (1 - fr) * ((1 - fc) * v00 + fc * v01) + fr * ((1 - fc) * v10 + fc * v11)
 
 
-def _search(height, lap, types, valid, start, step_rc, max_steps, max_gap=0):
+def _search(height, lap, types, valid, start, step_rc, max_steps, max_gap=0, max_climb=0):
     """Walk from ``start`` (N, 2) along ``step_rc`` (N, 2) pixels per step; find the contour.
 
     ``height`` is the surface the descent runs on. The walk itself is a ``while_loop`` that
@@ -123,7 +127,7 @@ def _search(height, lap, types, valid, start, step_rc, max_steps, max_gap=0):
         return (k < max_steps) & jnp.any(active)
 
     def body(state):
-        k, active, found, hit_k, prev_h, prev_l, concave, level, gap = state
+        k, active, found, hit_k, prev_h, prev_l, concave, level, gap, climbed = state
         p, hk, lk = sample(k + 1)
         inside = (p[:, 0] >= 0) & (p[:, 0] <= h_img - 1) & (p[:, 1] >= 0) & (p[:, 1] <= w_img - 1)
         ri = jnp.clip(jnp.round(p[:, 0]), 0, h_img - 1).astype(jnp.int32)
@@ -133,21 +137,27 @@ def _search(height, lap, types, valid, start, step_rc, max_steps, max_gap=0):
         gap = jnp.where(measured, 0, gap + 1)
         usable = measured | (inside & (gap <= max_gap))
         sign_change = (lk * prev_l < 0) | (lk == 0)
-        # descent and ridge-region tests on measured samples only, against the last measured one
-        downhill = (hk <= prev_h + 1e-9) | ~measured
-        level = jnp.where(measured, jnp.where(hk < prev_h - 1e-7, 0, level + 1), level)
+        # descent and ridge-region tests on measured samples only, against the last measured one;
+        # a rise before the first descent is a climb to the crest (``climbed`` counts it, and
+        # becomes max_climb + 1 at the first descent: no climbing after that)
+        up = measured & (hk > prev_h + 1e-9)
+        climbing = up & (climbed < max_climb)
+        downhill = ~up | climbing
+        descends = measured & (hk < prev_h - 1e-7)
+        climbed = jnp.where(descends, max_climb + 1, climbed + climbing.astype(jnp.int32))
+        level = jnp.where(measured, jnp.where(descends | climbing, 0, level + 1), level)
         is_concave = (f & 2) > 0
         concave = jnp.where(measured, jnp.where(is_concave, concave + 1, 0), concave)
         hit = active & sign_change & usable
         fail = active & ~hit & (~downhill | (concave >= 3) | (level >= 4) | ~usable)
         hit_k = jnp.where(hit, k, hit_k)
         prev_h = jnp.where(measured, hk, prev_h)
-        return k + 1, active & ~hit & ~fail, found | hit, hit_k, prev_h, lk, concave, level, gap
+        return k + 1, active & ~hit & ~fail, found | hit, hit_k, prev_h, lk, concave, level, gap, climbed
 
     _, h0, l0 = sample(jnp.int32(0))
     zeros = jnp.zeros(n, jnp.int32)
-    init = (jnp.int32(0), jnp.ones(n, bool), jnp.zeros(n, bool), zeros, h0, l0, zeros, zeros, zeros)
-    _, _, found, hit_k, _, _, _, _, _ = jax.lax.while_loop(cond, body, init)
+    init = (jnp.int32(0), jnp.ones(n, bool), jnp.zeros(n, bool), zeros, h0, l0, zeros, zeros, zeros, zeros)
+    _, _, found, hit_k, *_ = jax.lax.while_loop(cond, body, init)
     # differentiable crossing between samples hit_k and hit_k + 1
     kf = hit_k.astype(start.dtype)[:, None]
     pa = start + kf * step_rc
@@ -204,6 +214,7 @@ def match_triplets(
     descent_height: jnp.ndarray | None = None,
     max_gap: int = 0,
     path_height: jnp.ndarray | None = None,
+    max_climb: int = 0,
 ) -> Triplets:
     """Match the two contour points of each ridge point.
 
@@ -226,6 +237,8 @@ def match_triplets(
         none, the strict test).
       path_height: optional ``(H, W)`` surface for the geodesic (e.g. the height lightly
         smoothed against the sensor's noise, which lengthens every path), m; default ``height``.
+      max_climb: static; the most rising steps a walk may take before its first descent, to
+        the cross-section's crest (0: none, every step must descend).
 
     Returns:
       :class:`Triplets`.
@@ -249,6 +262,7 @@ def match_triplets(
         jnp.concatenate([step_rc, -step_rc]),
         max_steps,
         max_gap,
+        max_climb,
     )  # both sides in one walk
     right, left = both[:n], both[n:]
     found_r, found_l = found[:n], found[n:]
