@@ -10,8 +10,6 @@ Two kinds of frames, rendered by one sensor of the episodes (:func:`envs.loop.se
   also drawn towards the flat garment (every vertex moved to ``flat + α (v − flat)`` for each
   ``α`` of ``alphas``, then settled), so that the set spans highly wrinkled to flat cloth (``α``
   = 0: the garment laid flat where it started) and holds both sides of the halting decision.
-* **halted states** (:func:`halted_frames`): where a policy's episode from a bank start ended
-  (its final vertices), the states a halt is decided on in the episodes.
 
 For every frame :class:`CalibrationData` keeps the mesh (vertices), the true height map and
 garment mask on the perception's grid (:func:`envs.frame_truth.surface_heights`), and whether
@@ -35,7 +33,6 @@ __all__ = [
     "placed_frames",
     "placed_at",
     "state_frames",
-    "halted_frames",
     "concat",
     "ALPHAS",
     "SETTLE_STEPS",
@@ -165,36 +162,6 @@ def state_frames(world, bank, seeds, alphas=ALPHAS, *, key_base: int = 0) -> Cal
             )
         )
     return concat(parts)
-
-
-def halted_frames(world, bank, finals: dict, *, key_base: int = 0) -> CalibrationData:
-    """States where a policy halted, rendered by ``world``'s sensor: ``finals`` maps a bank seed
-    to the cloth's vertices ``(V, 3)`` (world m) at the end of its episode (what
-    ``jaxcloth flatten --render N`` writes as ``renders/<seed>/final_vertices.npy``). Each is set
-    at rest on the seed's start (the grippers open) and settled :data:`SETTLE_STEPS` steps. These
-    are the states a halting decision meets in the episodes, which the drawn-in starts of
-    :func:`state_frames` do not hold (a halt on cloth that is not truly flat)."""
-    sim = world.sim
-    seeds = sorted(int(s) for s in finals)
-    n = len(seeds)
-    if sim.nworld < n:
-        raise ValueError(f"halted_frames needs {n} worlds, the simulator has {sim.nworld}")
-    missing = [s for s in seeds if s not in bank]
-    if missing:
-        raise ValueError(f"the bank {bank.path} has no start for seeds {missing}")
-    ids = np.arange(n)
-    sim.set_state(np.stack([bank.start(s)[0] for s in seeds]), ids)
-    sim.set_vertices(np.stack([np.asarray(finals[s], float) for s in seeds]), ids)
-    sim.settle(SETTLE_STEPS, ids)
-    return _collect(
-        world,
-        ids,
-        placed=False,
-        angle=np.full(n, np.nan),
-        centre=np.full((n, 2), np.nan),
-        keys=key_base + np.asarray(seeds) * 16 + 15,
-        names=[f"seed {s} halted" for s in seeds],
-    )
 
 
 def _collect(world, ids, *, placed, angle, centre, keys, names) -> CalibrationData:

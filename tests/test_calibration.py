@@ -293,7 +293,6 @@ def test_calibrate_refuses_bad_options_before_any_work(tmp_path):
         ("--keep", "nonsense"): "--keep nonsense: not a calibrated parameter",
         ("--out", str(tmp_path / "p.txt")): "the parameter file is .json",
         ("--starts", str(tmp_path / "nobank")): "no bank of starts there",
-        ("--halts", str(tmp_path / "noruns")): "no renders/ folder",
     }
     for extra, msg in cases.items():
         args = {"--sensor": "xtion", "--starts": str(tmp_path), "--out": str(tmp_path / "p.json")}

@@ -47,14 +47,6 @@ def _build(p) -> None:
         "--held-out", type=COUNT, default=4, help="bank starts held out, after the training ones (4)"
     )
     p.add_argument(
-        "--halts",
-        type=Path,
-        default=None,
-        metavar="DIR",
-        help="also train on the states where episodes from the training starts ended: a "
-        "jaxcloth flatten --starts BANK --render N output folder (DIR/renders/<seed>/final_vertices.npy)",
-    )
-    p.add_argument(
         "--keep",
         default="",
         metavar="NAME[,NAME...]",
@@ -86,35 +78,10 @@ def _metres(text: str) -> float:
     return value
 
 
-def _final_states(folder: Path, seeds, shape) -> dict:
-    """``{seed: (V, 3) vertices}`` of the training ``seeds`` found in a flatten run's renders
-    (``folder/renders/<seed>/final_vertices.npy``); at least one, each of the scene's ``shape``."""
-    import numpy as np
-
-    renders = Path(folder) / "renders"
-    out = {}
-    for s in seeds:
-        f = renders / str(int(s)) / "final_vertices.npy"
-        if not f.exists():
-            continue
-        try:
-            v = np.load(f)
-        except (OSError, ValueError) as e:
-            raise InputError(f"--halts {f}: not a NumPy array file ({e})") from None
-        if v.shape != tuple(shape) or not np.all(np.isfinite(v)):
-            raise InputError(
-                f"--halts {f}: vertices of shape {v.shape}, the scene's are {tuple(shape)} (finite)"
-            )
-        out[int(s)] = v
-    if not out:
-        raise InputError(f"--halts {folder}: no final state of the training seeds {[int(s) for s in seeds]}")
-    return out
-
-
 def _frames(sensor, bank_path, args):
     import numpy as np
 
-    from envs.calibration_data import concat, halted_frames, placed_at, placed_frames, state_frames
+    from envs.calibration_data import concat, placed_at, placed_frames, state_frames
     from envs.config import EpisodeConfig
     from envs.loop import setup
     from envs.starts import StartBank
@@ -153,9 +120,6 @@ def _frames(sensor, bank_path, args):
             raise InputError(f"--starts {bank_path}: {e}") from None
         train_s = state_frames(ws, bank, seeds[: args.states])
         test_s = state_frames(ws, bank, seeds[args.states :], key_base=20_000)
-        if args.halts is not None:
-            finals = _final_states(args.halts, seeds[: args.states], ws.sim.scene.flat_positions.shape)
-            train_s = concat([train_s, halted_frames(ws, bank, finals)])
         params = ws.params
         scene = ws.sim.scene
     finally:
@@ -179,8 +143,6 @@ def _run(args) -> int:
         raise InputError(f"--out {args.out}: the parameter file is .json")
     if not Path(args.starts).is_dir():
         raise InputError(f"--starts {args.starts}: no bank of starts there")
-    if args.halts is not None and not (args.halts / "renders").is_dir():
-        raise InputError(f"--halts {args.halts}: no renders/ folder (jaxcloth flatten --render N --out DIR)")
     t0 = time.perf_counter()
     train, test, params0, scene = _frames(args.sensor, args.starts, args)
     print(
@@ -222,7 +184,6 @@ def _run(args) -> int:
     calibration = dict(
         sensor=args.sensor,
         bank=str(args.starts),
-        halts=None if args.halts is None else str(args.halts),
         seed=args.seed,
         kept=list(keep),
         train_frames=train.names,
