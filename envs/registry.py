@@ -117,8 +117,7 @@ def perception_params(scene: Scene, sensor: str = "ideal", **overrides):
       :func:`occlusion_shadow` (its height times the tangent of the sensor's line of sight from
       the vertical); where that is longer than the default gap (15 mm), the triplet walks may
       cross it, and may climb :data:`SHADOW_CREST_CLIMB` to the crest (the filled shadow skews
-      the profile, so the curvature's peak lies on the visible flank). The head looks at the
-      table from 41–51° off the vertical, the Xtion and the top camera from at most 21–23°.
+      the profile, so the curvature's peak lies on the visible flank).
     * ``plane``: the table plane is known in simulation and given.
 
     ``overrides`` (any :class:`PerceptionParams` field) win.

@@ -40,7 +40,7 @@ from jaxcloth.geometry.quantify import Wrinkles, quantify_wrinkles
 from jaxcloth.geometry.resample import grid_spacing, height_map
 from jaxcloth.geometry.shape_index import shape_types
 from jaxcloth.geometry.topology import laplacian, ridges, zero_crossings
-from jaxcloth.geometry.triplets import Triplets, geodesic_surface, match_triplets
+from jaxcloth.geometry.triplets import Triplets, bilinear, geodesic_surface, match_triplets
 from jaxcloth.geometry.wrinkles import (
     group_wrinkles,
     poly_slope,
@@ -286,8 +286,6 @@ def _perceive_heights(hm: HeightMap, params: PerceptionParams, garment_image=Non
 
 def _subpixel_ridge(k_max, rc, direction_xy, spacing):
     """Ridge points moved to the vertex of a parabola through ``k_max`` across the ridge."""
-    from jaxcloth.geometry.triplets import bilinear
-
     dy, dx = spacing
     pr, pc = direction_xy[:, 1] / dy, direction_xy[:, 0] / dx
     nrm = jnp.sqrt(pr**2 + pc**2)
