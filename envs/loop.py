@@ -23,10 +23,8 @@ only reads the state, and its time is kept out of the records' ``wall_time_s``.
 Each world's trajectory depends on its own episode alone (MuJoCo's batch is bit-identical per
 world, every world follows its own schedule, and every random draw of the starts and sensors
 comes from the episode's seed), so a record does not depend on the batch size, the slot, the
-other episodes or the thread count, with one caveat: the planner's IK solves a batch of poses
-together and stops when every pose has a converged restart, so which converged restart is
-kept (the one nearest home) depends on the poses solved with it, and a planability decision
-near its threshold can then differ.
+other episodes or the thread count (the planner's IK gives each pose the answer it gets alone,
+:mod:`jaxcloth.policy.ik`).
 """
 
 from __future__ import annotations

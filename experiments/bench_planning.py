@@ -1,6 +1,6 @@
 """Benchmark dual-arm planning: Algorithm 2 over 13 × 13 direction pairs with 20 IK restarts.
 
-    python experiments/bench_planning.py [--worlds 32] [--json FILE]
+    python experiments/bench_planning.py [--worlds 32] [--iterations 8,10,12,15,30] [--json FILE]
 
 Each world is a random dual-arm flattening action on the CloPeMa front table (two grasp points
 6–30 cm apart, grasping directions and pulls towards and away from the robot). Per world: the
@@ -8,6 +8,12 @@ grasping pose of each of 13 directions per arm is solved by IK (20 restarts, pyt
 one torch thread) and every pair with two solutions is checked for collisions along the joint
 paths from home (12 points, MuJoCo). Prints seconds per world, the IK success rate and the
 dual-arm success rate; appends a JSON row with ``seconds_per_world`` and ``ik_success_rate``.
+
+With ``--iterations`` it runs once per IK iteration count (every restart runs them all, so a
+pose's answer is its own, :mod:`jaxcloth.policy.ik`) and once with pytorch-kinematics' early
+stops at 30 iterations (the reference: the solver stops a batch when every pose has a converged
+restart), and prints for each how many of 48 sampled poses get the same answer alone as in
+their batch.
 """
 
 from __future__ import annotations
@@ -51,10 +57,23 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--worlds", type=int, default=32)
     parser.add_argument("--restarts", type=int, default=20)
+    parser.add_argument(
+        "--iterations", default=str(PlannerParams().iterations), help="comma-separated IK iteration counts"
+    )
     parser.add_argument("--json", type=Path, default=Path("results/bench_planning.jsonl"))
     args = parser.parse_args(argv)
-    planner = Planner(params=PlannerParams(restarts=args.restarts, n_explore=6))
     pts, dirs, pull, dist = random_actions(args.worlds)
+    runs = [(int(i), False) for i in args.iterations.split(",")] + [(30, True)]
+    for iterations, early in runs:
+        planner = Planner(params=PlannerParams(restarts=args.restarts, n_explore=6, iterations=iterations))
+        if early:  # the reference: pytorch-kinematics' own early stops
+            for solver in (planner.ik["r1"].ik, planner.ik["r1"].ik_damped):
+                solver.early_stopping_any_converged, solver.early_stopping_no_improvement = True, "any"
+        bench(planner, args, pts, dirs, pull, dist, iterations, early)
+    return 0
+
+
+def bench(planner, args, pts, dirs, pull, dist, iterations, early):
     planner.plan_dual(pts[:2], dirs[:2], pull[:2], dist[:2])  # warm-up
     t0 = time.perf_counter()
     ok, k, q, P, g = planner.plan_dual(pts, dirs, pull, dist)
@@ -66,12 +85,23 @@ def main(argv=None) -> int:
         Pa, _ = planner.poses(pts[:, a], dirs[:, a], pull, dist, ks * planner.params.d_interval)
         rates.append(planner.reach([(arm, Pa[:, :, 2])])[0][1].mean())
     ik_rate = float(np.mean(rates))
+    # a pose's answer alone against in its batch (all 13 directions of the right arm's poses)
+    ik = planner.ik["r1"]
+    Pa = planner.poses(pts[:, 0], dirs[:, 0], pull, dist, ks * planner.params.d_interval)[0][:, :, 2]
+    Pa = Pa.reshape(-1, 4, 4)
+    batch = ik.solve(Pa)[0]
+    pick = np.random.default_rng(1).choice(len(Pa), min(48, len(Pa)), replace=False)
+    alone = np.concatenate([ik.solve(Pa[i : i + 1])[0] for i in pick])
+    same = np.all((alone == batch[pick]) | (np.isnan(alone) & np.isnan(batch[pick])), 1)
+    stop = "pytorch-kinematics' early stops (reference)" if early else "every restart runs them all"
     print(
-        f"Algorithm 2, {len(ks)}x{len(ks)} direction pairs, {args.restarts} IK restarts, {args.worlds} worlds"
+        f"Algorithm 2, {len(ks)}x{len(ks)} direction pairs, {args.restarts} IK restarts, "
+        f"{iterations} iterations ({stop}), {args.worlds} worlds"
     )
     print(
         f"  {wall / args.worlds:.4f} s per world ({wall:.2f} s total); IK success {ik_rate:.3f}; "
-        f"dual-arm success {ok.mean():.3f}; ideal pair taken in {np.mean(np.all(k == 0, 1) & ok):.3f}"
+        f"dual-arm success {ok.mean():.3f}; ideal pair taken in {np.mean(np.all(k == 0, 1) & ok):.3f}; "
+        f"answer alone = in batch for {same.sum()} of {len(same)} poses"
     )
     record = {
         "benchmark": "planning",
@@ -80,12 +110,14 @@ def main(argv=None) -> int:
         "worlds": args.worlds,
         "directions_per_arm": int(len(ks)),
         "restarts": args.restarts,
+        "iterations": iterations,
+        "early_stop": early,
+        "same_alone_as_in_batch": float(same.mean()),
         "seconds_per_world": wall / args.worlds,
         "ik_success_rate": ik_rate,
         "dual_arm_success_rate": float(ok.mean()),
     }
     append_row(args.json, record)
-    return 0
 
 
 if __name__ == "__main__":

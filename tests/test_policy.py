@@ -191,20 +191,60 @@ def test_ik_survives_an_exactly_singular_step(monkeypatch):
         assert np.all((q[ok] >= lim[:, 0] - 1e-6) & (q[ok] <= lim[:, 1] + 1e-6))
 
     solved(q, ok, pe, re)
-    # a solver that raises (an exactly singular step): the damped solver's answer is used
+    # a solver that raises (an exactly singular step) on every batch that holds the first pose:
+    # that pose alone gets the damped solver's answer, and every other pose keeps its own answer
+    # bit for bit (the batch is split until the pose that raises is alone)
+    rng = np.random.default_rng(3)
+    P = np.concatenate([P, ik.fk(rng.uniform(lim[:, 0], lim[:, 1], (6, 6)))])
+    own = ik.solve(P)
+    damped_alone = ik.ik_damped.solve
+    first = torch.tensor(ik.T_mount_inv @ P[0], dtype=torch.float32)
     calls = []
 
     class Singular:
-        def solve(self, target):
-            calls.append(target)
-            raise torch.linalg.LinAlgError("singular")
+        def __init__(self, solver):
+            self.solver = solver
 
-    monkeypatch.setattr(ik, "ik", Singular())
+        def solve(self, target):
+            calls.append(len(target))
+            if (target.get_matrix() == first).all(-1).all(-1).any():
+                raise torch.linalg.LinAlgError("singular")
+            return self.solver.solve(target)
+
+    monkeypatch.setattr(ik, "ik", Singular(ik.ik))
     before = ik.fallback_solves
     q2, ok2, pe2, re2 = ik.solve(P)
-    assert len(calls) == 1 and ik.fallback_solves - before == 1
+    assert ik.fallback_solves - before == 1 and len(calls) > 1
     assert ok2[0]
     solved(q2, ok2, pe2, re2)
+    np.testing.assert_array_equal(q2[1:], own[0][1:])
+    np.testing.assert_array_equal(ok2[1:], own[1][1:])
+    monkeypatch.setattr(ik, "ik", type("Damped", (), {"solve": staticmethod(damped_alone)})())
+    np.testing.assert_array_equal(q2[:1], ik.solve(P[:1])[0])
+
+
+def test_a_poses_ik_answer_does_not_depend_on_what_is_solved_with_it(planner):
+    # every restart runs every iteration, so a pose gets the same answer, bit for bit, alone, in
+    # any order and beside any other poses (with pytorch-kinematics' early stops it did not)
+    ik = planner.ik["r1"]
+    rng = np.random.default_rng(5)
+    lim = np.array([[j.lower, j.upper] for j in MA1400_JOINTS])
+    P = ik.fk(rng.uniform(lim[:, 0], lim[:, 1], (24, 6)))
+    P[::5, :3, 3] += np.array([0.0, 0.35, 0.0])  # some nearly or not reachable
+    q, ok, pe, re = ik.solve(P)
+    assert 0 < ok.sum() < len(P)
+
+    def same(a, b):
+        np.testing.assert_array_equal(a[0], b[0])
+        np.testing.assert_array_equal(a[1], b[1])
+
+    for i in (0, 1, 5, 7, 13, 23):
+        same([x[i : i + 1] for x in (q, ok)], ik.solve(P[i : i + 1]))
+    perm = rng.permutation(len(P))
+    same([x[perm] for x in (q, ok)], ik.solve(P[perm]))
+    other = ik.fk(rng.uniform(lim[:, 0], lim[:, 1], (40, 6)))
+    mixed = ik.solve(np.concatenate([other[:20], P, other[20:]]))
+    same((q, ok), [x[20:44] for x in mixed])
 
 
 def test_the_reach_test_keeps_every_reachable_pose_and_is_tight(planner):

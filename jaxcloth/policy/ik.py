@@ -3,9 +3,20 @@
 **IK** (:class:`ArmIK`): pytorch-kinematics ``PseudoInverseIK`` on the arm's chain generated from
 the cell table (:func:`~jaxcloth.policy.cell.arm_urdf`, root at the arm's mount, turntable at 0),
 one torch thread, joint limits enforced, a fixed set of restart configurations (the home pose
-first, then seeded uniform samples: the same problem gives the same answer). Every solution is
-re-checked by forward kinematics in float64: within ``pos_tol`` (1 mm) and ``rot_tol``
-(0.01 rad) and inside the limits, or it is rejected. Both arms are MA1400s with the same chain
+first, then seeded uniform samples). Every solution is re-checked by forward kinematics in
+float64: within ``pos_tol`` (1 mm) and ``rot_tol`` (0.01 rad) and inside the limits, or it is
+rejected.
+
+**A pose's answer depends on that pose alone**, bit for bit, whatever else is solved with it.
+Every restart runs the same fixed number of iterations (``iterations``); each restart keeps the
+configuration at which it first converged, and the accepted one nearest the home pose is the
+answer. pytorch-kinematics' early stops (a batch ends when every problem has a converged
+restart, or when none improves) are off: with them, which restarts had converged when a batch
+ended depended on the other poses of the batch, and a pose solved alone could get another
+answer than in a batch. ``experiments/bench_planning.py`` measures how many iterations the
+planner's problems need (the README gives the figures).
+
+Both arms are MA1400s with the same chain
 in their mount frames, so the planner solves both arms' poses in one batched call (a left-arm
 pose is moved to the pose that puts the right arm's tool in the same place relative to the
 right mount). That costs less than two calls: at the 1–50 poses per arm of one planning step,
@@ -67,7 +78,8 @@ class ArmIK:
       arm: ``"r1"`` (right) or ``"r2"`` (left).
       cell: the cell table.
       restarts: restart configurations per problem (the home pose and seeded samples).
-      iterations: IK iterations.
+      iterations: IK iterations, every restart of every pose (no early stop: the module
+        docstring).
       seed: seed of the restart samples.
       pos_tol, rot_tol: acceptance, m and rad.
       limit_refinement: clamped refinement steps after the solve (pytorch-kinematics'
@@ -84,7 +96,7 @@ class ArmIK:
         cell: CellSpec = CELL,
         *,
         restarts: int = 20,
-        iterations: int = 30,
+        iterations: int = 12,
         seed: int = 0,
         pos_tol: float = 1e-3,
         rot_tol: float = 1e-2,
@@ -111,7 +123,8 @@ class ArmIK:
             retry_configs=self.retry,
             joint_limits=torch.tensor(self.limits, dtype=torch.float32),
             max_iterations=iterations,
-            early_stopping_any_converged=True,
+            early_stopping_any_converged=False,  # no early stop: a pose's answer is its own
+            early_stopping_no_improvement=None,
             pos_tolerance=pos_tol,
             rot_tolerance=rot_tol,
             enforce_joint_limits=True,
@@ -122,7 +135,8 @@ class ArmIK:
         # which raises on an exactly singular matrix: a restart that has converged (μ ∝ |e|²
         # vanishes) at a singular configuration, where the default λ² = 1e-9 is below float32's
         # resolution. Such a batch is solved again with λ² = 1e-6 (0.1 % of the step length at
-        # the reach's scale); every other solve is unchanged.
+        # the reach's scale). The batch is split in halves until the poses that raise are alone, so
+        # that only they get the damped step and every other pose keeps its own answer.
         self.ik_damped = pk.PseudoInverseIK(self.chain, regularlization=_FALLBACK_DAMPING, **settings)
         self.fallback_solves = 0
         self.pos_tol, self.rot_tol = pos_tol, rot_tol
@@ -166,17 +180,10 @@ class ArmIK:
         return q, ok, pe, re
 
     def _solve(self, poses):
-        torch, pk = self._torch, self._pk
+        torch = self._torch
         n = len(poses)
         local = self.T_mount_inv @ poses
-        target = pk.Transform3d(matrix=torch.tensor(local, dtype=torch.float32))
-        try:
-            sol = self.ik.solve(target)
-        except torch.linalg.LinAlgError:  # an exactly singular step (see __init__)
-            self.fallback_solves += 1
-            sol = self.ik_damped.solve(target)
-        cand = sol.solutions.detach().numpy().astype(float)  # (N, R, 6)
-        conv = sol.converged.detach().numpy()
+        cand, conv = self._candidates(torch.tensor(local, dtype=torch.float32))
         r = cand.shape[1]
         T = self.fk(cand.reshape(-1, 6)).reshape(n, r, 4, 4)
         pe = np.linalg.norm(T[..., :3, 3] - poses[:, None, :3, 3], axis=-1)
@@ -188,3 +195,18 @@ class ArmIK:
         ok = np.isfinite(dist[np.arange(n), best])
         q = np.where(ok[:, None], cand[np.arange(n), best], np.nan)
         return q, ok, pe[np.arange(n), best], re[np.arange(n), best]
+
+    def _candidates(self, local):
+        """``(solutions (N, R, 6), converged (N, R))`` of mount-frame poses ``local`` (N, 4, 4)
+        (a float32 tensor): every restart's result (see ``__init__`` for the singular steps)."""
+        torch, pk = self._torch, self._pk
+        try:
+            sol = self.ik.solve(pk.Transform3d(matrix=local))
+        except torch.linalg.LinAlgError:  # an exactly singular step (see __init__)
+            if len(local) > 1:
+                h = len(local) // 2
+                parts = [self._candidates(local[:h]), self._candidates(local[h:])]
+                return tuple(np.concatenate(x) for x in zip(*parts))
+            self.fallback_solves += 1
+            sol = self.ik_damped.solve(pk.Transform3d(matrix=local))
+        return sol.solutions.detach().numpy().astype(float), sol.converged.detach().numpy()

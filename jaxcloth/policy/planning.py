@@ -94,7 +94,7 @@ class PlannerParams:
     path_points: int = 12
     other_arm: bool = True
     restarts: int = 20
-    iterations: int = 30
+    iterations: int = 12
     limit_refinement: int = 2
     seed: int = 0
     poses: PoseParams = PoseParams()
