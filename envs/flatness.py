@@ -30,6 +30,12 @@ it must remove. A ridge across the lines with excess ``e`` gives ``e``; one at 4
 the garment's outline (a raised or curled edge is not among them): the paper's heuristic pulls
 wrinkles, and its perception drops ridges on the outline (``PerceptionParams.edge_margin``).
 
+A fifth says where the cloth is rather than its shape: ``off_table_share``, the share of the
+garment's area (each triangle's area now, over ``A``) whose triangle's centroid lies beyond the
+edge of the table top (:attr:`~jaxcloth.policy.cell.CellSpec.table_centre` and ``table_size``):
+cloth dragged over the table's edge, which hangs down from it. That cloth is tilted, so it is
+also in the wrinkle deficit and, where it hangs, in the excess length; the share names it.
+
 **Truly flat** (:func:`truly_flat`): the largest excess length at most
 :data:`FLAT_EXCESS_LENGTH`, 5 mm (the paper's halting distance, which it took from garments a
 person had flattened, measured here on the cloth instead of on a sensor's depth), and the fold
@@ -54,6 +60,7 @@ __all__ = [
     "CONTACT_HEIGHT",
     "mesh_lines",
     "excess_lengths",
+    "off_table_share",
     "flatness_measures",
     "truly_flat",
     "shape_deficit",
@@ -64,7 +71,7 @@ __all__ = [
 #: the deficits' names, as the records' fields carry them
 DEFICITS = ("wrinkle_deficit", "fold_deficit", "strain_deficit")
 #: every measure of :func:`flatness_measures`
-MEASURES = DEFICITS + ("max_excess_length", "max_inner_excess_length")
+MEASURES = DEFICITS + ("max_excess_length", "max_inner_excess_length", "off_table_share")
 #: truly flat: the largest excess length at most this, m (module docstring)
 FLAT_EXCESS_LENGTH = 0.005
 #: ... and the fold deficit at most this
@@ -125,6 +132,20 @@ def excess_lengths(scene, vertices: np.ndarray) -> tuple[np.ndarray, np.ndarray]
     return per_run.max(1), inner.max(1)
 
 
+def off_table_share(scene, vertices: np.ndarray, areas: np.ndarray | None = None) -> np.ndarray:
+    """``(n,)``: the share of the garment's flat area lying beyond the table top's edge (module
+    docstring) in each world's cloth ``vertices`` ``(n, V, 3)`` m of ``scene``'s garment
+    (``areas``: the triangles' areas ``(n, T)`` m² if already computed)."""
+    v = np.asarray(vertices, float)
+    tri = scene.mesh.triangles
+    a = triangle_areas(v, tri)[0] if areas is None else areas
+    cell = scene.config.cell
+    centroid = v[:, tri, :2].mean(2)  # (n, T, 2)
+    half = np.asarray(cell.table_size, float) / 2
+    beyond = np.any(np.abs(centroid - np.asarray(cell.table_centre, float)) > half, axis=-1)
+    return (a * beyond).sum(1) / scene.mesh.area
+
+
 def flatness_measures(grid, vertices: np.ndarray, cover: np.ndarray | None = None) -> dict[str, np.ndarray]:
     """The worlds' deficits, each ``(n,)`` as a fraction of the flat area, and their largest
     excess length ``(n,)`` m (module docstring).
@@ -136,8 +157,8 @@ def flatness_measures(grid, vertices: np.ndarray, cover: np.ndarray | None = Non
 
     Returns:
       ``{"wrinkle_deficit", "fold_deficit", "strain_deficit", "max_excess_length",
-      "max_inner_excess_length"}`` (:data:`MEASURES`), each ``(n,)``; the three deficits sum
-      to ``1 − coverage``.
+      "max_inner_excess_length", "off_table_share"}`` (:data:`MEASURES`), each ``(n,)``; the
+      three deficits sum to ``1 − coverage``.
     """
     a, p = triangle_areas(vertices, grid.triangles)
     largest, inner = excess_lengths(grid.scene, vertices)
@@ -153,6 +174,7 @@ def flatness_measures(grid, vertices: np.ndarray, cover: np.ndarray | None = Non
         "strain_deficit": 1.0 - a.sum(1) / flat,
         "max_excess_length": largest,
         "max_inner_excess_length": inner,
+        "off_table_share": off_table_share(grid.scene, vertices, a),
     }
 
 

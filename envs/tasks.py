@@ -28,6 +28,7 @@ import numpy as np
 
 from envs.config import EpisodeConfig
 from envs.flatness import (
+    EFFECT_TOLERANCE,
     FLAT_FOLD_DEFICIT,
     MEASURES,
     action_effects,
@@ -167,16 +168,16 @@ class FlattenTask(Task):
     After every action the record takes, from the simulator's mesh: coverage, normalized
     improvement, the highest vertex (``max_wrinkle_height``) and the true flatness measures of
     :mod:`envs.flatness` (:data:`~envs.flatness.MEASURES`: ``wrinkle_deficit``, ``fold_deficit``,
-    ``strain_deficit``, ``max_excess_length``, ``max_inner_excess_length``; lists aligned with
-    ``coverage``, the value after action 1, 2, …; the start's in ``initial_*``, the end's in
-    ``final_*``), and each action's change in the wrinkle + fold deficit (``deficit_change``)
-    and its effect (``action_effects``: ``"flatter"``, ``"unchanged"`` or ``"worse"``, by
-    :data:`~envs.flatness.EFFECT_TOLERANCE`). ``rni_true`` is the number of actions until the
-    cloth was first truly flat (:func:`envs.flatness.truly_flat`; 0 for a flat start), whatever
-    perception decided, empty if it never was; ``final_truly_flat`` whether it is at the end; a
-    ``flat`` halt on cloth that is not truly flat is a ``premature_halt``. ``folded_start``: the
-    start's fold deficit is above :data:`~envs.flatness.FLAT_FOLD_DEFICIT`. These compare sensors and
-    settings without depending on their own halting decisions.
+    ``strain_deficit``, ``max_excess_length``, ``max_inner_excess_length``, ``off_table_share``;
+    lists aligned with ``coverage``, the value after action 1, 2, …; the start's in ``initial_*``,
+    the end's in ``final_*``), and each action's change in the wrinkle + fold deficit
+    (``deficit_change``) and its effect (``action_effects``: ``"flatter"``, ``"unchanged"`` or
+    ``"worse"``, by :data:`~envs.flatness.EFFECT_TOLERANCE`). ``rni_true`` is the number of actions
+    until the cloth was first truly flat (:func:`envs.flatness.truly_flat`; 0 for a flat start),
+    whatever perception decided, empty if it never was; ``final_truly_flat`` whether it is at the
+    end; a ``flat`` halt on cloth that is not truly flat is a ``premature_halt``. ``folded_start``:
+    the start's fold deficit is above :data:`~envs.flatness.FLAT_FOLD_DEFICIT`. These compare
+    sensors and settings without depending on their own halting decisions.
     """
 
     name = "flatten"
@@ -215,16 +216,19 @@ class FlattenTask(Task):
         "initial_strain_deficit",
         "initial_max_excess_length",
         "initial_max_inner_excess_length",
+        "initial_off_table_share",
         "final_wrinkle_deficit",
         "final_fold_deficit",
         "final_strain_deficit",
         "final_max_excess_length",
         "final_max_inner_excess_length",
+        "final_off_table_share",
         "wrinkle_deficit",
         "fold_deficit",
         "strain_deficit",
         "max_excess_length",
         "max_inner_excess_length",
+        "off_table_share",
         "deficit_change",
         "action_effects",
         "folded_start",
@@ -356,7 +360,9 @@ class FlattenTask(Task):
         """Means over records: RNI (flat episodes, and all); the truth (:mod:`envs.flatness`):
         ``rni_true`` (over the episodes that were ever truly flat; ``truly_flat`` their share,
         ``truly_flat_within_12`` the share within 12 actions), ``final_truly_flat``, the final
-        deficits, the premature-halt rate (of the episodes perception halted as flat), the
+        deficits, ``final_off_table`` (the share of episodes ending with more than
+        :data:`~envs.flatness.EFFECT_TOLERANCE` of the garment beyond the table's edge), the
+        premature-halt rate (of the episodes perception halted as flat), the
         shares of actions that made the cloth flatter, left it unchanged or made it worse, the
         share of folded starts and of starts perception halted on at once; coverage, dual-arm
         success, failures."""
@@ -400,6 +406,9 @@ class FlattenTask(Task):
                 [r["final_max_inner_excess_length"] < r["final_max_excess_length"] for r in done]
             ),
             "final_max_wrinkle_height": mean("final_max_wrinkle_height"),
+            "final_off_table": mean_of(
+                [r.get("final_off_table_share", 0.0) > EFFECT_TOLERANCE for r in done]
+            ),
             "actions_flatter": share("flatter"),
             "actions_unchanged": share("unchanged"),
             "actions_worse": share("worse"),

@@ -199,3 +199,27 @@ def test_the_largest_excess_length_of_a_tilt_and_of_tents(tilt):
     assert m["max_excess_length"][0] == pytest.approx(math.hypot(2 * s, 4 * h) - 2 * s, rel=1e-9)
     assert m["max_excess_length"][0] > tent
     assert m["max_inner_excess_length"][0] == pytest.approx(tent, rel=1e-9)
+
+
+@pytest.mark.parametrize("rows", [0, 1, 3])
+def test_cloth_hanging_over_the_table_edge_is_off_the_table_and_tilted(rows):
+    """The towel slid towards the robot until ``rows`` rows of its mesh squares lie beyond the
+    table's near edge, that strip bent down about the edge by 60°: the share off the table is the
+    strip's area over the towel's, and the strip's tilt loses (1 − cos 60°) of it to wrinkles."""
+    scene = make_scene("towel")
+    grid = CoverageGrid(scene)
+    p = scene.flat_positions.copy()
+    assert flatness_measures(grid, p[None])["off_table_share"][0] == 0.0
+    cell = scene.config.cell
+    edge = cell.table_centre[1] + cell.table_size[1] / 2  # the near edge, +y
+    s = scene.mesh.spacing
+    ys = np.unique(np.round(p[:, 1], 9))
+    p[:, 1] += edge - ys[len(ys) - 1 - rows]  # that row of vertices on the edge
+    out = np.maximum(p[:, 1] - edge, 0.0)
+    p[:, 1] -= out * (1 - math.cos(math.pi / 3))
+    p[:, 2] -= out * math.sin(math.pi / 3)
+    m = flatness_measures(grid, p[None])
+    strip = rows * s * np.ptp(p[:, 0]) / scene.mesh.area
+    assert m["off_table_share"][0] == pytest.approx(strip, rel=1e-6)
+    assert m["wrinkle_deficit"][0] == pytest.approx(strip * (1 - math.cos(math.pi / 3)), rel=1e-6, abs=1e-12)
+    assert m["fold_deficit"][0] == 0.0
