@@ -63,6 +63,8 @@ __all__ = [
     "off_table_share",
     "flatness_measures",
     "truly_flat",
+    "FLAWS",
+    "flaw",
     "shape_deficit",
     "action_effects",
     "EFFECT_TOLERANCE",
@@ -184,6 +186,26 @@ def truly_flat(measures: dict) -> np.ndarray:
     e = np.asarray(measures["max_excess_length"], float)
     f = np.asarray(measures["fold_deficit"], float)
     return (e <= FLAT_EXCESS_LENGTH) & (f <= FLAT_FOLD_DEFICIT)
+
+
+#: what keeps cloth from being truly flat (:func:`flaw`), in the order they are checked
+FLAWS = ("none", "off_table", "fold", "outline", "wrinkle")
+
+
+def flaw(measures: dict) -> np.ndarray:
+    """``(n,)`` str, one of :data:`FLAWS`: what keeps each world's cloth from being truly flat,
+    the first that holds of: ``"none"`` (truly flat), ``"off_table"`` (more than
+    :data:`EFFECT_TOLERANCE` of the garment beyond the table's edge), ``"fold"`` (a fold deficit
+    above :data:`FLAT_FOLD_DEFICIT`), ``"outline"`` (every wrinkle of more than
+    :data:`FLAT_EXCESS_LENGTH` reaches the garment's outline: a raised or curled edge or corner),
+    ``"wrinkle"`` (one inside the outline). From :func:`flatness_measures`' result or one
+    world's values."""
+    flat = truly_flat(measures)
+    off = np.asarray(measures["off_table_share"], float) > EFFECT_TOLERANCE
+    fold = np.asarray(measures["fold_deficit"], float) > FLAT_FOLD_DEFICIT
+    inner = np.asarray(measures["max_inner_excess_length"], float) > FLAT_EXCESS_LENGTH
+    out = np.select([flat, off, fold, ~inner], list(FLAWS[:4]), FLAWS[4])
+    return np.asarray(out, dtype=str)
 
 
 def shape_deficit(deficits: dict) -> np.ndarray:

@@ -28,11 +28,12 @@ import numpy as np
 
 from envs.config import EpisodeConfig
 from envs.flatness import (
-    EFFECT_TOLERANCE,
     FLAT_FOLD_DEFICIT,
+    FLAWS,
     MEASURES,
     action_effects,
     flatness_measures,
+    flaw,
     shape_deficit,
     truly_flat,
 )
@@ -174,7 +175,8 @@ class FlattenTask(Task):
     (``deficit_change``) and its effect (``action_effects``: ``"flatter"``, ``"unchanged"`` or
     ``"worse"``, by :data:`~envs.flatness.EFFECT_TOLERANCE`). ``rni_true`` is the number of actions
     until the cloth was first truly flat (:func:`envs.flatness.truly_flat`; 0 for a flat start),
-    whatever perception decided, empty if it never was; ``final_truly_flat`` whether it is at the
+    whatever perception decided, empty if it never was; ``final_flaw`` what keeps the cloth from
+    being truly flat at the end (:func:`envs.flatness.flaw`); ``final_truly_flat`` whether it is at the
     end; a ``flat`` halt on cloth that is not truly flat is a ``premature_halt``. ``folded_start``:
     the start's fold deficit is above :data:`~envs.flatness.FLAT_FOLD_DEFICIT`. These compare
     sensors and settings without depending on their own halting decisions.
@@ -234,6 +236,7 @@ class FlattenTask(Task):
         "folded_start",
         "rni_true",
         "final_truly_flat",
+        "final_flaw",
         "premature_halt",
         "actions_to_092",
         "steps",
@@ -347,6 +350,7 @@ class FlattenTask(Task):
             "folded_start": bool(d0.get("fold_deficit", math.nan) > FLAT_FOLD_DEFICIT),
             "rni_true": getattr(ep, "true_flat", None),
             "final_truly_flat": flat_end,
+            "final_flaw": str(flaw(last)) if d0 else "",
             "premature_halt": ep.reason == "flat" and not flat_end,
             "actions_to_092": to92,
             "steps": int(sim.steps[w]),
@@ -360,8 +364,7 @@ class FlattenTask(Task):
         """Means over records: RNI (flat episodes, and all); the truth (:mod:`envs.flatness`):
         ``rni_true`` (over the episodes that were ever truly flat; ``truly_flat`` their share,
         ``truly_flat_within_12`` the share within 12 actions), ``final_truly_flat``, the final
-        deficits, ``final_off_table`` (the share of episodes ending with more than
-        :data:`~envs.flatness.EFFECT_TOLERANCE` of the garment beyond the table's edge), the
+        deficits, ``final_flaws`` (the share of each :data:`~envs.flatness.FLAWS` at the end), the
         premature-halt rate (of the episodes perception halted as flat), the
         shares of actions that made the cloth flatter, left it unchanged or made it worse, the
         share of folded starts and of starts perception halted on at once; coverage, dual-arm
@@ -406,9 +409,7 @@ class FlattenTask(Task):
                 [r["final_max_inner_excess_length"] < r["final_max_excess_length"] for r in done]
             ),
             "final_max_wrinkle_height": mean("final_max_wrinkle_height"),
-            "final_off_table": mean_of(
-                [r.get("final_off_table_share", 0.0) > EFFECT_TOLERANCE for r in done]
-            ),
+            "final_flaws": {k: mean_of([r.get("final_flaw") == k for r in done]) for k in FLAWS if done},
             "actions_flatter": share("flatter"),
             "actions_unchanged": share("unchanged"),
             "actions_worse": share("worse"),

@@ -19,7 +19,7 @@ from envs import (
     shape_deficit,
     truly_flat,
 )
-from envs.flatness import DEFICITS, FLAT_EXCESS_LENGTH, FLAT_FOLD_DEFICIT, mesh_lines
+from envs.flatness import DEFICITS, FLAT_EXCESS_LENGTH, FLAT_FOLD_DEFICIT, FLAWS, flaw, mesh_lines
 from envs.metrics import overlap_area, triangle_areas
 
 
@@ -223,3 +223,36 @@ def test_cloth_hanging_over_the_table_edge_is_off_the_table_and_tilted(rows):
     assert m["off_table_share"][0] == pytest.approx(strip, rel=1e-6)
     assert m["wrinkle_deficit"][0] == pytest.approx(strip * (1 - math.cos(math.pi / 3)), rel=1e-6, abs=1e-12)
     assert m["fold_deficit"][0] == 0.0
+
+
+def test_each_flaw_is_named_in_order():
+    """A flat towel has no flaw; tents inside the outline are a ``wrinkle``; a raised edge alone
+    is ``outline``; a strip over the table's edge is ``off_table`` before anything else, and a
+    fold comes before the wrinkles it leaves."""
+    scene = make_scene("towel")
+    grid = CoverageGrid(scene)
+    p = scene.flat_positions
+    s = scene.mesh.spacing
+    x0 = p[:, 0].min()
+    tent = p.copy()
+    tent[:, 2] += 0.02 * np.clip(1 - np.abs(p[:, 0] - (x0 + 8 * s)) / (2 * s), 0, None)
+    edge = p.copy()
+    edge[:, 2] += 0.03 * np.clip(1 - (p[:, 0] - x0) / (2 * s), 0, None)
+    hang = p.copy()
+    cell = scene.config.cell
+    lip = cell.table_centre[1] + cell.table_size[1] / 2
+    hang[:, 1] += lip - np.unique(np.round(p[:, 1], 9))[-3]
+    out = np.maximum(hang[:, 1] - lip, 0.0)
+    hang[:, 1] -= out * (1 - math.sqrt(0.5))  # bent down 45° about the edge
+    hang[:, 2] -= out * math.sqrt(0.5)
+    fold = p.copy()
+    xs = np.unique(np.round(p[:, 0], 9))
+    over = p[:, 0] > xs[-4]  # the last three columns of squares folded back over the towel
+    fold[over, 0] = 2 * xs[-4] - p[over, 0]
+    fold[over, 2] += 0.004
+    v = np.stack([p, tent, edge, hang, fold])
+    m = flatness_measures(grid, v)
+    got = flaw(m).tolist()
+    assert got == ["none", "wrinkle", "outline", "off_table", "fold"]
+    assert set(got) == set(FLAWS)
+    assert m["fold_deficit"][4] > FLAT_FOLD_DEFICIT and m["off_table_share"][3] > 0
