@@ -391,6 +391,35 @@ def test_fallback_uses_the_left_arm_for_a_leftward_pull(planner):
     assert not act.dual_success[0] and act.mode[0] == 1 and act.arms[0].tolist() == [False, True]
 
 
+def test_a_pull_that_would_end_off_the_table_is_not_planned(planner):
+    import jax
+
+    # the pull's end, where the put-on-table pose puts the cloth down, must lie table_margin
+    # inside the front table's edge: closed form on the table's near edge (+y)
+    margin = planner.params.table_margin
+    edge = CELL.table_centre[1] + CELL.table_size[1] / 2
+    pts = np.array([[[0.0, edge - 0.05, CELL.table_top]]])
+    toward = np.array([[0.0, 1.0, 0.0]])
+    assert planner.lands_on_table(pts, toward, np.array([0.05 - margin - 1e-4]))[0, 0]
+    assert not planner.lands_on_table(pts, toward, np.array([0.05 - margin + 1e-4]))[0, 0]
+    assert planner.lands_on_table(pts, -toward, np.array([0.3]))[0, 0]  # away from the edge
+    # a planned single-arm pull towards +x, lengthened until it would end within the margin of
+    # the table's +x edge, is refused; just short of it, it is planned
+    wr = synthetic.Wrinkle(angle=math.radians(90), height=0.01, width=0.04, length=0.2, center=(0.06, 0.0))
+    z = synthetic.wrinkled_surface((200, 260), SP, [wr], garment=(0.44, 0.34))
+    frame = synthetic.top_down_frame(z, SP)
+    T = np.array(frame.T_world_cam)
+    T[:3, 3] += [CELL.table_centre[0], CELL.table_centre[1], CELL.table_top]
+    frame = type(frame)(frame.depth, frame.valid, frame.K, T.astype(np.float32))
+    p = jax.tree.map(lambda x: np.asarray(x)[None], plan_flattening(perceive(frame, PerceptionParams())))
+    x_end = CELL.table_centre[0] + CELL.table_size[0] / 2 - margin
+    reach = (x_end - p.single_point[0, 0]) / p.pull_direction[0, 0]
+    for d, planned in ((reach - 0.002, True), (reach + 0.002, False)):
+        q = type(p)(**{**p.__dict__, "distance": np.array([d], np.float32)})
+        assert (planner.plan(q, arms="single").mode[0] == 1) == planned
+    assert PlannerParams().table_margin == margin
+
+
 def test_grasp_strategies_alternate_and_try_candidates_in_order(planner):
     import jax
 

@@ -84,6 +84,10 @@ class PlannerParams:
       other_arm: single-arm fallback: where the arm the pull direction prefers cannot reach,
         try the other arm (the paper names only the preferred arm; off reproduces that).
       restarts, iterations, limit_refinement: IK settings (:class:`ArmIK`).
+      table_margin: a pull is planable only where its end, where the put-on-table pose puts the
+        grasped cloth down, lies at least this far inside the front table top's edge, m (ours:
+        1 cm; None: no check). A pull that ends beyond it would drag the garment over the
+        edge; the paper's fifth pose puts the cloth down on the table.
       seed: IK restart seed.
       poses: :class:`PoseParams`.
     """
@@ -96,6 +100,7 @@ class PlannerParams:
     restarts: int = 20
     iterations: int = 12
     limit_refinement: int = 2
+    table_margin: float | None = 0.01
     seed: int = 0
     poses: PoseParams = PoseParams()
 
@@ -313,9 +318,23 @@ class Planner:
                         break
         return success, k_out, q_out, P_out, g_out
 
+    def lands_on_table(self, points, pull, distance) -> np.ndarray:
+        """``(n, k)`` whether each pull from grasp ``points`` ``(n, k, 3)`` along ``pull``
+        ``(n, 3)`` by ``distance`` ``(n,)`` (world, m) ends at least ``params.table_margin``
+        inside the front table top's edge (all True with no margin)."""
+        points = np.asarray(points, float)
+        if self.params.table_margin is None:
+            return np.ones(points.shape[:2], bool)
+        step = np.asarray(distance, float)[:, None, None] * np.asarray(pull, float)[:, None, :2]
+        end = points[..., :2] + step
+        half = np.asarray(self.cell.table_size, float) / 2 - self.params.table_margin
+        return np.all(np.abs(end - np.asarray(self.cell.table_centre, float)) <= half, axis=-1)
+
     def plan(self, plan, arms: str = "dual") -> ActionPlan:
         """Plan the actions of a batch of :class:`~jaxcloth.policy.flatten.FlattenPlan` (leading
-        axis = worlds): dual arm with Algorithm 2 and the single-arm fallback, or single arm."""
+        axis = worlds): dual arm with Algorithm 2 and the single-arm fallback, or single arm.
+        A pull that would end off the table (:meth:`lands_on_table`) is not planable with
+        those grasp points."""
         if arms not in ("dual", "single"):
             raise ValueError(f"arms must be 'dual' or 'single', got {arms!r}")
         done = np.atleast_1d(np.asarray(plan.done))
@@ -336,15 +355,21 @@ class Planner:
         todo = np.nonzero(act)[0]
         single = todo
         if arms == "dual" and len(todo):
-            pts = np.asarray(plan.dual_points, float).reshape(n, 2, 3)[todo]
-            dirs = np.asarray(plan.dual_grasp_directions, float).reshape(n, 2, 3)[todo]
-            ok, k, q, P, g = self.plan_dual(pts, dirs, pull[todo], dist[todo])
-            w = todo[ok]
-            out.mode[w] = 2
-            out.dual_success[w] = True
-            out.arms[w] = True
-            out.poses[w], out.q_grasp[w], out.offsets[w], out.grasp_directions[w] = P[ok], q[ok], k[ok], g[ok]
-            single = todo[~ok]
+            pts = np.asarray(plan.dual_points, float).reshape(n, 2, 3)
+            both = todo[self.lands_on_table(pts[todo], pull[todo], dist[todo]).all(1)]
+            ok = np.zeros(len(both), bool)
+            if len(both):
+                dirs = np.asarray(plan.dual_grasp_directions, float).reshape(n, 2, 3)[both]
+                ok, k, q, P, g = self.plan_dual(pts[both], dirs, pull[both], dist[both])
+                w = both[ok]
+                out.mode[w] = 2
+                out.dual_success[w] = True
+                out.arms[w] = True
+                out.poses[w], out.q_grasp[w] = P[ok], q[ok]
+                out.offsets[w], out.grasp_directions[w] = k[ok], g[ok]
+            single = np.setdiff1d(todo, both[ok])
+        point = np.asarray(plan.single_point, float).reshape(n, 1, 3)
+        single = single[self.lands_on_table(point[single], pull[single], dist[single])[:, 0]]
         if len(single):
             # the arm the pull direction prefers, then (where it cannot) the other one
             arm = np.asarray(plan.single_arm).reshape(n)[single].astype(int)
