@@ -5,8 +5,9 @@ actions, the paper's greedy rule with the fallbacks a planner needs:
 
 1. the largest wrinkle (volume rank 0), pulled towards its nearer garment contour
    (:func:`~jaxcloth.policy.plan_flattening`);
-2. where no arm can act on it (Algorithm 2 and the single-arm fallback both fail:
-   :meth:`~jaxcloth.policy.Planner.plan`), the same wrinkle from its other side;
+2. where no arm can act on it (Algorithm 2 and the single-arm fallback both fail, or its pull
+   would end off the table: :meth:`~jaxcloth.policy.Planner.plan`), the same wrinkle from its
+   other side;
 3. then the next-largest wrinkles, each from both sides, up to ``alternatives`` more;
 4. a world where nothing is planable is reported as such (its state, and so its next
    perception, would repeat: the episode cannot go on).
