@@ -366,18 +366,24 @@ def test_algorithm2_paper_rule_is_degenerate_and_behind_a_switch():
         Planner(params=PlannerParams(error="nonsense"))
 
 
-def test_fallback_uses_the_left_arm_for_a_leftward_pull(planner):
+def _plan_on_the_table():
+    """The plan (batch of 1, NumPy) for a vertical wrinkle right of a synthetic garment's centre,
+    the garment put on the cell's table (the camera pose shifted to the table centre)."""
+    import jax
+
     wr = synthetic.Wrinkle(angle=math.radians(90), height=0.01, width=0.04, length=0.2, center=(0.06, 0.0))
     z = synthetic.wrinkled_surface((200, 260), SP, [wr], garment=(0.44, 0.34))
     frame = synthetic.top_down_frame(z, SP)
-    import jax
-
-    # put the garment on the cell's table: shift the camera pose to the table centre
     T = np.array(frame.T_world_cam)
     T[:3, 3] += [CELL.table_centre[0], CELL.table_centre[1], CELL.table_top]
     frame = type(frame)(frame.depth, frame.valid, frame.K, T.astype(np.float32))
-    f = perceive(frame, PerceptionParams())
-    p = jax.tree.map(lambda x: np.asarray(x)[None], plan_flattening(f))
+    return jax.tree.map(lambda x: np.asarray(x)[None], plan_flattening(perceive(frame, PerceptionParams())))
+
+
+def test_fallback_uses_the_left_arm_for_a_leftward_pull(planner):
+    import jax
+
+    p = _plan_on_the_table()
     assert np.asarray(p.pull_direction)[0, 0] > 0.9  # a vertical wrinkle right of centre: pull towards +x
     assert int(p.single_arm[0]) == 1
     act = planner.plan(p, arms="single")
@@ -392,8 +398,6 @@ def test_fallback_uses_the_left_arm_for_a_leftward_pull(planner):
 
 
 def test_a_pull_that_would_end_off_the_table_is_not_planned(planner):
-    import jax
-
     # the pull's end, where the put-on-table pose puts the cloth down, must lie table_margin
     # inside the front table's edge: closed form on the table's near edge (+y)
     margin = planner.params.table_margin
@@ -405,13 +409,7 @@ def test_a_pull_that_would_end_off_the_table_is_not_planned(planner):
     assert planner.lands_on_table(pts, -toward, np.array([0.3]))[0, 0]  # away from the edge
     # a planned single-arm pull towards +x, lengthened until it would end within the margin of
     # the table's +x edge, is refused; just short of it, it is planned
-    wr = synthetic.Wrinkle(angle=math.radians(90), height=0.01, width=0.04, length=0.2, center=(0.06, 0.0))
-    z = synthetic.wrinkled_surface((200, 260), SP, [wr], garment=(0.44, 0.34))
-    frame = synthetic.top_down_frame(z, SP)
-    T = np.array(frame.T_world_cam)
-    T[:3, 3] += [CELL.table_centre[0], CELL.table_centre[1], CELL.table_top]
-    frame = type(frame)(frame.depth, frame.valid, frame.K, T.astype(np.float32))
-    p = jax.tree.map(lambda x: np.asarray(x)[None], plan_flattening(perceive(frame, PerceptionParams())))
+    p = _plan_on_the_table()
     x_end = CELL.table_centre[0] + CELL.table_size[0] / 2 - margin
     reach = (x_end - p.single_point[0, 0]) / p.pull_direction[0, 0]
     for d, planned in ((reach - 0.002, True), (reach + 0.002, False)):
