@@ -272,7 +272,7 @@ class FlattenTask(Task):
             features, planner, pending, arms=cfg.arms, alternatives=cfg.alternatives, speed=cfg.pull_speed
         )
         for w in step.unplanable:  # nothing planable: the state would never change again
-            ended[int(w)] = ("failed", "no planable flattening action (grasp points out of reach)")
+            ended[int(w)] = ("failed", "no planable flattening action (out of reach or off the table)")
         return Decision(
             ended=ended,
             worlds=step.worlds,

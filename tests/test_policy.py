@@ -5,6 +5,7 @@ from __future__ import annotations
 import dataclasses
 import math
 
+import jax
 import jax.numpy as jnp
 import mujoco
 import numpy as np
@@ -366,9 +367,9 @@ def test_algorithm2_paper_rule_is_degenerate_and_behind_a_switch():
         Planner(params=PlannerParams(error="nonsense"))
 
 
-def _plan_on_the_table():
-    """The plan (batch of 1, NumPy) for a vertical wrinkle right of a synthetic garment's centre,
-    the garment put on the cell's table (the camera pose shifted to the table centre)."""
+def _features_on_the_table(params=None):
+    """Features (batch of 1) of a vertical wrinkle right of a synthetic garment's centre, the
+    garment put on the cell's table (the camera pose shifted to the table centre)."""
     import jax
 
     wr = synthetic.Wrinkle(angle=math.radians(90), height=0.01, width=0.04, length=0.2, center=(0.06, 0.0))
@@ -377,7 +378,14 @@ def _plan_on_the_table():
     T = np.array(frame.T_world_cam)
     T[:3, 3] += [CELL.table_centre[0], CELL.table_centre[1], CELL.table_top]
     frame = type(frame)(frame.depth, frame.valid, frame.K, T.astype(np.float32))
-    return jax.tree.map(lambda x: np.asarray(x)[None], plan_flattening(perceive(frame, PerceptionParams())))
+    return jax.tree.map(lambda x: x[None], perceive(frame, params or PerceptionParams()))
+
+
+def _plan_on_the_table():
+    """The plan (batch of 1, NumPy) of :func:`_features_on_the_table`."""
+    import jax
+
+    return jax.tree.map(np.asarray, plan_flattening(_features_on_the_table()))
 
 
 def test_fallback_uses_the_left_arm_for_a_leftward_pull(planner):
@@ -416,6 +424,33 @@ def test_a_pull_that_would_end_off_the_table_is_not_planned(planner):
         q = type(p)(**{**p.__dict__, "distance": np.array([d], np.float32)})
         assert (planner.plan(q, arms="single").mode[0] == 1) == planned
     assert PlannerParams().table_margin == margin
+
+
+def test_where_every_pull_would_leave_the_table_the_largest_is_shortened_to_end_on_it(planner):
+    from jaxcloth.policy import flattening_step
+
+    f = _features_on_the_table()
+    step = flattening_step(f, planner, np.array([0]))
+    assert step.worlds.tolist() == [0] and not step.shortened.any()
+    # pulls 40 times the excess reach past the table edge from either side of the wrinkle
+    long = _features_on_the_table(PerceptionParams(coeff_spring=40.0))
+    plan = jax.tree.map(np.asarray, plan_flattening(long))
+    assert plan.distance[0] > 0.2 and not planner.on_table(plan)[0]
+    step = flattening_step(long, planner, np.array([0]))
+    assert step.worlds.tolist() == [0] and step.shortened.tolist() == [True]
+    assert step.choice.tolist() == [[0, 0]]  # the largest wrinkle, from its nearer side
+    put_down = step.poses[0][step.arms[0]][:, 4, :2, 3]  # the put-on-table pose of each arm used
+    half = np.asarray(CELL.table_size) / 2 - planner.params.table_margin
+    assert np.all(np.abs(put_down - np.asarray(CELL.table_centre)) <= half + 1e-6)
+    reach = planner.table_reach(plan)[0]
+    assert 0 < reach < plan.distance[0]
+    # a world no arm can act on, on the table or off it, is reported, never dropped
+    refuse = type("Unreachable", (), {})()
+    refuse.on_table, refuse.table_reach = planner.on_table, planner.table_reach
+    refuse.plan = lambda p, arms: dataclasses.replace(planner.plan(p, arms), mode=np.zeros(len(p.done), int))
+    for feats in (f, long):
+        step = flattening_step(feats, refuse, np.array([0]))
+        assert step.worlds.tolist() == [] and step.unplanable.tolist() == [0]
 
 
 def test_grasp_strategies_alternate_and_try_candidates_in_order(planner):

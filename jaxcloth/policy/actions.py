@@ -9,7 +9,9 @@ actions, the paper's greedy rule with the fallbacks a planner needs:
    would end off the table: :meth:`~jaxcloth.policy.Planner.plan`), the same wrinkle from its
    other side;
 3. then the next-largest wrinkles, each from both sides, up to ``alternatives`` more;
-4. a world where nothing is planable is reported as such (its state, and so its next
+4. where every one of those pulls would end off the table, the largest wrinkle from its nearer
+   side, pulled only as far as the table allows (:meth:`~jaxcloth.policy.Planner.table_reach`);
+5. a world where nothing is planable is reported as such (its state, and so its next
    perception, would repeat: the episode cannot go on).
 
 The planned seven poses become a :class:`~jaxcloth.policy.Schedule`
@@ -40,6 +42,8 @@ class FlatteningStep:
       arms: ``(k, 2)`` bool, the arms used (0 right r1, 1 left r2).
       dual_success: ``(k,)`` Algorithm 2 planned both arms (the paper's dual-arm success).
       choice: ``(k, 2)`` the wrinkle's volume rank and whether it was pulled from its far side.
+      shortened: ``(k,)`` bool, the pull was shortened to end on the table (step 4 of the module
+        docstring).
       unplanable: ``(u,)`` rows asked for where no action is planable.
     """
 
@@ -50,6 +54,7 @@ class FlatteningStep:
     dual_success: np.ndarray
     choice: np.ndarray
     unplanable: np.ndarray
+    shortened: np.ndarray | None = None
 
 
 def flattening_step(
@@ -77,30 +82,48 @@ def flattening_step(
     if alternatives < 0:
         raise ValueError(f"alternatives must be >= 0, got {alternatives}")
     pending = np.asarray(worlds, int)
-    rows, poses, used, dual, choice = [], [], [], [], []
-    for rank, flip in ((r, f) for r in range(alternatives + 1) for f in (False, True)):
+    rows, poses, used, dual, choice, short = [], [], [], [], [], []
+    off_table = np.ones(len(pending), bool)  # every pull tried so far would end off the table
+    tries = [(r, f, False) for r in range(alternatives + 1) for f in (False, True)] + [(0, False, True)]
+    for rank, flip, shorten in tries:
         if not len(pending):
             break
+        sel = np.flatnonzero(off_table) if shorten else np.arange(len(pending))
+        if not len(sel):
+            continue
+        these = pending[sel]
         plans = jax.tree.map(np.asarray, plan_flattening(features, params, rank=rank, flip=flip))
-        act = planner.plan(jax.tree.map(lambda x, a=pending: x[a], plans), arms=arms)
+        mine = jax.tree.map(lambda x, a=these: x[a], plans)
+        if shorten:
+            reach = planner.table_reach(mine, arms=arms)  # ≤ 0: a grasp point is off the table: refused
+            d = np.where(reach > 0, np.minimum(mine.distance, reach), mine.distance)
+            mine = dataclasses.replace(mine, distance=d.astype(np.float32))
+        else:
+            off_table &= ~planner.on_table(mine, arms=arms)
+        act = planner.plan(mine, arms=arms)
         doing = act.mode > 0
-        rows.append(pending[doing])
+        rows.append(these[doing])
         poses.append(act.poses[doing])
         used.append(act.arms[doing])
         dual.append(act.dual_success[doing])
         choice.append(np.tile([rank, int(flip)], (int(doing.sum()), 1)))
-        pending = pending[~doing]
+        short.append(np.full(int(doing.sum()), shorten))
+        keep = np.ones(len(pending), bool)
+        keep[sel[doing]] = False
+        pending, off_table = pending[keep], off_table[keep]
     if rows:
         rows = np.concatenate(rows)
         order = np.argsort(rows, kind="stable")
         rows = rows[order]
-        poses, used, dual, choice = (np.concatenate(x)[order] for x in (poses, used, dual, choice))
+        parts = (poses, used, dual, choice, short)
+        poses, used, dual, choice, short = (np.concatenate(x)[order] for x in parts)
     else:
         rows = np.zeros(0, int)
         poses = np.zeros((0, 2, 7, 4, 4))
         used = np.zeros((0, 2), bool)
         dual = np.zeros(0, bool)
         choice = np.zeros((0, 2), int)
+        short = np.zeros(0, bool)
     return FlatteningStep(
         worlds=rows,
         schedule=flattening_schedule(poses, used, speed=speed, lift_time=lift_time),
@@ -109,4 +132,5 @@ def flattening_step(
         dual_success=dual,
         choice=choice,
         unplanable=pending,
+        shortened=short,
     )

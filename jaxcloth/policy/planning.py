@@ -330,6 +330,39 @@ class Planner:
         half = np.asarray(self.cell.table_size, float) / 2 - self.params.table_margin
         return np.all(np.abs(end - np.asarray(self.cell.table_centre, float)) <= half, axis=-1)
 
+    def _pull_points(self, plan, arms):
+        """``(n, k, 3)`` the grasp points :meth:`plan` may use for each world's pull, and
+        ``(n, 3)``, ``(n,)`` the pull direction and distance."""
+        n = np.atleast_1d(np.asarray(plan.done)).shape[0]
+        pts = [np.asarray(plan.single_point, float).reshape(n, 1, 3)]
+        if arms == "dual":
+            pts.append(np.asarray(plan.dual_points, float).reshape(n, 2, 3))
+        pull = np.asarray(plan.pull_direction, float).reshape(n, 3)
+        return pts, pull, np.asarray(plan.distance, float).reshape(n)
+
+    def on_table(self, plan, arms: str = "dual") -> np.ndarray:
+        """``(n,)`` whether some grasp of each world's pull (the single arm's point, or both
+        dual-arm points) lands on the table (:meth:`lands_on_table`)."""
+        pts, pull, dist = self._pull_points(plan, arms)
+        return np.any([self.lands_on_table(p, pull, dist).all(1) for p in pts], axis=0)
+
+    def table_reach(self, plan, arms: str = "dual") -> np.ndarray:
+        """``(n,)`` m: the longest pull, along each world's pull direction, whose end lies
+        ``params.table_margin`` inside the table's edge from every grasp point :meth:`plan` may
+        use (≤ 0 where a point already lies outside; inf with no margin)."""
+        pts, pull, _ = self._pull_points(plan, arms)
+        if self.params.table_margin is None:
+            return np.full(len(pull), np.inf)
+        p = np.concatenate(pts, 1)[..., :2]  # (n, k, 2)
+        u = pull[:, None, :2]
+        half = np.asarray(self.cell.table_size, float) / 2 - self.params.table_margin
+        bound = np.asarray(self.cell.table_centre, float) + np.sign(u) * half
+        with np.errstate(divide="ignore", invalid="ignore"):
+            t = np.where(np.abs(u) > 1e-12, (bound - p) / u, np.inf)
+        inside = np.all(np.abs(p - np.asarray(self.cell.table_centre, float)) <= half, axis=-1)
+        reach = np.where(inside, t.min(-1), -np.inf).min(-1)
+        return reach * (1 - 1e-9) - 1e-9  # just inside, against rounding
+
     def plan(self, plan, arms: str = "dual") -> ActionPlan:
         """Plan the actions of a batch of :class:`~jaxcloth.policy.flatten.FlattenPlan` (leading
         axis = worlds): dual arm with Algorithm 2 and the single-arm fallback, or single arm.
