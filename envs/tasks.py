@@ -409,7 +409,9 @@ class FlattenTask(Task):
                 [r["final_max_inner_excess_length"] < r["final_max_excess_length"] for r in done]
             ),
             "final_max_wrinkle_height": mean("final_max_wrinkle_height"),
-            "final_flaws": {k: mean_of([r.get("final_flaw") == k for r in done]) for k in FLAWS if done},
+            "final_flaws": (
+                {k: mean_of([r.get("final_flaw") == k for r in done]) for k in FLAWS} if done else {}
+            ),
             "actions_flatter": share("flatter"),
             "actions_unchanged": share("unchanged"),
             "actions_worse": share("worse"),

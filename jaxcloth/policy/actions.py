@@ -54,7 +54,7 @@ class FlatteningStep:
     dual_success: np.ndarray
     choice: np.ndarray
     unplanable: np.ndarray
-    shortened: np.ndarray | None = None
+    shortened: np.ndarray
 
 
 def flattening_step(

@@ -134,9 +134,9 @@ class ArmIK:
         # pytorch-kinematics' damped least-squares step solves (J Jᵀ + λ² + μ) x = e with LU,
         # which raises on an exactly singular matrix: a restart that has converged (μ ∝ |e|²
         # vanishes) at a singular configuration, where the default λ² = 1e-9 is below float32's
-        # resolution. Such a batch is solved again with λ² = 1e-6 (0.1 % of the step length at
-        # the reach's scale). The batch is split in halves until the poses that raise are alone, so
-        # that only they get the damped step and every other pose keeps its own answer.
+        # resolution. Such a batch is split in halves until each pose that raises is alone, and
+        # that pose alone is solved with λ² = 1e-6 (0.1 % of the step length at the reach's
+        # scale): every other pose keeps its own answer.
         self.ik_damped = pk.PseudoInverseIK(self.chain, regularlization=_FALLBACK_DAMPING, **settings)
         self.fallback_solves = 0
         self.pos_tol, self.rot_tol = pos_tol, rot_tol

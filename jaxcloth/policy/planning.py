@@ -326,13 +326,18 @@ class Planner:
         if self.params.table_margin is None:
             return np.ones(points.shape[:2], bool)
         step = np.asarray(distance, float)[:, None, None] * np.asarray(pull, float)[:, None, :2]
-        end = points[..., :2] + step
+        return self._inside_table(points[..., :2] + step)
+
+    def _inside_table(self, xy) -> np.ndarray:
+        """``(...)`` whether world points ``xy`` ``(..., 2)`` lie ``params.table_margin`` inside the
+        front table top's edge."""
         half = np.asarray(self.cell.table_size, float) / 2 - self.params.table_margin
-        return np.all(np.abs(end - np.asarray(self.cell.table_centre, float)) <= half, axis=-1)
+        return np.all(np.abs(xy - np.asarray(self.cell.table_centre, float)) <= half, axis=-1)
 
     def _pull_points(self, plan, arms):
-        """``(n, k, 3)`` the grasp points :meth:`plan` may use for each world's pull, and
-        ``(n, 3)``, ``(n,)`` the pull direction and distance."""
+        """The grasp points :meth:`plan` may use for each world's pull, as a list of ``(n, k, 3)``
+        arrays (the single arm's point, ``k`` = 1, and with ``arms="dual"`` the two dual-arm
+        points, ``k`` = 2), and ``(n, 3)``, ``(n,)`` the pull direction and distance."""
         n = np.atleast_1d(np.asarray(plan.done)).shape[0]
         pts = [np.asarray(plan.single_point, float).reshape(n, 1, 3)]
         if arms == "dual":
@@ -359,8 +364,7 @@ class Planner:
         bound = np.asarray(self.cell.table_centre, float) + np.sign(u) * half
         with np.errstate(divide="ignore", invalid="ignore"):
             t = np.where(np.abs(u) > 1e-12, (bound - p) / u, np.inf)
-        inside = np.all(np.abs(p - np.asarray(self.cell.table_centre, float)) <= half, axis=-1)
-        reach = np.where(inside, t.min(-1), -np.inf).min(-1)
+        reach = np.where(self._inside_table(p), t.min(-1), -np.inf).min(-1)
         return reach * (1 - 1e-9) - 1e-9  # just inside, against rounding
 
     def plan(self, plan, arms: str = "dual") -> ActionPlan:
