@@ -63,12 +63,16 @@ def _jsonable(perception) -> dict:
 def config_id(cfg, exclude=("sweep",)) -> str:
     """A stable 12-hex-digit digest of every field of ``cfg`` but ``exclude`` (a callable start by
     its qualified name): records carry it, so a run resumes only the records of the same
-    configuration (another cap, resolution or pull speed is another run)."""
+    configuration (another cap, resolution or pull speed is another run). A field added later
+    with ``key_when_set`` in its metadata counts only when it differs from its default, so the
+    configurations before it keep their digests."""
     items = {}
     for f in dataclasses.fields(cfg):
         if f.name in exclude:
             continue
         v = getattr(cfg, f.name)
+        if f.metadata.get("key_when_set") and v == f.default:
+            continue
         if callable(v):
             v = f"{getattr(v, '__module__', '')}.{getattr(v, '__qualname__', repr(v))}"
         items[f.name] = v
@@ -152,6 +156,9 @@ class EpisodeConfig(_SceneFields):
       table_contact: how the cloth touches the table (:class:`envs.scene.SceneConfig`:
         ``"vertex"`` spheres, the default, or MuJoCo's flex ``"element"`` contact); records
         carry it, so a resumed run never mixes the two.
+      outline_pulls: where perception halts, pull a raised or curled garment edge first
+        (:mod:`jaxcloth.policy.outline`; beyond the paper, off by default); the episode halts
+        ``flat`` when there is none, or none that an arm can pull.
       sweep: name of a :class:`~jaxcloth.geometry.PerceptionParams` array leaf swept by
         :func:`~envs.episode.run_episodes`'s ``values`` (worlds with different values share one
         batch and one compiled perception call), or several names joined by commas
@@ -176,9 +183,12 @@ class EpisodeConfig(_SceneFields):
     alternatives: int = 2
     table_contact: str = "vertex"
     sweep: str | None = None
+    outline_pulls: bool = dataclasses.field(default=False, metadata=dict(key_when_set=True))
 
     def __post_init__(self):
         _check_scene(self)
+        if not isinstance(self.outline_pulls, bool):
+            raise ValueError(f"outline_pulls must be True or False, got {self.outline_pulls!r}")
         if self.arms not in ARMS:
             raise ValueError(f"arms must be 'dual' or 'single', got {self.arms!r}")
         if self.sweep is not None:
@@ -217,6 +227,8 @@ class EpisodeConfig(_SceneFields):
             k["perception"] = _jsonable(self.perception)
         if self.sweep:
             k["sweep_param"] = self.sweep
+        if self.outline_pulls:
+            k["outline_pulls"] = True
         k["config_id"] = config_id(self)
         return k
 

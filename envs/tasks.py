@@ -191,6 +191,7 @@ class FlattenTask(Task):
         "garment",
         "sensor",
         "arms",
+        "outline_pulls",
         "start",
         "table_contact",
         "wrinkle",
@@ -206,6 +207,7 @@ class FlattenTask(Task):
         "iterations",
         "dual_arm_iterations",
         "dual_arm_success_rate",
+        "outline_pull_iterations",
         "initial_coverage",
         "final_coverage",
         "coverage",
@@ -252,27 +254,37 @@ class FlattenTask(Task):
         for i, (ep, c, f) in enumerate(zip(eps, c0, flat0)):
             ep.c0 = float(c)
             ep.cov, ep.ni, ep.dual, ep.height, ep.effects, ep.changes = [], [], [], [], [], []
+            ep.outline = []
             ep.d0 = {k: round(float(d0[k][i]), 5) for k in MEASURES}
             ep.deficits = {k: [] for k in MEASURES}
             ep.true_flat = 0 if f else None  # actions until the cloth was first truly flat
 
     def decide(self, features, eps, planner):
-        from jaxcloth.policy import flattening_step
+        from jaxcloth.policy import OutlineParams, flattening_step, merge_steps, outline_step
 
         cfg = self.config
         halt = np.asarray(features.halt)
-        ended = {}
+        ended, edge = {}, []
+        most = OutlineParams().max_pulls
         for w, ep in eps.items():
-            if halt[w]:
+            if halt[w] and cfg.outline_pulls and ep.it < cfg.max_iterations and len(ep.outline) < most:
+                edge.append(w)  # halted: a raised edge is pulled first, if there is one
+            elif halt[w]:
                 ended[w] = ("flat", "")
             elif ep.it >= cfg.max_iterations:
                 ended[w] = ("cap", "")
-        pending = np.array([w for w in eps if w not in ended], int)
+        pending = np.array([w for w in eps if w not in ended and w not in edge], int)
         step = flattening_step(
             features, planner, pending, arms=cfg.arms, alternatives=cfg.alternatives, speed=cfg.pull_speed
         )
         for w in step.unplanable:  # nothing planable: the state would never change again
             ended[int(w)] = ("failed", "no planable flattening action (out of reach or off the table)")
+        if edge:
+            pulls = outline_step(features, planner, np.array(edge, int), arms=cfg.arms, speed=cfg.pull_speed)
+            for w in pulls.unplanable:  # no raised edge, or none an arm can pull: the halt stands
+                ended[int(w)] = ("flat", "")
+            pulls = dataclasses.replace(pulls, unplanable=np.zeros(0, int))
+            step = merge_steps(step, pulls, speed=cfg.pull_speed)
         return Decision(
             ended=ended,
             worlds=step.worlds,
@@ -291,11 +303,14 @@ class FlattenTask(Task):
             height = max_wrinkle_height(sim.scene, v)
             deficits = flatness_measures(grid, v, cov)
             flat_now = truly_flat(deficits)
-            for i, (w, d, c, h, f) in enumerate(zip(rows, decision.info.dual_success, cov, height, flat_now)):
+            info = decision.info
+            for i, (w, d, c, h, f) in enumerate(zip(rows, info.dual_success, cov, height, flat_now)):
                 ep = eps[int(w)]
                 ep.it += 1
                 if d:
                     ep.dual.append(ep.it)
+                if info.outline[i]:
+                    ep.outline.append(ep.it)
                 ep.cov.append(round(float(c), 5))
                 ep.height.append(round(float(h), 5))
                 before = shape_deficit(_last_deficits(ep))
@@ -323,6 +338,8 @@ class FlattenTask(Task):
         d0 = getattr(ep, "d0", {})
         last = _last_deficits(ep) if d0 else {k: math.nan for k in MEASURES}
         flat_end = bool(truly_flat(last)) if d0 else False
+        outline = getattr(ep, "outline", [])
+        wrinkle_pulls = ep.it - len(outline)  # the dual-arm success rate is Algorithm 2's, on wrinkles
         rec = self._head(ep)
         if cfg.sweep:
             rec["sweep_value"] = list(ep.value) if isinstance(ep.value, tuple) else ep.value
@@ -334,7 +351,10 @@ class FlattenTask(Task):
             "halt_reason": ep.reason or "cap",
             "iterations": ep.it,
             "dual_arm_iterations": list(getattr(ep, "dual", [])),
-            "dual_arm_success_rate": (len(ep.dual) / ep.it) if (ep.it and cfg.arms == "dual") else None,
+            "dual_arm_success_rate": (len(ep.dual) / wrinkle_pulls)
+            if (wrinkle_pulls and cfg.arms == "dual")
+            else None,
+            "outline_pull_iterations": list(outline),
             "initial_coverage": round(c0, 5),
             "final_coverage": round(float(coverage(grid, v)[0]), 5),
             "coverage": hist,

@@ -32,6 +32,10 @@ EPISODE_OPTIONS = {
         default=_CONFIG["table_contact"], choices=TABLE_CONTACTS,
         help="cloth-table contact: vertex spheres (default) or MuJoCo's flex elements (slower)")),
     "arms": Option(("--arms",), dict(default=_CONFIG["arms"], choices=ARMS)),
+    "outline_pulls": Option(("--outline-pulls",), dict(
+        action="store_true", default=_CONFIG["outline_pulls"],
+        help="where perception halts, pull a raised or curled garment edge first (beyond the paper; "
+        "records name those actions in outline_pull_iterations)")),
     "sensor": Option(("--sensor",), dict(default=_CONFIG["sensor"], choices=SENSORS)),
     "seed": Option(("--seed",), dict(type=SEED, default=0, help="first episode seed (seeds S, S+1, ...)")),
     "max_iterations": Option(("--max-iterations",), dict(
@@ -73,8 +77,8 @@ EPISODE_OPTIONS = {
 #: the options of a scene (what a bank of starts is built for)
 SCENE = ("garment", "start", "resolution", "table_contact")
 #: the options of a run of episodes
-RUN = ("episodes", *SCENE, "arms", "sensor", "seed", "max_iterations", "batch", "threads", "starts",
-       "workers", "ray")  # fmt: skip
+RUN = ("episodes", *SCENE, "arms", "outline_pulls", "sensor", "seed", "max_iterations", "batch", "threads",
+       "starts", "workers", "ray")  # fmt: skip
 
 
 def add_episode_options(parser, names=RUN, **changes) -> None:
@@ -123,12 +127,14 @@ def params_file_settings(path, sensor: str | None) -> tuple:
 
 def episode_config(args, **extra) -> EpisodeConfig:
     """The :class:`~envs.config.EpisodeConfig` of parsed episode options (the scene's, the arms',
-    the sensor's, the cap's and ``--set``'s; options not parsed keep the config's defaults)."""
+    the outline pulls', the sensor's, the cap's and ``--set``'s; options not parsed keep the
+    config's defaults)."""
     settings = dict(params_file_settings(getattr(args, "params", None), getattr(args, "sensor", None)))
     settings.update(parse_settings(getattr(args, "set", None)))
     if settings:
         extra["perception"] = tuple(settings.items())
-    given = {k: getattr(args, k) for k in (*SCENE, "arms", "sensor", "max_iterations") if hasattr(args, k)}
+    names = (*SCENE, "arms", "outline_pulls", "sensor", "max_iterations")
+    given = {k: getattr(args, k) for k in names if hasattr(args, k)}
     return EpisodeConfig(**given, **extra)
 
 

@@ -1,11 +1,12 @@
 """The flattening and grasping policy and dual-arm planning on the CloPeMa cell."""
 
-from jaxcloth.policy.actions import FlatteningStep, flattening_step
+from jaxcloth.policy.actions import FlatteningStep, flattening_step, merge_steps, outline_step
 from jaxcloth.policy.cell import CELL, HOME, CellSpec, add_cell, arm_urdf, mount_transform
 from jaxcloth.policy.collisions import CollisionChecker
 from jaxcloth.policy.flatten import FlattenParams, FlattenPlan, plan_flattening
 from jaxcloth.policy.grasp_strategy import GraspPlan, plan_grasp, ranked_candidates, strategy_for_attempt
 from jaxcloth.policy.ik import ArmIK
+from jaxcloth.policy.outline import OutlineParams, OutlinePeaks, outline_peaks, outline_plans
 from jaxcloth.policy.planning import ActionPlan, Planner, PlannerParams, select_pair
 from jaxcloth.policy.poses import GRIPPER_CLOSED, POSE_NAMES, PoseParams, grasp_poses, seven_poses
 from jaxcloth.policy.schedule import Schedule, flattening_schedule, grasp_schedule
@@ -23,6 +24,8 @@ __all__ = [
     "FlattenPlan",
     "FlatteningStep",
     "GraspPlan",
+    "OutlineParams",
+    "OutlinePeaks",
     "Planner",
     "PlannerParams",
     "PoseParams",
@@ -33,7 +36,11 @@ __all__ = [
     "flattening_step",
     "grasp_poses",
     "grasp_schedule",
+    "merge_steps",
     "mount_transform",
+    "outline_peaks",
+    "outline_plans",
+    "outline_step",
     "plan_flattening",
     "plan_grasp",
     "ranked_candidates",

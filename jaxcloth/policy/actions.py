@@ -14,6 +14,10 @@ actions, the paper's greedy rule with the fallbacks a planner needs:
 5. a world where nothing is planable is reported as such (its state, and so its next
    perception, would repeat: the episode cannot go on).
 
+:func:`outline_step` plans the optional outline pulls of :mod:`jaxcloth.policy.outline` (a raised
+or curled edge where the perception halts; beyond the paper), and :func:`merge_steps` joins two
+steps of one iteration.
+
 The planned seven poses become a :class:`~jaxcloth.policy.Schedule`
 (:func:`~jaxcloth.policy.flattening_schedule`) that any executor runs.
 """
@@ -26,9 +30,10 @@ import jax
 import numpy as np
 
 from jaxcloth.policy.flatten import FlattenParams, plan_flattening
+from jaxcloth.policy.outline import OutlineParams, outline_peaks, outline_plans
 from jaxcloth.policy.schedule import Schedule, flattening_schedule
 
-__all__ = ["FlatteningStep", "flattening_step"]
+__all__ = ["FlatteningStep", "flattening_step", "outline_step", "merge_steps"]
 
 
 @dataclasses.dataclass
@@ -45,6 +50,7 @@ class FlatteningStep:
       shortened: ``(k,)`` bool, the pull was shortened to end on the table (step 4 of the module
         docstring).
       unplanable: ``(u,)`` rows asked for where no action is planable.
+      outline: ``(k,)`` bool, an outline pull (:func:`outline_step`; ``choice`` is then ``(-1, 0)``).
     """
 
     worlds: np.ndarray
@@ -55,6 +61,7 @@ class FlatteningStep:
     choice: np.ndarray
     unplanable: np.ndarray
     shortened: np.ndarray
+    outline: np.ndarray
 
 
 def flattening_step(
@@ -133,4 +140,60 @@ def flattening_step(
         choice=choice,
         unplanable=pending,
         shortened=short,
+        outline=np.zeros(len(rows), bool),
+    )
+
+
+def outline_step(
+    features,
+    planner,
+    worlds,
+    *,
+    arms: str = "dual",
+    speed: float = 0.5,
+    lift_time: float = 0.1,
+    params: OutlineParams | None = None,
+) -> FlatteningStep:
+    """Plan outline pulls (:mod:`jaxcloth.policy.outline`) for the batch rows ``worlds`` (those
+    whose perception halted): a world without a raised edge, or whose pull no arm can make or
+    would end off the table, is in ``unplanable``. Arguments as :func:`flattening_step`'s."""
+    worlds = np.asarray(worlds, int)
+    plans = outline_plans(outline_peaks(features, worlds, params), params)
+    act = planner.plan(plans, arms=arms) if len(worlds) else None
+    doing = act.mode > 0 if act is not None else np.zeros(0, bool)
+    k = int(doing.sum())
+    poses = act.poses[doing] if k else np.zeros((0, 2, 7, 4, 4))
+    used = act.arms[doing] if k else np.zeros((0, 2), bool)
+    return FlatteningStep(
+        worlds=worlds[doing],
+        schedule=flattening_schedule(poses, used, speed=speed, lift_time=lift_time),
+        poses=poses,
+        arms=used,
+        dual_success=np.zeros(k, bool),
+        choice=np.tile([-1, 0], (k, 1)),
+        unplanable=worlds[~doing],
+        shortened=np.zeros(k, bool),
+        outline=np.ones(k, bool),
+    )
+
+
+def merge_steps(
+    a: FlatteningStep, b: FlatteningStep, *, speed: float = 0.5, lift_time: float = 0.1
+) -> FlatteningStep:
+    """The actions of two steps of one iteration over disjoint worlds as one step (rows
+    ascending; ``speed`` and ``lift_time`` as both were planned with)."""
+    rows = np.concatenate([a.worlds, b.worlds])
+    order = np.argsort(rows, kind="stable")
+    cat = lambda x, y: np.concatenate([x, y])[order]  # noqa: E731
+    poses, used = cat(a.poses, b.poses), cat(a.arms, b.arms)
+    return FlatteningStep(
+        worlds=rows[order],
+        schedule=flattening_schedule(poses, used, speed=speed, lift_time=lift_time),
+        poses=poses,
+        arms=used,
+        dual_success=cat(a.dual_success, b.dual_success),
+        choice=cat(a.choice, b.choice),
+        unplanable=np.sort(np.concatenate([a.unplanable, b.unplanable])),
+        shortened=cat(a.shortened, b.shortened),
+        outline=cat(a.outline, b.outline),
     )

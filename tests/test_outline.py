@@ -1,0 +1,139 @@
+"""Outline pulls (jaxcloth.policy.outline): the raised edge found where it is, its excess against
+the closed form, and the pulls planned from it."""
+
+from __future__ import annotations
+
+import dataclasses
+import types
+
+import numpy as np
+import pytest
+
+from jaxcloth.geometry.frame import HeightMap
+from jaxcloth.policy import OutlineParams, outline_peaks, outline_plans
+
+SPACING = 0.005
+REST = 0.002  # m: the cloth's resting height
+
+
+def _features(heights, garment):
+    """A batch of height maps on a world-aligned grid (x along columns, y along rows)."""
+    heights = np.asarray(heights, np.float32)
+    b = len(heights)
+    hm = HeightMap(
+        height=heights,
+        valid=np.ones(heights.shape, bool),
+        plane=np.tile(np.array([0.0, 0.0, 1.0, 0.0], np.float32), (b, 1)),
+        origin=np.zeros((b, 3), np.float32),
+        u_axis=np.tile(np.array([1.0, 0.0, 0.0], np.float32), (b, 1)),
+        v_axis=np.tile(np.array([0.0, 1.0, 0.0], np.float32), (b, 1)),
+        spacing=(SPACING, SPACING),
+    )
+    return types.SimpleNamespace(height_map=hm, garment=np.asarray(garment, bool))
+
+
+def _garment(shape=(120, 160), box=(20, 100, 20, 140)):
+    g = np.zeros(shape, bool)
+    r0, r1, c0, c1 = box
+    g[r0:r1, c0:c1] = True
+    return g
+
+
+def _corner_cone(g, corner, height, run):
+    """The garment at rest, its cloth raised by a cone of ``height`` over ``run`` (m) at ``corner``."""
+    rows, cols = np.indices(g.shape)
+    d = np.hypot(rows - corner[0], cols - corner[1]) * SPACING
+    return np.where(g, REST + height * np.clip(1.0 - d / run, 0.0, None), 0.0)
+
+
+def test_a_raised_corner_is_found_with_its_height_direction_and_excess():
+    g = _garment()
+    height, run = 0.02, 0.04
+    h = _corner_cone(g, (20, 20), height, run)
+    peaks = outline_peaks(_features([h], [g]), [0])
+    assert peaks.found[0]
+    np.testing.assert_allclose(peaks.rc[0], [20, 20])
+    assert peaks.height[0] == pytest.approx(height, rel=1e-5)
+    # outwards: from the garment's centroid (row 59.5, col 79.5) through the corner, in world xy
+    out = np.array([20 - 79.5, 20 - 59.5])
+    np.testing.assert_allclose(peaks.outward[0, :2], out / np.linalg.norm(out), atol=1e-6)
+    assert peaks.outward[0, 2] == 0.0
+    np.testing.assert_allclose(peaks.point[0], [20 * SPACING, 20 * SPACING, REST + height], atol=1e-6)
+    # a straight rise of `height` over `run` holds sqrt(run² + height²) − run
+    closed = np.hypot(run, height) - run
+    assert peaks.excess[0] == pytest.approx(closed, rel=0.1)
+
+
+def test_no_peak_on_a_flat_garment_or_inside_it():
+    g = _garment()
+    flat = np.where(g, REST, 0.0)
+    bump = _corner_cone(g, (60, 80), 0.02, 0.04)  # a raised bump in the middle: a wrinkle's business
+    low = _corner_cone(g, (20, 20), 0.004, 0.04)  # a corner lower than the paper's halting distance
+    peaks = outline_peaks(_features([flat, bump, low], [g, g, g]), [0, 1, 2])
+    assert not peaks.found.any()
+    assert peaks.height[1] < 0.005 and peaks.height[2] == pytest.approx(0.004, rel=1e-5)
+    assert np.isnan(peaks.point).all()
+
+
+def test_only_the_asked_worlds_are_measured():
+    g = _garment()
+    raised = _corner_cone(g, (99, 139), 0.015, 0.05)
+    feats = _features([np.where(g, REST, 0.0), raised], [g, g])
+    peaks = outline_peaks(feats, [1])
+    assert peaks.found.tolist() == [True]
+    np.testing.assert_allclose(peaks.rc[0], [99, 139])
+    assert len(outline_peaks(feats, []).found) == 0
+
+
+def test_outline_plans_pull_outwards_by_the_excess_with_the_arm_the_pull_prefers():
+    g = _garment()
+    left = _corner_cone(g, (20, 20), 0.02, 0.04)  # pull towards world -x: the right arm
+    right = _corner_cone(g, (20, 139), 0.03, 0.02)  # towards +x: the left arm
+    feats = _features([left, right, np.where(g, REST, 0.0)], [g, g, g])
+    params = OutlineParams()
+    peaks = outline_peaks(feats, [0, 1, 2], params)
+    plans = outline_plans(peaks, params)
+    assert plans.done.tolist() == [False, False, True]
+    np.testing.assert_allclose(
+        plans.distance[:2], np.maximum(params.gain * peaks.excess[:2], params.min_distance), rtol=1e-6
+    )
+    assert plans.distance[2] == 0.0
+    np.testing.assert_allclose(plans.pull_direction[:2], peaks.outward[:2])
+    np.testing.assert_allclose(plans.single_grasp_direction[:2], -peaks.outward[:2])
+    np.testing.assert_allclose(plans.single_point[:2], peaks.point[:2])
+    assert plans.single_arm[:2].tolist() == [0, 1]
+    assert np.isnan(plans.dual_points).all()  # single arm: Planner.plan never tries Algorithm 2
+    doubled = outline_plans(peaks, dataclasses.replace(params, gain=2.0, min_distance=1e-4))
+    np.testing.assert_allclose(doubled.distance[:2], 2.0 * peaks.excess[:2], rtol=1e-6)
+
+
+def test_outline_params_refuse_a_non_positive_value():
+    with pytest.raises(ValueError, match="OutlineParams.band"):
+        OutlineParams(band=0.0)
+    with pytest.raises(ValueError, match="OutlineParams.gain"):
+        OutlineParams(gain=float("nan"))
+
+
+def test_outline_pulls_are_off_by_default_and_keep_the_configs_digest():
+    from envs import EpisodeConfig
+    from envs.config import config_id
+
+    base = EpisodeConfig()
+    assert base.outline_pulls is False and "outline_pulls" not in base.key()
+    on = dataclasses.replace(base, outline_pulls=True)
+    assert on.key()["outline_pulls"] is True and config_id(on) != config_id(base)
+    # the digest of a config without the field's value is the one it had before the field existed
+    items = {
+        f.name: getattr(base, f.name)
+        for f in dataclasses.fields(base)
+        if f.name not in ("sweep", "outline_pulls")
+    }
+    import hashlib
+    import json
+
+    text = json.dumps(
+        items, sort_keys=True, default=lambda o: o.tolist() if hasattr(o, "tolist") else repr(o)
+    )
+    assert config_id(base) == hashlib.sha256(text.encode()).hexdigest()[:12]
+    with pytest.raises(ValueError, match="outline_pulls"):
+        EpisodeConfig(outline_pulls="yes")
