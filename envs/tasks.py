@@ -260,14 +260,13 @@ class FlattenTask(Task):
             ep.true_flat = 0 if f else None  # actions until the cloth was first truly flat
 
     def decide(self, features, eps, planner):
-        from jaxcloth.policy import OutlineParams, flattening_step, merge_steps, outline_step
+        from jaxcloth.policy import flattening_step, merge_steps, outline_step
 
         cfg = self.config
         halt = np.asarray(features.halt)
         ended, edge = {}, []
-        most = OutlineParams().max_pulls
         for w, ep in eps.items():
-            if halt[w] and cfg.outline_pulls and ep.it < cfg.max_iterations and len(ep.outline) < most:
+            if halt[w] and cfg.outline_pulls and ep.it < cfg.max_iterations:
                 edge.append(w)  # halted: a raised edge is pulled first, if there is one
             elif halt[w]:
                 ended[w] = ("flat", "")
@@ -280,8 +279,11 @@ class FlattenTask(Task):
         for w in step.unplanable:  # nothing planable: the state would never change again
             ended[int(w)] = ("failed", "no planable flattening action (out of reach or off the table)")
         if edge:
-            pulls = outline_step(features, planner, np.array(edge, int), arms=cfg.arms, speed=cfg.pull_speed)
-            for w in pulls.unplanable:  # no raised edge, or none an arm can pull: the halt stands
+            made = [len(eps[w].outline) for w in edge]
+            pulls = outline_step(
+                features, planner, np.array(edge, int), arms=cfg.arms, speed=cfg.pull_speed, made=made
+            )
+            for w in pulls.unplanable:  # none left, no raised edge, or none an arm can pull: the halt stands
                 ended[int(w)] = ("flat", "")
             pulls = dataclasses.replace(pulls, unplanable=np.zeros(0, int))
             step = merge_steps(step, pulls, speed=cfg.pull_speed)

@@ -137,3 +137,35 @@ def test_outline_pulls_are_off_by_default_and_keep_the_configs_digest():
     assert config_id(base) == hashlib.sha256(text.encode()).hexdigest()[:12]
     with pytest.raises(ValueError, match="outline_pulls"):
         EpisodeConfig(outline_pulls="yes")
+
+
+def test_outline_step_acts_on_the_found_peaks_of_worlds_with_pulls_left():
+    from jaxcloth.policy import ActionPlan, outline_step
+
+    class EveryArmReaches:  # a planner whose single arm reaches every grasp it is given
+        def plan(self, plans, arms="dual"):
+            n = len(plans.done)
+            poses = np.tile(np.eye(4), (n, 2, 7, 1, 1))
+            return ActionPlan(
+                mode=np.where(plans.done, 0, 1),
+                dual_success=np.zeros(n, bool),
+                arms=np.tile([True, False], (n, 1)),
+                poses=poses,
+                q_grasp=np.zeros((n, 2, 6)),
+                offsets=np.zeros((n, 2), int),
+                grasp_directions=np.zeros((n, 2, 3)),
+                done=plans.done,
+            )
+
+    g = _garment()
+    raised = _corner_cone(g, (20, 20), 0.02, 0.04)
+    feats = _features([raised, np.where(g, REST, 0.0), raised, raised], [g] * 4)
+    step = outline_step(feats, EveryArmReaches(), [0, 1, 2, 3], made=[0, 0, 2, 1])
+    # world 1 has no raised edge, world 2 has made its two pulls: both halt
+    assert step.worlds.tolist() == [0, 3] and step.unplanable.tolist() == [1, 2]
+    assert step.outline.all() and not step.dual_success.any() and step.choice.tolist() == [[-1, 0]] * 2
+    assert step.poses.shape == (2, 2, 7, 4, 4) and step.arms.tolist() == [[True, False]] * 2
+    none = outline_step(feats, EveryArmReaches(), [0], made=[OutlineParams().max_pulls])
+    assert len(none.worlds) == 0 and none.unplanable.tolist() == [0]
+    with pytest.raises(ValueError, match="made must have one count per world"):
+        outline_step(feats, EveryArmReaches(), [0, 1], made=[0])

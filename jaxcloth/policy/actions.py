@@ -153,17 +153,25 @@ def outline_step(
     speed: float = 0.5,
     lift_time: float = 0.1,
     params: OutlineParams | None = None,
+    made=None,
 ) -> FlatteningStep:
     """Plan outline pulls (:mod:`jaxcloth.policy.outline`) for the batch rows ``worlds`` (those
-    whose perception halted): a world without a raised edge, or whose pull no arm can make or
-    would end off the table, is in ``unplanable``. Arguments as :func:`flattening_step`'s."""
+    whose perception halted): a world that has made ``params.max_pulls`` of them already
+    (``made``: ``(n,)`` counts, default none), has no raised edge, or whose pull no arm can make
+    or would end off the table, is in ``unplanable``. Other arguments as :func:`flattening_step`'s."""
+    p = params or OutlineParams()
     worlds = np.asarray(worlds, int)
-    plans = outline_plans(outline_peaks(features, worlds, params), params)
-    act = planner.plan(plans, arms=arms) if len(worlds) else None
-    doing = act.mode > 0 if act is not None else np.zeros(0, bool)
+    made = np.zeros(len(worlds), int) if made is None else np.asarray(made, int)
+    if made.shape != worlds.shape:
+        raise ValueError(f"made must have one count per world {worlds.shape}, got shape {made.shape}")
+    doing = np.zeros(len(worlds), bool)
+    may = np.flatnonzero(made < p.max_pulls)
+    if len(may):
+        act = planner.plan(outline_plans(outline_peaks(features, worlds[may], p), p), arms=arms)
+        doing[may[act.mode > 0]] = True
     k = int(doing.sum())
-    poses = act.poses[doing] if k else np.zeros((0, 2, 7, 4, 4))
-    used = act.arms[doing] if k else np.zeros((0, 2), bool)
+    poses = act.poses[act.mode > 0] if k else np.zeros((0, 2, 7, 4, 4))
+    used = act.arms[act.mode > 0] if k else np.zeros((0, 2), bool)
     return FlatteningStep(
         worlds=worlds[doing],
         schedule=flattening_schedule(poses, used, speed=speed, lift_time=lift_time),

@@ -47,8 +47,8 @@ class OutlineParams:
       contact: cloth within this of the resting level rests on the table, m.
       gain: pull distance per metre of excess length.
       max_run: the longest run sampled inwards from the peak, m.
-      max_pulls: the most outline pulls an episode makes (an edge that so many pulls left raised
-        is left: repeated pulls of it no longer flatten, and they drag the cloth that is flat).
+      max_pulls: the most outline pulls an episode makes; after them the halt stands
+        (:func:`~jaxcloth.policy.outline_step`).
     """
 
     height: float = 0.005
