@@ -290,7 +290,10 @@ class EpisodeRenders:
                 grasp = np.array([wp[g, at[g]] if at[g] >= 0 else np.full(3, np.nan) for g in range(2)])
                 put_down = np.array([wp[g, off[g]] if off[g] >= 0 else np.full(3, np.nan) for g in range(2)])
                 choice = getattr(info, "choice", None)
-                if choice is not None:
+                outline = getattr(info, "outline", None)
+                if outline is not None and outline[r]:
+                    what = "pulls the raised edge"
+                elif choice is not None:
                     chosen = int(choice[r][0])
                     what = f"pulls wrinkle {chosen + 1}" + (" from its far side" if choice[r][1] else "")
                 arms = getattr(info, "arms", None)

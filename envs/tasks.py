@@ -250,43 +250,37 @@ class FlattenTask(Task):
         v = sim.vertices(worlds)
         c0 = coverage(grid, v)
         d0 = flatness_measures(grid, v, c0)
-        flat0 = truly_flat(d0)
-        for i, (ep, c, f) in enumerate(zip(eps, c0, flat0)):
+        for i, (ep, c) in enumerate(zip(eps, c0)):
             ep.c0 = float(c)
             ep.cov, ep.ni, ep.dual, ep.height, ep.effects, ep.changes = [], [], [], [], [], []
             ep.outline = []
+            ep.seen = []  # the largest perceived pull at each wrinkle pull since the last outline pull
             ep.d0 = {k: round(float(d0[k][i]), 5) for k in MEASURES}
             ep.deficits = {k: [] for k in MEASURES}
-            ep.true_flat = 0 if f else None  # actions until the cloth was first truly flat
+            ep.true_flat = 0 if truly_flat(ep.d0) else None  # actions until the cloth was first truly flat
 
     def decide(self, features, eps, planner):
-        from jaxcloth.policy import flattening_step, merge_steps, outline_step
+        from jaxcloth.policy import decide_iteration
 
         cfg = self.config
-        halt = np.asarray(features.halt)
-        ended, edge = {}, []
-        for w, ep in eps.items():
-            if halt[w] and cfg.outline_pulls and ep.it < cfg.max_iterations:
-                edge.append(w)  # halted: a raised edge is pulled first, if there is one
-            elif halt[w]:
-                ended[w] = ("flat", "")
-            elif ep.it >= cfg.max_iterations:
-                ended[w] = ("cap", "")
-        pending = np.array([w for w in eps if w not in ended and w not in edge], int)
-        step = flattening_step(
-            features, planner, pending, arms=cfg.arms, alternatives=cfg.alternatives, speed=cfg.pull_speed
+        worlds = list(eps)
+        choice = decide_iteration(
+            features,
+            planner,
+            worlds,
+            iterations=[eps[w].it for w in worlds],
+            max_iterations=cfg.max_iterations,
+            outline=cfg.outline_pulls,
+            outline_made=[len(eps[w].outline) for w in worlds],
+            pull_history=[eps[w].seen for w in worlds],
+            arms=cfg.arms,
+            alternatives=cfg.alternatives,
+            speed=cfg.pull_speed,
         )
-        for w in step.unplanable:  # nothing planable: the state would never change again
-            ended[int(w)] = ("failed", "no planable flattening action (out of reach or off the table)")
-        if edge:
-            made = [len(eps[w].outline) for w in edge]
-            pulls = outline_step(
-                features, planner, np.array(edge, int), arms=cfg.arms, speed=cfg.pull_speed, made=made
-            )
-            for w in pulls.unplanable:  # none left, no raised edge, or none an arm can pull: the halt stands
-                ended[int(w)] = ("flat", "")
-            pulls = dataclasses.replace(pulls, unplanable=np.zeros(0, int))
-            step = merge_steps(step, pulls, speed=cfg.pull_speed)
+        step, ended = choice.step, choice.ended
+        max_pull = np.asarray(features.max_pull)
+        for w, edge in zip(step.worlds.tolist(), step.outline.tolist()):  # the stall history
+            eps[w].seen = [] if edge else [*eps[w].seen, float(max_pull[w])]
         return Decision(
             ended=ended,
             worlds=step.worlds,
@@ -304,9 +298,8 @@ class FlattenTask(Task):
             cov = coverage(grid, v)
             height = max_wrinkle_height(sim.scene, v)
             deficits = flatness_measures(grid, v, cov)
-            flat_now = truly_flat(deficits)
             info = decision.info
-            for i, (w, d, c, h, f) in enumerate(zip(rows, info.dual_success, cov, height, flat_now)):
+            for i, (w, d, c, h) in enumerate(zip(rows, info.dual_success, cov, height)):
                 ep = eps[int(w)]
                 ep.it += 1
                 if d:
@@ -318,10 +311,11 @@ class FlattenTask(Task):
                 before = shape_deficit(_last_deficits(ep))
                 for k in MEASURES:
                     ep.deficits[k].append(round(float(deficits[k][i]), 5))
-                after = shape_deficit(_last_deficits(ep))
+                now = _last_deficits(ep)  # as recorded: the end's verdict reads the same values
+                after = shape_deficit(now)
                 ep.changes.append(round(float(after - before), 5))
                 ep.effects.append(str(action_effects(before, after)))
-                if f and ep.true_flat is None:
+                if truly_flat(now) and ep.true_flat is None:
                     ep.true_flat = ep.it
                 ep.ni.append(round(float(normalized_improvement(c, ep.c0)), 5))
                 if sim.failed[w]:

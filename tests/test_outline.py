@@ -139,29 +139,34 @@ def test_outline_pulls_are_off_by_default_and_keep_the_configs_digest():
         EpisodeConfig(outline_pulls="yes")
 
 
-def test_outline_step_acts_on_the_found_peaks_of_worlds_with_pulls_left():
-    from jaxcloth.policy import ActionPlan, outline_step
+class EveryArmReaches:
+    """A planner whose single arm reaches every grasp it is given."""
 
-    class EveryArmReaches:  # a planner whose single arm reaches every grasp it is given
-        def plan(self, plans, arms="dual"):
-            n = len(plans.done)
-            poses = np.tile(np.eye(4), (n, 2, 7, 1, 1))
-            return ActionPlan(
-                mode=np.where(plans.done, 0, 1),
-                dual_success=np.zeros(n, bool),
-                arms=np.tile([True, False], (n, 1)),
-                poses=poses,
-                q_grasp=np.zeros((n, 2, 6)),
-                offsets=np.zeros((n, 2), int),
-                grasp_directions=np.zeros((n, 2, 3)),
-                done=plans.done,
-            )
+    def plan(self, plans, arms="dual"):
+        from jaxcloth.policy import ActionPlan
+
+        n = len(plans.done)
+        return ActionPlan(
+            mode=np.where(plans.done, 0, 1),
+            dual_success=np.zeros(n, bool),
+            arms=np.tile([True, False], (n, 1)),
+            poses=np.tile(np.eye(4), (n, 2, 7, 1, 1)),
+            q_grasp=np.zeros((n, 2, 6)),
+            offsets=np.zeros((n, 2), int),
+            grasp_directions=np.zeros((n, 2, 3)),
+            done=plans.done,
+        )
+
+
+def test_outline_step_acts_on_the_found_peaks_of_worlds_with_pulls_left():
+    from jaxcloth.policy import outline_step
 
     g = _garment()
     raised = _corner_cone(g, (20, 20), 0.02, 0.04)
     feats = _features([raised, np.where(g, REST, 0.0), raised, raised], [g] * 4)
-    step = outline_step(feats, EveryArmReaches(), [0, 1, 2, 3], made=[0, 0, 2, 1])
-    # world 1 has no raised edge, world 2 has made its two pulls: both halt
+    limit = OutlineParams().max_pulls
+    step = outline_step(feats, EveryArmReaches(), [0, 1, 2, 3], made=[0, 0, limit, limit - 1])
+    # world 1 has no raised edge, world 2 has made all its pulls: both halt
     assert step.worlds.tolist() == [0, 3] and step.unplanable.tolist() == [1, 2]
     assert step.outline.all() and not step.dual_success.any() and step.choice.tolist() == [[-1, 0]] * 2
     assert step.poses.shape == (2, 2, 7, 4, 4) and step.arms.tolist() == [[True, False]] * 2
@@ -169,3 +174,96 @@ def test_outline_step_acts_on_the_found_peaks_of_worlds_with_pulls_left():
     assert len(none.worlds) == 0 and none.unplanable.tolist() == [0]
     with pytest.raises(ValueError, match="made must have one count per world"):
         outline_step(feats, EveryArmReaches(), [0, 1], made=[0])
+
+
+def test_stalled_compares_the_largest_pull_with_the_one_stall_pulls_ago():
+    from jaxcloth.policy import stalled
+
+    p = OutlineParams(stall_tolerance=0.001, stall_pulls=2)
+    assert not stalled([], 0.01, p) and not stalled([0.01], 0.01, p)  # too few wrinkle pulls yet
+    assert stalled([0.0100, 0.0095], 0.0092, p)  # fell 0.8 mm over two pulls
+    assert not stalled([0.0100, 0.0095], 0.0085, p)  # fell 1.5 mm
+    assert stalled([0.0200, 0.0100, 0.0101], 0.0102, p)  # only the last two count
+    assert stalled([0.01, 0.01], 0.02, p)  # rising
+    assert not stalled([0.01], 0.0085, dataclasses.replace(p, stall_pulls=1))
+    with pytest.raises(ValueError, match="OutlineParams.stall_pulls"):
+        OutlineParams(stall_pulls=0)
+    with pytest.raises(ValueError, match="OutlineParams.stall_tolerance"):
+        OutlineParams(stall_tolerance=-1e-3)
+
+
+def _routed(monkeypatch, outline, halt, iterations, history=None, no_wrinkle_pull=(), made=None):
+    """decide_iteration on four worlds (0, 2: a raised corner; 1, 3: flat) with a planner that
+    reaches every grasp and a wrinkle step that acts on every world but ``no_wrinkle_pull``."""
+    from jaxcloth.policy import FlatteningStep, flattening_schedule, iteration
+
+    def wrinkle_step(features, planner, worlds, **kw):
+        worlds = np.asarray(worlds, int)
+        act = worlds[~np.isin(worlds, list(no_wrinkle_pull))]
+        k = len(act)
+        poses, used = np.tile(np.eye(4), (k, 2, 7, 1, 1)), np.ones((k, 2), bool)
+        return FlatteningStep(
+            worlds=act,
+            schedule=flattening_schedule(poses, used, speed=0.5, lift_time=0.1),
+            poses=poses,
+            arms=used,
+            dual_success=np.ones(k, bool),
+            choice=np.zeros((k, 2), int),
+            unplanable=np.setdiff1d(worlds, act),
+            shortened=np.zeros(k, bool),
+            outline=np.zeros(k, bool),
+        )
+
+    monkeypatch.setattr(iteration, "flattening_step", wrinkle_step)
+    g = _garment()
+    raised, flat = _corner_cone(g, (20, 20), 0.02, 0.04), np.where(g, REST, 0.0)
+    feats = _features([raised, flat, raised, flat], [g] * 4)
+    feats.halt = np.asarray(halt, bool)
+    feats.max_pull = np.full(4, 0.008)
+    decision = iteration.decide_iteration(
+        feats,
+        EveryArmReaches(),
+        [0, 1, 2, 3],
+        iterations=iterations,
+        max_iterations=5,
+        outline=outline,
+        outline_made=made,
+        pull_history=history,
+    )
+    assert len(decision.step.unplanable) == 0
+    edge = decision.step.worlds[decision.step.outline].tolist()
+    wrinkle = decision.step.worlds[~decision.step.outline].tolist()
+    return decision.ended, edge, wrinkle
+
+
+def test_decide_iteration_without_outline_pulls_is_the_papers_rule(monkeypatch):
+    from jaxcloth.policy import NO_ACTION
+
+    ended, edge, wrinkle = _routed(monkeypatch, False, [1, 1, 0, 0], [1, 1, 5, 2], no_wrinkle_pull=[3])
+    assert ended == {0: ("flat", ""), 1: ("flat", ""), 2: ("cap", ""), 3: ("failed", NO_ACTION)}
+    assert edge == [] and wrinkle == []
+    stall = [[0.008, 0.008]] * 4  # a stall history means nothing without outline pulls
+    ended, edge, wrinkle = _routed(monkeypatch, False, [0, 0, 0, 0], [2] * 4, history=stall)
+    assert ended == {} and edge == [] and wrinkle == [0, 1, 2, 3]
+
+
+def test_decide_iteration_tries_the_raised_edge_where_perception_halts_stalls_or_cannot_act(monkeypatch):
+    from jaxcloth.policy import NO_ACTION
+
+    # halted: the raised corner is pulled, the flat one halts; at the cap a halt is a halt
+    ended, edge, wrinkle = _routed(monkeypatch, True, [1, 1, 1, 0], [1, 1, 5, 1])
+    assert ended == {1: ("flat", ""), 2: ("flat", "")} and edge == [0] and wrinkle == [3]
+    # no wrinkle pull planable: the raised corner is pulled, the flat world fails
+    ended, edge, wrinkle = _routed(monkeypatch, True, [0] * 4, [1] * 4, no_wrinkle_pull=[0, 1])
+    assert ended == {1: ("failed", NO_ACTION)} and edge == [0] and wrinkle == [2, 3]
+    # stalled (the largest pull 8 mm now and two wrinkle pulls ago): the corner first; the flat
+    # world pulls its wrinkle as before; world 3 has not stalled, world 2 has no pulls left
+    hist = [[0.0085, 0.0082], [0.0085, 0.0082], [0.0085, 0.0082], [0.012, 0.010]]
+    limit = OutlineParams().max_pulls
+    ended, edge, wrinkle = _routed(monkeypatch, True, [0] * 4, [2] * 4, history=hist, made=[0, 0, limit, 0])
+    assert ended == {} and edge == [0] and wrinkle == [1, 2, 3]
+    # stalled with neither an edge nor a wrinkle pull planable: it fails
+    ended, edge, wrinkle = _routed(monkeypatch, True, [0] * 4, [2] * 4, history=hist, no_wrinkle_pull=[1])
+    assert ended == {1: ("failed", NO_ACTION)} and edge == [0, 2] and wrinkle == [3]
+    with pytest.raises(ValueError, match="one entry per world"):
+        _routed(monkeypatch, True, [0] * 4, [2] * 3)

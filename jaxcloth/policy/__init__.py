@@ -6,7 +6,8 @@ from jaxcloth.policy.collisions import CollisionChecker
 from jaxcloth.policy.flatten import FlattenParams, FlattenPlan, plan_flattening
 from jaxcloth.policy.grasp_strategy import GraspPlan, plan_grasp, ranked_candidates, strategy_for_attempt
 from jaxcloth.policy.ik import ArmIK
-from jaxcloth.policy.outline import OutlineParams, OutlinePeaks, outline_peaks, outline_plans
+from jaxcloth.policy.iteration import NO_ACTION, IterationDecision, decide_iteration
+from jaxcloth.policy.outline import OutlineParams, OutlinePeaks, outline_peaks, outline_plans, stalled
 from jaxcloth.policy.planning import ActionPlan, Planner, PlannerParams, select_pair
 from jaxcloth.policy.poses import GRIPPER_CLOSED, POSE_NAMES, PoseParams, grasp_poses, seven_poses
 from jaxcloth.policy.schedule import Schedule, flattening_schedule, grasp_schedule
@@ -15,6 +16,7 @@ __all__ = [
     "CELL",
     "GRIPPER_CLOSED",
     "HOME",
+    "NO_ACTION",
     "POSE_NAMES",
     "ActionPlan",
     "ArmIK",
@@ -24,6 +26,7 @@ __all__ = [
     "FlattenPlan",
     "FlatteningStep",
     "GraspPlan",
+    "IterationDecision",
     "OutlineParams",
     "OutlinePeaks",
     "Planner",
@@ -32,6 +35,7 @@ __all__ = [
     "Schedule",
     "add_cell",
     "arm_urdf",
+    "decide_iteration",
     "flattening_schedule",
     "flattening_step",
     "grasp_poses",
@@ -46,5 +50,6 @@ __all__ = [
     "ranked_candidates",
     "select_pair",
     "seven_poses",
+    "stalled",
     "strategy_for_attempt",
 ]

@@ -12,11 +12,20 @@ never acted on, and the perception halts on it. With outline pulls on
   the peak, its surface length on the height map less its length on the table, from the peak
   inwards to where the cloth rests again (within ``contact`` of the level) and outwards to the
   outline: what a pull along that line must remove;
-* if the peak stands more than ``height`` above that level (the paper's halting distance), and
-  the episode has made fewer than ``max_pulls`` outline pulls, one
-  arm grasps the cloth at the peak and pulls it outwards along that line (a curled corner is
-  unrolled along its diagonal) by ``gain`` times the excess, and at least ``min_distance`` (a
-  steep curl holds little excess along a single line of the height map).
+* if the peak stands more than ``height`` above that level, and the episode has made fewer
+  than ``max_pulls`` outline pulls, one arm grasps the cloth at the peak and pulls it outwards
+  along that line (a curled corner is unrolled along its diagonal) by ``gain`` times the
+  excess, and at least ``min_distance`` (a steep curl holds little excess along a single line
+  of the height map). A raised edge holds about half its height in excess length (a straight
+  ramp from the table ``(√2 − 1) h`` at 45°, a quarter roll ``(π/2 − 1) h``), so the default
+  ``height``, 10 mm, is where it holds the paper's 5 mm halting distance: the
+  :mod:`envs.flatness` threshold of a truly flat garment.
+
+Where perception does not halt but the paper's wrinkle pulls no longer change what it sees,
+they have **stalled** (:func:`stalled`): the largest perceived pull distance fell by less than
+``stall_tolerance`` over the last ``stall_pulls`` wrinkle pulls. The cloth then holds a wrinkle
+the pulls do not reach, and an outline pull is tried first
+(:func:`~jaxcloth.policy.decide_iteration`).
 
 :func:`outline_plans` gives those pulls as :class:`~jaxcloth.policy.flatten.FlattenPlan` rows
 (single arm; no dual-arm points), so :meth:`~jaxcloth.policy.Planner.plan` plans them like any
@@ -33,7 +42,7 @@ from scipy import ndimage
 
 from jaxcloth.policy.flatten import FlattenPlan
 
-__all__ = ["OutlineParams", "OutlinePeaks", "outline_peaks", "outline_plans"]
+__all__ = ["OutlineParams", "OutlinePeaks", "outline_peaks", "outline_plans", "stalled"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -49,20 +58,27 @@ class OutlineParams:
       max_run: the longest run sampled inwards from the peak, m.
       max_pulls: the most outline pulls an episode makes; after them the halt stands
         (:func:`~jaxcloth.policy.outline_step`).
+      stall_tolerance: the wrinkle pulls have stalled when the largest perceived pull distance
+        fell by less than this over the last ``stall_pulls`` of them (:func:`stalled`), m.
+      stall_pulls: how many wrinkle pulls :func:`stalled` looks back over (at least 1).
     """
 
-    height: float = 0.005
+    height: float = 0.010
     min_distance: float = 0.01
     band: float = 0.03
     contact: float = 0.001
     gain: float = 1.0
     max_run: float = 0.15
-    max_pulls: int = 2
+    max_pulls: int = 3
+    stall_tolerance: float = 0.001
+    stall_pulls: int = 2
 
     def __post_init__(self):
-        if isinstance(self.max_pulls, bool) or not isinstance(self.max_pulls, int) or self.max_pulls < 0:
-            raise ValueError(f"OutlineParams.max_pulls must be an int >= 0, got {self.max_pulls!r}")
-        for name in ("height", "min_distance", "band", "contact", "gain", "max_run"):
+        for name, least in (("max_pulls", 0), ("stall_pulls", 1)):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int) or v < least:
+                raise ValueError(f"OutlineParams.{name} must be an int >= {least}, got {v!r}")
+        for name in ("height", "min_distance", "band", "contact", "gain", "max_run", "stall_tolerance"):
             v = getattr(self, name)
             if not (np.isfinite(v) and v > 0):
                 raise ValueError(f"OutlineParams.{name} must be a positive number, got {v!r}")
@@ -196,3 +212,23 @@ def outline_plans(peaks: OutlinePeaks, params: OutlineParams | None = None) -> F
         dual_grasp_directions=np.full((n, 2, 3), np.nan),
         start_points=np.repeat(peaks.point[:, None, :], 3, axis=1),
     )
+
+
+def stalled(history, current: float, params: OutlineParams | None = None) -> bool:
+    """Whether an episode's wrinkle pulls have stalled (module docstring).
+
+    Args:
+      history: the largest perceived pull distance (``Features.max_pull``, m) at the decision of
+        each wrinkle pull since the episode's last outline pull, oldest first.
+      current: the largest perceived pull distance now, m.
+      params: :class:`OutlineParams` (``stall_tolerance``, ``stall_pulls``).
+
+    Returns:
+      True where at least ``stall_pulls`` wrinkle pulls were made and ``current`` is not lower
+      than the value ``stall_pulls`` of them ago by more than ``stall_tolerance``.
+    """
+    p = params or OutlineParams()
+    history = list(history)
+    if len(history) < p.stall_pulls:
+        return False
+    return bool(float(current) > float(history[-p.stall_pulls]) - p.stall_tolerance)
