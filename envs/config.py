@@ -156,9 +156,10 @@ class EpisodeConfig(_SceneFields):
       table_contact: how the cloth touches the table (:class:`envs.scene.SceneConfig`:
         ``"vertex"`` spheres, the default, or MuJoCo's flex ``"element"`` contact); records
         carry it, so a resumed run never mixes the two.
-      outline_pulls: where perception halts, pull a raised or curled garment edge first
-        (:mod:`jaxcloth.policy.outline`; beyond the paper, off by default); the episode halts
-        ``flat`` when there is none, or none that an arm can pull.
+      outline_pulls: pull a raised or curled garment edge first where perception halts, where
+        the wrinkle pulls have stalled, and where no wrinkle pull is planable
+        (:func:`~jaxcloth.policy.decide_iteration`; beyond the paper, off by default); where
+        perception halts, the episode halts ``flat`` when there is none an arm can pull.
       sweep: name of a :class:`~jaxcloth.geometry.PerceptionParams` array leaf swept by
         :func:`~envs.episode.run_episodes`'s ``values`` (worlds with different values share one
         batch and one compiled perception call), or several names joined by commas

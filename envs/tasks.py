@@ -159,10 +159,13 @@ class Task:
 class FlattenTask(Task):
     """Closed-loop flattening (:class:`~envs.config.EpisodeConfig`).
 
-    Every iteration, for every running world: perception halts (``flat``), the iteration cap is
-    reached (``cap``), or :func:`~jaxcloth.policy.flattening_step` plans an action (the largest
-    wrinkle, its other side, then the next ones; none planable: ``failed``, the state would never
-    change again), which is executed with a settle. The episode also ends ``failed`` when its
+    Every iteration, for every running world, :func:`~jaxcloth.policy.decide_iteration` decides:
+    perception halts (``flat``), the iteration cap is reached (``cap``), or
+    :func:`~jaxcloth.policy.flattening_step` plans an action (the largest wrinkle, its other side,
+    then the next ones; none planable: ``failed``, the state would never change again), which is
+    executed with a settle; with ``outline_pulls`` a raised edge is pulled first where perception
+    halts, where the wrinkle pulls have stalled (the task keeps each episode's history of the
+    largest perceived pull) and where no wrinkle pull is planable. The episode also ends ``failed`` when its
     simulation goes unstable. RNI, the paper's "required number of iterations", is the number of
     flattening actions executed until the halt.
 

@@ -75,6 +75,32 @@ def test_no_peak_on_a_flat_garment_or_inside_it():
     assert np.isnan(peaks.point).all()
 
 
+def test_a_tent_inside_the_edge_is_grasped_on_the_outline_beyond_it():
+    """A ridge 2 cm inside the top edge (rows 22-26, peak row 24; the band is rows 20-25): the
+    grasp is where the outward line leaves the garment (row 20), on flat cloth, so the pull
+    stretches the tent out."""
+    g = _garment()
+    rows, cols = np.indices(g.shape)
+    height, run = 0.015, 0.01
+    tent = (
+        height * np.clip(1.0 - np.abs(rows - 24) * SPACING / run, 0.0, None) * ((cols >= 60) & (cols < 100))
+    )
+    h = np.where(g, REST + tent, 0.0)
+    peaks = outline_peaks(_features([h], [g]), [0])
+    assert peaks.found[0]
+    assert peaks.rc[0][0] == 24 and 60 <= peaks.rc[0][1] < 100
+    grasp, peak = peaks.grasp[0], peaks.point[0]
+    assert 20 * SPACING <= grasp[1] < 21 * SPACING  # the top edge: the last cell row is 20
+    assert grasp[2] == pytest.approx(REST, abs=1e-6)  # the flat cloth beyond the tent
+    along = (grasp - peak)[:2]
+    np.testing.assert_allclose(along / np.linalg.norm(along), peaks.outward[0, :2], atol=1e-6)
+    # both flanks of the tent: 2 (sqrt(run² + height²) − run) along a line nearly across it
+    assert peaks.excess[0] == pytest.approx(2 * (np.hypot(run, height) - run), rel=0.1)
+    plans = outline_plans(peaks)
+    np.testing.assert_allclose(plans.single_point[0], grasp)
+    np.testing.assert_allclose(plans.start_points[0], np.tile(peak, (3, 1)))
+
+
 def test_only_the_asked_worlds_are_measured():
     g = _garment()
     raised = _corner_cone(g, (99, 139), 0.015, 0.05)
@@ -100,7 +126,8 @@ def test_outline_plans_pull_outwards_by_the_excess_with_the_arm_the_pull_prefers
     assert plans.distance[2] == 0.0
     np.testing.assert_allclose(plans.pull_direction[:2], peaks.outward[:2])
     np.testing.assert_allclose(plans.single_grasp_direction[:2], -peaks.outward[:2])
-    np.testing.assert_allclose(plans.single_point[:2], peaks.point[:2])
+    np.testing.assert_allclose(plans.single_point[:2], peaks.grasp[:2])
+    np.testing.assert_allclose(peaks.grasp[:2], peaks.point[:2], atol=1e-6)  # corners: on the outline
     assert plans.single_arm[:2].tolist() == [0, 1]
     assert np.isnan(plans.dual_points).all()  # single arm: Planner.plan never tries Algorithm 2
     doubled = outline_plans(peaks, dataclasses.replace(params, gain=2.0, min_distance=1e-4))

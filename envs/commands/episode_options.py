@@ -34,8 +34,9 @@ EPISODE_OPTIONS = {
     "arms": Option(("--arms",), dict(default=_CONFIG["arms"], choices=ARMS)),
     "outline_pulls": Option(("--outline-pulls",), dict(
         action="store_true", default=_CONFIG["outline_pulls"],
-        help="where perception halts, pull a raised or curled garment edge first (beyond the paper; "
-        "records name those actions in outline_pull_iterations)")),
+        help="pull a raised or curled garment edge first where perception halts, where the wrinkle "
+        "pulls have stalled and where none is planable (beyond the paper; records name those "
+        "actions in outline_pull_iterations)")),
     "sensor": Option(("--sensor",), dict(default=_CONFIG["sensor"], choices=SENSORS)),
     "seed": Option(("--seed",), dict(type=SEED, default=0, help="first episode seed (seeds S, S+1, ...)")),
     "max_iterations": Option(("--max-iterations",), dict(

@@ -12,14 +12,18 @@ never acted on, and the perception halts on it. With outline pulls on
   the peak, its surface length on the height map less its length on the table, from the peak
   inwards to where the cloth rests again (within ``contact`` of the level) and outwards to the
   outline: what a pull along that line must remove;
+* the **grasp**: where that line leaves the garment beyond the peak (the outline point; the
+  peak itself where it lies on the outline);
 * if the peak stands more than ``height`` above that level, and the episode has made fewer
-  than ``max_pulls`` outline pulls, one arm grasps the cloth at the peak and pulls it outwards
-  along that line (a curled corner is unrolled along its diagonal) by ``gain`` times the
-  excess, and at least ``min_distance`` (a steep curl holds little excess along a single line
-  of the height map). A raised edge holds about half its height in excess length (a straight
-  ramp from the table ``(√2 − 1) h`` at 45°, a quarter roll ``(π/2 − 1) h``), so the default
-  ``height``, 10 mm, is where it holds the paper's 5 mm halting distance: the
-  :mod:`envs.flatness` threshold of a truly flat garment.
+  than ``max_pulls`` outline pulls, one arm grasps the cloth at the grasp point and pulls it
+  outwards along that line by ``gain`` times the excess, and at least ``min_distance`` (a
+  steep curl holds little excess along a single line of the height map). As with the paper's
+  grasp on a wrinkle's contour, the cloth beyond the raise is pulled away from it: a tent or
+  ruck just inside the edge is stretched out (grasped at its top, it would only move), and a
+  curled corner is unrolled along its diagonal. A raised edge holds about half its height in
+  excess length (a straight ramp from the table ``(√2 − 1) h`` at 45°, a quarter roll
+  ``(π/2 − 1) h``), so the default ``height``, 10 mm, is where it holds the paper's 5 mm
+  halting distance: the :mod:`envs.flatness` threshold of a truly flat garment.
 
 Where perception does not halt but the paper's wrinkle pulls no longer change what it sees,
 they have **stalled** (:func:`stalled`): the largest perceived pull distance fell by less than
@@ -93,6 +97,7 @@ class OutlinePeaks:
       rc: ``(n, 2)`` its grid ``(row, col)``.
       height: ``(n,)`` its height above the resting level, m.
       point: ``(n, 3)`` world point of the peak on the cloth, m.
+      grasp: ``(n, 3)`` world point of the grasp on the cloth (module docstring), m.
       outward: ``(n, 3)`` unit world direction from the garment's centroid through it (table plane).
       excess: ``(n,)`` the cloth's excess length along that line, m (module docstring).
     """
@@ -101,14 +106,16 @@ class OutlinePeaks:
     rc: np.ndarray
     height: np.ndarray
     point: np.ndarray
+    grasp: np.ndarray
     outward: np.ndarray
     excess: np.ndarray
 
 
 def _one(h, g, spacing, p: OutlineParams):
-    """(found, rc, height, outward_rc (unit, rows/cols), excess, level) of one height map."""
+    """(found, rc, height, outward_rc (unit, rows/cols), excess, level, grasp (rc, height)) of
+    one height map."""
     dy, dx = spacing
-    none = (False, np.zeros(2), 0.0, np.zeros(2), 0.0, 0.0)
+    none = (False, np.zeros(2), 0.0, np.zeros(2), 0.0, 0.0, None)
     if g.sum() < 16:
         return none
     level = float(np.median(h[g]))
@@ -121,13 +128,13 @@ def _one(h, g, spacing, p: OutlineParams):
     r, c = np.unravel_index(int(np.argmax(z)), z.shape)
     top = float(z[r, c])
     if top <= p.height:
-        return (False, np.array([r, c], float), top, np.zeros(2), 0.0, level)
+        return (False, np.array([r, c], float), top, np.zeros(2), 0.0, level, None)
     rows, cols = np.nonzero(g)
     centre = np.array([rows.mean(), cols.mean()])
     out_m = (np.array([r, c], float) - centre) * np.array([dy, dx])  # metric (row, col)
     norm = np.linalg.norm(out_m)
     if norm <= 0:
-        return (False, np.array([r, c], float), top, np.zeros(2), 0.0, level)
+        return (False, np.array([r, c], float), top, np.zeros(2), 0.0, level, None)
     out_m /= norm
     step_m = 0.5 * min(dy, dx)
     step_rc = out_m * step_m / np.array([dy, dx])  # half a cell per step, in grid units
@@ -154,7 +161,7 @@ def _one(h, g, spacing, p: OutlineParams):
     zr = ndimage.map_coordinates(h, run.T, order=1, mode="nearest")
     flat = np.linalg.norm(np.diff(run, axis=0) * np.array([dy, dx]), axis=1)
     excess = float(np.sum(np.sqrt(flat**2 + np.diff(zr) ** 2) - flat))
-    return (True, np.array([r, c], float), top, out_m, excess, level)
+    return (True, np.array([r, c], float), top, out_m, excess, level, (run[-1], float(zr[-1])))
 
 
 def outline_peaks(features, worlds, params: OutlineParams | None = None) -> OutlinePeaks:
@@ -168,6 +175,7 @@ def outline_peaks(features, worlds, params: OutlineParams | None = None) -> Outl
         rc=np.zeros((n, 2)),
         height=np.zeros(n),
         point=np.full((n, 3), np.nan),
+        grasp=np.full((n, 3), np.nan),
         outward=np.full((n, 3), np.nan),
         excess=np.zeros(n),
     )
@@ -177,11 +185,12 @@ def outline_peaks(features, worlds, params: OutlineParams | None = None) -> Outl
     garment = np.asarray(features.garment)
     spacing = tuple(float(s) for s in hm.spacing)
     for i, w in enumerate(worlds):
-        found, rc, top, out_rc, excess, level = _one(hm.height[w], garment[w], spacing, p)
+        found, rc, top, out_rc, excess, level, grasp = _one(hm.height[w], garment[w], spacing, p)
         out.found[i], out.rc[i], out.height[i], out.excess[i] = found, rc, top, excess
         if found:
             one = jax.tree.map(lambda x, w=w: x[w], hm)
             out.point[i] = np.asarray(one.to_world(rc[0], rc[1], level + top), float)
+            out.grasp[i] = np.asarray(one.to_world(grasp[0][0], grasp[0][1], grasp[1]), float)
             # a grid (row, col) direction in metres is v along rows, u along columns
             v = out_rc[1] * np.asarray(one.u_axis, float) + out_rc[0] * np.asarray(one.v_axis, float)
             v[2] = 0.0
@@ -191,7 +200,8 @@ def outline_peaks(features, worlds, params: OutlineParams | None = None) -> Outl
 
 def outline_plans(peaks: OutlinePeaks, params: OutlineParams | None = None) -> FlattenPlan:
     """Single-arm pulls of the found ``peaks`` as :class:`FlattenPlan` rows (NumPy; ``done``
-    where no peak was found): grasp at the peak, grasp direction inwards, pull outwards by
+    where no peak was found): grasp at the grasp point (on the outline beyond the peak), grasp
+    direction inwards, pull outwards by
     ``gain × excess``, at least ``min_distance``; the arm the pull direction prefers (the
     paper's rule: a pull towards world +x uses the left arm)."""
     p = params or OutlineParams()
@@ -205,12 +215,12 @@ def outline_plans(peaks: OutlinePeaks, params: OutlineParams | None = None) -> F
         wrinkle_direction=nan3.copy(),
         distance=dist.astype(np.float32),
         pull_direction=peaks.outward.copy(),
-        single_point=peaks.point.copy(),
+        single_point=peaks.grasp.copy(),
         single_grasp_direction=-peaks.outward,
         single_arm=(np.nan_to_num(peaks.outward[:, 0]) > 0).astype(np.int32),
         dual_points=np.full((n, 2, 3), np.nan),
         dual_grasp_directions=np.full((n, 2, 3), np.nan),
-        start_points=np.repeat(peaks.point[:, None, :], 3, axis=1),
+        start_points=np.repeat(peaks.point[:, None, :], 3, axis=1),  # the ray starts at the peak
     )
 
 
