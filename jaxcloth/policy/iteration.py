@@ -124,7 +124,8 @@ def decide_iteration(
         features, planner, np.array(sorted(pending), int), arms=arms, alternatives=alternatives, speed=speed
     )
     steps.append(wrinkle)
-    stuck = [w for w in wrinkle.unplanable.tolist() if not (outline and w in stall)]
+    # no wrinkle pull planable: a raised edge, unless this world's was tried above, or it fails
+    stuck = [w for w in wrinkle.unplanable.tolist() if w not in stall]
     none = set(stuck)
     if outline and stuck:
         pulls, none = edge_pulls(stuck)
