@@ -165,9 +165,9 @@ class FlattenTask(Task):
     then the next ones; none planable: ``failed``, the state would never change again), which is
     executed with a settle; with ``outline_pulls`` a raised edge is pulled first where perception
     halts, where the wrinkle pulls have stalled (the task keeps each episode's history of the
-    largest perceived pull) and where no wrinkle pull is planable. The episode also ends ``failed`` when its
-    simulation goes unstable. RNI, the paper's "required number of iterations", is the number of
-    flattening actions executed until the halt.
+    largest perceived pull) and where no wrinkle pull is planable. The episode also ends
+    ``failed`` when its simulation goes unstable. RNI, the paper's "required number of
+    iterations", is the number of flattening actions executed until the halt.
 
     After every action the record takes, from the simulator's mesh: coverage, normalized
     improvement, the highest vertex (``max_wrinkle_height``) and the true flatness measures of

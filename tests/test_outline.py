@@ -294,3 +294,32 @@ def test_decide_iteration_tries_the_raised_edge_where_perception_halts_stalls_or
     assert ended == {1: ("failed", NO_ACTION)} and edge == [0, 2] and wrinkle == [3]
     with pytest.raises(ValueError, match="one entry per world"):
         _routed(monkeypatch, True, [0] * 4, [2] * 3)
+
+
+def test_merge_steps_joins_any_number_of_steps_in_row_order():
+    from jaxcloth.policy import FlatteningStep, flattening_schedule, merge_steps
+
+    def one(rows, edge):
+        k = len(rows)
+        poses = np.tile(np.eye(4), (k, 2, 7, 1, 1)) * (1 + np.asarray(rows, float))[:, None, None, None, None]
+        used = np.ones((k, 2), bool)
+        return FlatteningStep(
+            worlds=np.asarray(rows, int),
+            schedule=flattening_schedule(poses, used, speed=0.5, lift_time=0.1),
+            poses=poses,
+            arms=used,
+            dual_success=np.full(k, not edge),
+            choice=np.tile([-1 if edge else 0, 0], (k, 1)),
+            unplanable=np.array([10 + r for r in rows[:1]], int),
+            shortened=np.zeros(k, bool),
+            outline=np.full(k, edge),
+        )
+
+    step = merge_steps(one([4, 1], True), one([0, 3], False), one([2], True))
+    assert step.worlds.tolist() == [0, 1, 2, 3, 4]
+    assert step.outline.tolist() == [False, True, True, False, True]
+    np.testing.assert_allclose(step.poses[:, 0, 0, 0, 0], [1, 2, 3, 4, 5])  # each row keeps its poses
+    assert step.unplanable.tolist() == [10, 12, 14]
+    assert step.schedule.waypoints.shape[0] == 5
+    with pytest.raises(ValueError, match="at least one step"):
+        merge_steps()

@@ -15,8 +15,8 @@ actions, the paper's greedy rule with the fallbacks a planner needs:
    perception, would repeat: the episode cannot go on).
 
 :func:`outline_step` plans the optional outline pulls of :mod:`jaxcloth.policy.outline` (a raised
-or curled edge where the perception halts; beyond the paper), and :func:`merge_steps` joins two
-steps of one iteration.
+or curled edge; beyond the paper; :func:`~jaxcloth.policy.decide_iteration` says where they are
+tried), and :func:`merge_steps` joins the steps of one iteration.
 
 The planned seven poses become a :class:`~jaxcloth.policy.Schedule`
 (:func:`~jaxcloth.policy.flattening_schedule`) that any executor runs.
@@ -156,7 +156,8 @@ def outline_step(
     made=None,
 ) -> FlatteningStep:
     """Plan outline pulls (:mod:`jaxcloth.policy.outline`) for the batch rows ``worlds`` (those
-    whose perception halted): a world that has made ``params.max_pulls`` of them already
+    :func:`~jaxcloth.policy.decide_iteration` tries them for): a world that has made
+    ``params.max_pulls`` of them already
     (``made``: ``(n,)`` counts, default none), has no raised edge, or whose pull no arm can make
     or would end off the table, is in ``unplanable``. Other arguments as :func:`flattening_step`'s."""
     p = params or OutlineParams()
@@ -185,23 +186,26 @@ def outline_step(
     )
 
 
-def merge_steps(
-    a: FlatteningStep, b: FlatteningStep, *, speed: float = 0.5, lift_time: float = 0.1
-) -> FlatteningStep:
-    """The actions of two steps of one iteration over disjoint worlds as one step (rows
-    ascending; ``speed`` and ``lift_time`` as both were planned with)."""
-    rows = np.concatenate([a.worlds, b.worlds])
+def merge_steps(*steps: FlatteningStep, speed: float = 0.5, lift_time: float = 0.1) -> FlatteningStep:
+    """The actions of the steps of one iteration, over disjoint worlds, as one step (rows
+    ascending, one schedule; ``speed`` and ``lift_time`` as they were planned with)."""
+    if not steps:
+        raise ValueError("merge_steps needs at least one step")
+    rows = np.concatenate([s.worlds for s in steps])
     order = np.argsort(rows, kind="stable")
-    cat = lambda x, y: np.concatenate([x, y])[order]  # noqa: E731
-    poses, used = cat(a.poses, b.poses), cat(a.arms, b.arms)
+
+    def cat(name):
+        return np.concatenate([getattr(s, name) for s in steps])[order]
+
+    poses, used = cat("poses"), cat("arms")
     return FlatteningStep(
         worlds=rows[order],
         schedule=flattening_schedule(poses, used, speed=speed, lift_time=lift_time),
         poses=poses,
         arms=used,
-        dual_success=cat(a.dual_success, b.dual_success),
-        choice=cat(a.choice, b.choice),
-        unplanable=np.sort(np.concatenate([a.unplanable, b.unplanable])),
-        shortened=cat(a.shortened, b.shortened),
-        outline=cat(a.outline, b.outline),
+        dual_success=cat("dual_success"),
+        choice=cat("choice"),
+        unplanable=np.sort(np.concatenate([s.unplanable for s in steps])),
+        shortened=cat("shortened"),
+        outline=cat("outline"),
     )

@@ -131,7 +131,5 @@ def decide_iteration(
         pulls, none = edge_pulls(stuck)
         steps.append(pulls)
     ended.update({w: ("failed", NO_ACTION) for w in wrinkle.unplanable.tolist() if w in none or w in stall})
-    step = steps[0]
-    for other in steps[1:]:
-        step = merge_steps(step, other, speed=speed)
+    step = merge_steps(*steps, speed=speed)
     return IterationDecision(ended=ended, step=dataclasses.replace(step, unplanable=np.zeros(0, int)))

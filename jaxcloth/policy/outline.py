@@ -3,7 +3,9 @@
 The paper's heuristic pulls wrinkles, and its perception drops ridges on the garment's outline
 (``PerceptionParams.edge_margin``): a corner that curls up or a flap folded back at the edge is
 never acted on, and the perception halts on it. With outline pulls on
-(``EpisodeConfig.outline_pulls``), a world whose perception halts is checked for such an edge:
+(``EpisodeConfig.outline_pulls``), a world is checked for such an edge where perception halts,
+where the wrinkle pulls have stalled, and where no wrinkle pull is planable
+(:func:`~jaxcloth.policy.decide_iteration`):
 
 * the **peak**: the highest garment cell of the height map within ``band`` of the garment's
   outline (the garment mask eroded by ``band``), measured above the garment's resting level
@@ -28,12 +30,11 @@ never acted on, and the perception halts on it. With outline pulls on
 Where perception does not halt but the paper's wrinkle pulls no longer change what it sees,
 they have **stalled** (:func:`stalled`): the largest perceived pull distance fell by less than
 ``stall_tolerance`` over the last ``stall_pulls`` wrinkle pulls. The cloth then holds a wrinkle
-the pulls do not reach, and an outline pull is tried first
-(:func:`~jaxcloth.policy.decide_iteration`).
+the pulls do not reach, and an outline pull is tried first.
 
 :func:`outline_plans` gives those pulls as :class:`~jaxcloth.policy.flatten.FlattenPlan` rows
 (single arm; no dual-arm points), so :meth:`~jaxcloth.policy.Planner.plan` plans them like any
-wrinkle's, the table check included. Everything is NumPy on the host: one peak per halted world.
+wrinkle's, the table check included. Everything is NumPy on the host: one peak per world asked.
 """
 
 from __future__ import annotations
