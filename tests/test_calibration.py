@@ -293,11 +293,28 @@ def test_calibrate_refuses_bad_options_before_any_work(tmp_path):
         ("--keep", "nonsense"): "--keep nonsense: not a calibrated parameter",
         ("--out", str(tmp_path / "p.txt")): "the parameter file is .json",
         ("--starts", str(tmp_path / "nobank")): "no bank of starts there",
+        ("--set", "sigma=5"): "--set sigma=5 is out of range",
+        ("--set", "sigma"): "--set wants NAME=VALUE",
+        ("--params", str(tmp_path / "none.json")): "cannot read the parameter file",
     }
     for extra, msg in cases.items():
         args = {"--sensor": "xtion", "--starts": str(tmp_path), "--out": str(tmp_path / "p.json")}
         args.update(dict([extra]))
         assert msg in _cli_error("calibrate", *[x for kv in args.items() for x in kv]), extra
+
+
+def test_calibrate_starts_from_set_and_params(tmp_path):
+    import argparse
+
+    from envs.commands.calibrate_command import start_settings
+
+    f = tmp_path / "p.json"
+    write_params_file(f, {"sigma": 0.012, "coeff_spring": 4.0}, sensor="xtion")
+    args = argparse.Namespace(sensor="xtion", params=str(f), set=["coeff_spring=5.5", "min_k_max=2"])
+    assert dict(start_settings(args)) == {"sigma": 0.012, "coeff_spring": 5.5, "min_k_max": 2.0}
+    assert start_settings(argparse.Namespace(sensor="ideal", params=None, set=[])) == ()
+    with pytest.raises(InputError, match="calibrated for the xtion sensor"):
+        start_settings(argparse.Namespace(sensor="stereo", params=str(f), set=[]))
 
 
 # ----------------------------------------------------------------------------- the command's chain

@@ -11,7 +11,7 @@ from pathlib import Path
 from jaxcloth.cli.options import COUNT, Command, int_at_least
 from jaxcloth.errors import InputError
 
-__all__ = ["CALIBRATE", "HELD_OUT_ANGLES"]
+__all__ = ["CALIBRATE", "HELD_OUT_ANGLES", "start_settings"]
 
 #: the held-out placed wrinkles: 3 cm crests, 10 cm footprints at every 15° (the towel cases of
 #: experiments/bench_perception_accuracy.py)
@@ -23,8 +23,17 @@ def _build(p) -> None:
 
     add_episode_options(
         p,
-        ("sensor", "starts", "seed", "threads"),
+        ("sensor", "starts", "seed", "threads", "set", "params"),
         sensor=dict(required=True, default=None, help="the sensor to calibrate: stereo, xtion or ideal"),
+        set=dict(
+            help="start from this value of a perception parameter instead of the sensor's default "
+            "(NAME=VALUE, repeatable; a --keep parameter is held there), e.g. a setting tuned on the "
+            "episodes' truth"
+        ),
+        params=dict(
+            help="start from a parameter file's values (--set overrides single values; a file made "
+            "for another sensor is refused)"
+        ),
         starts=dict(
             required=True,
             help="a bank of wrinkled starts (jaxcloth starts build): its first seeds "
@@ -50,8 +59,9 @@ def _build(p) -> None:
         "--keep",
         default="",
         metavar="NAME[,NAME...]",
-        help="parameters held at the sensor's defaults (of sigma, min_k_max, plane_eps, garment_height, "
-        "garment_noise_factor, coeff_spring, halt_distance; e.g. coeff_spring, the pull's gain)",
+        help="parameters held at their starting values (the sensor's defaults, or --set's; of sigma, "
+        "min_k_max, plane_eps, garment_height, garment_noise_factor, coeff_spring, halt_distance; e.g. "
+        "coeff_spring, the pull's gain)",
     )
     p.add_argument(
         "--reference-sigma",
@@ -78,7 +88,20 @@ def _metres(text: str) -> float:
     return value
 
 
-def _frames(sensor, bank_path, args):
+def start_settings(args) -> tuple:
+    """The perception overrides the calibration starts from (``--params``, then ``--set``), as
+    ``((name, value), ...)``; ``InputError`` names a bad one."""
+    from envs.commands.episode_options import params_file_settings, parse_settings
+
+    settings = dict(params_file_settings(args.params, args.sensor))
+    try:
+        settings.update(parse_settings(args.set))
+    except ValueError as e:
+        raise InputError(str(e)) from None
+    return tuple(settings.items())
+
+
+def _frames(sensor, bank_path, args, start=()):
     import numpy as np
 
     from envs.calibration_data import concat, placed_at, placed_frames, state_frames
@@ -101,6 +124,7 @@ def _frames(sensor, bank_path, args):
             start=sc["start"],
             resolution=sc["resolution"],
             table_contact=sc["table_contact"],
+            perception=start,
         )
     except (KeyError, ValueError) as e:
         raise InputError(f"--starts {bank_path}: not a bank this version reads ({e})") from None
@@ -143,8 +167,9 @@ def _run(args) -> int:
         raise InputError(f"--out {args.out}: the parameter file is .json")
     if not Path(args.starts).is_dir():
         raise InputError(f"--starts {args.starts}: no bank of starts there")
+    start = start_settings(args)
     t0 = time.perf_counter()
-    train, test, params0, scene = _frames(args.sensor, args.starts, args)
+    train, test, params0, scene = _frames(args.sensor, args.starts, args, start)
     print(
         f"{len(train)} training and {len(test)} held-out {args.sensor} frames rendered "
         f"({time.perf_counter() - t0:.0f} s)",
@@ -178,7 +203,8 @@ def _run(args) -> int:
     excess1 = wrinkle_excesses(test, feats1, truth)  # the true excess of each wrinkle, once for both
     after = hard_scores(test, fitted, truth, feats1, excess1)
     soft = soft_scores(test, fitted, truth, feats1, excess1)
-    values = {n: float(getattr(fitted, n)) for n in CALIBRATED}
+    # the start's other settings travel with the fitted ones: the file reproduces the whole setting
+    values = {**dict(start), **{n: float(getattr(fitted, n)) for n in CALIBRATED}}
     png = args.out.with_suffix(".png")
     _plot_curve(res["curve"], png, args.sensor)
     calibration = dict(
@@ -186,9 +212,10 @@ def _run(args) -> int:
         bank=str(args.starts),
         seed=args.seed,
         kept=list(keep),
+        start=dict(start),
         train_frames=train.names,
         held_out_frames=test.names,
-        defaults={n: float(getattr(params0, n)) for n in CALIBRATED},
+        defaults={n: float(getattr(params0, n)) for n in CALIBRATED},  # the start (--set, --params)
         rounds=res["rounds"],
         loss_curve=res["curve"],
         held_out=dict(before=before, after=after, soft_after=soft),
@@ -203,7 +230,7 @@ def _run(args) -> int:
 def _table(p0, p1, before, after, soft) -> str:
     from envs.calibrate import CALIBRATED
 
-    lines = [f"{'parameter':22s} {'default':>10s} {'calibrated':>10s}"]
+    lines = [f"{'parameter':22s} {'start':>10s} {'calibrated':>10s}"]
     lines += [f"{n:22s} {float(getattr(p0, n)):10.4g} {float(getattr(p1, n)):10.4g}" for n in CALIBRATED]
     lines.append(f"\n{'held out':28s} {'before':>8s} {'after':>8s}")
     for k in (
