@@ -19,7 +19,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")  # before MuJoCo is imported
 import numpy as np  # noqa: E402
 
 from envs import EpisodeConfig, summarize  # noqa: E402
-from envs.commands.episode_options import add_episode_options, executor_args  # noqa: E402
+from envs.commands.episode_options import add_episode_options, executor_args, parse_settings  # noqa: E402
 from envs.episode import run_episodes  # noqa: E402
 from jaxcloth.cli.options import Parser  # noqa: E402
 
@@ -31,7 +31,7 @@ def parser(doc: str, episodes: int, out: str) -> argparse.ArgumentParser:
     add_episode_options(
         p,
         ("episodes", "seed", "threads", "batch", "workers", "ray", "starts", "out", "render",
-         "max_iterations", "resolution", "start", "params"),
+         "max_iterations", "resolution", "start", "params", "set", "outline_pulls"),
         episodes=dict(default=episodes, help=f"episodes per condition ({episodes})"),
         starts=dict(metavar="BANK[,BANK...]", help="banks of starts (jaxcloth starts build): each condition "
                     "starts from the bank built for its scene and start (a condition without one simulates "
@@ -42,6 +42,11 @@ def parser(doc: str, episodes: int, out: str) -> argparse.ArgumentParser:
         params=dict(metavar="PARAMS.json[,...]", help="perception parameter files (jaxcloth calibrate): each "
                     "condition takes the one calibrated for its sensor (a condition without one keeps the "
                     "defaults, and says so)"),
+        set=dict(help="override a perception parameter in every condition (NAME=VALUE, repeatable; after "
+                 "--params and --coeff-spring), e.g. a setting tuned on the truth"),
+        outline_pulls=dict(help="every condition pulls a raised or curled garment edge first where "
+                           "perception halts, where its wrinkle pulls have stalled, and where none is "
+                           "planable (beyond the paper; EpisodeConfig.outline_pulls)"),
     )  # fmt: skip
     p.add_argument(
         "--coeff-spring",
@@ -135,6 +140,14 @@ def run(config: EpisodeConfig, args, planner=None, seeds=None) -> list[dict]:
         config = dataclasses.replace(
             config, perception=tuple(config.perception) + (("coeff_spring", float(args.coeff_spring)),)
         )
+    try:
+        settings = parse_settings(getattr(args, "set", None))
+    except ValueError as e:
+        raise SystemExit(f"error: {e}") from None
+    if settings:
+        config = dataclasses.replace(config, perception=tuple(config.perception) + settings)
+    if getattr(args, "outline_pulls", False):
+        config = dataclasses.replace(config, outline_pulls=True)
     starts = bank_for(config, getattr(args, "starts", None))
     return list(
         run_episodes(
@@ -154,7 +167,8 @@ def run(config: EpisodeConfig, args, planner=None, seeds=None) -> list[dict]:
 def condition_name(config) -> str:
     """A folder name for a condition: garment, arms, sensor, start (and its overrides' id)."""
     name = f"{config.garment}_{config.arms}_{config.sensor}_{config.start_name}"
-    return name + (f"_{config.key()['config_id']}" if config.perception else "")
+    other = config.perception or getattr(config, "outline_pulls", False)
+    return name + (f"_{config.key()['config_id']}" if other else "")
 
 
 def fmt(x, spec=".2f", pct=False) -> str:
