@@ -91,14 +91,14 @@ def _metres(text: str) -> float:
 def start_settings(args) -> tuple:
     """The perception overrides the calibration starts from (``--params``, then ``--set``), as
     ``((name, value), ...)``; ``InputError`` names a bad one."""
-    from envs.commands.episode_options import params_file_settings, parse_settings
+    from envs.commands.episode_options import perception_settings
 
-    settings = dict(params_file_settings(args.params, args.sensor))
     try:
-        settings.update(parse_settings(args.set))
+        return perception_settings(args)
+    except InputError:
+        raise
     except ValueError as e:
         raise InputError(str(e)) from None
-    return tuple(settings.items())
 
 
 def _frames(sensor, bank_path, args, start=()):
@@ -215,7 +215,7 @@ def _run(args) -> int:
         start=dict(start),
         train_frames=train.names,
         held_out_frames=test.names,
-        defaults={n: float(getattr(params0, n)) for n in CALIBRATED},  # the start (--set, --params)
+        start_values={n: float(getattr(params0, n)) for n in CALIBRATED},  # the defaults under `start`
         rounds=res["rounds"],
         loss_curve=res["curve"],
         held_out=dict(before=before, after=after, soft_after=soft),

@@ -126,14 +126,22 @@ def params_file_settings(path, sensor: str | None) -> tuple:
     return tuple(values.items())
 
 
+def perception_settings(args) -> tuple:
+    """``((name, value), ...)``: the perception overrides of parsed ``--params`` and ``--set``
+    options (``--set`` wins; either may be absent). ``InputError`` names a bad file, ``ValueError``
+    a bad ``--set``."""
+    settings = dict(params_file_settings(getattr(args, "params", None), getattr(args, "sensor", None)))
+    settings.update(parse_settings(getattr(args, "set", None)))
+    return tuple(settings.items())
+
+
 def episode_config(args, **extra) -> EpisodeConfig:
     """The :class:`~envs.config.EpisodeConfig` of parsed episode options (the scene's, the arms',
     the outline pulls', the sensor's, the cap's and ``--set``'s; options not parsed keep the
     config's defaults)."""
-    settings = dict(params_file_settings(getattr(args, "params", None), getattr(args, "sensor", None)))
-    settings.update(parse_settings(getattr(args, "set", None)))
+    settings = perception_settings(args)
     if settings:
-        extra["perception"] = tuple(settings.items())
+        extra["perception"] = settings
     names = (*SCENE, "arms", "outline_pulls", "sensor", "max_iterations")
     given = {k: getattr(args, k) for k in names if hasattr(args, k)}
     return EpisodeConfig(**given, **extra)
